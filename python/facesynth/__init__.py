@@ -1,0 +1,40 @@
+"""facesynth: speech-driven 3D face synthesis from 3D video.
+
+Implements Ypsilos, Hilton, Turkmani and Jackson, "Speech-driven Face Synthesis from 3D
+Video": the ellipsoidal displacement-map representation, rigid registration, filtering,
+hybrid shape + colour optical flow, viseme segmentation and concatenative synthesis, with a
+virtual capture rig that provides inputs and their ground truth.
+
+Kernels run in Rust without the GIL; input arrays must not be changed by another thread
+while a call is running.
+"""
+
+from __future__ import annotations
+
+import os as _os
+
+from . import _core
+from ._core import ConvergenceError, FormatError, get_num_threads, set_num_threads
+from .ellipsoid import Ellipsoid
+
+# The kernels' worker pool does not survive fork(); a forked child builds a fresh one.
+_os.register_at_fork(after_in_child=_core._after_fork_in_child)
+
+__version__: str = _core.__version__
+
+# --- representation (issue 2) ---
+# --- io / Video3D (issue 2) ---
+# --- flow and warping (issue 6) ---
+# --- speech (issue 7) ---
+# --- temporal processing (issue 5) ---
+# --- build (issue 4) ---
+# --- synthesis (issue 8) ---
+
+__all__ = [
+    "ConvergenceError",
+    "Ellipsoid",
+    "FormatError",
+    "__version__",
+    "get_num_threads",
+    "set_num_threads",
+]

@@ -1,0 +1,33 @@
+# Hand-written stubs for the Rust extension, checked by `python -m mypy.stubtest facesynth._core`.
+# Each kernel module has its own section; keep edits inside your section.
+import numpy as np
+from numpy.typing import NDArray
+
+__version__: str
+
+class FormatError(ValueError): ...
+class ConvergenceError(RuntimeError): ...
+
+def set_num_threads(n: int) -> None: ...
+def get_num_threads() -> int: ...
+def _after_fork_in_child() -> None: ...
+
+# --- ellipsoid ---
+def ellipsoid_rays(
+    ellipsoid: NDArray[np.float64], extent: tuple[float, float, float, float], shape: tuple[int, int]
+) -> NDArray[np.float32]: ...
+def ellipsoid_project(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    points: NDArray[np.float64],
+) -> NDArray[np.float64]: ...
+
+# --- mapping / fusion / mesh ---
+# --- io ---
+# --- render ---
+# --- register ---
+# --- filter ---
+# --- flow ---
+# --- warp ---
+# --- synth ---
