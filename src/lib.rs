@@ -15,6 +15,7 @@ pub mod mesh;
 pub mod register;
 pub mod render;
 pub mod synth;
+pub mod texture;
 pub mod warp;
 
 pub use error::{Error, Result};

@@ -30,4 +30,5 @@ def ellipsoid_project(
 # --- filter ---
 # --- flow ---
 # --- warp ---
+# --- texture ---
 # --- synth ---

@@ -20,6 +20,7 @@ mod mesh;
 mod register;
 mod render;
 mod synth;
+mod texture;
 mod warp;
 
 create_exception!(
@@ -148,6 +149,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     register::register(m)?;
     render::register(m)?;
     synth::register(m)?;
+    texture::register(m)?;
     warp::register(m)?;
     Ok(())
 }
