@@ -24,6 +24,8 @@ __version__: str = _core.__version__
 
 # --- representation (issue 2) ---
 # --- io / Video3D (issue 2) ---
+from ._core import exr_info, read_exr, read_png, write_exr, write_png
+from .video import Frame, Video3D
 # --- flow and warping (issue 6) ---
 # --- speech (issue 7) ---
 # --- temporal processing (issue 5) ---
@@ -34,7 +36,14 @@ __all__ = [
     "ConvergenceError",
     "Ellipsoid",
     "FormatError",
+    "Frame",
+    "Video3D",
     "__version__",
+    "exr_info",
     "get_num_threads",
+    "read_exr",
+    "read_png",
     "set_num_threads",
+    "write_exr",
+    "write_png",
 ]

@@ -25,6 +25,21 @@ def ellipsoid_project(
 
 # --- mapping / fusion / mesh ---
 # --- io ---
+import os as _os
+from collections.abc import Mapping as _Mapping, Sequence as _Sequence
+from typing import Any as _Any
+
+def write_exr(
+    path: str | _os.PathLike[str],
+    channels: _Mapping[str, NDArray[np.float32]] | _Sequence[tuple[str, NDArray[np.float32]]],
+    *,
+    compression: str = "zip",
+    half: bool = False,
+) -> None: ...
+def read_exr(path: str | _os.PathLike[str]) -> dict[str, NDArray[np.float32]]: ...
+def exr_info(path: str | _os.PathLike[str]) -> dict[str, _Any]: ...
+def write_png(path: str | _os.PathLike[str], image: NDArray[np.uint8] | NDArray[np.uint16]) -> None: ...
+def read_png(path: str | _os.PathLike[str]) -> NDArray[np.uint8] | NDArray[np.uint16]: ...
 # --- render ---
 # --- register ---
 # --- filter ---

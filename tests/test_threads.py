@@ -1,0 +1,117 @@
+"""Same input, same output for any thread count: every kernel run with 1 and with 2 threads.
+
+Each entry of ``CASES`` names a ``facesynth._core`` function and builds its arguments; the
+result (arrays, dicts, tuples, or the bytes of the files it wrote) must be bitwise equal.
+Kernels not built yet are skipped, so new kernels only need a line here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import facesynth
+from facesynth import _core
+
+RNG_SEED = 1234
+
+
+def _ellipsoid():
+    return facesynth.Ellipsoid([1.0, -2.0, 3.0], np.eye(3), [75.0, 115.0, 95.0])
+
+
+def _frame(shape=(97, 131)):
+    rng = np.random.default_rng(RNG_SEED)
+    planes = {n: (rng.standard_normal(shape) * 40).astype(np.float32) for n in "DWRGB"}
+    planes["D"][rng.random(shape) < 0.1] = np.nan
+    return planes
+
+
+def _exr_bytes(tmp: Path, compression: str, half: bool) -> bytes:
+    path = tmp / f"t-{compression}-{half}.exr"
+    _core.write_exr(path, _frame(), compression=compression, half=half)
+    return path.read_bytes()
+
+
+def _exr_decode(tmp: Path) -> dict[str, np.ndarray]:
+    path = tmp / "decode.exr"
+    if not path.exists():
+        _core.write_exr(path, _frame(), compression="piz")
+    return dict(_core.read_exr(path))
+
+
+def _png_bytes(tmp: Path) -> bytes:
+    rng = np.random.default_rng(RNG_SEED)
+    path = tmp / "t.png"
+    _core.write_png(path, rng.integers(0, 65535, (61, 77, 3), dtype=np.uint16))
+    return path.read_bytes()
+
+
+CASES: dict[str, Callable[[Path], Any]] = {
+    "write_exr zip": lambda tmp: _exr_bytes(tmp, "zip", False),
+    "write_exr piz": lambda tmp: _exr_bytes(tmp, "piz", False),
+    "write_exr half": lambda tmp: _exr_bytes(tmp, "zip", True),
+    "read_exr": _exr_decode,
+    "write_png": _png_bytes,
+    "ellipsoid_rays": lambda tmp: _core.ellipsoid_rays(
+        _ellipsoid().packed(), _ellipsoid().extent_radians, (64, 96)
+    ),
+    "ellipsoid_project": lambda tmp: _core.ellipsoid_project(
+        _ellipsoid().packed(),
+        _ellipsoid().extent_radians,
+        (64, 96),
+        np.random.default_rng(RNG_SEED).standard_normal((500, 3)) * 100,
+    ),
+}
+
+# The kernel function each case needs, to skip what is not built yet.
+NEEDS = {
+    "write_exr zip": "write_exr",
+    "write_exr piz": "write_exr",
+    "write_exr half": "write_exr",
+    "read_exr": "read_exr",
+    "write_png": "write_png",
+    "ellipsoid_rays": "ellipsoid_rays",
+    "ellipsoid_project": "ellipsoid_project",
+}
+
+
+def _assert_bitwise_equal(a: Any, b: Any, where: str) -> None:
+    assert type(a) is type(b), where
+    if isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        assert a.tobytes() == b.tobytes(), f"{where}: values differ between thread counts"
+    elif isinstance(a, dict):
+        assert list(a) == list(b), where
+        for k in a:
+            _assert_bitwise_equal(a[k], b[k], f"{where}[{k!r}]")
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b), where
+        for k, (x, y) in enumerate(zip(a, b)):
+            _assert_bitwise_equal(x, y, f"{where}[{k}]")
+    else:
+        assert a == b, where
+
+
+@pytest.fixture
+def restore_threads():
+    yield
+    facesynth.set_num_threads(0)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_one_and_two_threads_agree_bitwise(case, tmp_path, restore_threads):
+    if not hasattr(_core, NEEDS[case]):
+        pytest.skip(f"{NEEDS[case]} is not built yet")
+    results = []
+    for n in (1, 2):
+        facesynth.set_num_threads(n)
+        assert facesynth.get_num_threads() == n
+        folder = tmp_path / f"threads{n}"
+        folder.mkdir()
+        results.append(CASES[case](folder))
+    _assert_bitwise_equal(results[0], results[1], case)
