@@ -346,8 +346,8 @@ class Video3D:
             if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
                 raise bad(f"{where}.time must be a finite number, got {t!r}")
             try:
-                _pose("pose", entry.get("pose"))
-            except (ValueError, TypeError) as err:
+                _pose("pose", entry["pose"])
+            except (KeyError, ValueError, TypeError) as err:
                 raise bad(f"{where}.pose is invalid ({err})") from None
         for key in ("audio", "transcript"):
             if meta.get(key) is not None and not isinstance(meta[key], str):
