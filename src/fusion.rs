@@ -1,1 +1,116 @@
-//! (to be written)
+//! Confidence-weighted fusion of displacement maps (paper §2.2, equation 1):
+//!
+//! ```text
+//! D(x, y) = sum_p w^p(x, y) D^p(x, y),   w^p = W^p / sum_q W^q over the maps with data
+//! ```
+//!
+//! A map has data at a pixel where its D is finite and its confidence W is above 0. Where
+//! no map has data, D is NaN and W is 0.
+
+use ndarray::{Array2, ArrayView3, ArrayViewMut2, Axis, Zip};
+
+use crate::error::{Error, Result};
+
+/// How the fused confidence is formed from the confidences of the maps with data.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Combine {
+    /// The largest one: fusion never claims more than its best measurement.
+    Max,
+    /// Their sum, clipped to 1: agreeing measurements add up.
+    Sum,
+}
+
+/// Fuses K maps, `displacements` and `confidences` both (K, H, W), into `d_out`, `w_out`.
+pub fn fuse_into(
+    displacements: ArrayView3<f32>,
+    confidences: ArrayView3<f32>,
+    combine: Combine,
+    d_out: ArrayViewMut2<f32>,
+    w_out: ArrayViewMut2<f32>,
+) -> Result<()> {
+    let (k, h, w) = displacements.dim();
+    if confidences.dim() != (k, h, w) {
+        return Err(Error::invalid(
+            "confidences",
+            format!("expected the shape of displacements {:?}, got {:?}", (k, h, w), confidences.dim()),
+        ));
+    }
+    if k == 0 {
+        return Err(Error::invalid("displacements", "need at least one map"));
+    }
+    if d_out.dim() != (h, w) || w_out.dim() != (h, w) {
+        return Err(Error::invalid("out", format!("outputs must be {:?}", (h, w))));
+    }
+    if let Some(v) = confidences.iter().find(|v| !(v.is_nan() || (0.0..=1.0).contains(*v))) {
+        return Err(Error::invalid("confidences", format!("must lie in [0, 1] (or NaN for no data), found {v}")));
+    }
+    // (H, W, K) views so that each pixel's maps are one lane, summed in map order.
+    let d = displacements.permuted_axes([1, 2, 0]);
+    let c = confidences.permuted_axes([1, 2, 0]);
+    Zip::from(d_out).and(w_out).and(d.lanes(Axis(2))).and(c.lanes(Axis(2))).par_for_each(|d_px, w_px, ds, cs| {
+        let (mut weight, mut sum, mut best) = (0.0f64, 0.0f64, 0.0f32);
+        for (&dv, &cv) in ds.iter().zip(cs.iter()) {
+            if dv.is_finite() && cv > 0.0 {
+                weight += cv as f64;
+                sum += cv as f64 * dv as f64;
+                best = best.max(cv);
+            }
+        }
+        if weight > 0.0 {
+            *d_px = (sum / weight) as f32;
+            *w_px = match combine {
+                Combine::Max => best,
+                Combine::Sum => weight.min(1.0) as f32,
+            };
+        } else {
+            *d_px = f32::NAN;
+            *w_px = 0.0;
+        }
+    });
+    Ok(())
+}
+
+/// [`fuse_into`] into new (H, W) arrays `(D, W)`.
+pub fn fuse(displacements: ArrayView3<f32>, confidences: ArrayView3<f32>, combine: Combine) -> Result<(Array2<f32>, Array2<f32>)> {
+    let (_, h, w) = displacements.dim();
+    let mut d = Array2::<f32>::zeros((h, w));
+    let mut c = Array2::<f32>::zeros((h, w));
+    fuse_into(displacements, confidences, combine, d.view_mut(), c.view_mut())?;
+    Ok((d, c))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array3;
+
+    #[test]
+    fn weights_are_normalised_over_maps_with_data() {
+        let mut d = Array3::<f32>::from_elem((3, 1, 3), f32::NAN);
+        let mut c = Array3::<f32>::zeros((3, 1, 3));
+        // Pixel 0: two maps, weights 0.25 and 0.75. Pixel 1: one map. Pixel 2: none.
+        d[[0, 0, 0]] = 100.0;
+        c[[0, 0, 0]] = 0.25;
+        d[[2, 0, 0]] = 104.0;
+        c[[2, 0, 0]] = 0.75;
+        d[[1, 0, 1]] = 90.0;
+        c[[1, 0, 1]] = 0.5;
+        d[[1, 0, 2]] = 80.0; // zero confidence: no data
+        let (fd, fw) = fuse(d.view(), c.view(), Combine::Max).unwrap();
+        assert_eq!(fd[[0, 0]], 103.0);
+        assert_eq!(fw[[0, 0]], 0.75);
+        assert_eq!(fd[[0, 1]], 90.0);
+        assert!(fd[[0, 2]].is_nan() && fw[[0, 2]] == 0.0);
+        let (_, sw) = fuse(d.view(), c.view(), Combine::Sum).unwrap();
+        assert_eq!(sw[[0, 0]], 1.0);
+        assert_eq!(sw[[0, 1]], 0.5);
+    }
+
+    #[test]
+    fn refuses_mismatched_shapes_and_bad_confidence() {
+        let d = Array3::<f32>::zeros((2, 4, 4));
+        assert!(fuse(d.view(), Array3::<f32>::zeros((2, 4, 5)).view(), Combine::Max).is_err());
+        assert!(fuse(d.view(), Array3::<f32>::from_elem((2, 4, 4), 1.5).view(), Combine::Max).is_err());
+        assert!(fuse(Array3::<f32>::zeros((0, 4, 4)).view(), Array3::<f32>::zeros((0, 4, 4)).view(), Combine::Max).is_err());
+    }
+}
