@@ -102,7 +102,7 @@ NEUTRAL = MouthState()
 
 #: One pose per viseme of Table 1 (index = viseme number).
 VISEME_POSES: tuple[MouthState, ...] = (
-    MouthState(jaw=0.3, opening=0.0),  # 0 silence: relaxed, lips together
+    MouthState(jaw=0.0, opening=0.0),  # 0 silence: relaxed, lips together
     MouthState(jaw=2.0, closure=1.0, press=0.8),  # 1 p b m
     MouthState(jaw=2.5, opening=1.0, tuck=1.0, spread=0.2),  # 2 f v
     MouthState(jaw=4.5, opening=3.0, tongue_tip=1.0, spread=0.15),  # 3 th dh

@@ -389,8 +389,8 @@ class Person:
         sigma = sigma * smoothstep((lat - math.radians(-70.0)) / math.radians(14.0))
         sigma = sigma * smoothstep((L + 62.0 - np.abs(u)) / 30.0)
         ce = smoothstep(ms.closure / 0.85)
-        w_ll = np.minimum(lam_lo, 1.0) * bump(v / 18.0) * bump(u / (L + 12.0))
-        alpha = np.radians(ms.jaw) * (1.0 - ce * w_ll)
+        w_cl = bump(v / 20.0) * smoothstep((L + 14.0 - np.abs(u)) / 10.0)
+        alpha = np.radians(ms.jaw) * (1.0 - ce * w_cl)
         ca, sa = np.cos(alpha), np.sin(alpha)
         d = P - self.hinge
         rot = np.stack([d[:, 0], d[:, 1] * ca - d[:, 2] * sa, d[:, 1] * sa + d[:, 2] * ca], -1) + self.hinge
@@ -452,8 +452,8 @@ class Person:
             front = (base - 8.5) * seam_dir  # upper incisors' labial face
             y_st = float(front[1])
             self._mouth_geometry = {
-                "upper": {"A": 25.0, "C": 28.0, "z0": float(front[2]) - 28.0, "edge": y_st - 1.2, "height": 16.0},
-                "lower": {"A": 23.5, "C": 26.0, "z0": float(front[2]) - 1.6 - 26.0, "edge": y_st + 0.6, "height": 16.0},
+                "upper": {"A": 21.0, "C": 20.0, "z0": float(front[2]) - 20.0, "edge": y_st - 1.2, "height": 16.0},
+                "lower": {"A": 19.8, "C": 19.0, "z0": float(front[2]) - 1.6 - 19.0, "edge": y_st + 0.6, "height": 16.0},
                 "tongue": {
                     "centre": np.array([0.0, y_st - 10.0, float(front[2]) - 24.0]),
                     "radii": np.array([21.0, 8.5, 22.0]),

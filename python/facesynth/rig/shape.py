@@ -392,7 +392,7 @@ class HeadShape:
         lower = (verm_l + ridge_l) * np.sqrt(across)
         relief = np.where(up, upper, lower) * bump(X / (lc + 4.0)) ** 0.3
         # Roll-in along the seam: the lips turn into the mouth within ~1.5 mm of the seam.
-        roll = 11.0 * np.exp(-np.abs(v) / 0.9) * across**1.5
+        roll = 4.0 * np.exp(-np.abs(v) / 0.9) * across**1.5
         # Mouth corners: small depression (commissure).
         corner = 1.2 * (np.exp(-(((np.abs(X) - lc) / 2.5) ** 2) - (v / 2.5) ** 2))
         return relief - roll - corner

@@ -160,7 +160,7 @@ def _solve_skin(
     done = np.zeros(n, dtype=bool)
     h = 1e-6
     todo = np.arange(n)
-    for _ in range(iters):
+    for it in range(iters):
         if todo.size == 0:
             break
         mm = m[todo]
@@ -187,13 +187,28 @@ def _solve_skin(
         mm[:, 1] += np.where(conv, 0.0, db * scale)
         m[todo] = mm
         done[todo[conv]] = True
-        todo = todo[~conv]
+        # rays with no solution on this sheet (between parted lips) stop early
+        hopeless = np.hypot(R1, R2) > (2.0 if it >= 4 else 1e9)
+        todo = todo[~conv & ~hopeless]
     X = person.skin_points(m[:, 0], m[:, 1], np.full(n, sheet), state)
     rel = X - c
     t = (rel * d).sum(1)
     miss = np.hypot((rel * e1).sum(1), (rel * e2).sum(1))
     ok = (miss < 1e-3) & (t > 0)
     return t, m, ok
+
+
+def _onto_sheet(person: Person, m: F64, sheet: int) -> F64:
+    """Start points moved to the sheet's side of every cut they sit next to."""
+    m = m.copy()
+    for which in ("mouth", "eye_left", "eye_right"):
+        u, v, L = person._cut_coords(m[:, 0], m[:, 1], which)
+        ky = person.mouth_ky if which == "mouth" else person.eye_frames[1 if which == "eye_left" else -1][3]
+        near = (np.abs(u) < L) & (np.abs(v) < 3.0)
+        wrong = near & ((v < 0.05) if sheet == 0 else (v > -0.05))
+        target = 0.3 if sheet == 0 else -0.3
+        m[:, 1] = np.where(wrong, m[:, 1] + (target - v) / ky, m[:, 1])
+    return m
 
 
 def _eyeball_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64]:
@@ -352,6 +367,7 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
             if warm is not None:
                 wm, wok = warm
                 m0 = np.where(wok[idx, None], wm[idx], m0)
+            m0 = _onto_sheet(person, m0, s)
             t, m, ok = _solve_skin(person, state, c, d[idx], e1[idx], e2[idx], m0, s)
             ok &= person.sheet_valid(m[:, 0], m[:, 1], np.full(len(m), s))
             full_t = np.full(len(act), np.nan)
@@ -475,8 +491,9 @@ def true_flow(
     wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
     good = np.isfinite(corners)
     Dint = (np.where(good, corners, 0) * wts).sum(-1) / np.maximum((good * wts).sum(-1), 1e-12)
-    relief = np.nanmax(np.where(good, corners, np.nan), axis=-1) - np.nanmin(np.where(good, corners, np.nan), axis=-1) if good.any() else 0
-    relief = np.nan_to_num(relief, nan=0.0)
+    hi_c = np.where(good, corners, -np.inf).max(-1)
+    lo_c = np.where(good, corners, np.inf).min(-1)
+    relief = np.where(good.any(-1), hi_c - lo_c, 0.0)
     visible = inside & good.any(-1) & (dist >= Dint - tolerance - relief)
     y, x = np.divmod(idx, W)
     fl = np.stack([col - x, row - y], -1)

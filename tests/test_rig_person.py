@@ -1,0 +1,222 @@
+"""The rig's people: proportions, mesh vs truth maps, exact true flow, distinct people, errors.
+
+References are independent of the project's kernels: trimesh ray casting on the rig's mesh,
+the model's own forward warp, and Ellipsoid.project.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import facesynth
+from facesynth.rig import VISEME_POSES, FrameState, Person, truth_maps
+from facesynth.rig.person import EYEBALL, SKIN
+from facesynth.rig.shape import HeadShape
+from facesynth.rig.truth import true_flow
+
+SHAPE = (120, 150)
+
+
+@pytest.fixture(scope="module")
+def person():
+    p = Person.random(4)
+    # a flat albedo keeps the module fast; texture has its own test below
+    p._texture = np.full((2048, 2048, 3), 0.5, np.float32)
+    return p
+
+
+@pytest.fixture(scope="module")
+def ellipsoid():
+    # deliberately not the model's reference ellipsoid
+    return facesynth.Ellipsoid([2.0, -18.0, 6.0], np.eye(3), [82.0, 112.0, 98.0], extent=(-80, 80, -70, 55))
+
+
+def state(v, blink=0.0):
+    return FrameState(VISEME_POSES[v], blink)
+
+
+def test_proportions_on_mesh(person):
+    m = person.mesh(FrameState())
+    skin = m.vertices[m.layer == SKIN]
+    lm = person.shape.lm
+    band = skin[np.abs(skin[:, 1] - lm.eye_centre[1] - 30) < 10]
+    width = band[:, 0].max() - band[:, 0].min()
+    assert 125 < width < 185
+    eyes = m.vertices[m.layer == EYEBALL]
+    left, right = eyes[eyes[:, 0] > 0].mean(0), eyes[eyes[:, 0] < 0].mean(0)
+    ipd = abs(left[0] - right[0])
+    assert 52 < ipd < 74
+    # nose: tip protrusion ahead of the subnasale along z, measured on the midline
+    mid = skin[np.abs(skin[:, 0]) < 1.0]
+    nose = mid[(mid[:, 1] > lm.subnasale[1] - 10) & (mid[:, 1] < lm.nasion[1]) & (mid[:, 2] > 40)]
+    tip = nose[np.argmax(nose[:, 2])]
+    below = mid[(mid[:, 1] < tip[1] - 4) & (mid[:, 1] > tip[1] - 20) & (mid[:, 2] > 40)]
+    protrusion = tip[2] - below[:, 2].min()
+    assert 10 < protrusion < 32
+    # mouth width: the lip corners (ends of the cut) posed in 3D
+    lon_c = person.Lc / person.mouth_kx
+    corners = person.skin_points(
+        np.array([person.mouth_lon - lon_c, person.mouth_lon + lon_c]), np.full(2, person.mouth_lat), 0, FrameState()
+    )
+    assert 38 < np.linalg.norm(corners[0] - corners[1]) < 64
+    # head height: crown to chin
+    assert 200 < skin[:, 1].max() - (lm.menton_y) < 265
+
+
+def test_mesh_layout(person):
+    m = person.mesh(state(10))
+    assert m.vertices.dtype == np.float64 and m.faces.dtype == np.int32
+    assert m.uv.dtype == np.float32 and m.material.dtype == np.float32 and m.layer.dtype == np.uint8
+    assert 80_000 < len(m.faces) < 130_000
+    assert m.faces.max() < len(m.vertices) and np.isfinite(m.vertices).all()
+    assert (m.uv >= 0).all() and (m.uv <= 1).all()
+    # outward winding on the face: normals of frontal skin faces point to +z
+    tri = m.vertices[m.faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centre = tri.mean(1)
+    front = (m.layer[m.faces[:, 0]] == SKIN) & (centre[:, 2] > 60) & (np.abs(centre[:, 0]) < 30)
+    assert np.mean(n[front, 2] > 0) > 0.97
+    small = person.mesh(FrameState(), resolution=0.2)
+    assert len(small.faces) < 0.35 * len(m.faces)
+
+
+@pytest.mark.parametrize("viseme", [0, 10, 13])
+def test_mesh_agrees_with_truth(person, ellipsoid, viseme):
+    import trimesh
+
+    st = state(viseme, blink=0.5 if viseme == 10 else 0.0)
+    t = truth_maps(person, st, ellipsoid, SHAPE)
+    m = person.mesh(st, resolution=2.0)
+    mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    rays = ellipsoid.rays(SHAPE).reshape(-1, 3).astype(np.float64)
+    D = t.displacement.ravel().astype(np.float64)
+    L = t.layer
+    same = np.ones(SHAPE, bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            same &= np.roll(np.roll(L, dy, 0), dx, 1) == L
+    rng = np.random.default_rng(0)
+    face = np.nonzero(same.ravel() & np.isfinite(D))[0]
+    pick = rng.choice(face, size=min(2500, face.size), replace=False)
+    c = ellipsoid.centre
+    far = 400.0
+    origins = c + far * rays[pick]
+    loc, idx_ray, _ = mesh.ray.intersects_location(origins, -rays[pick], multiple_hits=False)
+    hit = np.full(len(pick), np.nan)
+    hit[idx_ray] = far - np.linalg.norm(loc - origins[idx_ray], axis=1)
+    err = np.abs(hit - D[pick])
+    assert np.isfinite(err).mean() > 0.99
+    err = err[np.isfinite(err)]
+    assert np.median(err) < 0.02
+    assert np.percentile(err, 95) < 0.12
+
+
+def test_true_flow_matches_moved_vertices(person, ellipsoid):
+    sp, sq = state(0), state(10)
+    flow = true_flow(person, sp, sq, ellipsoid, SHAPE)
+    assert flow.shape == SHAPE + (2,) and flow.dtype == np.float32
+    mp = person.mesh(sp)
+    mq = person.mesh(sq)
+    skin = mp.layer == SKIN
+    pp = ellipsoid.project(mp.vertices[skin], SHAPE)
+    pq = ellipsoid.project(mq.vertices[skin], SHAPE)
+    tp = truth_maps(person, sp, ellipsoid, SHAPE)
+    H, W = SHAPE
+    inside = (pp[:, 0] > 1) & (pp[:, 0] < W - 2) & (pp[:, 1] > 1) & (pp[:, 1] < H - 2)
+    col, row = pp[inside, 0], pp[inside, 1]
+    ci, ri = np.round(col).astype(int), np.round(row).astype(int)
+    visible = np.abs(tp.displacement[ri, ci] - pp[inside, 2]) < 0.3
+    c0, r0 = np.floor(col).astype(int), np.floor(row).astype(int)
+    fx, fy = (col - c0)[:, None], (row - r0)[:, None]
+    F = (
+        flow[r0, c0] * (1 - fx) * (1 - fy)
+        + flow[r0, c0 + 1] * fx * (1 - fy)
+        + flow[r0 + 1, c0] * (1 - fx) * fy
+        + flow[r0 + 1, c0 + 1] * fx * fy
+    )
+    expected = pq[inside, :2] - pp[inside, :2]
+    ok = visible & np.isfinite(F).all(1)
+    moved = np.linalg.norm(expected, axis=1) > 0.5
+    assert (ok & moved).sum() > 200  # the jaw and lips really move
+    err = np.linalg.norm(F[ok] - expected[ok], axis=1)
+    assert np.median(err) < 0.02
+    assert np.percentile(err, 95) < 0.1
+
+
+def test_flow_is_nan_where_hidden(person, ellipsoid):
+    flow = true_flow(person, state(10), state(1), ellipsoid, SHAPE)
+    t = truth_maps(person, state(10), ellipsoid, SHAPE)
+    inner = (t.layer == 5)  # the cavity carries no flow
+    assert inner.any() and np.isnan(flow[inner]).all()
+    teeth = (t.layer == 3)  # lower teeth seen open in p are behind closed lips in q
+    assert teeth.any() and np.isnan(flow[teeth]).all()
+
+
+def test_truth_maps_layout(person, ellipsoid):
+    t = truth_maps(person, state(11), ellipsoid, SHAPE)
+    assert t.displacement.dtype == np.float32 and t.texture.shape == SHAPE + (3,)
+    assert set(np.unique(t.confidence)) <= {0.0, 1.0}
+    assert np.array_equal(np.isfinite(t.displacement), t.confidence == 1)
+    assert 60 < np.nanmedian(t.displacement) < 140
+
+
+def test_people_are_distinct():
+    people = [Person.random(s) for s in range(51)]
+    names = sorted(people[0].params.to_dict())
+    P = np.array([[p.params.to_dict()[k] for k in names] for p in people])
+    P = (P - P.mean(0)) / P.std(0)
+    tone = np.array([p.skin["tone"] + p.skin["lip"] for p in people]) * 20
+    desc = np.hstack([P, tone])
+    dist = np.linalg.norm(desc[:, None] - desc[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    assert dist.min() > 1.0
+    # the shapes differ on the face itself, not just in their parameters
+    lon, lat = np.meshgrid(np.linspace(-0.7, 0.7, 15), np.linspace(-0.9, 0.5, 15))
+    R = np.array([HeadShape(p.params).radius(lon, lat).ravel() for p in people])
+    rms = np.sqrt(((R[:, None] - R[None]) ** 2).mean(-1))
+    np.fill_diagonal(rms, np.inf)
+    assert rms.min() > 0.8
+    assert {p.sex for p in people} == {"female", "male"}
+    assert Person.random(7).to_dict() == Person.random(7).to_dict()
+    assert Person.from_dict(people[3].to_dict()).to_dict() == people[3].to_dict()
+
+
+@pytest.mark.parametrize("seed", ["3", -1, 2.5, True, None])
+def test_bad_seed(seed):
+    with pytest.raises(ValueError, match="seed"):
+        Person.random(seed)
+
+
+def test_bad_arguments(person, ellipsoid):
+    with pytest.raises(ValueError, match="resolution"):
+        person.mesh(FrameState(), resolution=0)
+    with pytest.raises(ValueError, match="resolution"):
+        person.mesh(FrameState(), resolution=100)
+    with pytest.raises(ValueError, match="shape"):
+        truth_maps(person, FrameState(), ellipsoid, (1, 1))
+    with pytest.raises(ValueError, match="state"):
+        truth_maps(person, "aa", ellipsoid, SHAPE)
+    with pytest.raises(ValueError, match="blink"):
+        FrameState(blink=2.0)
+
+
+def test_texture_detail():
+    p = Person.random(11)
+    tex = p.texture
+    assert tex.shape == (2048, 2048, 3) and tex.dtype == np.float32
+    assert tex.min() >= 0 and tex.max() <= 1
+    # detail at all scales on the cheek: fine (pores) and coarse variation both present
+    from facesynth.rig.person import Person as P
+
+    uv = P.skin_uv(np.array([0.35]), np.array([-0.25]))[0]
+    r, c = int(uv[1] * 2048), int(uv[0] * 2048)
+    patch = tex[r - 40 : r + 40, c - 40 : c + 40].mean(-1)
+    fine = np.abs(np.diff(patch, axis=1)).mean() / patch.mean()
+    assert fine > 0.01
+    # lips are redder than the cheek
+    lip_uv = P.skin_uv(np.array([0.0]), np.array([p.mouth_lat + 4.0 / p.mouth_ky]))[0]
+    lip = tex[int(lip_uv[1] * 2048), int(lip_uv[0] * 2048)]
+    cheek = tex[r, c]
+    assert lip[0] / lip[1] > cheek[0] / cheek[1]
+    assert math.isfinite(float(tex.sum()))
