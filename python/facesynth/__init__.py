@@ -26,11 +26,22 @@ __version__: str = _core.__version__
 # --- io / Video3D (issue 2) ---
 # --- flow and warping (issue 6) ---
 # --- speech (issue 7) ---
+from .audio import load_audio, read_wav, write_wav
+from .segment import AlignmentError, AlignmentWarning, Segments, align_speech
 # --- temporal processing (issue 5) ---
 # --- build (issue 4) ---
 # --- synthesis (issue 8) ---
 
 __all__ = [
+    # --- speech (issue 7) ---
+    "AlignmentError",
+    "AlignmentWarning",
+    "Segments",
+    "align_speech",
+    "load_audio",
+    "read_wav",
+    "write_wav",
+    # ---
     "ConvergenceError",
     "Ellipsoid",
     "FormatError",

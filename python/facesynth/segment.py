@@ -19,8 +19,9 @@ aligner checks first:
 
 - there is a signal (not empty, not digital silence);
 - there is speech: at least :data:`MIN_VOICED` seconds of voiced frames, found by a pitch
-  detector (normalised autocorrelation peak above 0.5 at a lag of 2.5-16 ms in a frame at
-  most 35 dB below the loudest), which white noise, hum-free silence and clicks do not pass;
+  detector (normalised autocorrelation peak above 0.5 at a lag of 2.5-16 ms, a true local
+  maximum after a dip, in a pre-emphasised frame at most 35 dB below the loudest), which
+  silence, white or low-pass noise and mains hum do not pass;
 - the transcript fits: the alignment's per-frame acoustic score against that of a free phone
   loop over the same audio (a goodness-of-pronunciation measure, :data:`MIN_FIT_SCORE`), and
   the share of phones squeezed to the minimum HMM duration of 3 frames
@@ -391,14 +392,22 @@ def _signal_report(x: NDArray[np.float32]) -> dict[str, float]:
     if loud <= 0:
         report["voiced"] = 0.0
         return report
-    frames *= np.hanning(win)[None, :]
+    # Pre-emphasis whitens low-pass noise, whose autocorrelation would otherwise stay high.
+    frames = np.diff(frames, axis=1, prepend=frames[:, :1]) * np.hanning(win)[None, :]
     spec = np.fft.rfft(frames, n=1024, axis=1)
     ac = np.fft.irfft(np.abs(spec) ** 2, axis=1)[:, :win]
     lo, hi = int(0.0025 * _RATE), int(0.016 * _RATE)  # pitch 62.5..400 Hz
     # Normalise by the autocorrelation of the window itself so a periodic frame scores ~1.
     wac = np.correlate(np.hanning(win), np.hanning(win), "full")[win - 1 :]
-    norm = ac[:, lo:hi] / (ac[:, :1] + 1e-20) / wac[lo:hi][None, :] * wac[0]
-    peak = norm.max(axis=1)
+    norm = ac[:, : hi + 1] / (ac[:, :1] + 1e-20) / wac[: hi + 1][None, :] * wac[0]
+    lag = lo + np.argmax(norm[:, lo:hi], axis=1)
+    rows = np.arange(n)
+    peak = norm[rows, lag]
+    # A pitch peak is a true local maximum with a dip before it (not a slowly decaying
+    # autocorrelation, nor a tone longer than the lag range).
+    interior = (lag > lo) & (lag < hi - 1)
+    dip = np.minimum.accumulate(norm[:, 1:], axis=1)[rows, lag - 2] < 0.5 * peak
+    peak = np.where(interior & dip, peak, 0.0)
     active = energy > loud * 10 ** (-35 / 20)
     voiced = (peak > 0.5) & active
     report["voiced"] = float(voiced.sum() * hop / _RATE)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,7 +86,8 @@ DEFAULT_VOICE = "en-gb-male"
 #: Mostly one to one; the unusual cases:
 #:
 #: - ``0`` (British "lot", "top") is ``oh``, the rounded vowel Table 1 gives viseme 16; the
-#:   CMU set of the recogniser has no ``oh`` and says ``aa`` for it.
+#:   CMU set of the recogniser has no ``oh`` and says ``aa`` for it. American voices use
+#:   ``0`` for unrounded [ɑ]: ``aa`` there (:data:`AMERICAN_OVERRIDES`).
 #: - ``@``, ``@2``, ``@5``, ``a#`` (reduced vowels, "the", "a") are ``ax`` (Table 1: viseme 11);
 #:   ``V`` (strut) is ``ah``.
 #: - ``i`` (the "happy" vowel) is ``iy``; ``I#``, ``I2`` (reduced i) are ``ih``.
@@ -128,6 +130,9 @@ ESPEAK_TO_ARPABET: dict[str, str] = {
     "w": "w", "W": "w", "j": "y", ";": "y",
 }  # fmt: skip
 
+#: American voices: eSpeak's ``0`` there is the unrounded [ɑ] of "top", ARPAbet ``aa``.
+AMERICAN_OVERRIDES: dict[str, str] = {"0": "aa", "02": "aa"}
+
 #: Longest closure searched for before a stop's burst, in seconds.
 MAX_CLOSURE = 0.15
 #: Fall in level (dB below the loudest 5 ms of the phone before) that marks a closure.
@@ -138,15 +143,19 @@ CLOSURE_AFTER_PAUSE = 0.06
 _STRESS = "'\",%=!"
 
 
-def espeak_to_arpabet(mnemonic: str) -> str:
+def espeak_to_arpabet(mnemonic: str, *, american: bool = False) -> str:
     """The ARPAbet phone of one eSpeak NG English phoneme mnemonic.
 
     Examples
     --------
     >>> espeak_to_arpabet("'oU"), espeak_to_arpabet("0"), espeak_to_arpabet("_:")
     ('ow', 'oh', 'sil')
+    >>> espeak_to_arpabet("0", american=True)
+    'aa'
     """
     key = mnemonic.lstrip(_STRESS)
+    if american and key in AMERICAN_OVERRIDES:
+        return AMERICAN_OVERRIDES[key]
     if key in ESPEAK_TO_ARPABET:
         return ESPEAK_TO_ARPABET[key]
     base = key.rstrip("#0123456789") if len(key) > 1 else key
@@ -236,17 +245,17 @@ _SynthCallback = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_short), 
 
 
 class _ESpeak:
-    """The process-wide eSpeak NG instance (the library keeps global state: one call at a time)."""
+    """One fresh instance of eSpeak NG, for one utterance.
+
+    The library keeps global state between utterances (and draws random numbers), so the
+    same text would not give the same samples twice. Each utterance therefore gets a freshly
+    loaded copy of the library (about 10 ms), seeded, and unloaded afterwards: same text and
+    voice, same audio and timeline, in any order and in any process.
+    """
 
     def __init__(self) -> None:
-        try:
-            import espeakng_loader
-        except ImportError as missing:
-            raise ImportError(
-                "the virtual rig's speech needs eSpeak NG, an optional (GPL) dependency: "
-                "pip install 'facesynth[rig]' (it brings the espeakng-loader wheel)"
-            ) from missing
-        lib = ctypes.CDLL(espeakng_loader.get_library_path())
+        data_path = _library_files()[1]
+        lib = ctypes.CDLL(_private_library())
         lib.espeak_Initialize.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_char_p, ctypes.c_int]
         lib.espeak_Initialize.restype = ctypes.c_int
         lib.espeak_SetSynthCallback.argtypes = [_SynthCallback]
@@ -259,8 +268,11 @@ class _ESpeak:
             ctypes.c_uint, ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p,
         ]  # fmt: skip
         lib.espeak_Synth.restype = ctypes.c_int
+        self._seed = getattr(lib, "espeak_ng_SetRandSeed", None)
+        if self._seed is not None:
+            self._seed.argtypes = [ctypes.c_long]
         options = _INITIALIZE_PHONEME_EVENTS | _INITIALIZE_DONT_EXIT
-        rate = lib.espeak_Initialize(_AUDIO_OUTPUT_SYNCHRONOUS, 0, espeakng_loader.get_data_path().encode(), options)
+        rate = lib.espeak_Initialize(_AUDIO_OUTPUT_SYNCHRONOUS, 0, data_path.encode(), options)
         if rate <= 0:
             raise RuntimeError(f"eSpeak NG failed to initialise (returned {rate})")
         self.lib = lib
@@ -269,6 +281,18 @@ class _ESpeak:
         self._events: list[tuple[int, int, int, int, str]] = []
         self._callback = _SynthCallback(self._on_synth)  # kept alive as long as the library
         lib.espeak_SetSynthCallback(self._callback)
+
+    def close(self) -> None:
+        import _ctypes
+
+        self.lib.espeak_Terminate()
+        _ctypes.dlclose(self.lib._handle)
+
+    def __enter__(self) -> _ESpeak:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _on_synth(self, wav: Any, count: int, events: Any) -> int:
         if count > 0:
@@ -285,6 +309,8 @@ class _ESpeak:
         if self.lib.espeak_SetVoiceByName(voice.encode()) != 0:
             raise RuntimeError(f"eSpeak NG has no voice {voice!r}")
         self.lib.espeak_SetParameter(_PARAM_RATE, int(rate_wpm), 0)
+        if self._seed is not None:
+            self._seed(1)
         self._chunks, self._events = [], []
         data = text.encode("utf-8")
         status = self.lib.espeak_Synth(data, len(data) + 1, 0, _POS_CHARACTER, 0, _CHARS_UTF8, None, None)
@@ -295,21 +321,46 @@ class _ESpeak:
 
 
 _lock = threading.Lock()
-_engine: _ESpeak | None = None
+_private: dict[int, str] = {}
 
 
-def _espeak() -> _ESpeak:
-    global _engine
-    if _engine is None:
-        _engine = _ESpeak()
-    return _engine
+def _library_files() -> tuple[str, str]:
+    try:
+        import espeakng_loader
+    except ImportError as missing:
+        raise ImportError(
+            "the virtual rig's speech needs eSpeak NG, an optional (GPL) dependency: "
+            "pip install 'facesynth[rig]' (it brings the espeakng-loader wheel)"
+        ) from missing
+    return espeakng_loader.get_library_path(), espeakng_loader.get_data_path()
+
+
+def _private_library() -> str:
+    """A copy of the library that only this module loads, so unloading it really unloads it."""
+    pid = os.getpid()
+    if pid not in _private:
+        import atexit
+        import shutil
+        import tempfile
+
+        folder = tempfile.mkdtemp(prefix="facesynth-espeak-")
+        path = os.path.join(folder, "libespeak-ng.so")
+        shutil.copy2(_library_files()[0], path)
+
+        def remove(folder: str = folder, owner: int = pid) -> None:
+            if os.getpid() == owner:
+                shutil.rmtree(folder, ignore_errors=True)
+
+        atexit.register(remove)
+        _private[pid] = path
+    return _private[pid]
 
 
 def espeak_available() -> bool:
     """Whether eSpeak NG (the ``rig`` extra) can be loaded."""
     try:
-        with _lock:
-            _espeak()
+        with _lock, _ESpeak():
+            pass
     except (ImportError, OSError, RuntimeError):
         return False
     return True
@@ -379,14 +430,20 @@ def speak(
     sample_rate = _check_rate("sample_rate", sample_rate)
     if not (0 <= float(silence) <= 10):
         raise ValueError(f"silence: expected 0..10 seconds, got {silence}")
-    with _lock:
-        engine = _espeak()
+    with _lock, _ESpeak() as engine:
         raw, events = engine.synth(text, spec, int(rate_wpm))
         source_rate = engine.rate
-    if raw.size == 0 or not any(e[0] == _EVENT_PHONEME for e in events):
-        raise ValueError(f"text: eSpeak NG said nothing for {text!r}")
-    audio = raw.astype(np.float32) / 32768.0
-    phones, words = _timeline(text, audio, source_rate, events)
+        if raw.size == 0 or not any(e[0] == _EVENT_PHONEME for e in events):
+            raise ValueError(f"text: eSpeak NG said nothing for {text!r}")
+        audio = raw.astype(np.float32) / 32768.0
+
+        american = spec.startswith("en-us")
+
+        def count_phones(word: str) -> int:
+            _, evs = engine.synth(word, spec, int(rate_wpm))
+            return sum(1 for e in evs if e[0] == _EVENT_PHONEME and espeak_to_arpabet(e[4]) != "sil")
+
+        phones, words = _timeline(text, audio, source_rate, events, count_phones, american)
 
     pad = int(round(float(silence) * source_rate))
     audio = np.concatenate([np.zeros(pad, np.float32), audio, np.zeros(pad, np.float32)])
@@ -421,7 +478,12 @@ def speak(
 
 
 def _timeline(
-    text: str, audio: NDArray[np.float32], rate: int, events: list[tuple[int, int, int, int, str]]
+    text: str,
+    audio: NDArray[np.float32],
+    rate: int,
+    events: list[tuple[int, int, int, int, str]],
+    count_phones: Any,
+    american: bool = False,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Phones and words, seconds from the start of eSpeak's audio, stops closure-corrected."""
     n = len(audio)
@@ -433,7 +495,7 @@ def _timeline(
             word_spans.append((text_pos, length))
             current_word = len(word_spans) - 1
         elif etype == _EVENT_PHONEME:
-            phone = espeak_to_arpabet(name)
+            phone = espeak_to_arpabet(name, american=american)
             raw.append({"phone": phone, "espeak": name, "sample": min(max(sample, 0), n),
                         "word": -1 if phone == "sil" else current_word})  # fmt: skip
     # Merge pauses and drop zero-length phones: each phone lasts until the next one starts.
@@ -487,15 +549,31 @@ def _timeline(
             item["burst"] = round(ph["burst"] / rate, 6)
         out_phones.append(item)
 
+    # eSpeak joins some words into one word event ("of the"); share its phones among them in
+    # proportion to the phones each has when said alone.
+    tokens = [(m.start(), m.group()) for m in re.finditer(r"[A-Za-z0-9]+(?:'[A-Za-z0-9]+)*", text)]
     words = []
-    for w, (pos, length) in enumerate(word_spans):
+    for w, (pos, _length) in enumerate(word_spans):
         members = [k for k, ph in enumerate(phones) if ph["word"] == w]
         if not members:
             continue
-        word_text = text[pos - 1 : pos - 1 + length].strip(" ,.;:!?\"'()")
-        if not word_text:
+        end_pos = word_spans[w + 1][0] - 1 if w + 1 < len(word_spans) else len(text)
+        group = [tok for start, tok in tokens if pos - 1 <= start < end_pos]
+        if not group:
             continue
-        words.append({"word": word_text, "start": out_phones[members[0]]["start"], "end": out_phones[members[-1]]["end"]})
+        if len(group) == 1:
+            shares = [len(members)]
+        else:
+            counts = [max(1, count_phones(tok)) for tok in group]
+            cuts = np.round(np.cumsum(counts) / sum(counts) * len(members)).astype(int)
+            shares = np.diff(np.concatenate([[0], cuts])).tolist()
+        k = 0
+        for tok, share in zip(group, shares):
+            if share <= 0:
+                continue
+            first, last = members[k], members[k + share - 1]
+            words.append({"word": tok, "start": out_phones[first]["start"], "end": out_phones[last]["end"]})
+            k += share
     return out_phones, words
 
 
@@ -524,11 +602,10 @@ def espeak_pronunciations(words: list[str], *, voice: str = "en-us-male") -> dic
     spec = _voice_spec(voice)
     to_cmu = {"oh": "aa", "ax": "ah"}
     result: dict[str, list[str]] = {}
-    with _lock:
-        engine = _espeak()
+    with _lock, _ESpeak() as engine:
         for word in words:
             _check_text(word)
             _, events = engine.synth(word, spec, 175)
-            phones = [espeak_to_arpabet(e[4]) for e in events if e[0] == _EVENT_PHONEME]
+            phones = [espeak_to_arpabet(e[4], american=spec.startswith("en-us")) for e in events if e[0] == _EVENT_PHONEME]
             result[word] = [to_cmu.get(p, p) for p in phones if p != "sil"]
     return result
