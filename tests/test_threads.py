@@ -51,7 +51,47 @@ def _png_bytes(tmp: Path) -> bytes:
     return path.read_bytes()
 
 
+def _sphere():
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=4, radius=90.0)
+    rng = np.random.default_rng(RNG_SEED)
+    vertices = m.vertices * (1 + 0.03 * rng.standard_normal((len(m.vertices), 1))) + [1.0, -2.0, 3.0]
+    return vertices, np.asarray(m.faces, dtype=np.int64)
+
+
+def _map_of_sphere(shape=(90, 120)):
+    vertices, faces = _sphere()
+    e = _ellipsoid()
+    return _core.displacement_map_mesh(e.packed(), e.extent_radians, shape, vertices, faces)
+
+
+def _points_map():
+    vertices, _ = _sphere()
+    e = _ellipsoid()
+    conf = np.random.default_rng(RNG_SEED).random(len(vertices)).astype(np.float32)
+    return _core.displacement_map_points(e.packed(), e.extent_radians, (48, 64), vertices, conf)
+
+
+def _fused():
+    maps = [_map_of_sphere()]
+    d = np.stack([maps[0][0], maps[0][0] + 0.5, maps[0][0] - 0.25])
+    rng = np.random.default_rng(RNG_SEED)
+    w = np.stack([maps[0][1] * rng.random(maps[0][1].shape, dtype=np.float32) for _ in range(3)])
+    return _core.fuse_maps(d, w)
+
+
+def _mesh_arrays():
+    d, w = _map_of_sphere()
+    e = _ellipsoid()
+    return _core.map_to_mesh_arrays(e.packed(), e.extent_radians, d, w)
+
+
 CASES: dict[str, Callable[[Path], Any]] = {
+    "displacement_map_mesh": lambda tmp: _map_of_sphere(),
+    "displacement_map_points": lambda tmp: _points_map(),
+    "fuse_maps": lambda tmp: _fused(),
+    "map_to_mesh_arrays": lambda tmp: _mesh_arrays(),
     "write_exr zip": lambda tmp: _exr_bytes(tmp, "zip", False),
     "write_exr piz": lambda tmp: _exr_bytes(tmp, "piz", False),
     "write_exr half": lambda tmp: _exr_bytes(tmp, "zip", True),
@@ -70,6 +110,10 @@ CASES: dict[str, Callable[[Path], Any]] = {
 
 # The kernel function each case needs, to skip what is not built yet.
 NEEDS = {
+    "displacement_map_mesh": "displacement_map_mesh",
+    "displacement_map_points": "displacement_map_points",
+    "fuse_maps": "fuse_maps",
+    "map_to_mesh_arrays": "map_to_mesh_arrays",
     "write_exr zip": "write_exr",
     "write_exr piz": "write_exr",
     "write_exr half": "write_exr",
