@@ -9,14 +9,15 @@ A 3D-video frame is 512 x 512 with 5 float32 channels (D, W, R, G, B).
   storing a frame with OpenCV needs two files: BGR + A (texture and D) and a 1-channel Y
   (W). The table compares the same 3-channel texture as one file each (like for like),
   the 5-channel frame as OpenCV's two files, and the cost per megasample (million channel
-  values), which does not depend on how the channels are split. OpenCV's PyPI 5.x wheels
-  are built without OpenEXR: with them the OpenCV EXR rows are left out (put a 4.x wheel
-  first on PYTHONPATH to get them). PNG rows are always there.
+  values), which does not depend on how the channels are split. (OpenCV's PyPI 5.x wheels
+  are built without OpenEXR, hence the pin below 5; with such a build the OpenCV EXR rows
+  are left out.)
 
 Our writer is atomic (temporary file, fsync, rename); the others write in place without
 fsync. Rows marked "+ fsync" add an fsync to the other tool's time so that both make the
 data durable; the plain rows are what a user gets by default. ZIP (16-line deflate) is
-OpenCV's default EXR compression and ours.
+OpenCV's default EXR compression and ours; we deflate at level 1 by default (OpenEXR and
+OpenCV at 4), so the "zip L4" rows run ours at level 4 too, like for like.
 
 Run: ``PYTHONPATH=python python benches/bench_io.py [--repeat 7] [--dir DIR]``.
 """
@@ -102,6 +103,9 @@ def main() -> None:
 
         ours = timed(lambda: facesynth.write_exr(p["fs5.exr"], frame, compression=comp), r)
         rows.append((f"write 5-ch frame, {comp}", ours, "OpenEXR", timed(lambda: ox_write(False), r), n5))
+        if comp == "zip":
+            l4 = timed(lambda: facesynth.write_exr(p["fs5.exr"], frame, compression=comp, zip_level=4), r)
+            rows.append(("write 5-ch frame, zip L4", l4, "OpenEXR", timed(lambda: ox_write(False), r), n5))
         rows.append((f"write 5-ch frame, {comp}", ours, "OpenEXR + fsync", timed(lambda: ox_write(True), r), n5))
         ours = timed(lambda: facesynth.read_exr(p["fs5.exr"]), r)
         rows.append((f"read 5-ch frame, {comp}", ours, "OpenEXR", timed(ox_read, r), n5))

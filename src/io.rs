@@ -160,6 +160,53 @@ fn compression_name(c: Compression) -> String {
     }
 }
 
+/// How [`encode_exr`] stores the samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ExrOptions {
+    /// Block compression (lossless).
+    pub compression: ExrCompression,
+    /// Store float16 instead of float32 samples.
+    pub half: bool,
+    /// Deflate level for `Zip` and `Zips`, 1 (fastest, the default) to 9 (smallest).
+    /// OpenEXR's default is 4; any level decodes the same way.
+    pub zip_level: u8,
+}
+
+impl Default for ExrOptions {
+    fn default() -> Self {
+        ExrOptions { compression: ExrCompression::Zip, half: false, zip_level: 1 }
+    }
+}
+
+impl ExrOptions {
+    /// Options with this compression and sample type, and the default deflate level.
+    pub fn new(compression: ExrCompression, half: bool) -> Self {
+        ExrOptions { compression, half, ..Default::default() }
+    }
+}
+
+/// OpenEXR's ZIP and ZIPS block coding: the little-endian bytes split into even- and
+/// odd-indexed halves, each byte replaced by its difference to the previous one (+128),
+/// then zlib-deflated. Returns the raw bytes instead when that is not smaller, as the
+/// format allows (a reader tells the two apart by the size).
+fn zip_block(le: Vec<u8>, level: u8) -> Vec<u8> {
+    let n = le.len();
+    let half = n.div_ceil(2);
+    let mut packed = vec![0u8; n];
+    for (i, &b) in le.iter().enumerate() {
+        packed[if i % 2 == 0 { i / 2 } else { half + i / 2 }] = b;
+    }
+    for i in (1..n).rev() {
+        packed[i] = packed[i].wrapping_sub(packed[i - 1]).wrapping_add(128);
+    }
+    let compressed = miniz_oxide::deflate::compress_to_vec_zlib(&packed, level);
+    if compressed.len() < n {
+        compressed
+    } else {
+        le
+    }
+}
+
 fn exr_text(name: &str) -> Result<Text> {
     if name.is_empty() {
         return Err(Error::invalid("channels", "a channel name is empty"));
@@ -181,7 +228,11 @@ fn exr_text(name: &str) -> Result<Text> {
 /// Channels are stored as float32, or as float16 when `half` (values rounded to nearest,
 /// NaN kept NaN, beyond ±65504 become ±inf). The file lists channels in alphabetical order,
 /// as the format requires; the order given here does not matter.
-pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], compression: ExrCompression, half: bool) -> Result<Vec<u8>> {
+pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions) -> Result<Vec<u8>> {
+    let ExrOptions { compression, half, zip_level } = options;
+    if !(1..=9).contains(&zip_level) {
+        return Err(Error::invalid("zip_level", format!("expected 1 to 9, got {zip_level}")));
+    }
     let first = channels.first().ok_or_else(|| Error::invalid("channels", "need at least one channel"))?;
     let (h, w) = first.1.dim();
     if h == 0 || w == 0 {
@@ -224,22 +275,31 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], compression: ExrComp
         .par_iter()
         .map(|&y0| {
             let rows = lines_per_block.min(h - y0);
+            // Our own ZIP coder takes little-endian bytes (and lets us pick the level); the
+            // exr crate's coders take native-endian ones.
+            let zip = matches!(compression, ExrCompression::Zip | ExrCompression::Zips);
+            let little = zip || cfg!(target_endian = "little");
             let mut data = Vec::with_capacity(rows * w * named.len() * bytes_per_sample);
             for y in y0..y0 + rows {
                 for (_, view) in &named {
                     let row = view.row(y);
-                    if half {
-                        data.extend(row.iter().flat_map(|&v| f16::from_f32(v).to_ne_bytes()));
-                    } else {
-                        data.extend(row.iter().flat_map(|&v| v.to_ne_bytes()));
+                    match (half, little) {
+                        (true, true) => data.extend(row.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes())),
+                        (true, false) => data.extend(row.iter().flat_map(|&v| f16::from_f32(v).to_ne_bytes())),
+                        (false, true) => data.extend(row.iter().flat_map(|&v| v.to_le_bytes())),
+                        (false, false) => data.extend(row.iter().flat_map(|&v| v.to_ne_bytes())),
                     }
                 }
             }
-            let bounds = exr::meta::attribute::IntegerBounds::new(Vec2(0, y0 as i32), Vec2(w, rows));
-            let compressed = header
-                .compression
-                .compress_image_section_to_le(&header, data, bounds)
-                .map_err(|e| Error::invalid("channels", format!("cannot compress EXR block: {e}")))?;
+            let compressed = if zip {
+                zip_block(data, zip_level)
+            } else {
+                let bounds = exr::meta::attribute::IntegerBounds::new(Vec2(0, y0 as i32), Vec2(w, rows));
+                header
+                    .compression
+                    .compress_image_section_to_le(&header, data, bounds)
+                    .map_err(|e| Error::invalid("channels", format!("cannot compress EXR block: {e}")))?
+            };
             Ok(Chunk {
                 layer_index: 0,
                 compressed_block: CompressedBlock::ScanLine(CompressedScanLineBlock {
@@ -265,8 +325,8 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], compression: ExrComp
 
 /// Writes named (H, W) float channels to `path` as one OpenEXR file, atomically.
 /// See [`encode_exr`].
-pub fn write_exr(path: &Path, channels: &[(&str, ArrayView2<'_, f32>)], compression: ExrCompression, half: bool) -> Result<()> {
-    let bytes = encode_exr(channels, compression, half)?;
+pub fn write_exr(path: &Path, channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions) -> Result<()> {
+    let bytes = encode_exr(channels, options)?;
     write_atomic(path, &bytes)
 }
 
@@ -585,7 +645,7 @@ mod tests {
                 d[[0, 0]] = f32::NAN;
                 let r = plane(h, w, 2);
                 let named = [("R", r.view()), ("D", d.view())];
-                let bytes = encode_exr(&named, compression, false).unwrap();
+                let bytes = encode_exr(&named, ExrOptions::new(compression, false)).unwrap();
                 let back = decode_exr(Path::new("x.exr"), &bytes).unwrap();
                 let names: Vec<&str> = back.iter().map(|(n, _)| n.as_str()).collect();
                 assert_eq!(names, ["D", "R"]);
@@ -597,11 +657,28 @@ mod tests {
     }
 
     #[test]
+    fn every_zip_level_decodes_to_the_same_values() {
+        let mut d = plane(37, 29, 9);
+        d.slice_mut(ndarray::s![5..20, 3..9]).fill(f32::NAN);
+        let mut sizes = Vec::new();
+        for zip_level in 1..=9 {
+            for compression in [ExrCompression::Zip, ExrCompression::Zips] {
+                let options = ExrOptions { compression, half: false, zip_level };
+                let bytes = encode_exr(&[("D", d.view())], options).unwrap();
+                let back = decode_exr(Path::new("x.exr"), &bytes).unwrap();
+                assert!(back[0].1.iter().zip(d.iter()).all(|(a, b)| a.to_bits() == b.to_bits()));
+                sizes.push(bytes.len());
+            }
+        }
+        assert!(sizes[0] >= sizes[sizes.len() - 2], "level 9 no larger than level 1");
+    }
+
+    #[test]
     fn half_rounds_to_nearest_and_keeps_nan() {
         let mut d = plane(9, 7, 3);
         d[[2, 3]] = f32::NAN;
         d[[4, 4]] = 1e6;
-        let bytes = encode_exr(&[("D", d.view())], ExrCompression::Zip, true).unwrap();
+        let bytes = encode_exr(&[("D", d.view())], ExrOptions::new(ExrCompression::Zip, true)).unwrap();
         let info = decode_exr_info(Path::new("x.exr"), &bytes).unwrap();
         assert_eq!(info.channels, vec![("D".to_string(), "half")]);
         let back = decode_exr(Path::new("x.exr"), &bytes).unwrap();
@@ -616,17 +693,19 @@ mod tests {
     fn bad_channels_are_refused() {
         let a = plane(4, 4, 1);
         let b = plane(4, 5, 1);
-        assert!(encode_exr(&[], ExrCompression::Zip, false).is_err());
-        assert!(encode_exr(&[("A", a.view()), ("B", b.view())], ExrCompression::Zip, false).is_err());
-        assert!(encode_exr(&[("A", a.view()), ("A", a.view())], ExrCompression::Zip, false).is_err());
-        assert!(encode_exr(&[("", a.view())], ExrCompression::Zip, false).is_err());
+        assert!(encode_exr(&[], ExrOptions::new(ExrCompression::Zip, false)).is_err());
+        assert!(encode_exr(&[("A", a.view()), ("B", b.view())], ExrOptions::new(ExrCompression::Zip, false)).is_err());
+        assert!(encode_exr(&[("A", a.view()), ("A", a.view())], ExrOptions::new(ExrCompression::Zip, false)).is_err());
+        assert!(encode_exr(&[("", a.view())], ExrOptions::new(ExrCompression::Zip, false)).is_err());
         assert!(ExrCompression::parse("b44").is_err());
+        let bad_level = ExrOptions { zip_level: 0, ..Default::default() };
+        assert!(encode_exr(&[("A", a.view())], bad_level).is_err());
     }
 
     #[test]
     fn damaged_files_are_format_errors() {
         let d = plane(64, 64, 5);
-        let bytes = encode_exr(&[("D", d.view()), ("W", d.view())], ExrCompression::Zip, false).unwrap();
+        let bytes = encode_exr(&[("D", d.view()), ("W", d.view())], ExrOptions::new(ExrCompression::Zip, false)).unwrap();
         let p = Path::new("frame.exr");
         for cut in [0, 3, 20, 200, bytes.len() / 2, bytes.len() - 1] {
             let err = decode_exr(p, &bytes[..cut]).unwrap_err();
@@ -648,12 +727,12 @@ mod tests {
         let dir = temp_dir("atomic");
         let path = dir.join("a.exr");
         let d = plane(8, 8, 1);
-        write_exr(&path, &[("D", d.view())], ExrCompression::Zip, false).unwrap();
-        write_exr(&path, &[("D", d.view()), ("W", d.view())], ExrCompression::Piz, false).unwrap();
+        write_exr(&path, &[("D", d.view())], ExrOptions::new(ExrCompression::Zip, false)).unwrap();
+        write_exr(&path, &[("D", d.view()), ("W", d.view())], ExrOptions::new(ExrCompression::Piz, false)).unwrap();
         assert_eq!(read_exr(&path).unwrap().len(), 2);
         assert_eq!(fs::read_dir(&dir).unwrap().count(), 1);
         let missing = dir.join("no/such/folder/a.exr");
-        assert!(matches!(write_exr(&missing, &[("D", d.view())], ExrCompression::Zip, false), Err(Error::Io { .. })));
+        assert!(matches!(write_exr(&missing, &[("D", d.view())], ExrOptions::new(ExrCompression::Zip, false)), Err(Error::Io { .. })));
         assert!(matches!(read_exr(&dir.join("absent.exr")), Err(Error::Io { .. })));
         fs::remove_dir_all(&dir).unwrap();
     }

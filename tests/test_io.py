@@ -4,10 +4,11 @@ damaged files, bad arguments.
 Independent EXR references:
 
 - OpenEXR's own Python bindings (``OpenEXR``, the reference C++ library): always run.
-- OpenCV, with OPENCV_IO_ENABLE_OPENEXR=1 (set in conftest.py before cv2 is imported), when
-  its build has OpenEXR. The 5.x wheels on PyPI are built without it (getBuildInformation
-  says "OpenEXR: NO"), so with them these tests are skipped; the 4.x wheels have it (4.14:
-  "build (ver 2.3.0)"). What OpenCV does with named channels, as tested below:
+- OpenCV, with OPENCV_IO_ENABLE_OPENEXR=1 (set in conftest.py before cv2 is imported). The
+  5.x wheels on PyPI are built without OpenEXR (getBuildInformation: "OpenEXR: NO"), hence
+  the pin below 5 in pyproject.toml; the 4.x wheels have it (4.14: "build (ver 2.3.0)").
+  Should a build without it be installed, these tests skip saying so. What OpenCV does
+  with named channels, as tested below:
 
   - ``R``, ``G``, ``B`` come back as a 3-channel image in OpenCV's B, G, R order; with an
     ``A`` channel, 4 channels B, G, R, A (with IMREAD_UNCHANGED).
@@ -186,6 +187,20 @@ def test_openexr_reads_our_frames(tmp_path, compression, half):
         assert got.dtype == (np.float16 if half else np.float32)
         want = plane.astype(np.float16) if half else plane
         np.testing.assert_array_equal(got.view(np.uint16 if half else np.uint32), want.view(np.uint16 if half else np.uint32))
+
+
+@pytest.mark.parametrize("zip_level", [1, 9])
+@pytest.mark.parametrize("compression", ["zip", "zips"])
+def test_openexr_reads_every_zip_level(tmp_path, zip_level, compression):
+    rng = np.random.default_rng(18)
+    d = (90 + rng.standard_normal((40, 33))).astype(np.float32)
+    d[10:20, 5:15] = np.nan  # a hole: runs that deflate well
+    write_exr(tmp_path / "z.exr", {"D": d, "W": np.isfinite(d).astype(np.float32)}, compression=compression, zip_level=zip_level)
+    ref = OpenEXR.File(str(tmp_path / "z.exr"), separate_channels=True).channels()
+    np.testing.assert_array_equal(ref["D"].pixels.view(np.uint32), d.view(np.uint32))
+    assert (tmp_path / "z.exr").stat().st_size < 2 * d.nbytes  # it did compress
+    with pytest.raises(ValueError, match="zip_level"):
+        write_exr(tmp_path / "z.exr", {"D": d}, zip_level=10)
 
 
 def _openexr_write(path, channels, **header):

@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyMapping, PyString};
 
 use super::arrays;
-use crate::io::{self as kernel, ExrCompression, PngPixels};
+use crate::io::{self as kernel, ExrCompression, ExrOptions, PngPixels};
 
 /// Writes named (H, W) float32 channels to one multi-channel scan-line OpenEXR file.
 ///
@@ -28,6 +28,10 @@ use crate::io::{self as kernel, ExrCompression, PngPixels};
 ///     Lossless block compression (default 'zip', 16-line deflate as OpenCV writes).
 /// half : bool, optional
 ///     Store float16 samples (rounded to nearest; beyond +-65504 become inf).
+/// zip_level : int, optional
+///     Deflate level of 'zip' and 'zips', 1 (fastest, the default) to 9 (smallest).
+///     Every level reads back the same. OpenEXR's own default is 4, which on noisy
+///     float data is about 3 times slower for files about 2% smaller.
 ///
 /// Raises
 /// ------
@@ -38,9 +42,16 @@ use crate::io::{self as kernel, ExrCompression, PngPixels};
 /// OSError
 ///     If the file cannot be written.
 #[pyfunction]
-#[pyo3(signature = (path, channels, *, compression="zip", half=false))]
-fn write_exr(py: Python<'_>, path: PathBuf, channels: &Bound<'_, PyAny>, compression: &str, half: bool) -> PyResult<()> {
-    let compression = ExrCompression::parse(compression)?;
+#[pyo3(signature = (path, channels, *, compression="zip", half=false, zip_level=1))]
+fn write_exr(
+    py: Python<'_>,
+    path: PathBuf,
+    channels: &Bound<'_, PyAny>,
+    compression: &str,
+    half: bool,
+    zip_level: u8,
+) -> PyResult<()> {
+    let options = ExrOptions { compression: ExrCompression::parse(compression)?, half, zip_level };
     let pairs: Vec<Bound<'_, PyAny>> = if let Ok(mapping) = channels.cast::<PyMapping>() {
         mapping.items()?.iter().collect()
     } else if channels.is_instance_of::<PyString>() {
@@ -62,7 +73,7 @@ fn write_exr(py: Python<'_>, path: PathBuf, channels: &Bound<'_, PyAny>, compres
     }
     let views: Vec<(&str, numpy::ndarray::ArrayView2<'_, f32>)> =
         owned.iter().map(|(n, a)| (n.as_str(), a.as_array())).collect();
-    super::run(py, move || kernel::write_exr(&path, &views, compression, half))
+    super::run(py, move || kernel::write_exr(&path, &views, options))
 }
 
 /// Reads every channel of an OpenEXR file as float32.
