@@ -275,24 +275,24 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
         .par_iter()
         .map(|&y0| {
             let rows = lines_per_block.min(h - y0);
-            // Our own ZIP coder takes little-endian bytes (and lets us pick the level); the
-            // exr crate's coders take native-endian ones.
+            // Uncompressed blocks are the little-endian bytes themselves, and our own ZIP
+            // coder takes those (and lets us pick the level); the exr crate's other coders
+            // take native-endian bytes.
             let zip = matches!(compression, ExrCompression::Zip | ExrCompression::Zips);
-            let little = zip || cfg!(target_endian = "little");
-            let mut data = Vec::with_capacity(rows * w * named.len() * bytes_per_sample);
+            let raw = compression == ExrCompression::None;
+            let little = zip || raw || cfg!(target_endian = "little");
+            let mut data = vec![0u8; rows * w * named.len() * bytes_per_sample];
+            let mut lines = data.chunks_exact_mut(w * bytes_per_sample);
             for y in y0..y0 + rows {
                 for (_, view) in &named {
-                    let row = view.row(y);
-                    match (half, little) {
-                        (true, true) => data.extend(row.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes())),
-                        (true, false) => data.extend(row.iter().flat_map(|&v| f16::from_f32(v).to_ne_bytes())),
-                        (false, true) => data.extend(row.iter().flat_map(|&v| v.to_le_bytes())),
-                        (false, false) => data.extend(row.iter().flat_map(|&v| v.to_ne_bytes())),
-                    }
+                    let line = lines.next().expect("one line per row and channel");
+                    encode_samples(view.row(y), half, little, line);
                 }
             }
             let compressed = if zip {
                 zip_block(data, zip_level)
+            } else if raw {
+                data
             } else {
                 let bounds = exr::meta::attribute::IntegerBounds::new(Vec2(0, y0 as i32), Vec2(w, rows));
                 header
@@ -310,7 +310,14 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
         })
         .collect();
 
-    let mut out = Cursor::new(Vec::new());
+    let payload: usize = chunks
+        .iter()
+        .map(|c| match c {
+            Ok(Chunk { compressed_block: CompressedBlock::ScanLine(b), .. }) => b.compressed_pixels_le.len() + 16,
+            _ => 0,
+        })
+        .sum();
+    let mut out = Cursor::new(Vec::with_capacity(payload + 4096));
     exr::block::write(&mut out, Headers::from_vec(vec![header]), true, move |_meta, writer| {
         use exr::block::writer::ChunksWriter;
         for (index, chunk) in chunks.into_iter().enumerate() {
@@ -470,6 +477,19 @@ pub fn decode_exr(path: &Path, bytes: &[u8]) -> Result<Vec<(String, Array2<f32>)
         Ok(())
     })?;
     Ok(list.iter().map(|c| c.name.to_string()).zip(planes).collect())
+}
+
+fn encode_samples(row: ndarray::ArrayView1<'_, f32>, half: bool, little: bool, dst: &mut [u8]) {
+    if half {
+        for (d, &v) in dst.chunks_exact_mut(2).zip(row.iter()) {
+            let h = f16::from_f32(v);
+            d.copy_from_slice(&if little { h.to_le_bytes() } else { h.to_ne_bytes() });
+        }
+    } else {
+        for (d, &v) in dst.chunks_exact_mut(4).zip(row.iter()) {
+            d.copy_from_slice(&if little { v.to_le_bytes() } else { v.to_ne_bytes() });
+        }
+    }
 }
 
 fn decode_samples(bytes: &[u8], sample_type: SampleType, dst: &mut [f32]) {
@@ -753,3 +773,4 @@ mod tests {
         assert!(matches!(decode_png(Path::new("a.png"), b"GIF89a"), Err(Error::Format { .. })));
     }
 }
+
