@@ -102,8 +102,8 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
     let (e0, e1, e2) = (cross(s1, s2), cross(s2, s0), cross(s0, s1));
     let volume = dot(s0, e0);
     let normal = [e0[0] + e1[0] + e2[0], e0[1] + e1[1] + e2[1], e0[2] + e1[2] + e2[2]];
-    let scale = dot(normal, normal).sqrt() * (dot(s0, s0).sqrt() + dot(s1, s1).sqrt() + dot(s2, s2).sqrt());
-    if !(volume.abs() > EDGE_ON * scale) {
+    let scale2 = 3.0 * dot(normal, normal) * (dot(s0, s0) + dot(s1, s1) + dot(s2, s2));
+    if !(volume * volume > EDGE_ON * EDGE_ON * scale2) {
         return [None, None];
     }
     let mut row_lo = v[0].row.min(v[1].row).min(v[2].row);
@@ -122,45 +122,59 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
         }
     }
 
-    let off_pole = |p: &Projected| p.s[0].hypot(p.s[2]) > 1e-12 * p.s[1].abs();
-    let lons: Vec<f64> = v.iter().filter(|p| off_pole(p)).map(|p| p.lon).collect();
-    let spread = |l: &mut dyn Iterator<Item = f64>| {
-        l.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)))
-    };
+    // Columns of the vertices off the poles, as they are and with the negative longitudes
+    // moved up by 2 pi (for triangles across the seam).
     let pi = std::f64::consts::PI;
-    let (lo, hi) = spread(&mut lons.iter().copied());
+    let turn = 2.0 * pi * g.width as f64 / (g.extent.lon_max - g.extent.lon_min);
+    let (mut lo, mut hi, mut lo2, mut hi2) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut lon_lo, mut lon_hi, mut lon_lo2, mut lon_hi2) = (lo, hi, lo, hi);
+    for p in v {
+        if p.s[0] * p.s[0] + p.s[2] * p.s[2] > 1e-24 * p.s[1] * p.s[1] {
+            let (lon2, col2) = if p.lon < 0.0 { (p.lon + 2.0 * pi, p.col + turn) } else { (p.lon, p.col) };
+            (lon_lo, lon_hi, lo, hi) = (lon_lo.min(p.lon), lon_hi.max(p.lon), lo.min(p.col), hi.max(p.col));
+            (lon_lo2, lon_hi2, lo2, hi2) = (lon_lo2.min(lon2), lon_hi2.max(lon2), lo2.min(col2), hi2.max(col2));
+        }
+    }
     let mut ranges: [Option<(f64, f64)>; 2] = [None, None];
-    if hi - lo <= pi {
-        ranges[0] = Some((g.col(lo), g.col(hi)));
+    if lon_hi - lon_lo <= pi {
+        ranges[0] = Some((lo, hi));
+    } else if lon_hi2 - lon_lo2 <= pi {
+        ranges[0] = Some((lo2, hi2));
+        ranges[1] = Some((lo2 - turn, hi2 - turn));
     } else {
-        let (lo2, hi2) = spread(&mut lons.iter().map(|&l| if l < 0.0 { l + 2.0 * pi } else { l }));
-        if hi2 - lo2 <= pi {
-            ranges[0] = Some((g.col(lo2), g.col(hi2)));
-            ranges[1] = Some((g.col(lo2 - 2.0 * pi), g.col(hi2 - 2.0 * pi)));
-        } else {
-            // It contains a pole: every longitude, and latitude up to that pole.
-            ranges[0] = Some((f64::NEG_INFINITY, f64::INFINITY));
-            let inside = |u: [f64; 3]| {
-                let b = [dot(u, e0), dot(u, e1), dot(u, e2)];
-                b.iter().all(|&x| x >= 0.0) || b.iter().all(|&x| x <= 0.0)
-            };
-            if inside([0.0, 1.0, 0.0]) && volume * dot([0.0, 1.0, 0.0], normal) > 0.0 {
-                row_lo = f64::NEG_INFINITY;
-            }
-            if inside([0.0, -1.0, 0.0]) && volume * dot([0.0, -1.0, 0.0], normal) > 0.0 {
-                row_hi = f64::INFINITY;
-            }
+        // It contains a pole: every longitude, and latitude up to that pole.
+        ranges[0] = Some((f64::NEG_INFINITY, f64::INFINITY));
+        let inside = |u: [f64; 3]| {
+            let b = [dot(u, e0), dot(u, e1), dot(u, e2)];
+            b.iter().all(|&x| x >= 0.0) || b.iter().all(|&x| x <= 0.0)
+        };
+        if inside([0.0, 1.0, 0.0]) && volume * normal[1] > 0.0 {
+            row_lo = f64::NEG_INFINITY;
+        }
+        if inside([0.0, -1.0, 0.0]) && volume * normal[1] < 0.0 {
+            row_hi = f64::INFINITY;
         }
     }
     let margin = 1e-7;
-    let y0 = (row_lo - margin).ceil().max(0.0);
-    let y1 = (row_hi + margin).floor().min(g.height as f64 - 1.0);
+    let (y0, y1) = pixel_span(row_lo - margin, row_hi + margin, g.height);
     ranges.map(|r| {
         let (c0, c1) = r?;
-        let x0 = (c0 - margin).ceil().max(0.0);
-        let x1 = (c1 + margin).floor().min(g.width as f64 - 1.0);
+        let (x0, x1) = pixel_span(c0 - margin, c1 + margin, g.width);
         (x0 <= x1 && y0 <= y1).then_some([x0 as u32, x1 as u32, y0 as u32, y1 as u32])
     })
+}
+
+/// The pixel centres (integers) within [lo, hi], clipped to 0..n: (first, last), empty if
+/// first > last. Written without `ceil`/`floor`, which are library calls on baseline x86-64.
+#[inline]
+fn pixel_span(lo: f64, hi: f64, n: usize) -> (i64, i64) {
+    let top = n as f64;
+    let lo = lo.clamp(-1.0, top);
+    let hi = hi.clamp(-1.0, top);
+    // For v in [-1, n]: floor(v) = trunc(v + 1) - 1 and ceil(v) = n - floor(n - v).
+    let first = (n as i64 - ((top - lo + 1.0) as i64 - 1)).max(0);
+    let last = ((hi + 1.0) as i64 - 1).min(n as i64 - 1);
+    (first, last)
 }
 
 /// Checks (N, 3) vertices, (M, 3) faces and an optional (N,) confidence.
@@ -301,11 +315,15 @@ pub fn mesh_displacement_into(
                     for y in ya..=yb {
                         let (sp, cp) = (rays.sin_lat[y], rays.cos_lat[y]);
                         let row = (y - y_first) * width;
+                        // b_i = u . e_i with u = (cp sin_lon, sp, cp cos_lon).
+                        let (a0, a1, a2) = (cp * e0[0], cp * e1[0], cp * e2[0]);
+                        let (c0, c1, c2) = (cp * e0[2], cp * e1[2], cp * e2[2]);
+                        let (k0, k1, k2) = (sp * e0[1], sp * e1[1], sp * e2[1]);
                         for x in x0 as usize..=x1 as usize {
-                            let u = [cp * rays.sin_lon[x], sp, cp * rays.cos_lon[x]];
-                            let b0 = dot(u, e0);
-                            let b1 = dot(u, e1);
-                            let b2 = dot(u, e2);
+                            let (sl, cl) = (rays.sin_lon[x], rays.cos_lon[x]);
+                            let b0 = a0 * sl + c0 * cl + k0;
+                            let b1 = a1 * sl + c1 * cl + k1;
+                            let b2 = a2 * sl + c2 * cl + k2;
                             let inside = (b0 >= 0.0 && b1 >= 0.0 && b2 >= 0.0) || (b0 <= 0.0 && b1 <= 0.0 && b2 <= 0.0);
                             if !inside {
                                 continue;
@@ -378,8 +396,8 @@ impl Default for SplatOptions {
     }
 }
 
-/// A point near a pixel: its height along the pixel's ray, its offsets across it (mm),
-/// its kernel weight and confidence.
+/// A point near a pixel: its distance from the centre, the offset of its direction from the
+/// pixel's ray (radians, in the ray's tangent plane), its kernel weight and confidence.
 struct Near {
     h: f64,
     u: f64,
@@ -399,13 +417,15 @@ fn tangent_basis(n: [f64; 3]) -> ([f64; 3], [f64; 3]) {
 
 /// The displacement map of an unorganised point cloud with per-point confidence.
 ///
-/// Each pixel gathers the points whose map position lies within `radius_px` of its centre,
-/// keeps those within `layer_mm` of the outermost one along its ray, and fits a plane to
-/// them by weighted least squares (heights along the ray over the two directions across it;
-/// weights: Gaussian in pixel distance times confidence; a slight ridge on the slopes keeps
-/// one or two points well posed). D is where that plane meets the pixel's ray, clamped to
-/// the heights of the points used; W is the kernel-weighted mean confidence of those points.
-/// Pixels with no point in reach get NaN and 0.
+/// Each pixel gathers the points whose map position lies within `radius_px` of its centre
+/// and keeps those within `layer_mm` of the outermost one. Seen from the centre the surface
+/// is a distance function r(direction); each pixel fits it locally by weighted least
+/// squares as linear in the direction's offset from the pixel's ray (weights: Gaussian in
+/// pixel distance times confidence; a slight ridge on the slopes keeps one or two points
+/// well posed), and D is that fit's value on the pixel's ray itself: the distance along
+/// that ray, with slopes accounted for, and exact for any surface of constant distance.
+/// It is clamped to the distances of the points used. W is the kernel-weighted mean
+/// confidence of those points. Pixels with no point in reach get NaN and 0.
 pub fn points_displacement_into(
     e: &Ellipsoid,
     g: &Grid,
@@ -515,15 +535,15 @@ pub fn points_displacement_into(
                             continue;
                         }
                         let q = local(i as usize);
-                        let h = dot(q, v);
-                        if h <= 0.0 {
+                        let h = dot(q, q).sqrt();
+                        if dot(q, v) <= 0.0 {
                             continue;
                         }
                         let c = confidence.as_ref().map_or(1.0, |c| c[i as usize] as f64);
                         if c > 0.0 {
                             h_max = h_max.max(h);
                             let k = (-dist2 * inv_two_sigma2).exp();
-                            near.push(Near { h, u: dot(q, t1), v: dot(q, t2), kernel: k, confidence: c });
+                            near.push(Near { h, u: dot(q, t1) / h, v: dot(q, t2) / h, kernel: k, confidence: c });
                         }
                     }
                 }
@@ -532,7 +552,7 @@ pub fn points_displacement_into(
                     w_row[x] = 0.0;
                     continue;
                 }
-                let scale = 1.0 / (h_max * pixel_angle);
+                let scale = 1.0 / pixel_angle;
                 let floor = h_max - options.layer_mm;
                 // Weighted normal equations of h = a + b u + c w, with (u, w) in pixels.
                 let (mut s, mut su_, mut sw, mut suu, mut suw, mut sww) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
@@ -666,6 +686,15 @@ mod tests {
         let u = e.direction(g.lon(3.0), g.lat(6.0));
         assert!((d[[6, 3]] as f64 - 80.0 / u[2]).abs() < 1e-4);
         assert!((w[[6, 3]] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn pixel_span_matches_ceil_and_floor() {
+        for &(lo, hi) in &[(-3.0, 2.5), (0.0, 0.0), (0.2, 0.8), (1.0, 4.0), (3.5, 20.0), (-0.5, -0.1), (f64::NEG_INFINITY, f64::INFINITY)] {
+            let expected = (lo.ceil().max(0.0) as i64, hi.floor().min(9.0) as i64);
+            let got = pixel_span(lo, hi, 10);
+            assert!(got == expected || (got.0 > got.1 && expected.0 > expected.1), "{lo} {hi}: {got:?} vs {expected:?}");
+        }
     }
 
     #[test]

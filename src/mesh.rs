@@ -8,7 +8,7 @@
 //! (top-left, bottom-left, top-right) turns counter-clockwise seen from the front and the
 //! normal points away from the centre.
 
-use ndarray::{Array1, Array2, Array3, ArrayView2, Axis};
+use ndarray::{Array1, Array2, Array3, ArrayView2, ArrayView3, Axis};
 use rayon::prelude::*;
 
 use crate::ellipsoid::{Ellipsoid, Grid};
@@ -50,51 +50,58 @@ const TR: u8 = 1;
 const BL: u8 = 2;
 const BR: u8 = 3;
 
-/// The triangles (as corner numbers) of the cell whose top-left pixel is (y, x).
+/// The triangles of one 2x2 cell, as corner numbers.
+#[derive(Clone, Copy, Default)]
+struct Cell {
+    tris: [[u8; 3]; 2],
+    count: u8,
+}
+
+impl Cell {
+    #[inline]
+    fn triangles(&self) -> &[[u8; 3]] {
+        &self.tris[..self.count as usize]
+    }
+}
+
+/// The triangles of the cell whose top-left pixel is (y, x).
 #[inline]
-fn cell_triangles(d: &ArrayView2<f32>, valid: &[bool], width: usize, y: usize, x: usize, max_jump: f64) -> ([[u8; 3]; 2], usize) {
-    let at = |c: u8| {
-        let (dy, dx) = CORNERS[c as usize];
-        (y + dy) * width + x + dx
-    };
-    let ok = [valid[at(TL)], valid[at(TR)], valid[at(BL)], valid[at(BR)]];
-    let depth = |c: u8| {
-        let (dy, dx) = CORNERS[c as usize];
-        d[[y + dy, x + dx]] as f64
-    };
+fn triangulate(depth: &[f32], valid: &[bool], width: usize, y: usize, x: usize, max_jump: f64) -> Cell {
+    let i = y * width + x;
+    let at = [i, i + 1, i + width, i + width + 1];
+    let ok = at.map(|k| valid[k]);
+    let dz = at.map(|k| depth[k] as f64);
     let candidates: ([[u8; 3]; 2], usize) = match ok.iter().filter(|&&v| v).count() {
         4 => {
-            if (depth(TL) - depth(BR)).abs() < (depth(TR) - depth(BL)).abs() {
+            if (dz[0] - dz[3]).abs() < (dz[1] - dz[2]).abs() {
                 ([[TL, BL, BR], [TL, BR, TR]], 2)
             } else {
                 ([[TL, BL, TR], [TR, BL, BR]], 2)
             }
         }
         3 => {
-            let tri = if !ok[TL as usize] {
+            let tri = if !ok[0] {
                 [TR, BL, BR]
-            } else if !ok[TR as usize] {
+            } else if !ok[1] {
                 [TL, BL, BR]
-            } else if !ok[BL as usize] {
+            } else if !ok[2] {
                 [TL, BR, TR]
             } else {
                 [TL, BL, TR]
             };
             ([tri, tri], 1)
         }
-        _ => ([[0; 3]; 2], 0),
+        _ => return Cell::default(),
     };
-    let (tris, n) = candidates;
-    let mut out = ([[0u8; 3]; 2], 0usize);
-    for tri in &tris[..n] {
-        let (a, b, c) = (depth(tri[0]), depth(tri[1]), depth(tri[2]));
-        let spread = a.max(b).max(c) - a.min(b).min(c);
-        if spread <= max_jump {
-            out.0[out.1] = *tri;
-            out.1 += 1;
+    let mut cell = Cell::default();
+    for tri in &candidates.0[..candidates.1] {
+        let (a, b, c) = (dz[tri[0] as usize], dz[tri[1] as usize], dz[tri[2] as usize]);
+        if a.max(b).max(c) - a.min(b).min(c) <= max_jump {
+            cell.tris[cell.count as usize] = *tri;
+            cell.count += 1;
         }
     }
-    out
+    cell
 }
 
 #[inline]
@@ -105,6 +112,17 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 #[inline]
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// Splits `buf` into consecutive pieces of `counts[i] * per` elements.
+fn split_rows<'a, T>(mut buf: &'a mut [T], counts: &[usize], per: usize) -> Vec<&'a mut [T]> {
+    let mut out = Vec::with_capacity(counts.len());
+    for &c in counts {
+        let (head, tail) = buf.split_at_mut(c * per);
+        out.push(head);
+        buf = tail;
+    }
+    out
 }
 
 /// Triangulates a displacement map `d` (H, W) over ellipsoid `e` and grid `g`.
@@ -131,138 +149,165 @@ pub fn map_to_mesh(
     if !options.min_confidence.is_finite() {
         return Err(Error::invalid("min_confidence", "must be finite"));
     }
-
-    // Valid pixels and their positions.
-    let mut valid = vec![false; h * w];
-    let mut position = Array3::<f64>::zeros((h, w, 3));
-    valid.par_chunks_mut(w).zip(position.axis_iter_mut(Axis(0))).enumerate().for_each(|(y, (ok, mut pos))| {
-        let lat = g.lat(y as f64);
-        for x in 0..w {
-            let dv = d[[y, x]];
-            let confident = confidence.as_ref().is_none_or(|c| c[[y, x]] >= options.min_confidence);
-            ok[x] = dv.is_finite() && dv > 0.0 && confident;
-            if ok[x] {
-                let v = e.direction(g.lon(x as f64), lat);
-                for k in 0..3 {
-                    pos[[x, k]] = e.centre[k] + dv as f64 * v[k];
-                }
-            }
-        }
-    });
-    let point = |y: usize, x: usize| [position[[y, x, 0]], position[[y, x, 1]], position[[y, x, 2]]];
     let max_jump = options.max_jump;
 
-    // Per pixel: the summed (area-weighted) normals of the triangles it is a corner of, in
-    // the fixed order of the four cells around it. A pixel in no triangle is no vertex.
-    let mut normal_sum = Array3::<f64>::zeros((h, w, 3));
-    let mut used = vec![false; h * w];
-    normal_sum.axis_iter_mut(Axis(0)).into_par_iter().zip(used.par_chunks_mut(w)).enumerate().for_each(
-        |(y, (mut nrow, urow))| {
+    // Valid pixels and their positions, in flat row-major buffers.
+    let mut depth = vec![0f32; h * w];
+    let mut valid = vec![false; h * w];
+    let mut position = vec![[0f64; 3]; h * w];
+    let (sin_lon, cos_lon): (Vec<f64>, Vec<f64>) = (0..w).map(|x| g.lon(x as f64).sin_cos()).unzip();
+    let r = e.radii;
+    let axes = e.axes;
+    depth
+        .par_chunks_mut(w)
+        .zip(valid.par_chunks_mut(w))
+        .zip(position.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, ((dz, ok), pos))| {
+            let (sp, cp) = g.lat(y as f64).sin_cos();
             for x in 0..w {
-                if !valid[y * w + x] {
-                    continue;
-                }
-                let mut n = [0.0; 3];
-                let mut touched = false;
-                for (dy, dx, me) in [(1, 1, BR), (1, 0, BL), (0, 1, TR), (0, 0, TL)] {
-                    if y < dy || x < dx || y - dy + 1 >= h || x - dx + 1 >= w {
-                        continue;
-                    }
-                    let (cy, cx) = (y - dy, x - dx);
-                    let (tris, count) = cell_triangles(&d, &valid, w, cy, cx, max_jump);
-                    for tri in &tris[..count] {
-                        if !tri.contains(&me) {
-                            continue;
-                        }
-                        let p = tri.map(|c| point(cy + CORNERS[c as usize].0, cx + CORNERS[c as usize].1));
-                        let f = cross(sub(p[1], p[0]), sub(p[2], p[0]));
-                        n = [n[0] + f[0], n[1] + f[1], n[2] + f[2]];
-                        touched = true;
-                    }
-                }
-                urow[x] = touched;
-                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-                if touched && len > 0.0 {
-                    for k in 0..3 {
-                        nrow[[x, k]] = n[k] / len;
-                    }
-                } else if touched {
-                    // Only degenerate triangles: fall back to the ray direction.
-                    let v = e.direction(g.lon(x as f64), g.lat(y as f64));
-                    for k in 0..3 {
-                        nrow[[x, k]] = v[k];
-                    }
+                let dv = d[[y, x]];
+                let confident = confidence.as_ref().is_none_or(|c| c[[y, x]] >= options.min_confidence);
+                dz[x] = dv;
+                ok[x] = dv.is_finite() && dv > 0.0 && confident;
+                if ok[x] {
+                    let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
+                    let v = [0, 1, 2].map(|k| l[0] * axes[0][k] + l[1] * axes[1][k] + l[2] * axes[2][k]);
+                    let scale = dv as f64 / (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    pos[x] = [0, 1, 2].map(|k| e.centre[k] + scale * v[k]);
                 }
             }
-        },
-    );
+        });
 
-    // Number the vertices row by row.
+    // Every cell's triangles.
+    let cw = w - 1;
+    let mut cells = vec![Cell::default(); (h - 1) * cw];
+    cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
+        for (x, cell) in row.iter_mut().enumerate() {
+            *cell = triangulate(&depth, &valid, w, y, x, max_jump);
+        }
+    });
+
+    // Per pixel: the sum of the (area-weighted) normals of its triangles, in the fixed
+    // order of the four cells around it. A pixel in no triangle is no vertex.
+    let mut normal = vec![[0f64; 3]; h * w];
+    let mut used = vec![false; h * w];
+    normal.par_chunks_mut(w).zip(used.par_chunks_mut(w)).enumerate().for_each(|(y, (nrow, urow))| {
+        for x in 0..w {
+            if !valid[y * w + x] {
+                continue;
+            }
+            let mut n = [0.0; 3];
+            let mut touched = false;
+            for (dy, dx, me) in [(1, 1, BR), (1, 0, BL), (0, 1, TR), (0, 0, TL)] {
+                if y < dy || x < dx || y - dy + 1 >= h || x - dx + 1 >= w {
+                    continue;
+                }
+                let (cy, cx) = (y - dy, x - dx);
+                for tri in cells[cy * cw + cx].triangles() {
+                    if !tri.contains(&me) {
+                        continue;
+                    }
+                    let p = tri.map(|c| {
+                        let (oy, ox) = CORNERS[c as usize];
+                        position[(cy + oy) * w + cx + ox]
+                    });
+                    let f = cross(sub(p[1], p[0]), sub(p[2], p[0]));
+                    n = [n[0] + f[0], n[1] + f[1], n[2] + f[2]];
+                    touched = true;
+                }
+            }
+            urow[x] = touched;
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            nrow[x] = if len > 0.0 {
+                [n[0] / len, n[1] / len, n[2] / len]
+            } else {
+                // Only degenerate triangles: the ray direction.
+                let p = sub(position[y * w + x], e.centre);
+                let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                [p[0] / l, p[1] / l, p[2] / l]
+            };
+        }
+    });
+
+    // Number the vertices row by row and gather them.
     let row_vertices: Vec<usize> = used.par_chunks(w).map(|r| r.iter().filter(|&&u| u).count()).collect();
     let mut vertex_start = vec![0usize; h + 1];
     for y in 0..h {
         vertex_start[y + 1] = vertex_start[y] + row_vertices[y];
     }
     let n_vertices = vertex_start[h];
-    let mut index = vec![-1i64; h * w];
-    index.par_chunks_mut(w).enumerate().for_each(|(y, irow)| {
-        let mut next = vertex_start[y] as i64;
-        for x in 0..w {
-            if used[y * w + x] {
-                irow[x] = next;
-                next += 1;
+    let mut index = vec![0i64; h * w];
+    let mut vertices = vec![0f64; n_vertices * 3];
+    let mut normals = vec![0f64; n_vertices * 3];
+    let mut uv = vec![0f64; n_vertices * 2];
+    let mut pixels = vec![0i64; n_vertices];
+    split_rows(&mut vertices, &row_vertices, 3)
+        .into_par_iter()
+        .zip(split_rows(&mut normals, &row_vertices, 3))
+        .zip(split_rows(&mut uv, &row_vertices, 2))
+        .zip(split_rows(&mut pixels, &row_vertices, 1))
+        .zip(index.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, ((((vs, ns), uvs), ps), irow))| {
+            let mut i = 0;
+            for x in 0..w {
+                let k = y * w + x;
+                if !used[k] {
+                    irow[x] = -1;
+                    continue;
+                }
+                irow[x] = (vertex_start[y] + i) as i64;
+                vs[3 * i..3 * i + 3].copy_from_slice(&position[k]);
+                ns[3 * i..3 * i + 3].copy_from_slice(&normal[k]);
+                uvs[2 * i] = (x as f64 + 0.5) / w as f64;
+                uvs[2 * i + 1] = 1.0 - (y as f64 + 0.5) / h as f64;
+                ps[i] = k as i64;
+                i += 1;
+            }
+        });
+
+    // Faces, cell row by cell row.
+    let row_faces: Vec<usize> = cells.par_chunks(cw).map(|r| r.iter().map(|c| c.count as usize).sum()).collect();
+    let n_faces: usize = row_faces.iter().sum();
+    let mut faces = vec![0i64; n_faces * 3];
+    split_rows(&mut faces, &row_faces, 3).into_par_iter().enumerate().for_each(|(y, out)| {
+        let mut f = 0;
+        for x in 0..cw {
+            for tri in cells[y * cw + x].triangles() {
+                for (k, &c) in tri.iter().enumerate() {
+                    let (oy, ox) = CORNERS[c as usize];
+                    out[3 * f + k] = index[(y + oy) * w + x + ox];
+                }
+                f += 1;
             }
         }
     });
 
-    let mut vertices = Array2::<f64>::zeros((n_vertices, 3));
-    let mut normals = Array2::<f64>::zeros((n_vertices, 3));
-    let mut uv = Array2::<f64>::zeros((n_vertices, 2));
-    let mut pixels = Array1::<i64>::zeros(n_vertices);
-    for y in 0..h {
-        // Rows are cheap; keep this serial and simple.
-        let mut i = vertex_start[y];
-        for x in 0..w {
-            if used[y * w + x] {
-                for k in 0..3 {
-                    vertices[[i, k]] = position[[y, x, k]];
-                    normals[[i, k]] = normal_sum[[y, x, k]];
-                }
-                uv[[i, 0]] = (x as f64 + 0.5) / w as f64;
-                uv[[i, 1]] = 1.0 - (y as f64 + 0.5) / h as f64;
-                pixels[i] = (y * w + x) as i64;
-                i += 1;
-            }
-        }
-    }
+    let shaped = |v: Vec<f64>, cols: usize| Array2::from_shape_vec((v.len() / cols, cols), v).expect("sizes match");
+    Ok(MapMesh {
+        vertices: shaped(vertices, 3),
+        faces: Array2::from_shape_vec((n_faces, 3), faces).expect("sizes match"),
+        normals: shaped(normals, 3),
+        uv: shaped(uv, 2),
+        pixels: Array1::from(pixels),
+    })
+}
 
-    // Faces, cell row by cell row.
-    let cell_rows = h - 1;
-    let row_faces: Vec<Vec<[i64; 3]>> = (0..cell_rows)
-        .into_par_iter()
-        .map(|y| {
-            let mut out = Vec::new();
-            for x in 0..w - 1 {
-                let (tris, count) = cell_triangles(&d, &valid, w, y, x, max_jump);
-                for tri in &tris[..count] {
-                    out.push(tri.map(|c| index[(y + CORNERS[c as usize].0) * w + x + CORNERS[c as usize].1]));
-                }
-            }
-            out
-        })
-        .collect();
-    let n_faces: usize = row_faces.iter().map(Vec::len).sum();
-    let mut faces = Array2::<i64>::zeros((n_faces, 3));
-    let mut f = 0;
-    for row in &row_faces {
-        for tri in row {
-            for k in 0..3 {
-                faces[[f, k]] = tri[k];
-            }
-            f += 1;
-        }
+/// Linear RGB in [0, 1] to 8-bit sRGB (IEC 61966-2-1), for texture images. NaN becomes 0.
+pub fn linear_to_srgb8(texture: ArrayView3<f32>) -> Result<Array3<u8>> {
+    if texture.dim().2 != 3 {
+        return Err(Error::invalid("texture", format!("expected shape (H, W, 3), got {:?}", texture.shape())));
     }
-    Ok(MapMesh { vertices, faces, normals, uv, pixels })
+    let mut out = Array3::<u8>::zeros(texture.dim());
+    out.axis_iter_mut(Axis(0)).into_par_iter().zip(texture.axis_iter(Axis(0))).for_each(|(mut o, t)| {
+        o.iter_mut().zip(t.iter()).for_each(|(o, &v)| {
+            let c = if v.is_nan() { 0.0 } else { v.clamp(0.0, 1.0) as f64 };
+            let s = if c <= 0.003_130_8 { 12.92 * c } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
+            *o = (s * 255.0).round() as u8;
+        });
+    });
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -23,6 +23,8 @@ _os.register_at_fork(after_in_child=_core._after_fork_in_child)
 __version__: str = _core.__version__
 
 # --- representation (issue 2) ---
+from .mapping import displacement_map, displacement_map_from_points, fuse_maps
+from .mesh import map_to_mesh, texture_image
 # --- io / Video3D (issue 2) ---
 # --- flow and warping (issue 6) ---
 # --- speech (issue 7) ---
@@ -35,6 +37,11 @@ __all__ = [
     "Ellipsoid",
     "FormatError",
     "__version__",
+    "displacement_map",
+    "displacement_map_from_points",
+    "fuse_maps",
+    "map_to_mesh",
+    "texture_image",
     "get_num_threads",
     "set_num_threads",
 ]

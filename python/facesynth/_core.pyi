@@ -24,6 +24,40 @@ def ellipsoid_project(
 ) -> NDArray[np.float64]: ...
 
 # --- mapping / fusion / mesh ---
+def displacement_map_mesh(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.int64],
+    confidence: NDArray[np.float32] | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def displacement_map_points(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    points: NDArray[np.float64],
+    confidence: NDArray[np.float32] | None = None,
+    *,
+    radius_px: float = 1.5,
+    sigma_px: float = 0.75,
+    layer_mm: float = 4.0,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def fuse_maps(
+    displacements: NDArray[np.float32], confidences: NDArray[np.float32], *, combine: str = "max"
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def map_to_mesh_arrays(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    displacement: NDArray[np.float32],
+    confidence: NDArray[np.float32] | None = None,
+    *,
+    max_jump: float = 5.0,
+    min_confidence: float = 0.0,
+) -> tuple[
+    NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]
+]: ...
+def texture_to_srgb8(texture: NDArray[np.float32]) -> NDArray[np.uint8]: ...
 # --- io ---
 # --- render ---
 # --- register ---

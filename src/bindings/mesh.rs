@@ -1,10 +1,10 @@
 //! Bindings for `crate::mesh`.
 
-use numpy::{IntoPyArray, PyArray1, PyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3};
 use pyo3::prelude::*;
 
 use super::arrays;
-use crate::mesh::{map_to_mesh, MeshOptions};
+use crate::mesh::{linear_to_srgb8, map_to_mesh, MeshOptions};
 
 type MeshArrays<'py> = (
     Bound<'py, PyArray2<f64>>,
@@ -60,7 +60,25 @@ fn map_to_mesh_arrays<'py>(
     ))
 }
 
+/// Linear RGB in [0, 1] to 8-bit sRGB, for texture images (NaN becomes 0).
+///
+/// Parameters
+/// ----------
+/// texture : ndarray, float32, shape (H, W, 3)
+///
+/// Returns
+/// -------
+/// ndarray, uint8, shape (H, W, 3)
+#[pyfunction]
+fn texture_to_srgb8<'py>(py: Python<'py>, texture: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    let t = arrays::array::<f32, numpy::Ix3>(texture, "texture", "(H, W, 3)")?;
+    let t = t.as_array();
+    let out = super::run(py, move || linear_to_srgb8(t))?;
+    Ok(out.into_pyarray(py))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(texture_to_srgb8, m)?)?;
     m.add_function(wrap_pyfunction!(map_to_mesh_arrays, m)?)?;
     Ok(())
 }
