@@ -193,6 +193,88 @@ class Ellipsoid:
         except KeyError as missing:
             raise ValueError(f"ellipsoid: missing key {missing}") from None
 
+    @classmethod
+    def fit(
+        cls,
+        points: ArrayLike,
+        *,
+        weights: ArrayLike | None = None,
+        method: str = "lsq",
+        extent: tuple[float, float, float, float] = DEFAULT_EXTENT_DEG,
+        orientation: ArrayLike | None = None,
+    ) -> Ellipsoid:
+        """The ellipsoid that best fits a point cloud on a surface (all 9 parameters).
+
+        ``method="moments"`` takes the weighted centroid and the principal axes of the
+        covariance, with radii ``sqrt(3 var)`` (exact for points spread evenly over a
+        sphere). ``method="lsq"`` (default) refines the better of that start and an
+        algebraic sphere fit (which suits a face-only cap, whose centroid lies far from the
+        centre) by Levenberg-Marquardt least squares over centre, rotation and log-radii of
+        the radial distance ``|q| (1 - 1 / |q / r|)`` of each point ``q`` (in the ellipsoid's
+        frame) to the surface, weighted by ``weights``.
+
+        The axes are then named and signed after ``orientation``: its rows are the rough
+        world directions of v1 (ear to ear, to the face's left), v2 (up) and v3 (out of the
+        face), by default the world axes +x, +y, +z. Each fitted axis goes to the hint row
+        it is closest to, pointing the same way, and the frame is made right-handed.
+
+        Parameters
+        ----------
+        points : array_like, shape (N, 3)
+            At least 9 points in mm.
+        weights : array_like, shape (N,), optional
+            Non-negative weights (e.g. confidence).
+        method : {"lsq", "moments"}, optional
+        extent : tuple of 4 floats, optional
+            The extent of the result, in degrees.
+        orientation : array_like, shape (3, 3), optional
+            Rows: approximate v1, v2, v3 in world coordinates.
+
+        Returns
+        -------
+        Ellipsoid
+
+        Raises
+        ------
+        ValueError
+            If points are not (N, 3), not finite or too few, weights are negative or of the
+            wrong length, or the method is unknown.
+
+        Examples
+        --------
+        >>> rng = np.random.default_rng(0)
+        >>> u = rng.normal(size=(2000, 3)); u /= np.linalg.norm(u, axis=1, keepdims=True)
+        >>> e = Ellipsoid.fit(u * [75, 100, 95] + [1, 2, 3])
+        >>> np.round(e.radii, 3).tolist(), np.round(e.centre, 3).tolist()
+        ([75.0, 100.0, 95.0], [1.0, 2.0, 3.0])
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
+        if len(pts) < 9:
+            raise ValueError(f"points: need at least 9 points to fit 9 parameters, got {len(pts)}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("points: must be finite")
+        if weights is None:
+            w = np.ones(len(pts))
+        else:
+            w = np.asarray(weights, dtype=np.float64)
+            if w.shape != (len(pts),):
+                raise ValueError(f"weights: expected shape ({len(pts)},), got {w.shape}")
+            if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
+                raise ValueError("weights: must be finite, >= 0, and not all 0")
+        hint = np.eye(3) if orientation is None else np.asarray(orientation, dtype=np.float64)
+        if hint.shape != (3, 3) or not np.all(np.isfinite(hint)):
+            raise ValueError(f"orientation: expected a finite (3, 3) matrix, got shape {hint.shape}")
+        if method not in ("lsq", "moments"):
+            raise ValueError(f"method: expected 'lsq' or 'moments', got {method!r}")
+
+        centre, axes, radii = _fit_moments(pts, w)
+        if method == "lsq":
+            centre, axes, radii = _fit_least_squares(pts, w, centre, axes, radii)
+        axes, radii = _name_axes(axes, radii, hint)
+        return cls(centre, axes, radii, extent)
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Ellipsoid):
             return NotImplemented
@@ -214,3 +296,82 @@ def _shape(shape: tuple[int, int]) -> tuple[int, int]:
     if h < 2 or w < 2:
         raise ValueError(f"shape: each side must be at least 2 pixels, got {(h, w)}")
     return h, w
+
+
+def _fit_moments(
+    pts: NDArray[np.float64], w: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Centroid, principal axes (rows) and radii sqrt(3 var) of a weighted cloud."""
+    ws = w / w.sum()
+    centre = ws @ pts
+    d = pts - centre
+    cov = (d * ws[:, None]).T @ d
+    var, vec = np.linalg.eigh(cov)
+    radii = np.sqrt(3.0 * np.maximum(var, 1e-12 * var.max()))
+    return centre, vec.T, radii
+
+
+def _radial_residuals(
+    params: NDArray[np.float64], pts: NDArray[np.float64], sw: NDArray[np.float64], axes0: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    from scipy.spatial.transform import Rotation
+
+    centre, rotvec, log_r = params[:3], params[3:6], params[6:]
+    axes = axes0 @ Rotation.from_rotvec(rotvec).as_matrix().T
+    q = (pts - centre) @ axes.T
+    norm_q = np.linalg.norm(q, axis=1)
+    norm_u = np.linalg.norm(q / np.exp(log_r), axis=1)
+    return sw * norm_q * (1.0 - 1.0 / np.maximum(norm_u, 1e-12))
+
+
+def _fit_least_squares(
+    pts: NDArray[np.float64],
+    w: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    axes: NDArray[np.float64],
+    radii: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    # A deterministic subset keeps the fit fast on dense clouds.
+    step = max(1, len(pts) // 20000)
+    p, ws = pts[::step], w[::step]
+    sw = np.sqrt(ws / ws.mean())
+
+    # Second start: the algebraic sphere |x|^2 = 2 c.x + k, centred where a cap's
+    # curvature points rather than at its centroid.
+    a = np.hstack([2.0 * p, np.ones((len(p), 1))])
+    sol, *_ = np.linalg.lstsq(a * sw[:, None], (p * p).sum(1) * sw, rcond=None)
+    sphere_c = sol[:3]
+    sphere_r = math.sqrt(max(sol[3] + sphere_c @ sphere_c, 1e-12))
+
+    best = None
+    for c0, r0 in ((centre, radii), (sphere_c, np.full(3, sphere_r))):
+        x0 = np.concatenate([c0, np.zeros(3), np.log(r0)])
+        res = least_squares(_radial_residuals, x0, args=(p, sw, axes), method="lm", x_scale="jac")
+        if best is None or res.cost < best.cost:
+            best = res
+    assert best is not None
+    x = best.x
+    fitted_axes = axes @ Rotation.from_rotvec(x[3:6]).as_matrix().T
+    return x[:3], fitted_axes, np.exp(x[6:])
+
+
+def _name_axes(
+    axes: NDArray[np.float64], radii: NDArray[np.float64], hint: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Orders and signs fitted axes (rows) after the hint rows, right-handed."""
+    import itertools
+
+    h = hint / np.linalg.norm(hint, axis=1, keepdims=True)
+    dots = h @ axes.T  # dots[i, j]: hint i against fitted axis j
+    perm = max(itertools.permutations(range(3)), key=lambda p: sum(abs(dots[i, p[i]]) for i in range(3)))
+    out = np.array([axes[perm[i]] * (1.0 if dots[i, perm[i]] >= 0 else -1.0) for i in range(3)])
+    if np.linalg.det(out) < 0:
+        worst = int(np.argmin([abs(dots[i, perm[i]]) for i in range(3)]))
+        out[worst] = -out[worst]
+    # Re-orthonormalise against round-off.
+    u, _, vt = np.linalg.svd(out)
+    return u @ vt, radii[list(perm)]
+
