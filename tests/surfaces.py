@@ -72,3 +72,18 @@ def farthest_hits(mesh: trimesh.Trimesh, origin: np.ndarray, rays: np.ndarray) -
     np.maximum.at(out, index_ray, dist)
     out[~np.isfinite(out)] = np.nan
     return out.reshape(rays.shape[:-1])
+
+
+def open_head():
+    """The bumpy head as a 20k-triangle icosphere, tilted, moved and cut open behind the
+    ears; with the ellipsoid to map it (1 mm off its centre)."""
+    from scipy.spatial.transform import Rotation
+
+    from facesynth import Ellipsoid
+
+    rotation = Rotation.from_euler("xyz", [5, -8, 3], degrees=True).as_matrix()
+    centre = np.array([3.0, -5.0, 700.0])
+    m = head_mesh(centre=centre, rotation=rotation, subdivisions=5)
+    keep = (m.triangles_center - centre) @ rotation[:, 2] > 10.0
+    mesh = trimesh.Trimesh(m.vertices, m.faces[keep], process=False)
+    return mesh, Ellipsoid(centre + [0.0, 0.0, 1.0], rotation.T, [75.0, 100.0, 95.0])

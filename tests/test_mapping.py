@@ -8,22 +8,15 @@ from scipy.spatial.transform import Rotation
 
 import facesynth
 from facesynth import Ellipsoid, displacement_map, displacement_map_from_points
-from surfaces import blob_mesh, farthest_hits, head_mesh, radius
+import surfaces
+from surfaces import blob_mesh, farthest_hits, radius
 
 SHAPE = (512, 512)
-R_HEAD = Rotation.from_euler("xyz", [5, -8, 3], degrees=True).as_matrix()
-C_HEAD = np.array([3.0, -5.0, 700.0])
 
 
 @pytest.fixture(scope="module")
 def open_head():
-    """The bumpy head as a 20k-triangle icosphere, cut open behind the ears, tilted and
-    moved; mapped with an ellipsoid that is off its centre by 1 mm."""
-    m = head_mesh(centre=C_HEAD, rotation=R_HEAD, subdivisions=5)
-    keep = (m.triangles_center - C_HEAD) @ R_HEAD[:, 2] > 10.0
-    mesh = trimesh.Trimesh(m.vertices, m.faces[keep], process=False)
-    e = Ellipsoid(C_HEAD + [0.0, 0.0, 1.0], R_HEAD.T, [75.0, 100.0, 95.0])
-    return mesh, e
+    return surfaces.open_head()
 
 
 @pytest.mark.parametrize("which", ["open_head", "blob"])

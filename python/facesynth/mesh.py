@@ -114,7 +114,10 @@ def map_to_mesh(
         max_jump=float(max_jump),
         min_confidence=float(min_confidence),
     )
-    visual = trimesh.visual.TextureVisuals(uv=uv, image=image)
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, visual=visual, process=False)
+    if len(vertices) == 0:
+        mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    else:
+        visual = trimesh.visual.TextureVisuals(uv=uv, image=image)
+        mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, visual=visual, process=False)
     mesh.metadata["pixels"] = pixels
     return mesh
