@@ -23,6 +23,8 @@ _os.register_at_fork(after_in_child=_core._after_fork_in_child)
 __version__: str = _core.__version__
 
 # --- representation (issue 2) ---
+from .mapping import displacement_map, displacement_map_from_points, fuse_maps
+from .mesh import map_to_mesh, texture_image
 # --- io / Video3D (issue 2) ---
 from ._core import exr_info, read_exr, read_png, write_exr, write_png
 from .video import Frame, Video3D
@@ -51,6 +53,11 @@ __all__ = [
     "Video3D",
     "__version__",
     "exr_info",
+    "displacement_map",
+    "displacement_map_from_points",
+    "fuse_maps",
+    "map_to_mesh",
+    "texture_image",
     "get_num_threads",
     "read_exr",
     "read_png",
