@@ -22,10 +22,11 @@ aligner checks first:
   detector (normalised autocorrelation peak above 0.5 at a lag of 2.5-16 ms, a true local
   maximum after a dip, in a pre-emphasised frame at most 35 dB below the loudest), which
   silence, white or low-pass noise and mains hum do not pass;
-- the transcript fits: the alignment's per-frame acoustic score against that of a free phone
-  loop over the same audio (a goodness-of-pronunciation measure, :data:`MIN_FIT_SCORE`), and
-  the share of phones squeezed to the minimum HMM duration of 3 frames
-  (:data:`MAX_SQUEEZED`); a transcript of other words fails one or both.
+- the transcript fits: a misfit score combines the alignment's mean per-frame acoustic score
+  relative to a free phone loop over the same audio (a goodness-of-pronunciation measure)
+  and the share of phones squeezed to the 3-frame minimum of their HMM (words forced into
+  audio that does not hold them are squeezed); above :data:`MAX_MISFIT` the transcript does
+  not fit. A transcript of other words often fails earlier, when no alignment reaches its end.
 
 A failed check raises :class:`AlignmentError` (a ``ValueError``), or with
 ``on_mismatch="warn"`` warns with :class:`AlignmentWarning` and returns the result.
@@ -72,13 +73,17 @@ __all__ = [
 
 #: Seconds of voiced speech needed to accept that a recording holds speech.
 MIN_VOICED = 0.15
-#: Lowest accepted mean per-frame score of the alignment relative to a free phone loop
-#: (PocketSphinx log units, base 1.0001, after its per-frame normalisation). On the rig's
-#: voices a right transcript scores -3..-25 in quiet and in noise, a wrong one -28..-44.
-MIN_FIT_SCORE = -30.0
-#: Highest accepted share of phones aligned at the 3-frame minimum (right: <= 0.17, wrong:
-#: mostly >= 0.25 on the rig's voices).
-MAX_SQUEEZED = 0.22
+#: Misfit = -(alignment score - phone-loop score) per frame (PocketSphinx log units, base
+#: 1.0001) + SQUEEZE_WEIGHT x (share of word phones at the 3-frame minimum). Measured on 6
+#: rig voices x 10 sentences, clean and with white noise at 20 and 10 dB SNR: the right
+#: transcript scores at most 35.2, the next sentence's transcript (where it aligns at all) at
+#: least 38.7. Real recordings of natural speech score lower (better) than eSpeak's voices.
+SQUEEZE_WEIGHT = 110.0
+MAX_MISFIT = 37.0
+#: The same for narrowband audio (no sound above 4.3 kHz, e.g. sampled at 8 kHz) (8 kHz telephone band: the model is wideband):
+#: right transcripts at most 54.2, wrong ones at least 58 on 5 voices x 10 sentences; one
+#: right transcript in ten does not align at all at 8 kHz.
+MAX_MISFIT_NARROWBAND = 56.0
 #: Longest silence before a stop that is taken as its closure, in seconds.
 MAX_CLOSURE = 0.15
 #: Closure given to a stop after a longer pause, in seconds.
@@ -414,6 +419,15 @@ def _signal_report(x: NDArray[np.float32]) -> dict[str, float]:
     return report
 
 
+def _narrowband(x: NDArray[np.float32]) -> bool:
+    """Whether the audio has (next to) nothing above 4.3 kHz: telephone-band or 8 kHz audio."""
+    spec = np.abs(np.fft.rfft(x.astype(np.float64))) ** 2
+    freq = np.fft.rfftfreq(len(x), 1 / _RATE)
+    low = spec[(freq > 100) & (freq < 4000)].sum()
+    high = spec[(freq > 4300) & (freq < 7500)].sum()
+    return bool(high < 1e-4 * low)
+
+
 def _check_signal(x: NDArray[np.float32], on_mismatch: str) -> dict[str, float]:
     if x.size < _RATE // 10:
         raise AlignmentError(f"audio: too short to align ({x.size / _RATE:.3f} s)")
@@ -455,10 +469,7 @@ class _Decoders:
         import pocketsphinx
 
         model = pocketsphinx.get_model_path()
-        # dither (with a fixed seed: same input, same output) keeps digital silence in
-        # closures and pauses from giving -inf log energies.
-        return {"hmm": os.path.join(model, "en-us", "en-us"), "samprate": _RATE, "loglevel": "FATAL",
-                "dither": True, "seed": 1}  # fmt: skip
+        return {"hmm": os.path.join(model, "en-us", "en-us"), "samprate": _RATE, "loglevel": "FATAL"}
 
     def align(self) -> Any:
         if self._align is None:
@@ -490,7 +501,11 @@ _LOG_BASE = math.log(1.0001)
 
 
 def _pcm16(x: NDArray[np.float32]) -> bytes:
-    return (np.clip(x, -1.0, 1.0) * 32767.0).round().astype("<i2").tobytes()
+    # One LSB of seeded Gaussian dither keeps digital silence (closures, pauses) from giving
+    # -inf log energies; seeded here rather than in PocketSphinx, whose generator runs on from
+    # call to call, so that the same audio always gives the same alignment.
+    noise = np.random.default_rng(0x5EED).standard_normal(len(x))
+    return np.clip(np.round(x.astype(np.float64) * 32767.0 + noise), -32768, 32767).astype("<i2").tobytes()
 
 
 _WORD_RE = re.compile(r"[a-z0-9]+(?:['’][a-z0-9]+)*'?")
@@ -550,6 +565,9 @@ def _time(frame: int) -> float:
 
 
 def _run(decoder: Any, pcm: bytes) -> None:
+    # The front end's noise estimate (remove_noise) runs on from one utterance to the next:
+    # reset it, so that the same audio always gives the same result.
+    decoder.reinit_feat()
     decoder.start_utt()
     decoder.process_raw(pcm, full_utt=True)
     decoder.end_utt()
@@ -654,6 +672,7 @@ def _tidy(phones: list[dict[str, Any]], duration: float) -> list[dict[str, Any]]
     for p in merged:
         p["start"] = round(float(p["start"]), 4)
         p["end"] = round(float(p["end"]), 4)
+    merged[-1]["end"] = duration
     return merged
 
 
@@ -804,14 +823,19 @@ def align_speech(
         phones, out_words, stats = _forced(pcm, words)
         reference = _loop_score(pcm)
     fit = stats["align_score"] - reference
-    info.update({"fit_score": round(fit, 2), "squeezed_phones": round(stats["squeezed"], 3)})
+    misfit = -fit + SQUEEZE_WEIGHT * stats["squeezed"]
+    info.update({"fit_score": round(fit, 2), "squeezed_phones": round(stats["squeezed"], 3), "misfit": round(misfit, 2)})
     if added:
         info["added_pronunciations"] = added
-    if fit < MIN_FIT_SCORE or stats["squeezed"] > MAX_SQUEEZED:
+    narrow = _narrowband(x)
+    limit = MAX_MISFIT_NARROWBAND if narrow else MAX_MISFIT
+    if narrow:
+        info["note"] = "narrowband audio: the acoustic model is wideband (16 kHz), alignment is less reliable"
+    if misfit > limit:
         _mismatch(
-            f"the transcript does not fit the audio (fit score {fit:.1f}, at least {MIN_FIT_SCORE} expected; "
-            f"{100 * stats['squeezed']:.0f}% of phones squeezed to the minimum length, at most "
-            f"{100 * MAX_SQUEEZED:.0f}% expected): is it the right transcript for this recording?",
+            f"the transcript does not fit the audio (misfit {misfit:.1f}, at most {limit} expected: "
+            f"acoustic fit {fit:.1f} per frame against a free phone loop, {100 * stats['squeezed']:.0f}% of "
+            "phones squeezed to their minimum length): is it the right transcript for this recording?",
             on_mismatch,
         )
     tidy = _tidy(phones, duration)
