@@ -1,1 +1,1034 @@
-//! (to be written)
+//! Non-rigid alignment by the hybrid shape + colour optical flow (paper §3.3, equations 2-5).
+//!
+//! `F_pq = G(λ1 F^S + λ2 F^T)` (eq. 2): sparse flows from the displacement map (S) and the grey
+//! texture (T), each measured by SSD template matching at the windows of highest matching
+//! quality `W` (eqs. 3-5), are merged with weights λ1 = `shape_weight`, λ2 = 1 - λ1 and made
+//! dense by normalised Gaussian smoothing G. Flows are (dx, dy) in OpenCV's convention: pixel
+//! x of p goes to x + F(x) in q.
+//!
+//! Beyond the paper: the matching runs coarse to fine on an image pyramid (the dense field of
+//! a level predicts the search centre of the next, so motions of tens of pixels are found
+//! with a small search range), matches are refined to sub-pixel precision by Lucas-Kanade
+//! steps, a forward-backward check drops matches whose q -> p match does not return, and an
+//! optional variational refinement polishes the dense field.
+
+use ndarray::{Array2, Array3, ArrayView2, ArrayView3};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+
+/// A single-channel image, row-major, NaN for "no data".
+#[derive(Clone, Debug)]
+pub struct Plane {
+    pub w: usize,
+    pub h: usize,
+    pub data: Vec<f32>,
+}
+
+impl Plane {
+    pub fn new(w: usize, h: usize, v: f32) -> Self {
+        Plane { w, h, data: vec![v; w * h] }
+    }
+
+    pub fn from_view(v: ArrayView2<f32>) -> Self {
+        let (h, w) = v.dim();
+        Plane { w, h, data: v.iter().copied().collect() }
+    }
+
+    pub fn to_array(&self) -> Array2<f32> {
+        Array2::from_shape_vec((self.h, self.w), self.data.clone()).expect("size")
+    }
+
+    #[inline]
+    fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.w + x]
+    }
+}
+
+/// Luminance of a texture (H, W, C): the channel itself for C = 1, Rec. 709 weights of the
+/// first three channels (linear RGB) otherwise.
+pub fn grey(t: ArrayView3<f32>) -> Result<Plane> {
+    let (h, w, c) = t.dim();
+    if c != 1 && c < 3 {
+        return Err(Error::invalid("texture", format!("expected 1 or at least 3 channels, got {c}")));
+    }
+    let mut out = Plane::new(w, h, 0.0);
+    for ((y, x), o) in ndarray::indices((h, w)).into_iter().zip(out.data.iter_mut()) {
+        *o = if c == 1 {
+            t[[y, x, 0]]
+        } else {
+            0.2126 * t[[y, x, 0]] + 0.7152 * t[[y, x, 1]] + 0.0722 * t[[y, x, 2]]
+        };
+    }
+    Ok(out)
+}
+
+/// Central-difference gradients (gx, gy); NaN where a 4-neighbour is missing or outside.
+fn gradients(img: &Plane) -> (Plane, Plane) {
+    let (w, h) = (img.w, img.h);
+    let mut gx = Plane::new(w, h, f32::NAN);
+    let mut gy = Plane::new(w, h, f32::NAN);
+    gx.data
+        .par_chunks_mut(w)
+        .zip(gy.data.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, (rx, ry))| {
+            if y == 0 || y + 1 >= h {
+                return;
+            }
+            for x in 1..w.saturating_sub(1) {
+                let c = img.at(x, y);
+                let dx = 0.5 * (img.at(x + 1, y) - img.at(x - 1, y));
+                let dy = 0.5 * (img.at(x, y + 1) - img.at(x, y - 1));
+                if c.is_finite() && dx.is_finite() && dy.is_finite() {
+                    rx[x] = dx;
+                    ry[x] = dy;
+                }
+            }
+        });
+    (gx, gy)
+}
+
+/// Summed-area tables of several per-pixel quantities, (h + 1) x (w + 1) each, in f64.
+struct Sat {
+    w1: usize,
+    tables: Vec<Vec<f64>>,
+}
+
+impl Sat {
+    fn build(w: usize, h: usize, quantities: usize, value: impl Fn(usize, usize, &mut [f64]) + Sync) -> Sat {
+        let w1 = w + 1;
+        // Row prefix sums in parallel, then column prefix sums in parallel over column blocks.
+        let mut rows: Vec<Vec<f64>> = (0..quantities).map(|_| vec![0f64; w1 * (h + 1)]).collect();
+        {
+            let mut per_row: Vec<Vec<f64>> = (0..h)
+                .into_par_iter()
+                .map(|y| {
+                    let mut acc = vec![0f64; quantities];
+                    let mut v = vec![0f64; quantities];
+                    let mut out = vec![0f64; quantities * w1];
+                    for x in 0..w {
+                        value(x, y, &mut v);
+                        for q in 0..quantities {
+                            acc[q] += v[q];
+                            out[q * w1 + x + 1] = acc[q];
+                        }
+                    }
+                    out
+                })
+                .collect();
+            for (y, r) in per_row.iter_mut().enumerate() {
+                for (q, table) in rows.iter_mut().enumerate() {
+                    table[(y + 1) * w1..(y + 2) * w1].copy_from_slice(&r[q * w1..(q + 1) * w1]);
+                }
+            }
+        }
+        rows.par_iter_mut().for_each(|t| {
+            for y in 1..=h {
+                let (prev, cur) = t.split_at_mut(y * w1);
+                let prev = &prev[(y - 1) * w1..];
+                for x in 0..w1 {
+                    cur[x] += prev[x];
+                }
+            }
+        });
+        Sat { w1, tables: rows }
+    }
+
+    /// Sum of quantity `q` over columns [x0, x1) and rows [y0, y1).
+    #[inline]
+    fn sum(&self, q: usize, x0: usize, y0: usize, x1: usize, y1: usize) -> f64 {
+        let t = &self.tables[q];
+        let w1 = self.w1;
+        t[y1 * w1 + x1] - t[y0 * w1 + x1] - t[y1 * w1 + x0] + t[y0 * w1 + x0]
+    }
+}
+
+/// The window of pixel (x, y): columns [x - window/2, x - window/2 + window), rows likewise.
+#[inline]
+fn window_origin(x: usize, window: usize) -> Option<usize> {
+    x.checked_sub(window / 2)
+}
+
+/// Matching quality W (eq. 3) of every pixel's `window` x `window` window, unnormalised.
+///
+/// `|∇f|` is the Euclidean norm of the central-difference gradient. The coordinates (x, y) of
+/// eq. 5 are taken relative to the window's centre, so that `W` does not depend on where the
+/// window sits in the image; `x̄` and `ȳ` are divided by n and m exactly as eq. 5 writes them.
+/// Eq. 4's denominator, twice the smaller eigenvalue of the moment matrix, vanishes for
+/// windows whose gradient mass lies on a line; η is regularised as
+/// `(A + R + ε) / (A - R + ε)` with `A = μ20 + μ02`, `R` the square root of eq. 4 and
+/// `ε = 1e-6 A + 1e-30`, so such windows get a large finite η (a tiny W) and flat windows
+/// (all gradients zero) get W = 0. Windows that do not fit in the image or hold a pixel
+/// without a gradient (NaN or next to NaN) get W = 0.
+pub fn matching_quality_raw(img: &Plane, window: usize) -> Vec<f32> {
+    let (w, h) = (img.w, img.h);
+    let (gx, gy) = gradients(img);
+    let g = |x: usize, y: usize| -> Option<f64> {
+        let (a, b) = (gx.at(x, y), gy.at(x, y));
+        if a.is_nan() {
+            None
+        } else {
+            Some(((a * a + b * b) as f64).sqrt())
+        }
+    };
+    // Quantities: g, xg, yg, g², xg², yg², x²g², y²g², xyg², missing.
+    let sat = Sat::build(w, h, 10, |x, y, v| match g(x, y) {
+        Some(gv) => {
+            let (xf, yf) = (x as f64, y as f64);
+            let g2 = gv * gv;
+            v[0] = gv;
+            v[1] = xf * gv;
+            v[2] = yf * gv;
+            v[3] = g2;
+            v[4] = xf * g2;
+            v[5] = yf * g2;
+            v[6] = xf * xf * g2;
+            v[7] = yf * yf * g2;
+            v[8] = xf * yf * g2;
+            v[9] = 0.0;
+        }
+        None => {
+            v[..9].fill(0.0);
+            v[9] = 1.0;
+        }
+    });
+    let n = window as f64;
+    let m = window as f64;
+    let count = n * m;
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let Some(y0) = window_origin(y, window) else { return };
+        let y1 = y0 + window;
+        if y1 > h {
+            return;
+        }
+        let cy = y0 as f64 + (m - 1.0) / 2.0;
+        for (x, o) in row.iter_mut().enumerate() {
+            let Some(x0) = window_origin(x, window) else { continue };
+            let x1 = x0 + window;
+            if x1 > w || sat.sum(9, x0, y0, x1, y1) > 0.5 {
+                continue;
+            }
+            let cx = x0 as f64 + (n - 1.0) / 2.0;
+            let s = |q: usize| sat.sum(q, x0, y0, x1, y1);
+            let (sg, sxg, syg, sg2, sxg2, syg2, sx2g2, sy2g2, sxyg2) =
+                (s(0), s(1), s(2), s(3), s(4), s(5), s(6), s(7), s(8));
+            if sg <= 0.0 {
+                continue;
+            }
+            // Window-centred coordinates u = x - cx, v = y - cy.
+            let sug = sxg - cx * sg;
+            let svg = syg - cy * sg;
+            let su2g2 = sx2g2 - 2.0 * cx * sxg2 + cx * cx * sg2;
+            let sv2g2 = sy2g2 - 2.0 * cy * syg2 + cy * cy * sg2;
+            let suvg2 = sxyg2 - cx * syg2 - cy * sxg2 + cx * cy * sg2;
+            let xbar = sug / n;
+            let ybar = svg / m;
+            let mu20 = (su2g2 - 2.0 * xbar * sug + count * xbar * xbar).max(0.0);
+            let mu02 = (sv2g2 - 2.0 * ybar * svg + count * ybar * ybar).max(0.0);
+            let mu11 = suvg2 - ybar * sug - xbar * svg + count * xbar * ybar;
+            let a = mu20 + mu02;
+            let r = ((mu20 - mu02).powi(2) + 4.0 * mu11 * mu11).sqrt().min(a);
+            let eps = 1e-6 * a + 1e-30;
+            let eta = (a + r + eps) / (a - r + eps);
+            *o = (sg / eta) as f32;
+        }
+    });
+    out
+}
+
+/// Matching quality normalised to mean 1 over the windows where it is positive, so that
+/// maps of different units (mm, intensity) weigh alike. Fails when no window qualifies.
+pub fn matching_quality(img: ArrayView2<f32>, window: usize, name: &str) -> Result<Array2<f32>> {
+    check_window(img.dim(), window)?;
+    let p = Plane::from_view(img);
+    let mut q = matching_quality_raw(&p, window);
+    let scale = positive_mean(&q).ok_or_else(|| no_window(name, window))?;
+    q.iter_mut().for_each(|v| *v /= scale);
+    Ok(Array2::from_shape_vec(img.dim(), q).expect("size"))
+}
+
+fn no_window(name: &str, window: usize) -> Error {
+    Error::invalid(
+        name,
+        format!("no {window}x{window} window holds valid, non-flat data (all NaN, constant, or too small?)"),
+    )
+}
+
+fn positive_mean(v: &[f32]) -> Option<f32> {
+    let (s, n) = v.iter().filter(|&&x| x > 0.0).fold((0f64, 0usize), |(s, n), &x| (s + x as f64, n + 1));
+    (n > 0).then(|| (s / n as f64) as f32)
+}
+
+fn check_window(dim: (usize, usize), window: usize) -> Result<()> {
+    if window < 2 {
+        return Err(Error::invalid("window", format!("must be at least 2, got {window}")));
+    }
+    if window + 2 > dim.0 || window + 2 > dim.1 {
+        return Err(Error::invalid(
+            "window",
+            format!("{window} does not fit in an image of shape {dim:?} (needs window + 2 <= H, W)"),
+        ));
+    }
+    Ok(())
+}
+
+/// Options of [`hybrid_flow`].
+#[derive(Clone, Debug)]
+pub struct FlowParams {
+    /// Template side n = m (pixels, at every pyramid level).
+    pub window: usize,
+    /// Fraction of windows (per modality, per level) kept as features, in (0, 1].
+    pub fraction: f32,
+    /// λ1 of eq. 2; the colour weight is 1 - λ1.
+    pub shape_weight: f32,
+    /// Search radius (pixels, at every level) around the predicted position.
+    pub search: usize,
+    /// Pyramid levels, including full resolution.
+    pub levels: usize,
+    /// Standard deviation (pixels at each level) of the densifying Gaussian G.
+    pub sigma: f32,
+    /// Forward-backward check of every match.
+    pub consistency: bool,
+    /// Variational refinement of the dense field at every level.
+    pub refine: bool,
+    /// Smoothness weight of the refinement (in units of the normalised data term).
+    pub refine_alpha: f32,
+    /// Outer (warping) iterations of the refinement per level.
+    pub refine_iterations: usize,
+}
+
+impl Default for FlowParams {
+    fn default() -> Self {
+        FlowParams {
+            window: 10,
+            fraction: 0.05,
+            shape_weight: 0.5,
+            search: 4,
+            levels: 0,
+            sigma: 3.0,
+            consistency: true,
+            refine: false,
+            refine_alpha: 0.5,
+            refine_iterations: 3,
+        }
+    }
+}
+
+/// The number of levels chosen when `levels == 0`: halve while the coarse level keeps at
+/// least four windows across, up to 5 levels (a reach of about `search * 2^levels` pixels).
+pub fn auto_levels(h: usize, w: usize, window: usize) -> usize {
+    let mut levels = 1;
+    let (mut hh, mut ww) = (h, w);
+    while levels < 5 && hh.div_ceil(2) >= 4 * window && ww.div_ceil(2) >= 4 * window {
+        hh = hh.div_ceil(2);
+        ww = ww.div_ceil(2);
+        levels += 1;
+    }
+    levels
+}
+
+/// 2 x 2 block mean ignoring NaN (NaN where the whole block is).
+fn downsample(p: &Plane) -> Plane {
+    let (w2, h2) = (p.w.div_ceil(2), p.h.div_ceil(2));
+    let mut out = Plane::new(w2, h2, f32::NAN);
+    out.data.par_chunks_mut(w2).enumerate().for_each(|(y, row)| {
+        for (x, o) in row.iter_mut().enumerate() {
+            let mut s = 0f32;
+            let mut n = 0f32;
+            for (xx, yy) in [(2 * x, 2 * y), (2 * x + 1, 2 * y), (2 * x, 2 * y + 1), (2 * x + 1, 2 * y + 1)] {
+                if xx < p.w && yy < p.h {
+                    let v = p.at(xx, yy);
+                    if !v.is_nan() {
+                        s += v;
+                        n += 1.0;
+                    }
+                }
+            }
+            if n > 0.0 {
+                *o = s / n;
+            }
+        }
+    });
+    out
+}
+
+/// A dense flow at one pyramid level: two planes.
+#[derive(Clone, Debug)]
+struct Field {
+    u: Plane,
+    v: Plane,
+}
+
+impl Field {
+    fn zeros(w: usize, h: usize) -> Self {
+        Field { u: Plane::new(w, h, 0.0), v: Plane::new(w, h, 0.0) }
+    }
+
+    /// The flow of the next finer level of size (w, h): coarse pixel i covers fine pixels
+    /// 2i and 2i + 1, so fine x samples coarse (x - 0.5) / 2, and vectors double.
+    fn upsample(&self, w: usize, h: usize) -> Field {
+        let mut out = Field::zeros(w, h);
+        let sample = |p: &Plane, fx: f32, fy: f32| -> f32 {
+            let x = fx.clamp(0.0, (p.w - 1) as f32);
+            let y = fy.clamp(0.0, (p.h - 1) as f32);
+            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(p.w - 1), (y0 + 1).min(p.h - 1));
+            let (ax, ay) = (x - x0 as f32, y - y0 as f32);
+            (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0)) + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
+        };
+        out.u.data.par_chunks_mut(w).zip(out.v.data.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
+            let cy = (y as f32 - 0.5) / 2.0;
+            for x in 0..w {
+                let cx = (x as f32 - 0.5) / 2.0;
+                ru[x] = 2.0 * sample(&self.u, cx, cy);
+                rv[x] = 2.0 * sample(&self.v, cx, cy);
+            }
+        });
+        out
+    }
+}
+
+/// One modality at one level: p, q and q's gradients (for the Lucas-Kanade steps).
+struct Modality {
+    p: Plane,
+    q: Plane,
+    qx: Plane,
+    qy: Plane,
+    /// Per-pixel count of missing values in q, as a summed-area table for window checks.
+    q_missing: Sat,
+    p_missing: Sat,
+}
+
+impl Modality {
+    fn new(p: Plane, q: Plane) -> Self {
+        let (qx, qy) = gradients(&q);
+        let q_missing = Sat::build(q.w, q.h, 1, |x, y, v| v[0] = if q.at(x, y).is_nan() { 1.0 } else { 0.0 });
+        let p_missing = Sat::build(p.w, p.h, 1, |x, y, v| v[0] = if p.at(x, y).is_nan() { 1.0 } else { 0.0 });
+        Modality { p, q, qx, qy, q_missing, p_missing }
+    }
+}
+
+/// The search order: offsets in [-r, r]² by increasing distance, so that the prediction is
+/// tried first and early termination of the SSD prunes most of the others.
+fn spiral(r: usize) -> Vec<(i32, i32)> {
+    let r = r as i32;
+    let mut v: Vec<(i32, i32)> = (-r..=r).flat_map(|dy| (-r..=r).map(move |dx| (dx, dy))).collect();
+    v.sort_by_key(|&(dx, dy)| (dx * dx + dy * dy, dy, dx));
+    v
+}
+
+/// SSD between `t` (window² values) and the window of `img` with top-left (x0, y0), giving up
+/// once it exceeds `bound`. `clean` says the window holds no NaN.
+#[inline]
+fn ssd(t: &[f32], img: &Plane, x0: usize, y0: usize, window: usize, bound: f32) -> f32 {
+    let mut s = 0f32;
+    for j in 0..window {
+        let row = &img.data[(y0 + j) * img.w + x0..][..window];
+        let tr = &t[j * window..(j + 1) * window];
+        let mut rs = 0f32;
+        for (a, b) in tr.iter().zip(row) {
+            let d = a - b;
+            rs += d * d;
+        }
+        s += rs;
+        if s > bound {
+            return f32::INFINITY;
+        }
+    }
+    s
+}
+
+/// Best integer top-left position of `t` in `img` around (cx, cy) (top-left coordinates),
+/// among windows free of missing data.
+fn search_best(
+    t: &[f32],
+    img: &Plane,
+    missing: &Sat,
+    cx: i64,
+    cy: i64,
+    window: usize,
+    order: &[(i32, i32)],
+) -> Option<(usize, usize, f32)> {
+    let mut best: Option<(usize, usize, f32)> = None;
+    for &(dx, dy) in order {
+        let (x0, y0) = (cx + dx as i64, cy + dy as i64);
+        if x0 < 0 || y0 < 0 || x0 as usize + window > img.w || y0 as usize + window > img.h {
+            continue;
+        }
+        let (x0, y0) = (x0 as usize, y0 as usize);
+        if missing.sum(0, x0, y0, x0 + window, y0 + window) > 0.5 {
+            continue;
+        }
+        let bound = best.map_or(f32::INFINITY, |b| b.2);
+        let s = ssd(t, img, x0, y0, window, bound);
+        if s < bound {
+            best = Some((x0, y0, s));
+        }
+    }
+    best
+}
+
+/// Gauss-Newton (Lucas-Kanade) steps for the sub-pixel offset of template `t` at integer
+/// top-left (x0, y0) of q, starting from `init`. None when it leaves [-1, 1]² or meets NaN.
+fn lucas_kanade(t: &[f32], m: &Modality, x0: usize, y0: usize, window: usize, init: (f32, f32)) -> Option<(f32, f32)> {
+    let q = &m.q;
+    let (mut dx, mut dy) = init;
+    for _ in 0..4 {
+        // Bilinear weights are the same for every template pixel.
+        let (ix, iy) = (dx.floor(), dy.floor());
+        let (ax, ay) = (dx - ix, dy - iy);
+        let bx = x0 as i64 + ix as i64;
+        let by = y0 as i64 + iy as i64;
+        if bx < 1 || by < 1 || bx as usize + window + 1 >= q.w || by as usize + window + 1 >= q.h {
+            return None;
+        }
+        let (bx, by) = (bx as usize, by as usize);
+        let (w00, w01, w10, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+        let (mut hxx, mut hxy, mut hyy, mut bxs, mut bys) = (0f64, 0f64, 0f64, 0f64, 0f64);
+        for j in 0..window {
+            let r0 = (by + j) * q.w + bx;
+            let r1 = r0 + q.w;
+            for i in 0..window {
+                let s = |p: &Plane| w00 * p.data[r0 + i] + w01 * p.data[r0 + i + 1] + w10 * p.data[r1 + i] + w11 * p.data[r1 + i + 1];
+                let e = s(q) - t[j * window + i];
+                let gx = s(&m.qx);
+                let gy = s(&m.qy);
+                hxx += (gx * gx) as f64;
+                hxy += (gx * gy) as f64;
+                hyy += (gy * gy) as f64;
+                bxs += (gx * e) as f64;
+                bys += (gy * e) as f64;
+            }
+        }
+        let det = hxx * hyy - hxy * hxy;
+        if !(det.is_finite() && det > 1e-12 * (hxx + hyy).powi(2).max(1e-30)) {
+            return None;
+        }
+        let sx = -(hyy * bxs - hxy * bys) / det;
+        let sy = -(hxx * bys - hxy * bxs) / det;
+        dx += sx as f32;
+        dy += sy as f32;
+        if !(dx.abs() <= 1.0 && dy.abs() <= 1.0) {
+            return None;
+        }
+        if sx.abs() < 1e-3 && sy.abs() < 1e-3 {
+            break;
+        }
+    }
+    Some((dx, dy))
+}
+
+/// One sparse match: feature pixel (x, y) of p, its flow and its weight.
+#[derive(Clone, Copy, Debug)]
+struct Match {
+    x: u32,
+    y: u32,
+    u: f32,
+    v: f32,
+    weight: f32,
+}
+
+/// The top `fraction` of pixels by `w` (among w > 0), in index order.
+fn select(w: &[f32], fraction: f32) -> Vec<u32> {
+    let mut positive: Vec<f32> = w.iter().copied().filter(|&v| v > 0.0).collect();
+    if positive.is_empty() {
+        return Vec::new();
+    }
+    let k = ((fraction as f64 * positive.len() as f64).round() as usize).clamp(1, positive.len());
+    let nth = positive.len() - k;
+    let (_, t, _) = positive.select_nth_unstable_by(nth, |a, b| a.total_cmp(b));
+    let threshold = *t;
+    (0..w.len() as u32).filter(|&i| w[i as usize] >= threshold && w[i as usize] > 0.0).collect()
+}
+
+/// Matches the features of one modality from p to q, around the prediction `pred`.
+fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowParams, lambda: f32) -> Vec<Match> {
+    let features = select(quality, params.fraction);
+    if features.is_empty() || lambda <= 0.0 {
+        return Vec::new();
+    }
+    let scale = features.iter().map(|&i| quality[i as usize] as f64).sum::<f64>() / features.len() as f64;
+    let window = params.window;
+    let half = window / 2;
+    let order = spiral(params.search);
+    let (w, h) = (m.p.w, m.p.h);
+    let matches: Vec<Option<Match>> = features
+        .par_iter()
+        .map_init(
+            || vec![0f32; window * window],
+            |t, &i| {
+                let (x, y) = (i as usize % w, i as usize / w);
+                let (x0, y0) = (x - half, y - half);
+                for j in 0..window {
+                    t[j * window..(j + 1) * window].copy_from_slice(&m.p.data[(y0 + j) * w + x0..][..window]);
+                }
+                let pu = pred.u.at(x, y);
+                let pv = pred.v.at(x, y);
+                let cx = x0 as i64 + pu.round() as i64;
+                let cy = y0 as i64 + pv.round() as i64;
+                let (bx, by, _) = search_best(t, &m.q, &m.q_missing, cx, cy, window, &order)?;
+                // Sub-pixel: parabola through the SSD of the 4-neighbours, then Lucas-Kanade.
+                let at = |xx: i64, yy: i64| -> Option<f32> {
+                    if xx < 0 || yy < 0 || xx as usize + window > w || yy as usize + window > h {
+                        return None;
+                    }
+                    let (xx, yy) = (xx as usize, yy as usize);
+                    if m.q_missing.sum(0, xx, yy, xx + window, yy + window) > 0.5 {
+                        return None;
+                    }
+                    Some(ssd(t, &m.q, xx, yy, window, f32::INFINITY))
+                };
+                let (bxi, byi) = (bx as i64, by as i64);
+                let s0 = ssd(t, &m.q, bx, by, window, f32::INFINITY);
+                let parabola = |a: Option<f32>, b: Option<f32>| -> f32 {
+                    match (a, b) {
+                        (Some(a), Some(b)) => {
+                            let den = a - 2.0 * s0 + b;
+                            if den > 0.0 {
+                                (0.5 * (a - b) / den).clamp(-0.5, 0.5)
+                            } else {
+                                0.0
+                            }
+                        }
+                        _ => 0.0,
+                    }
+                };
+                let px = parabola(at(bxi - 1, byi), at(bxi + 1, byi));
+                let py = parabola(at(bxi, byi - 1), at(bxi, byi + 1));
+                let (sx, sy) = lucas_kanade(t, m, bx, by, window, (px, py)).unwrap_or((px, py));
+                let u = (bx as f32 + sx) - x0 as f32;
+                let v = (by as f32 + sy) - y0 as f32;
+                if params.consistency {
+                    // Back from q to p: q's window at the match must find p's feature again.
+                    for j in 0..window {
+                        t[j * window..(j + 1) * window].copy_from_slice(&m.q.data[(by + j) * w + bx..][..window]);
+                    }
+                    let back = search_best(t, &m.p, &m.p_missing, x0 as i64, y0 as i64, window, &order)?;
+                    if (back.0 as i64 - x0 as i64).abs() > 1 || (back.1 as i64 - y0 as i64).abs() > 1 {
+                        return None;
+                    }
+                }
+                let weight = lambda * (quality[i as usize] as f64 / scale).min(4.0) as f32;
+                Some(Match { x: x as u32, y: y as u32, u, v, weight })
+            },
+        )
+        .collect();
+    matches.into_iter().flatten().collect()
+}
+
+/// Running box sum of radius `r` along rows (`horizontal`) or columns, edges not padded:
+/// the sum covers only the part of the box inside the image.
+fn box_pass(src: &[f32], w: usize, h: usize, r: usize, horizontal: bool) -> Vec<f32> {
+    let mut out = vec![0f32; w * h];
+    if horizontal {
+        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let s = &src[y * w..(y + 1) * w];
+            let mut acc = 0f64;
+            for v in s.iter().take(r.min(w)) {
+                acc += *v as f64;
+            }
+            for x in 0..w {
+                if x + r < w {
+                    acc += s[x + r] as f64;
+                }
+                if x > r {
+                    acc -= s[x - r - 1] as f64;
+                }
+                row[x] = acc as f32;
+            }
+        });
+    } else {
+        const BLOCK: usize = 64;
+        let cols: Vec<(usize, Vec<f32>)> = (0..w.div_ceil(BLOCK))
+            .into_par_iter()
+            .map(|b| {
+                let xs = b * BLOCK;
+                let bw = BLOCK.min(w - xs);
+                let mut acc = vec![0f64; bw];
+                let mut col = vec![0f32; bw * h];
+                for yy in 0..r.min(h) {
+                    for i in 0..bw {
+                        acc[i] += src[yy * w + xs + i] as f64;
+                    }
+                }
+                for y in 0..h {
+                    if y + r < h {
+                        for i in 0..bw {
+                            acc[i] += src[(y + r) * w + xs + i] as f64;
+                        }
+                    }
+                    if y > r {
+                        for i in 0..bw {
+                            acc[i] -= src[(y - r - 1) * w + xs + i] as f64;
+                        }
+                    }
+                    for i in 0..bw {
+                        col[y * bw + i] = acc[i] as f32;
+                    }
+                }
+                (xs, col)
+            })
+            .collect();
+        for (xs, col) in cols {
+            let bw = col.len() / h;
+            for y in 0..h {
+                out[y * w + xs..y * w + xs + bw].copy_from_slice(&col[y * bw..(y + 1) * bw]);
+            }
+        }
+    }
+    out
+}
+
+/// An (unnormalised) Gaussian blur of standard deviation `sigma` by three box passes per
+/// axis (the sum of three uniform variables of radius r has variance r(r+1)).
+fn gaussian_sum(src: &[f32], w: usize, h: usize, sigma: f32) -> Vec<f32> {
+    let r = ((((sigma * sigma) as f64 + 0.25).sqrt() - 0.5).round() as usize).max(1);
+    let mut a = src.to_vec();
+    for _ in 0..3 {
+        a = box_pass(&a, w, h, r, true);
+    }
+    for _ in 0..3 {
+        a = box_pass(&a, w, h, r, false);
+    }
+    a
+}
+
+/// The dense field of eq. 2 at one level: the sparse corrections to the prediction, spread by
+/// normalised Gaussian smoothing (a Gaussian of `sigma` plus a faint one of 4 sigma so that
+/// every pixel near enough to some match hears of it), added to the prediction.
+fn densify(matches: &[Match], pred: &Field, sigma: f32) -> Field {
+    let (w, h) = (pred.u.w, pred.u.h);
+    let mut nu = vec![0f32; w * h];
+    let mut nv = vec![0f32; w * h];
+    let mut den = vec![0f32; w * h];
+    for m in matches {
+        let i = m.y as usize * w + m.x as usize;
+        nu[i] += m.weight * (m.u - pred.u.data[i]);
+        nv[i] += m.weight * (m.v - pred.v.data[i]);
+        den[i] += m.weight;
+    }
+    let blur = |a: &[f32]| -> Vec<f32> {
+        let near = gaussian_sum(a, w, h, sigma);
+        let far = gaussian_sum(a, w, h, 4.0 * sigma);
+        near.iter().zip(&far).map(|(n, f)| n + 0.02 * f).collect()
+    };
+    let (bu, bv, bd) = (blur(&nu), blur(&nv), blur(&den));
+    let dmax = bd.iter().copied().fold(0f32, f32::max);
+    let floor = 1e-3 * dmax;
+    let mut out = pred.clone();
+    for i in 0..w * h {
+        let d = bd[i];
+        if d > 0.0 {
+            let d = d.max(floor);
+            out.u.data[i] += bu[i] / d;
+            out.v.data[i] += bv[i] / d;
+        }
+    }
+    out
+}
+
+/// Checks of [`hybrid_flow`]'s arguments.
+fn check(dp: &ArrayView2<f32>, tp: &ArrayView3<f32>, dq: &ArrayView2<f32>, tq: &ArrayView3<f32>, params: &FlowParams) -> Result<()> {
+    let hw = dp.dim();
+    if hw.0 == 0 || hw.1 == 0 {
+        return Err(Error::invalid("D_p", "must not be empty"));
+    }
+    if dq.dim() != hw {
+        return Err(Error::invalid("D_q", format!("expected the shape of D_p {hw:?}, got {:?}", dq.dim())));
+    }
+    for (name, t) in [("T_p", tp), ("T_q", tq)] {
+        if (t.dim().0, t.dim().1) != hw {
+            return Err(Error::invalid(name, format!("expected (H, W) = {hw:?} like D_p, got {:?}", t.dim())));
+        }
+    }
+    if tp.dim().2 != tq.dim().2 {
+        return Err(Error::invalid("T_q", format!("expected {} channels like T_p, got {}", tp.dim().2, tq.dim().2)));
+    }
+    check_window(hw, params.window)?;
+    if !(params.fraction > 0.0 && params.fraction <= 1.0) {
+        return Err(Error::invalid("fraction", format!("must be in (0, 1], got {}", params.fraction)));
+    }
+    if !(0.0..=1.0).contains(&params.shape_weight) {
+        return Err(Error::invalid("shape_weight", format!("must be in [0, 1], got {}", params.shape_weight)));
+    }
+    if params.search == 0 || params.search > 64 {
+        return Err(Error::invalid("search", format!("must be in [1, 64], got {}", params.search)));
+    }
+    if params.levels > 12 {
+        return Err(Error::invalid("levels", format!("must be at most 12 (0 chooses), got {}", params.levels)));
+    }
+    if !(params.sigma > 0.0 && params.sigma.is_finite()) {
+        return Err(Error::invalid("sigma", format!("must be > 0, got {}", params.sigma)));
+    }
+    Ok(())
+}
+
+/// The hybrid shape + colour flow F_pq (H, W, 2) of eq. 2, dense and finite everywhere.
+pub fn hybrid_flow(
+    dp: ArrayView2<f32>,
+    tp: ArrayView3<f32>,
+    dq: ArrayView2<f32>,
+    tq: ArrayView3<f32>,
+    params: &FlowParams,
+) -> Result<Array3<f32>> {
+    check(&dp, &tp, &dq, &tq, params)?;
+    let (h, w) = dp.dim();
+    let use_shape = params.shape_weight > 0.0;
+    let use_colour = params.shape_weight < 1.0;
+    let mut shape = vec![(Plane::from_view(dp), Plane::from_view(dq))];
+    let mut colour = vec![(grey(tp)?, grey(tq)?)];
+    for (name, p) in [("D_p", &shape[0].0), ("D_q", &shape[0].1), ("T_p", &colour[0].0), ("T_q", &colour[0].1)] {
+        if p.data.iter().all(|v| v.is_nan()) {
+            return Err(Error::invalid(name, "is all NaN: nothing to align"));
+        }
+    }
+    let levels = if params.levels == 0 { auto_levels(h, w, params.window) } else { params.levels };
+    for _ in 1..levels {
+        let (a, b) = shape.last().expect("level");
+        let next = (downsample(a), downsample(b));
+        shape.push(next);
+        let (a, b) = colour.last().expect("level");
+        let next = (downsample(a), downsample(b));
+        colour.push(next);
+    }
+    let mut field: Option<Field> = None;
+    for level in (0..levels).rev() {
+        let (lw, lh) = (shape[level].0.w, shape[level].0.h);
+        let pred = match &field {
+            None => Field::zeros(lw, lh),
+            Some(f) => f.upsample(lw, lh),
+        };
+        let mut matches = Vec::new();
+        let fits = params.window + 2 <= lw && params.window + 2 <= lh;
+        if fits {
+            for (on, lambda, (p, q)) in [
+                (use_shape, params.shape_weight, &shape[level]),
+                (use_colour, 1.0 - params.shape_weight, &colour[level]),
+            ] {
+                if !on {
+                    continue;
+                }
+                let quality = matching_quality_raw(p, params.window);
+                let m = Modality::new(p.clone(), q.clone());
+                matches.extend(match_modality(&m, &quality, &pred, params, lambda));
+            }
+        }
+        let mut dense = densify(&matches, &pred, params.sigma);
+        if params.refine {
+            dense = refine(&shape[level], &colour[level], dense, params);
+        }
+        field = Some(dense);
+    }
+    let f = field.expect("at least one level");
+    let mut out = Array3::<f32>::zeros((h, w, 2));
+    for y in 0..h {
+        for x in 0..w {
+            out[[y, x, 0]] = f.u.at(x, y);
+            out[[y, x, 1]] = f.v.at(x, y);
+        }
+    }
+    Ok(out)
+}
+
+/// Bilinear sample with replicated borders; NaN if a neighbour is NaN.
+#[inline]
+fn sample(p: &Plane, x: f32, y: f32) -> f32 {
+    let x = x.clamp(0.0, (p.w - 1) as f32);
+    let y = y.clamp(0.0, (p.h - 1) as f32);
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(p.w - 1), (y0 + 1).min(p.h - 1));
+    let (ax, ay) = (x - x0 as f32, y - y0 as f32);
+    (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0)) + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
+}
+
+/// Variational refinement of a dense field at one level: a few warping iterations of a
+/// linearised data term on both modalities (each scaled by its mean gradient magnitude and
+/// weighted by λ), with a robust (Charbonnier) penaliser, plus a quadratic smoothness term
+/// `alpha |∇u|²` solved by Jacobi iterations (Horn-Schunck with robust data weights).
+fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params: &FlowParams) -> Field {
+    let (w, h) = (f.u.w, f.u.h);
+    let mut chans: Vec<(&Plane, &Plane, f32)> = Vec::new();
+    for (pair, lambda) in [(shape, params.shape_weight), (colour, 1.0 - params.shape_weight)] {
+        if lambda > 0.0 {
+            chans.push((&pair.0, &pair.1, lambda));
+        }
+    }
+    // Per-channel scale: the mean gradient magnitude of p, so both modalities count alike.
+    let scales: Vec<f32> = chans
+        .iter()
+        .map(|(p, _, _)| {
+            let (gx, gy) = gradients(p);
+            let (s, n) = gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).fold((0f64, 0usize), |(s, n), (a, b)| {
+                (s + ((a * a + b * b) as f64).sqrt(), n + 1)
+            });
+            if n > 0 && s > 0.0 {
+                (n as f64 / s) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let grads: Vec<(Plane, Plane)> = chans.iter().map(|(_, q, _)| gradients(q)).collect();
+    let alpha = params.refine_alpha;
+    for _ in 0..params.refine_iterations {
+        // Linearise at the current field: per pixel J^T J and J^T r summed over channels.
+        let mut a11 = vec![0f32; w * h];
+        let mut a12 = vec![0f32; w * h];
+        let mut a22 = vec![0f32; w * h];
+        let mut b1 = vec![0f32; w * h];
+        let mut b2 = vec![0f32; w * h];
+        let (u0, v0) = (f.u.data.clone(), f.v.data.clone());
+        for ((p, q, lambda), (&s, (qx, qy))) in chans.iter().zip(scales.iter().zip(&grads)) {
+            if s == 0.0 {
+                continue;
+            }
+            for i in 0..w * h {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let (sx, sy) = (x + u0[i], y + v0[i]);
+                let pv = p.data[i];
+                let qv = sample(q, sx, sy);
+                let gx = sample(qx, sx, sy);
+                let gy = sample(qy, sx, sy);
+                if !(pv.is_finite() && qv.is_finite() && gx.is_finite() && gy.is_finite()) {
+                    continue;
+                }
+                let (gx, gy, r) = (gx * s, gy * s, (qv - pv) * s);
+                // Charbonnier weight on the current residual.
+                let psi = lambda / (r * r + 0.01).sqrt();
+                a11[i] += psi * gx * gx;
+                a12[i] += psi * gx * gy;
+                a22[i] += psi * gy * gy;
+                b1[i] += psi * gx * r;
+                b2[i] += psi * gy * r;
+            }
+        }
+        // Solve for the increment (du, dv): (A + 4 alpha) d = -b - A·0 + alpha (sum of
+        // neighbours' (u + du) - 4 u), by Jacobi sweeps.
+        let mut du = vec![0f32; w * h];
+        let mut dv = vec![0f32; w * h];
+        for _ in 0..30 {
+            let (pu, pv) = (du.clone(), dv.clone());
+            du.par_chunks_mut(w).zip(dv.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
+                for x in 0..w {
+                    let i = y * w + x;
+                    let (mut su, mut sv, mut n) = (0f32, 0f32, 0f32);
+                    for (xx, yy) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)] {
+                        if xx < w && yy < h {
+                            let j = yy * w + xx;
+                            su += u0[j] + pu[j] - u0[i];
+                            sv += v0[j] + pv[j] - v0[i];
+                            n += 1.0;
+                        }
+                    }
+                    let (m11, m12, m22) = (a11[i] + alpha * n, a12[i], a22[i] + alpha * n);
+                    let r1 = -b1[i] + alpha * su;
+                    let r2 = -b2[i] + alpha * sv;
+                    let det = m11 * m22 - m12 * m12;
+                    if det > 0.0 {
+                        ru[x] = (m22 * r1 - m12 * r2) / det;
+                        rv[x] = (m11 * r2 - m12 * r1) / det;
+                    }
+                }
+            });
+        }
+        for i in 0..w * h {
+            f.u.data[i] = u0[i] + du[i].clamp(-1.0, 1.0);
+            f.v.data[i] = v0[i] + dv[i].clamp(-1.0, 1.0);
+        }
+    }
+    f
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn texture(w: usize, h: usize, shift: (f32, f32)) -> Plane {
+        let mut p = Plane::new(w, h, 0.0);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f32 - shift.0, y as f32 - shift.1);
+                p.data[y * w + x] = (0.31 * xf).sin() * (0.23 * yf).cos() + 0.5 * (0.11 * xf + 0.17 * yf).sin() + 0.3 * (0.53 * xf - 0.41 * yf).cos();
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn quality_zero_on_flat_and_positive_on_texture() {
+        let flat = Plane::new(30, 30, 1.0);
+        assert!(matching_quality_raw(&flat, 10).iter().all(|&v| v == 0.0));
+        let t = texture(30, 30, (0.0, 0.0));
+        let q = matching_quality_raw(&t, 10);
+        assert!(q[15 * 30 + 15] > 0.0);
+        // The window must fit: border pixels get 0.
+        assert_eq!(q[0], 0.0);
+    }
+
+    #[test]
+    fn quality_matches_direct_evaluation_of_eq5() {
+        let t = texture(24, 24, (0.0, 0.0));
+        let q = matching_quality_raw(&t, 6);
+        let (gx, gy) = gradients(&t);
+        let (x, y) = (12usize, 11usize);
+        let (x0, y0) = (x - 3, y - 3);
+        let c = 2.5f64;
+        let (mut sg, mut sxg, mut syg) = (0f64, 0f64, 0f64);
+        for j in 0..6 {
+            for i in 0..6 {
+                let g = ((gx.at(x0 + i, y0 + j).powi(2) + gy.at(x0 + i, y0 + j).powi(2)) as f64).sqrt();
+                sg += g;
+                sxg += (i as f64 - c) * g;
+                syg += (j as f64 - c) * g;
+            }
+        }
+        let (xb, yb) = (sxg / 6.0, syg / 6.0);
+        let (mut m20, mut m02, mut m11) = (0f64, 0f64, 0f64);
+        for j in 0..6 {
+            for i in 0..6 {
+                let g = ((gx.at(x0 + i, y0 + j).powi(2) + gy.at(x0 + i, y0 + j).powi(2)) as f64).sqrt();
+                let a = (i as f64 - c) * g - xb;
+                let b = (j as f64 - c) * g - yb;
+                m20 += a * a;
+                m02 += b * b;
+                m11 += a * b;
+            }
+        }
+        let r = ((m20 - m02).powi(2) + 4.0 * m11 * m11).sqrt();
+        let eta = (m20 + m02 + r) / (m20 + m02 - r);
+        let want = sg / eta;
+        let got = q[y * 24 + x] as f64;
+        assert!((got - want).abs() < 1e-4 * want, "{got} vs {want}");
+    }
+
+    #[test]
+    fn translation_is_recovered() {
+        let (w, h) = (96, 80);
+        let p = texture(w, h, (0.0, 0.0));
+        let q = texture(w, h, (3.4, -2.3));
+        let tp = Array3::from_shape_vec((h, w, 1), p.data.clone()).unwrap();
+        let tq = Array3::from_shape_vec((h, w, 1), q.data.clone()).unwrap();
+        let dp = p.to_array();
+        let dq = q.to_array();
+        let f = hybrid_flow(dp.view(), tp.view(), dq.view(), tq.view(), &FlowParams::default()).unwrap();
+        let mean_u = f.slice(ndarray::s![20..60, 20..76, 0]).mean().unwrap();
+        let mean_v = f.slice(ndarray::s![20..60, 20..76, 1]).mean().unwrap();
+        assert!((mean_u - 3.4).abs() < 0.05 && (mean_v + 2.3).abs() < 0.05, "{mean_u} {mean_v}");
+    }
+
+    #[test]
+    fn bad_arguments_are_refused() {
+        let d = Array2::<f32>::zeros((20, 20));
+        let t = Array3::<f32>::zeros((20, 20, 3));
+        let mut p = FlowParams { window: 30, ..FlowParams::default() };
+        assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("window"));
+        p.window = 4;
+        p.fraction = 0.0;
+        assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("fraction"));
+        p.fraction = 0.05;
+        let nan = Array2::<f32>::from_elem((20, 20), f32::NAN);
+        assert!(hybrid_flow(nan.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("D_p"));
+    }
+}

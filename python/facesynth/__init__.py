@@ -25,6 +25,9 @@ __version__: str = _core.__version__
 # --- representation (issue 2) ---
 # --- io / Video3D (issue 2) ---
 # --- flow and warping (issue 6) ---
+from .flow import hybrid_flow, matching_quality
+from .warp import backward_warp, forward_warp
+
 # --- speech (issue 7) ---
 # --- temporal processing (issue 5) ---
 # --- build (issue 4) ---
@@ -35,6 +38,10 @@ __all__ = [
     "Ellipsoid",
     "FormatError",
     "__version__",
+    "backward_warp",
+    "forward_warp",
+    "hybrid_flow",
+    "matching_quality",
     "get_num_threads",
     "set_num_threads",
 ]

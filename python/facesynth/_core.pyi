@@ -29,6 +29,30 @@ def ellipsoid_project(
 # --- register ---
 # --- filter ---
 # --- flow ---
+def matching_quality(image: NDArray[np.float32], window: int) -> NDArray[np.float32]: ...
+def hybrid_flow(
+    D_p: NDArray[np.float32],
+    T_p: NDArray[np.float32],
+    D_q: NDArray[np.float32],
+    T_q: NDArray[np.float32],
+    *,
+    window: int,
+    fraction: float,
+    shape_weight: float,
+    search: int,
+    levels: int,
+    sigma: float,
+    consistency: bool,
+    refine: bool,
+    refine_alpha: float,
+    refine_iterations: int,
+) -> NDArray[np.float32]: ...
 # --- warp ---
+def backward_warp(
+    image: NDArray[np.float32], flow: NDArray[np.float32], *, border: str, cval: float, min_weight: float
+) -> NDArray[np.float32]: ...
+def forward_warp(
+    image: NDArray[np.float32], flow: NDArray[np.float32], *, min_weight: float, max_gap: int, cval: float
+) -> NDArray[np.float32]: ...
 # --- texture ---
 # --- synth ---

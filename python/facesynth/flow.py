@@ -1,0 +1,189 @@
+"""The hybrid shape + colour optical flow of the paper's non-rigid alignment (§3.3, eqs. 2-5).
+
+``F_pq = G(λ1 F^S + λ2 F^T)`` (eq. 2): a flow from the displacement maps (S) and one from the
+grey textures (T), each from SSD template matching of ``window`` x ``window`` templates at the
+windows of highest matching quality W (eqs. 3-5), merged with λ1 = ``shape_weight`` and
+λ2 = 1 - λ1, and made dense by normalised Gaussian smoothing G.
+
+Flows are (H, W, 2) float32 (dx, dy) in OpenCV's convention: pixel x of p goes to x + F(x)
+in q, the quantity ``cv2.calcOpticalFlowFarneback(p, q, ...)`` returns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _core
+
+__all__ = ["hybrid_flow", "matching_quality"]
+
+
+def _texture(name: str, t: NDArray[np.float32]) -> NDArray[np.float32]:
+    if not isinstance(t, np.ndarray):
+        raise TypeError(f"{name}: expected a float32 numpy array, got {type(t).__name__}")
+    if t.ndim == 2:
+        return t[:, :, None]
+    if t.ndim == 3 and (t.shape[2] == 1 or t.shape[2] >= 3):
+        return t
+    raise ValueError(f"{name}: expected shape (H, W), (H, W, 1) or (H, W, 3), got {t.shape}")
+
+
+def matching_quality(image: NDArray[np.float32], *, window: int = 10) -> NDArray[np.float32]:
+    """Matching quality W (equations 3-5) of every pixel's ``window`` x ``window`` window.
+
+    ``W = sum |∇f| / η`` over the window, where |∇f| is the Euclidean norm of the
+    central-difference gradient and η the grey-scale eccentricity of eq. 4 from the central
+    moments of eq. 5, ``μ_ij = Σ (x|∇f| - x̄)^i (y|∇f| - ȳ)^j`` with ``x̄ = Σ x|∇f| / n`` and
+    ``ȳ = Σ y|∇f| / m`` exactly as the paper writes them (the division by n and m, not by
+    the mass, is the paper's). The coordinates x, y are relative to the window's centre, so W
+    does not depend on where a window sits. η's denominator vanishes when the gradient mass
+    lies on a line; it is regularised as ``(A + R + ε) / (A - R + ε)``, ``ε = 1e-6 A``, so such
+    windows get a tiny W, and flat windows W = 0. The window of pixel (x, y) spans columns
+    ``x - window//2`` to ``x - window//2 + window - 1`` (rows likewise); windows that leave the
+    image or hold a pixel without a gradient (NaN, or next to NaN) get W = 0.
+
+    The result is divided by its mean over the windows where it is positive, so maps in
+    different units (millimetres, intensity) weigh alike.
+
+    Parameters
+    ----------
+    image : ndarray, float32, shape (H, W) or (H, W, C)
+        A displacement map (NaN for no data) or a texture (linear RGB, reduced to Rec. 709
+        luminance).
+    window : int
+        Window side n = m in pixels (the paper's 10).
+
+    Returns
+    -------
+    ndarray, float32, shape (H, W)
+        W >= 0, mean 1 over its positive entries.
+
+    Raises
+    ------
+    TypeError
+        If ``image`` is not float32.
+    ValueError
+        If the window does not fit or no window holds valid, non-flat data.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> w = matching_quality(rng.random((32, 32), dtype=np.float32), window=6)
+    >>> w.shape, bool(w[0, 0] == 0), round(float(w[w > 0].mean()), 3)
+    ((32, 32), True, 1.0)
+    """
+    return _core.matching_quality(_texture("image", image), window=int(window))
+
+
+def hybrid_flow(
+    D_p: NDArray[np.float32],
+    T_p: NDArray[np.float32],
+    D_q: NDArray[np.float32],
+    T_q: NDArray[np.float32],
+    *,
+    window: int = 10,
+    fraction: float = 0.05,
+    shape_weight: float = 0.5,
+    search: int = 4,
+    levels: int | None = None,
+    sigma: float = 3.0,
+    consistency: bool = True,
+    refine: bool = False,
+    refine_alpha: float = 0.5,
+    refine_iterations: int = 3,
+) -> NDArray[np.float32]:
+    """Dense flow F_pq aligning frame p (D_p, T_p) to frame q (D_q, T_q), equation 2.
+
+    At every level of an image pyramid, coarse to fine:
+
+    1. W (eqs. 3-5, :func:`matching_quality`) of p's displacement map and of p's grey
+       texture; the top ``fraction`` of windows of each modality are its features.
+    2. Each feature's ``window`` x ``window`` template of p is matched in q by SSD over
+       ``[-search, search]²`` pixels around the position the coarser level predicts, then
+       refined to sub-pixel precision (a parabola through the SSD, then Lucas-Kanade steps).
+    3. With ``consistency``, q's window at the match is searched back in p over the same
+       range; a match whose best return is more than a pixel from the feature is dropped.
+    4. The matches' corrections to the prediction, weighted by λ1 = ``shape_weight`` (shape)
+       or λ2 = 1 - λ1 (colour) times their W (each modality's mean W scaled to 1, so shape
+       and colour weigh equally), are spread by normalised Gaussian smoothing G of
+       ``sigma`` (plus a faint Gaussian of 4 sigma, so regions far from any feature follow
+       the nearest ones) and added to the prediction: a field defined everywhere.
+    5. With ``refine``, a few warping iterations of a variational refinement (robust
+       linearised data terms of both modalities, quadratic smoothness ``refine_alpha``).
+
+    Parameters
+    ----------
+    D_p, D_q : ndarray, float32, shape (H, W)
+        Displacement maps in mm, NaN for no data.
+    T_p, T_q : ndarray, float32, shape (H, W, 3), (H, W, 1) or (H, W)
+        Textures (linear RGB in [0, 1], reduced to Rec. 709 luminance) or grey images.
+    window : int
+        Template side (the paper's n = m = 10), at every pyramid level.
+    fraction : float
+        Share of windows kept as features per modality and level, in (0, 1] (paper: 0.05).
+    shape_weight : float
+        λ1 in [0, 1]: 1 uses shape only, 0 colour only.
+    search : int
+        Search radius in pixels at each level (the reach at full resolution is about
+        ``search * 2**levels``).
+    levels : int or None
+        Pyramid levels including full resolution; None halves while four windows fit
+        across, up to 5.
+    sigma : float
+        Standard deviation of G in pixels (of each level).
+    consistency : bool
+        Forward-backward check of the matches.
+    refine : bool
+        Variational refinement of the dense field at every level.
+    refine_alpha : float
+        Smoothness weight of the refinement.
+    refine_iterations : int
+        Warping iterations of the refinement per level.
+
+    Returns
+    -------
+    ndarray, float32, shape (H, W, 2)
+        F_pq, (dx, dy) in pixels, finite everywhere.
+
+    Raises
+    ------
+    TypeError
+        If an array is not float32.
+    ValueError
+        If shapes disagree, the window does not fit, an option is out of range, or a map is
+        all NaN.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> y, x = np.mgrid[0:64, 0:64].astype(np.float32)
+    >>> tex = lambda s: (np.sin(0.4 * (x - s)) * np.cos(0.3 * y) + np.sin(0.9 * (x - s) - 0.7 * y)).astype(np.float32)
+    >>> D = np.zeros((64, 64), np.float32)
+    >>> F = hybrid_flow(D, tex(0.0), D, tex(2.0), shape_weight=0.0)
+    >>> F.shape, round(float(np.median(F[..., 0])), 1)
+    ((64, 64, 2), 2.0)
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"fraction: must be in (0, 1], got {fraction}")
+    if levels is not None and levels < 1:
+        raise ValueError(f"levels: must be >= 1 (or None to choose), got {levels}")
+    if refine_alpha <= 0 or refine_iterations < 0:
+        raise ValueError("refine_alpha: must be > 0 and refine_iterations >= 0")
+    return _core.hybrid_flow(
+        D_p,
+        _texture("T_p", T_p),
+        D_q,
+        _texture("T_q", T_q),
+        window=int(window),
+        fraction=float(fraction),
+        shape_weight=float(shape_weight),
+        search=int(search),
+        levels=0 if levels is None else int(levels),
+        sigma=float(sigma),
+        consistency=bool(consistency),
+        refine=bool(refine),
+        refine_alpha=float(refine_alpha),
+        refine_iterations=int(refine_iterations),
+    )
