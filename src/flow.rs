@@ -317,7 +317,7 @@ impl Default for FlowParams {
 }
 
 /// The number of levels chosen when `levels == 0`: halve while the coarse level keeps at
-/// least four windows across, up to 5 levels (a reach of about `search * 2^levels` pixels).
+/// four windows across, up to 5 levels (a reach of about `search * 2^levels` pixels).
 pub fn auto_levels(h: usize, w: usize, window: usize) -> usize {
     let mut levels = 1;
     let (mut hh, mut ww) = (h, w);
@@ -441,7 +441,8 @@ fn ssd(t: &[f32], img: &Plane, x0: usize, y0: usize, window: usize, bound: f32) 
 }
 
 /// Best integer top-left position of `t` in `img` around (cx, cy) (top-left coordinates),
-/// among windows free of missing data.
+/// among windows free of missing data: (x, y, best SSD, runner-up SSD), the runner-up taken
+/// among positions at least two pixels from the best (the uniqueness test's second minimum).
 fn search_best(
     t: &[f32],
     img: &Plane,
@@ -450,8 +451,10 @@ fn search_best(
     cy: i64,
     window: usize,
     order: &[(i32, i32)],
-) -> Option<(usize, usize, f32)> {
+) -> Option<(usize, usize, f32, f32)> {
     let mut best: Option<(usize, usize, f32)> = None;
+    let mut second = f32::INFINITY;
+    let far = |a: (usize, usize), b: (usize, usize)| a.0.abs_diff(b.0) > 1 || a.1.abs_diff(b.1) > 1;
     for &(dx, dy) in order {
         let (x0, y0) = (cx + dx as i64, cy + dy as i64);
         if x0 < 0 || y0 < 0 || x0 as usize + window > img.w || y0 as usize + window > img.h {
@@ -461,14 +464,31 @@ fn search_best(
         if missing.sum(0, x0, y0, x0 + window, y0 + window) > 0.5 {
             continue;
         }
-        let bound = best.map_or(f32::INFINITY, |b| b.2);
-        let s = ssd(t, img, x0, y0, window, bound);
-        if s < bound {
-            best = Some((x0, y0, s));
+        let s = ssd(t, img, x0, y0, window, second);
+        if s >= second {
+            continue;
+        }
+        match best {
+            Some(b) if s >= b.2 => {
+                if far((b.0, b.1), (x0, y0)) {
+                    second = s;
+                }
+            }
+            Some(b) => {
+                if far((b.0, b.1), (x0, y0)) {
+                    second = b.2;
+                }
+                best = Some((x0, y0, s));
+            }
+            None => best = Some((x0, y0, s)),
         }
     }
-    best
+    best.map(|b| (b.0, b.1, b.2, second))
 }
+
+/// A match is kept only if its SSD is below this share of the runner-up's (Lowe's ratio
+/// test on SSD): periodic or featureless templates match equally well in several places.
+const UNIQUENESS: f32 = 0.8;
 
 /// Gauss-Newton (Lucas-Kanade) steps for the sub-pixel offset of template `t` at integer
 /// top-left (x0, y0) of q, starting from `init`. None when it leaves [-1, 1]² or meets NaN.
@@ -544,7 +564,7 @@ fn select(w: &[f32], fraction: f32) -> Vec<u32> {
 }
 
 /// Matches the features of one modality from p to q, around the prediction `pred`.
-fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowParams, lambda: f32) -> Vec<Match> {
+fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowParams, search: usize, lambda: f32) -> Vec<Match> {
     let features = select(quality, params.fraction);
     if features.is_empty() || lambda <= 0.0 {
         return Vec::new();
@@ -552,7 +572,7 @@ fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowPara
     let scale = features.iter().map(|&i| quality[i as usize] as f64).sum::<f64>() / features.len() as f64;
     let window = params.window;
     let half = window / 2;
-    let order = spiral(params.search);
+    let order = spiral(search);
     let (w, h) = (m.p.w, m.p.h);
     let matches: Vec<Option<Match>> = features
         .par_iter()
@@ -568,7 +588,10 @@ fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowPara
                 let pv = pred.v.at(x, y);
                 let cx = x0 as i64 + pu.round() as i64;
                 let cy = y0 as i64 + pv.round() as i64;
-                let (bx, by, _) = search_best(t, &m.q, &m.q_missing, cx, cy, window, &order)?;
+                let (bx, by, best, second) = search_best(t, &m.q, &m.q_missing, cx, cy, window, &order)?;
+                if best > UNIQUENESS * second {
+                    return None;
+                }
                 // Sub-pixel: parabola through the SSD of the 4-neighbours, then Lucas-Kanade.
                 let at = |xx: i64, yy: i64| -> Option<f32> {
                     if xx < 0 || yy < 0 || xx as usize + window > w || yy as usize + window > h {
@@ -681,11 +704,12 @@ fn box_pass(src: &[f32], w: usize, h: usize, r: usize, horizontal: bool) -> Vec<
     out
 }
 
-/// An (unnormalised) Gaussian blur of standard deviation `sigma` by three box passes per
-/// axis (the sum of three uniform variables of radius r has variance r(r+1)).
+/// A Gaussian blur of standard deviation about `sigma` (unit mass, zero padding) by three
+/// box passes per axis (three uniform variables of radius r sum to variance r(r + 1)).
 fn gaussian_sum(src: &[f32], w: usize, h: usize, sigma: f32) -> Vec<f32> {
     let r = ((((sigma * sigma) as f64 + 0.25).sqrt() - 0.5).round() as usize).max(1);
-    let mut a = src.to_vec();
+    let norm = 1.0 / ((2 * r + 1) as f32).powi(6);
+    let mut a: Vec<f32> = src.iter().map(|v| v * norm).collect();
     for _ in 0..3 {
         a = box_pass(&a, w, h, r, true);
     }
@@ -696,8 +720,8 @@ fn gaussian_sum(src: &[f32], w: usize, h: usize, sigma: f32) -> Vec<f32> {
 }
 
 /// The dense field of eq. 2 at one level: the sparse corrections to the prediction, spread by
-/// normalised Gaussian smoothing (a Gaussian of `sigma` plus a faint one of 4 sigma so that
-/// every pixel near enough to some match hears of it), added to the prediction.
+/// normalised Gaussian smoothing (a Gaussian of `sigma` plus fainter ones of 4 and 16 sigma,
+/// so that pixels far from any match follow the nearest ones), added to the prediction.
 fn densify(matches: &[Match], pred: &Field, sigma: f32) -> Field {
     let (w, h) = (pred.u.w, pred.u.h);
     let mut nu = vec![0f32; w * h];
@@ -712,11 +736,12 @@ fn densify(matches: &[Match], pred: &Field, sigma: f32) -> Field {
     let blur = |a: &[f32]| -> Vec<f32> {
         let near = gaussian_sum(a, w, h, sigma);
         let far = gaussian_sum(a, w, h, 4.0 * sigma);
-        near.iter().zip(&far).map(|(n, f)| n + 0.02 * f).collect()
+        let farther = gaussian_sum(a, w, h, 16.0 * sigma);
+        near.iter().zip(far.iter().zip(&farther)).map(|(n, (f, g))| n + 0.02 * f + 4e-4 * g).collect()
     };
     let (bu, bv, bd) = (blur(&nu), blur(&nv), blur(&den));
     let dmax = bd.iter().copied().fold(0f32, f32::max);
-    let floor = 1e-3 * dmax;
+    let floor = 1e-7 * dmax;
     let mut out = pred.clone();
     for i in 0..w * h {
         let d = bd[i];
@@ -727,6 +752,56 @@ fn densify(matches: &[Match], pred: &Field, sigma: f32) -> Field {
         }
     }
     out
+}
+
+/// The detail of a displacement map: D minus its NaN-aware Gaussian mean of `sigma`. The
+/// head's overall curvature is a smooth slope that eqs. 3-5 score highly (its gradient mass
+/// is spread evenly over a window, so η is near 1) but that SSD cannot localise along its
+/// level lines; matching the detail instead cut the shape-only error by a factor 3 on a
+/// synthetic deformation (see tests/test_flow.py).
+fn detail(p: &Plane, sigma: f32) -> Plane {
+    let valid: Vec<f32> = p.data.iter().map(|v| if v.is_nan() { 0.0 } else { 1.0 }).collect();
+    let vals: Vec<f32> = p.data.iter().map(|v| if v.is_nan() { 0.0 } else { *v }).collect();
+    let num = gaussian_sum(&vals, p.w, p.h, sigma);
+    let den = gaussian_sum(&valid, p.w, p.h, sigma);
+    // Differences below a millionth of the map's magnitude are rounding, not shape: zero them,
+    // or a flat map would offer its rounding noise as features.
+    let (s, n) = vals.iter().zip(&valid).fold((0f64, 0f64), |(s, n), (v, m)| (s + v.abs() as f64, n + *m as f64));
+    let tiny = if n > 0.0 { (1e-6 * s / n) as f32 } else { 0.0 };
+    let data = p
+        .data
+        .iter()
+        .zip(num.iter().zip(&den))
+        .map(|(&v, (&n, &d))| {
+            if v.is_nan() || d <= 0.0 {
+                f32::NAN
+            } else {
+                let r = v - n / d;
+                if r.abs() <= tiny {
+                    0.0
+                } else {
+                    r
+                }
+            }
+        })
+        .collect();
+    Plane { w: p.w, h: p.h, data }
+}
+
+/// Keeps the matches within max(1 px, 3 x the median deviation) of the dense field.
+fn reject_outliers(matches: Vec<Match>, dense: &Field) -> Vec<Match> {
+    if matches.len() < 8 {
+        return matches;
+    }
+    let dev = |m: &Match| {
+        let i = m.y as usize * dense.u.w + m.x as usize;
+        (m.u - dense.u.data[i]).hypot(m.v - dense.v.data[i])
+    };
+    let mut d: Vec<f32> = matches.iter().map(dev).collect();
+    let mid = d.len() / 2;
+    let (_, median, _) = d.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let limit = (3.0 * *median).max(1.0);
+    matches.into_iter().filter(|m| dev(m) <= limit).collect()
 }
 
 /// Checks of [`hybrid_flow`]'s arguments.
@@ -793,6 +868,10 @@ pub fn hybrid_flow(
         let next = (downsample(a), downsample(b));
         colour.push(next);
     }
+    let detail_sigma = params.window as f32 / 2.0;
+    for pair in shape.iter_mut() {
+        *pair = (detail(&pair.0, detail_sigma), detail(&pair.1, detail_sigma));
+    }
     let mut field: Option<Field> = None;
     for level in (0..levels).rev() {
         let (lw, lh) = (shape[level].0.w, shape[level].0.h);
@@ -810,14 +889,36 @@ pub fn hybrid_flow(
                 if !on {
                     continue;
                 }
+                let t0 = std::time::Instant::now();
                 let quality = matching_quality_raw(p, params.window);
+                let t1 = t0.elapsed();
                 let m = Modality::new(p.clone(), q.clone());
-                matches.extend(match_modality(&m, &quality, &pred, params, lambda));
+                // The coarsest level searches twice as far: there is no prediction yet.
+                let search = if level + 1 == levels { 2 * params.search } else { params.search };
+                let found = match_modality(&m, &quality, &pred, params, search, lambda);
+                if std::env::var_os("FACESYNTH_FLOW_PROFILE").is_some() {
+                    eprintln!("level {level} {lw}x{lh} lambda {lambda}: quality {t1:?}, matching {:?}, {} matches", t0.elapsed() - t1, found.len());
+                }
+                matches.extend(found);
             }
         }
+        let t0 = std::time::Instant::now();
         let mut dense = densify(&matches, &pred, params.sigma);
+        // Drop the matches that disagree with the field of all the others, then again.
+        for _ in 0..2 {
+            let before = matches.len();
+            matches = reject_outliers(matches, &dense);
+            if matches.len() == before {
+                break;
+            }
+            dense = densify(&matches, &pred, params.sigma);
+        }
+        let t1 = t0.elapsed();
         if params.refine {
             dense = refine(&shape[level], &colour[level], dense, params);
+        }
+        if std::env::var_os("FACESYNTH_FLOW_PROFILE").is_some() {
+            eprintln!("level {level}: densify {t1:?}, refine {:?}", t0.elapsed() - t1);
         }
         field = Some(dense);
     }

@@ -108,8 +108,8 @@ def hybrid_flow(
     4. The matches' corrections to the prediction, weighted by λ1 = ``shape_weight`` (shape)
        or λ2 = 1 - λ1 (colour) times their W (each modality's mean W scaled to 1, so shape
        and colour weigh equally), are spread by normalised Gaussian smoothing G of
-       ``sigma`` (plus a faint Gaussian of 4 sigma, so regions far from any feature follow
-       the nearest ones) and added to the prediction: a field defined everywhere.
+       ``sigma`` (plus fainter Gaussians of 4 and 16 sigma, so regions far from any
+       feature follow the nearest ones) and added to the prediction: a field defined everywhere.
     5. With ``refine``, a few warping iterations of a variational refinement (robust
        linearised data terms of both modalities, quadratic smoothness ``refine_alpha``).
 
@@ -126,8 +126,8 @@ def hybrid_flow(
     shape_weight : float
         λ1 in [0, 1]: 1 uses shape only, 0 colour only.
     search : int
-        Search radius in pixels at each level (the reach at full resolution is about
-        ``search * 2**levels``).
+        Search radius in pixels at each level, doubled at the coarsest (the reach at full
+        resolution is about ``search * 2**levels``).
     levels : int or None
         Pyramid levels including full resolution; None halves while four windows fit
         across, up to 5.

@@ -1,0 +1,229 @@
+"""The hybrid shape + colour flow (paper §3.3) against flows whose truth is known by
+construction: frames made with cv2.remap from a chosen field, never by facesynth's kernels."""
+
+import cv2
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+import facesynth as fs
+
+
+def grid(h, w):
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    return x, y
+
+
+def rich(shape, seed):
+    """Texture with detail at several scales (pores to blotches)."""
+    rng = np.random.default_rng(seed)
+    img = sum(gaussian_filter(rng.standard_normal(shape), s) * s for s in (1.0, 2.5, 6.0))
+    return (0.5 + 0.15 * img / np.std(img)).astype(np.float32)
+
+
+PAD = 24
+
+
+def remap(img, back):
+    """q(y) = p(y + back(y)), OpenCV bilinear: the independent frame generator. ``img`` has
+    a margin of PAD pixels all round, so every pixel of q sees real content; the result is
+    cropped to the flow's grid (p is ``img`` cropped likewise)."""
+    x, y = grid(*back.shape[:2])
+    mx, my = x + back[..., 0] + PAD, y + back[..., 1] + PAD
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def crop(img):
+    return np.ascontiguousarray(img[PAD:-PAD, PAD:-PAD])
+
+
+def invert(back, iterations=60):
+    """The forward flow F of a smooth backward field B: F(x) = B^-1, by the fixed point
+    F(x) = -B(x + F(x))."""
+    x, y = grid(*back.shape[:2])
+    f = np.zeros_like(back)
+    for _ in range(iterations):
+        f = -cv2.remap(back, x + f[..., 0], y + f[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return f
+
+
+def epe(flow, truth, region):
+    return float(np.sqrt(((flow - truth) ** 2).sum(-1))[region].mean())
+
+
+def inner(h, w, margin):
+    m = np.zeros((h, w), bool)
+    m[margin:-margin, margin:-margin] = True
+    return m
+
+
+def shape_map(shape, seed):
+    """A displacement map in mm: a dome with detail."""
+    h, w = shape
+    x, y = grid(h, w)
+    dome = 120.0 - 0.002 * ((x - w / 2) ** 2 + (y - h / 2) ** 2)
+    return (dome + 3.0 * (rich(shape, seed) - 0.5)).astype(np.float32)
+
+
+@pytest.mark.parametrize("shift", [(3.0, -2.0), (2.37, -1.61), (-11.6, 7.3)])
+def test_translation_recovered(shift):
+    h, w = 96, 112
+    t = rich((h + 2 * PAD, w + 2 * PAD), 0)
+    d = shape_map((h + 2 * PAD, w + 2 * PAD), 1)
+    back = np.empty((h, w, 2), np.float32)
+    back[..., 0], back[..., 1] = -shift[0], -shift[1]
+    tq, dq = remap(t, back), remap(d, back)
+    flow = fs.hybrid_flow(crop(d), crop(t), dq, tq)
+    region = inner(h, w, 16)
+    truth = np.empty_like(flow)
+    truth[..., 0], truth[..., 1] = shift
+    assert flow.dtype == np.float32 and flow.shape == (h, w, 2) and np.isfinite(flow).all()
+    assert epe(flow, truth, region) < 0.05
+
+
+def smooth_back_field(h, w, amp, seed):
+    rng = np.random.default_rng(seed)
+    f = np.stack([gaussian_filter(rng.standard_normal((h, w)), 14) for _ in range(2)], -1)
+    return (amp * f / np.abs(f).max()).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def deformed():
+    h, w = 128, 128
+    big = (h + 2 * PAD, w + 2 * PAD)
+    t = np.dstack([rich(big, s) for s in (2, 3, 4)])
+    d = shape_map(big, 5)
+    back = smooth_back_field(h, w, 6.0, 6)
+    return crop(d), crop(t), remap(d, back), remap(t, back), invert(back), inner(h, w, 8)
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_smooth_deformation_recovered(deformed, refine):
+    d, t, dq, tq, truth, region = deformed
+    flow = fs.hybrid_flow(d, t, dq, tq, refine=refine)
+    assert np.abs(truth).max() > 4.0
+    assert epe(flow, truth, region) < (0.22 if refine else 0.3)
+
+
+def test_flat_texture_aligns_through_shape_and_flat_shape_through_colour(deformed):
+    d, t, dq, tq, truth, region = deformed
+    flat_t = np.full_like(t, 0.4)
+    flat_d = np.full_like(d, 100.0)
+    zero = epe(np.zeros_like(truth), truth, region)
+    # Texture carries nothing: the shape term alone aligns (and colour alone cannot).
+    by_shape = fs.hybrid_flow(d, flat_t, dq, flat_t)
+    colour_only = fs.hybrid_flow(d, flat_t, dq, flat_t, shape_weight=0.0)
+    assert epe(by_shape, truth, region) < 0.5 < zero * 0.25
+    assert epe(colour_only, truth, region) == pytest.approx(zero, rel=1e-6)
+    # The reverse: a flat shape, textured colour.
+    by_colour = fs.hybrid_flow(flat_d, t, flat_d, tq)
+    shape_only = fs.hybrid_flow(flat_d, t, flat_d, tq, shape_weight=1.0)
+    assert epe(by_colour, truth, region) < 0.5
+    assert epe(shape_only, truth, region) == pytest.approx(zero, rel=1e-6)
+
+
+def test_nan_in_displacement_maps_tolerated(deformed):
+    d, t, dq, tq, truth, region = deformed
+    d, dq = d.copy(), dq.copy()
+    d[:, :10] = np.nan
+    dq[40:50, 60:75] = np.nan
+    flow = fs.hybrid_flow(d, t, dq, tq)
+    assert np.isfinite(flow).all()
+    assert epe(flow, truth, region) < 0.35
+
+
+def test_grey_and_single_channel_textures_accepted(deformed):
+    d, t, dq, tq, truth, region = deformed
+    g = lambda c: (0.2126 * c[..., 0] + 0.7152 * c[..., 1] + 0.0722 * c[..., 2]).astype(np.float32)
+    a = fs.hybrid_flow(d, t, dq, tq)
+    b = fs.hybrid_flow(d, g(t), dq, g(tq))
+    np.testing.assert_allclose(a, b, atol=1e-3)
+
+
+def eq345(image, window, x, y):
+    """Equations 3-5 evaluated directly over the window of pixel (x, y)."""
+    gy, gx = np.gradient(image.astype(np.float64))
+    g = np.hypot(gx, gy)
+    x0, y0 = x - window // 2, y - window // 2
+    win = g[y0 : y0 + window, x0 : x0 + window]
+    c = (window - 1) / 2
+    v, u = np.mgrid[0:window, 0:window] - c
+    xbar = (u * win).sum() / window
+    ybar = (v * win).sum() / window
+    a, b = u * win - xbar, v * win - ybar
+    m20, m02, m11 = (a * a).sum(), (b * b).sum(), (a * b).sum()
+    r = np.sqrt((m20 - m02) ** 2 + 4 * m11**2)
+    eta = (m20 + m02 + r) / (m20 + m02 - r)
+    return win.sum() / eta
+
+
+def test_matching_quality_is_equations_3_to_5():
+    img = rich((48, 48), 7)
+    raw = np.array([eq345(img, 10, x, y) for y, x in [(20, 20), (11, 30), (36, 14), (25, 37)]])
+    w = fs.matching_quality(img, window=10)
+    got = np.array([w[y, x] for y, x in [(20, 20), (11, 30), (36, 14), (25, 37)]])
+    # Normalised by the mean over positive windows: compare ratios.
+    np.testing.assert_allclose(got / got[0], raw / raw[0], rtol=1e-4)
+    assert w[w > 0].mean() == pytest.approx(1.0, rel=1e-5)
+    # Windows that leave the image score 0; so do those touching NaN.
+    assert w[:5].max() == 0 and w[:, -5:].max() == 0
+    d = img.copy()
+    d[24, 24] = np.nan
+    wd = fs.matching_quality(d, window=10)
+    assert wd[20:30, 20:30].max() == 0 and wd[10, 10] > 0
+    # A texture is reduced to Rec. 709 luminance.
+    rgb = np.dstack([img, img * 0.5, img * 0.25]).astype(np.float32)
+    lum = (0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]).astype(np.float32)
+    np.testing.assert_allclose(fs.matching_quality(rgb), fs.matching_quality(lum), rtol=1e-4, atol=1e-6)
+
+
+def test_matching_quality_prefers_corners_to_edges():
+    x, y = grid(40, 40)
+    edge = (x > 20).astype(np.float32)
+    corner = ((x > 20) & (y > 20)).astype(np.float32)
+    we = fs.matching_quality(np.hstack([edge, corner]).astype(np.float32), window=10)
+    assert we[21, 61] > 2 * we[10, 21]
+
+
+def test_same_result_for_any_thread_count(deformed):
+    d, t, dq, tq, _, _ = deformed
+    try:
+        fs.set_num_threads(1)
+        one = [fs.hybrid_flow(d, t, dq, tq, refine=r) for r in (False, True)] + [fs.matching_quality(d)]
+        fs.set_num_threads(2)
+        two = [fs.hybrid_flow(d, t, dq, tq, refine=r) for r in (False, True)] + [fs.matching_quality(d)]
+    finally:
+        fs.set_num_threads(0)
+    for a, b in zip(one, two):
+        assert np.array_equal(a, b)
+
+
+def test_bad_input():
+    d = shape_map((40, 40), 0)
+    t = rich((40, 40), 1)
+    with pytest.raises(ValueError, match="D_q"):
+        fs.hybrid_flow(d, t, d[:, :30], t)
+    with pytest.raises(ValueError, match="T_q"):
+        fs.hybrid_flow(d, t, d, t[:30])
+    with pytest.raises(ValueError, match="window"):
+        fs.hybrid_flow(d, t, d, t, window=41)
+    with pytest.raises(ValueError, match="window"):
+        fs.matching_quality(d, window=60)
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="fraction"):
+            fs.hybrid_flow(d, t, d, t, fraction=bad)
+    with pytest.raises(ValueError, match="shape_weight"):
+        fs.hybrid_flow(d, t, d, t, shape_weight=1.5)
+    nan = np.full_like(d, np.nan)
+    with pytest.raises(ValueError, match="D_p.*NaN"):
+        fs.hybrid_flow(nan, t, d, t)
+    with pytest.raises(ValueError, match="T_q.*NaN"):
+        fs.hybrid_flow(d, t, d, np.full_like(t, np.nan))
+    with pytest.raises(ValueError, match="image"):
+        fs.matching_quality(nan)
+    with pytest.raises(TypeError, match="D_p"):
+        fs.hybrid_flow(d.astype(np.float64), t, d, t)
+    with pytest.raises(TypeError, match="T_p"):
+        fs.hybrid_flow(d, (t * 255).astype(np.uint8), d, t)
+    with pytest.raises(ValueError, match="D_p"):
+        fs.hybrid_flow(d[None], t, d, t)
