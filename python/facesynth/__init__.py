@@ -29,6 +29,9 @@ from .mesh import map_to_mesh, texture_image
 from ._core import exr_info, read_exr, read_png, write_exr, write_png
 from .video import Frame, Video3D
 # --- flow and warping (issue 6) ---
+from .flow import hybrid_flow, matching_quality
+from .warp import backward_warp, forward_warp
+
 # --- speech (issue 7) ---
 from .audio import load_audio, read_wav, write_wav
 from .segment import AlignmentError, AlignmentWarning, Segments, align_speech
@@ -52,12 +55,16 @@ __all__ = [
     "Frame",
     "Video3D",
     "__version__",
+    "backward_warp",
     "exr_info",
     "displacement_map",
     "displacement_map_from_points",
     "fuse_maps",
     "map_to_mesh",
     "texture_image",
+    "forward_warp",
+    "hybrid_flow",
+    "matching_quality",
     "get_num_threads",
     "read_exr",
     "read_png",
