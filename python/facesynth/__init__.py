@@ -27,6 +27,8 @@ __version__: str = _core.__version__
 # --- flow and warping (issue 6) ---
 # --- speech (issue 7) ---
 # --- temporal processing (issue 5) ---
+from .filter import fill_holes, filter_video, smooth
+from .register import IcpResult, icp, register_sequence, register_video, resample_map, upper_face_mask
 # --- build (issue 4) ---
 # --- synthesis (issue 8) ---
 
@@ -34,7 +36,16 @@ __all__ = [
     "ConvergenceError",
     "Ellipsoid",
     "FormatError",
+    "IcpResult",
     "__version__",
+    "fill_holes",
+    "filter_video",
     "get_num_threads",
+    "icp",
+    "register_sequence",
+    "register_video",
+    "resample_map",
     "set_num_threads",
+    "smooth",
+    "upper_face_mask",
 ]

@@ -27,7 +27,57 @@ def ellipsoid_project(
 # --- io ---
 # --- render ---
 # --- register ---
+from typing import Any as _Any
+
+def icp_maps(
+    reference: NDArray[np.float32],
+    moving: NDArray[np.float32],
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    init: NDArray[np.float64],
+    *,
+    mask: NDArray[np.bool_] | None = None,
+    method: str = "point_to_point",
+    max_iterations: int = 50,
+    tolerance: float = 1e-6,
+    trim: float = 0.9,
+    loss: str = "l2",
+    loss_scale: float = 3.0,
+    max_distance: float = 10.0,
+) -> dict[str, _Any]: ...
+def resample_map(
+    moving: NDArray[np.float32],
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    transform: NDArray[np.float64],
+    *,
+    channels: NDArray[np.float32] | None = None,
+    tolerance: float = 1e-4,
+    max_iterations: int = 30,
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]: ...
+def map_normals(
+    map: NDArray[np.float32], ellipsoid: NDArray[np.float64], extent: tuple[float, float, float, float]
+) -> NDArray[np.float32]: ...
+
 # --- filter ---
+def smooth_stack(
+    stack: NDArray[np.float32],
+    sigma: tuple[float, float, float],
+    *,
+    weights: NDArray[np.float32] | None = None,
+    truncate: float = 4.0,
+    mode: str = "reflect",
+    min_weight: float = 0.5,
+) -> NDArray[np.float32]: ...
+def fill_holes_mls(
+    values: NDArray[np.float32],
+    *,
+    mask: NDArray[np.bool_] | None = None,
+    ring: int = 4,
+    degree: int = 2,
+    max_hole: int = 0,
+) -> tuple[NDArray[np.float32], int, int, int]: ...
+
 # --- flow ---
 # --- warp ---
 # --- texture ---

@@ -1,0 +1,525 @@
+"""Rigid registration of displacement maps (paper §3.1).
+
+:func:`icp` registers two maps of one ellipsoid grid. Its nearest-point search is a lookup in
+the reference map: a moving point is projected onto the reference grid (its parametric
+longitude and latitude), the reference map is read there, and the match is refined to the
+foot of the point on the reference's tangent plane, so an iteration costs O(points) with no
+k-d tree. :func:`register_sequence` chains frame-to-frame estimates and refines each against
+frame 0 (no drift); :func:`register_video` does that for a :class:`facesynth.Video3D`, writes
+the poses and resamples every map into the reference pose with :func:`resample_map`.
+
+Transforms follow Open3D's ``registration_icp``: the 4x4 result takes the moving map's
+points onto the reference, ``x_ref = T x_moving``. That is the rig-to-reference pose a
+:class:`~facesynth.Video3D` stores per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _core
+from .ellipsoid import Ellipsoid
+
+if TYPE_CHECKING:
+    from .video import Video3D
+
+Method = Literal["point_to_point", "point_to_plane"]
+Loss = Literal["l2", "huber", "tukey"]
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """What :func:`icp` found.
+
+    Attributes
+    ----------
+    transform : ndarray, float64, shape (4, 4)
+        Takes the moving map's points onto the reference surface (x_ref = T x_moving).
+    rms : float
+        RMS distance in mm of the kept correspondences at ``transform`` (point to the
+        reference's tangent plane).
+    iterations : int
+        Updates made.
+    converged : bool
+        Whether the last update moved no point by more than ``tolerance``.
+    inliers : int
+        Correspondences kept (after the distance gate and trimming).
+    fitness : float
+        Fraction of the moving points that found a correspondence within ``max_distance``.
+    points : int
+        Moving points taking part (in the mask, with data).
+    """
+
+    transform: NDArray[np.float64]
+    rms: float
+    iterations: int
+    converged: bool
+    inliers: int
+    fitness: float
+    points: int
+    settings: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+
+def _map(name: str, value: ArrayLike) -> NDArray[np.float32]:
+    arr = np.asarray(value)
+    if arr.ndim != 2:
+        raise ValueError(f"{name}: expected a (H, W) displacement map, got shape {arr.shape}")
+    if arr.dtype != np.float32:
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise ValueError(f"{name}: expected a float32 (H, W) map, got dtype {arr.dtype}")
+        arr = arr.astype(np.float32)
+    if np.isinf(arr).any():
+        raise ValueError(f"{name}: must not contain inf (NaN marks no data)")
+    return arr
+
+
+def _ellipsoid(value: Any) -> Ellipsoid:
+    if not isinstance(value, Ellipsoid):
+        raise ValueError(f"ellipsoid: expected a facesynth.Ellipsoid, got {type(value).__name__}")
+    return value
+
+
+def _transform(name: str, value: ArrayLike | None) -> NDArray[np.float64]:
+    if value is None:
+        return np.eye(4)
+    T = np.asarray(value, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name}: expected a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name}: must be finite, got {T.tolist()}")
+    return np.ascontiguousarray(T)
+
+
+def upper_face_mask(reference: ArrayLike, ellipsoid: Ellipsoid, *, margin: int = 2) -> NDArray[np.bool_]:
+    """The default ICP mask: the pixels with data in the rows above the nose tip.
+
+    The nose tip is the pixel of greatest height above the ellipsoid (D minus the
+    ellipsoid's own radius along that pixel's ray) within the middle half of the columns;
+    the mask keeps the rows at least ``margin`` rows above it. The lower face (mouth, jaw)
+    moves non-rigidly in speech and is left out, as in the paper.
+
+    Parameters
+    ----------
+    reference : array_like, float32, shape (H, W)
+        The reference displacement map (mm, NaN for no data).
+    ellipsoid : Ellipsoid
+        The maps' ellipsoid.
+    margin : int, optional
+        Rows between the nose tip and the mask's lowest row.
+
+    Returns
+    -------
+    ndarray, bool, shape (H, W)
+
+    Raises
+    ------
+    ValueError
+        If the map has no data in its middle columns, or the nose tip is in the top rows.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> e = Ellipsoid([0, 0, 0], np.eye(3), [75, 110, 95], extent=(-60, 60, -60, 60))
+    >>> D = np.full((6, 6), 100.0, np.float32); D[4, 3] = 120.0   # the "nose"
+    >>> upper_face_mask(D, e, margin=1)[:, 0].tolist()
+    [True, True, True, False, False, False]
+    """
+    D = _map("reference", reference)
+    e = _ellipsoid(ellipsoid)
+    h, w = D.shape
+    rays = e.rays((h, w)).astype(np.float64)
+    local = rays @ e.axes.T / e.radii
+    height = D - 1.0 / np.linalg.norm(local, axis=-1)
+    middle = np.full_like(height, np.nan)
+    middle[:, w // 4 : w - w // 4] = height[:, w // 4 : w - w // 4]
+    if not np.isfinite(middle).any():
+        raise ValueError("reference: no data in the middle columns to find the nose tip in; pass mask=")
+    tip_row = int(np.unravel_index(np.nanargmax(middle), middle.shape)[0])
+    last = tip_row - int(margin)
+    if last <= 0:
+        raise ValueError(f"reference: the nose tip was found in row {tip_row}, leaving no rows above it; pass mask=")
+    mask = np.zeros((h, w), dtype=bool)
+    mask[:last] = True
+    return mask & np.isfinite(D)
+
+
+def icp(
+    reference: ArrayLike,
+    moving: ArrayLike,
+    *,
+    ellipsoid: Ellipsoid,
+    init: ArrayLike | None = None,
+    mask: ArrayLike | None = None,
+    method: Method = "point_to_plane",
+    max_iterations: int = 50,
+    tolerance: float = 1e-6,
+    trim: float = 0.9,
+    loss: Loss = "l2",
+    loss_scale: float = 3.0,
+    max_distance: float = 10.0,
+) -> IcpResult:
+    """Rigidly registers one displacement map to another (ICP by map lookup, §3.1).
+
+    Parameters
+    ----------
+    reference : array_like, float32, shape (H, W)
+        The map registered to (mm along each ray, NaN for no data).
+    moving : array_like, float32, shape (H, W)
+        The map to move, on the same ellipsoid grid.
+    ellipsoid : Ellipsoid
+        The maps' ellipsoid (and angular extent).
+    init : array_like, shape (4, 4), optional
+        Starting estimate of the transform (default identity).
+    mask : array_like, bool, shape (H, W), optional
+        Moving pixels taking part. Default :func:`upper_face_mask` of ``reference``: the rows
+        above the nose tip.
+    method : {"point_to_plane", "point_to_point"}, optional
+        ``"point_to_plane"`` (default) minimises distances to the reference's tangent planes
+        (normals from the map's gradients) by the linearised 6x6 normal equations.
+        ``"point_to_point"`` (the paper's) solves each update in closed form (Horn's
+        quaternion method, the Kabsch solution) on pairs (point, its foot on the tangent
+        plane); it converges more slowly where the surface is smooth.
+    max_iterations : int, optional
+    tolerance : float, optional
+        Converged when an update moves no moving point by more than this (mm).
+    trim : float, optional
+        Fraction of the correspondences kept each iteration, smallest residuals first,
+        in (0, 1].
+    loss : {"l2", "huber", "tukey"}, optional
+        Weighting of the kept residuals.
+    loss_scale : float, optional
+        Huber/Tukey threshold, in robust standard deviations (1.4826 x median residual).
+    max_distance : float, optional
+        Correspondences farther apart than this (mm) are ignored.
+
+    Returns
+    -------
+    IcpResult
+
+    Raises
+    ------
+    ValueError
+        If the maps differ in shape, have no data, the mask selects no pixel with data,
+        ``init`` is not a finite rigid 4x4 matrix, or an option is out of range.
+    facesynth.ConvergenceError
+        If too few correspondences remain (the maps do not overlap or ``init`` is far off).
+
+    Examples
+    --------
+    >>> import numpy as np, facesynth
+    >>> e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [80, 100, 90], extent=(-70, 70, -60, 60))
+    >>> rays = e.rays((48, 64)).astype(np.float64)
+    >>> def head(shift):  # an ellipsoid of radii (80, 100, 90) moved by `shift`
+    ...     v, o = rays / [80, 100, 90], -np.asarray(shift) / [80, 100, 90]
+    ...     a, b, c = (v * v).sum(-1), 2 * (o * v).sum(-1), (o * o).sum() - 1
+    ...     return ((-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)).astype(np.float32)
+    >>> r = facesynth.icp(head([0, 0, 0]), head([1.0, -0.5, 2.0]), ellipsoid=e,
+    ...                   mask=np.ones((48, 64), bool))
+    >>> np.round(r.transform[:3, 3], 2).tolist(), r.converged
+    ([-1.0, 0.5, -2.0], True)
+    """
+    e = _ellipsoid(ellipsoid)
+    ref = _map("reference", reference)
+    mov = _map("moving", moving)
+    if ref.shape != mov.shape:
+        raise ValueError(f"moving: expected the shape of reference {ref.shape}, got {mov.shape}")
+    T0 = _transform("init", init)
+    if mask is None:
+        if not np.isfinite(ref).any():
+            raise ValueError("reference: has no finite value (all NaN)")
+        m = upper_face_mask(ref, e)
+    else:
+        m = np.asarray(mask)
+        if m.dtype != np.bool_:
+            raise ValueError(f"mask: expected a boolean (H, W) array, got dtype {m.dtype}")
+        if m.shape != ref.shape:
+            raise ValueError(f"mask: expected shape {ref.shape}, got {m.shape}")
+        if not m.any():
+            raise ValueError("mask: selects no pixels")
+    if not (isinstance(max_iterations, (int, np.integer)) and max_iterations >= 1):
+        raise ValueError(f"max_iterations: expected an integer >= 1, got {max_iterations!r}")
+    for name, value in (("tolerance", tolerance), ("loss_scale", loss_scale), ("max_distance", max_distance)):
+        if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    if not (isinstance(trim, (int, float, np.floating)) and 0 < trim <= 1):
+        raise ValueError(f"trim: expected a fraction in (0, 1], got {trim!r}")
+    out = _core.icp_maps(
+        ref,
+        mov,
+        e.packed(),
+        e.extent_radians,
+        T0,
+        mask=np.ascontiguousarray(m),
+        method=method,
+        max_iterations=int(max_iterations),
+        tolerance=float(tolerance),
+        trim=float(trim),
+        loss=loss,
+        loss_scale=float(loss_scale),
+        max_distance=float(max_distance),
+    )
+    settings = {
+        "method": method,
+        "max_iterations": int(max_iterations),
+        "tolerance": float(tolerance),
+        "trim": float(trim),
+        "loss": loss,
+        "loss_scale": float(loss_scale),
+        "max_distance": float(max_distance),
+    }
+    return IcpResult(
+        transform=out["transform"],
+        rms=float(out["rms"]),
+        iterations=int(out["iterations"]),
+        converged=bool(out["converged"]),
+        inliers=int(out["inliers"]),
+        fitness=float(out["fitness"]),
+        points=int(out["points"]),
+        settings=settings,
+    )
+
+
+def resample_map(
+    moving: ArrayLike,
+    transform: ArrayLike,
+    *,
+    ellipsoid: Ellipsoid,
+    channels: ArrayLike | None = None,
+    tolerance: float = 1e-4,
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+    """Re-expresses a frame's map in the reference pose (the ellipsoid moved by the pose).
+
+    Each reference pixel's ray is carried into the frame by the inverse of ``transform``
+    and marched (secant steps on the distance along the ray) to where it meets the frame's
+    surface ``c + D v``; no mesh is built. The new D is the distance along the reference ray,
+    and ``channels`` (confidence, texture) are read bilinearly where the ray meets the
+    surface. Rays that meet no data give NaN.
+
+    Parameters
+    ----------
+    moving : array_like, float32, shape (H, W)
+        The frame's displacement map.
+    transform : array_like, shape (4, 4)
+        Takes the frame's points to the reference (an :func:`icp` result, or a video's pose).
+    ellipsoid : Ellipsoid
+    channels : array_like, float32, shape (H, W, C), optional
+        Per-pixel values to carry along (NaN-aware bilinear reads).
+    tolerance : float, optional
+        How close (mm) the ray's point must come to the surface.
+
+    Returns
+    -------
+    D : ndarray, float32, shape (H, W)
+    channels : ndarray, float32, shape (H, W, C), or None
+
+    Raises
+    ------
+    ValueError
+        If shapes disagree or ``transform`` is not a finite rigid 4x4 matrix.
+
+    Examples
+    --------
+    >>> import numpy as np, facesynth
+    >>> e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [90, 90, 90], extent=(-60, 60, -45, 45))
+    >>> D = np.full((4, 6), 90.0, np.float32)     # a sphere about the centre ...
+    >>> c, s = np.cos(0.1), np.sin(0.1)
+    >>> T = np.eye(4); T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    >>> out, _ = facesynth.resample_map(D, T, ellipsoid=e)   # ... is unchanged by rotation
+    >>> bool(np.allclose(out[:, 1:-1], 90.0))                 # (edge rays leave the map)
+    True
+    """
+    e = _ellipsoid(ellipsoid)
+    mov = _map("moving", moving)
+    T = _transform("transform", transform)
+    ch = None
+    if channels is not None:
+        ch = np.asarray(channels, dtype=np.float32)
+        if ch.ndim != 3 or ch.shape[:2] != mov.shape:
+            raise ValueError(f"channels: expected shape ({mov.shape[0]}, {mov.shape[1]}, C), got {ch.shape}")
+    return _core.resample_map(mov, e.packed(), e.extent_radians, T, channels=ch, tolerance=float(tolerance))
+
+
+def register_sequence(
+    maps: Sequence[ArrayLike] | NDArray[np.float32],
+    *,
+    ellipsoid: Ellipsoid,
+    mask: ArrayLike | None = None,
+    refine: bool = True,
+    progress: Callable[[int], None] | None = None,
+    **icp_options: Any,
+) -> tuple[NDArray[np.float64], list[IcpResult]]:
+    """Poses of a sequence of maps relative to the first: chained, then refined (§3.1).
+
+    Frame t is registered to frame t-1 starting from the previous step's motion, the steps
+    are chained, ``T_{0,t} = T_{0,t-1} T_{t-1,t}``, and the chained estimate starts a direct
+    registration of frame t to frame 0, so that errors do not add up along the sequence.
+
+    Parameters
+    ----------
+    maps : sequence of (H, W) float32 arrays, or an array (T, H, W)
+        Displacement maps on one ellipsoid grid; the first is the reference.
+    ellipsoid : Ellipsoid
+    mask : array_like, bool, shape (H, W), optional
+        Pixels of each moving map taking part; default :func:`upper_face_mask` of the first
+        map (the same rows for every frame).
+    refine : bool, optional
+        Register each frame directly to frame 0 after chaining (default True).
+    progress : callable, optional
+        Called with the index of each frame done.
+    **icp_options
+        Passed to :func:`icp` (method, trim, max_iterations, ...).
+
+    Returns
+    -------
+    poses : ndarray, float64, shape (T, 4, 4)
+        ``poses[t]`` takes frame t's points to frame 0's; ``poses[0]`` is the identity.
+    results : list of IcpResult
+        The final registration of each frame (``results[0]`` is frame 0 against itself).
+
+    Raises
+    ------
+    ValueError
+        If there are no maps, shapes differ, or an option is invalid.
+
+    Examples
+    --------
+    >>> import numpy as np, facesynth
+    >>> e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [80, 100, 90], extent=(-70, 70, -60, 60))
+    >>> rays = e.rays((32, 48)).astype(np.float64)
+    >>> def head(z):
+    ...     v, o = rays / [80, 100, 90], -np.array([0, 0, z]) / [80, 100, 90]
+    ...     a, b, c = (v * v).sum(-1), 2 * (o * v).sum(-1), (o * o).sum() - 1
+    ...     return ((-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)).astype(np.float32)
+    >>> poses, _ = facesynth.register_sequence([head(0), head(0.5), head(1.0)], ellipsoid=e,
+    ...                                        mask=np.ones((32, 48), bool))
+    >>> np.round(poses[:, 2, 3], 2).tolist()
+    [0.0, -0.5, -1.0]
+    """
+    e = _ellipsoid(ellipsoid)
+    frames = [_map(f"maps[{i}]", m) for i, m in enumerate(maps)]
+    if not frames:
+        raise ValueError("maps: expected at least one map")
+    shape = frames[0].shape
+    for i, f in enumerate(frames):
+        if f.shape != shape:
+            raise ValueError(f"maps[{i}]: expected shape {shape} (that of maps[0]), got {f.shape}")
+    reference = frames[0]
+    if mask is None:
+        if not np.isfinite(reference).any():
+            raise ValueError("maps[0]: has no finite value (all NaN)")
+        mask = upper_face_mask(reference, e)
+    poses = np.zeros((len(frames), 4, 4))
+    poses[0] = np.eye(4)
+    results = [icp(reference, reference, ellipsoid=e, mask=mask, **icp_options)]
+    results[0] = IcpResult(np.eye(4), results[0].rms, 0, True, results[0].inliers, results[0].fitness,
+                           results[0].points, results[0].settings)
+    if progress is not None:
+        progress(0)
+    step = np.eye(4)
+    for t in range(1, len(frames)):
+        # Frame to frame, starting from the previous step's motion (heads move smoothly).
+        local = icp(frames[t - 1], frames[t], ellipsoid=e, mask=mask, init=step, **icp_options)
+        step = local.transform
+        chained = poses[t - 1] @ step
+        if refine:
+            result = icp(reference, frames[t], ellipsoid=e, mask=mask, init=chained, **icp_options)
+            poses[t] = result.transform
+        else:
+            result, poses[t] = local, chained
+        results.append(result)
+        if progress is not None:
+            progress(t)
+    return poses, results
+
+
+def register_video(
+    video: Video3D,
+    *,
+    mask: ArrayLike | None = None,
+    reference: int = 0,
+    resample: bool = True,
+    progress: bool = False,
+    **icp_options: Any,
+) -> list[IcpResult]:
+    """Registers every frame of a 3D video to its first, writes the poses and resamples.
+
+    Runs :func:`register_sequence` on the stored maps, composes the result with any pose
+    already stored (so running it twice is harmless), writes each frame's rig-to-reference
+    pose to meta.json and, with ``resample``, replaces every frame's D, W and texture by
+    their values in the reference pose (:func:`resample_map`). Everything is committed in
+    one atomic batch with a provenance entry; an exception leaves the video as it was.
+
+    Parameters
+    ----------
+    video : Video3D
+    mask : array_like, bool, shape (H, W), optional
+        Default :func:`upper_face_mask` of the reference frame.
+    reference : int, optional
+        Must be 0 (the paper registers to the first frame); reserved.
+    resample : bool, optional
+        Resample the maps into the reference pose (default True).
+    progress : bool, optional
+        Show a progress bar (tqdm) on stderr.
+    **icp_options
+        Passed to :func:`icp`.
+
+    Returns
+    -------
+    list of IcpResult
+        Per frame, its registration to the reference.
+
+    Raises
+    ------
+    ValueError
+        If the video has no frames, or as :func:`icp`.
+    """
+    if reference != 0:
+        raise ValueError(f"reference: only frame 0 is supported, got {reference!r}")
+    n = len(video)
+    if n == 0:
+        raise ValueError(f"video: {video.path} has no frames")
+    e = video.ellipsoid
+    maps = [video.displacement(i) for i in range(n)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=2 * n if resample else n, desc="register", unit="frame")
+    poses, results = register_sequence(
+        maps, ellipsoid=e, mask=mask, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
+    )
+    old = video.poses
+    new = np.array([poses[t] @ old[t] for t in range(n)])
+    with video.batch():
+        if resample:
+            for t in range(1, n):
+                W = np.nan_to_num(video.confidence(t), nan=0.0)
+                channels = np.concatenate([W[..., None], video.texture(t)], axis=-1).astype(np.float32)
+                D, ch = resample_map(maps[t], poses[t], ellipsoid=e, channels=channels)
+                assert ch is not None
+                W2 = np.where(np.isfinite(D), np.clip(np.nan_to_num(ch[..., 0], nan=0.0), 0.0, 1.0), 0.0)
+                video.write_frame(t, D, W2.astype(np.float32), ch[..., 1:], pose=new[t])
+                if bar:
+                    bar.update(1)
+            if bar:
+                bar.update(1)
+        video.set_poses(new)
+        rms = [r.rms for r in results[1:]] or [0.0]
+        video.add_provenance(
+            "register",
+            settings={**(results[-1].settings if results else {}), "resampled": bool(resample),
+                      "mask": "given" if mask is not None else "upper_face_mask"},
+            inputs=[str(video.path)],
+            rms_mm_median=float(np.median(rms)),
+            rms_mm_max=float(np.max(rms)),
+            converged=int(sum(r.converged for r in results)),
+        )
+    if bar:
+        bar.close()
+    return results
