@@ -61,9 +61,9 @@ impl Default for IcpParams {
         IcpParams {
             method: Method::PointToPlane,
             max_iterations: 50,
-            tolerance: 1e-6,
-            trim: 0.9,
-            loss: Loss::L2,
+            tolerance: 1e-4,
+            trim: 1.0,
+            loss: Loss::Huber(3.0),
             max_distance: 10.0,
         }
     }

@@ -158,9 +158,9 @@ def icp(
     mask: ArrayLike | None = None,
     method: Method = "point_to_plane",
     max_iterations: int = 50,
-    tolerance: float = 1e-6,
-    trim: float = 0.9,
-    loss: Loss = "l2",
+    tolerance: float = 1e-4,
+    trim: float = 1.0,
+    loss: Loss = "huber",
     loss_scale: float = 3.0,
     max_distance: float = 10.0,
 ) -> IcpResult:
@@ -190,9 +190,11 @@ def icp(
         Converged when an update moves no moving point by more than this (mm).
     trim : float, optional
         Fraction of the correspondences kept each iteration, smallest residuals first,
-        in (0, 1].
-    loss : {"l2", "huber", "tukey"}, optional
-        Weighting of the kept residuals.
+        in (0, 1]. Default 1: on measurement noise, trimming biases the pose (it cuts the
+        tails unevenly over the face); use it for gross outliers.
+    loss : {"huber", "l2", "tukey"}, optional
+        Weighting of the kept residuals; Huber (default) keeps all the data while capping
+        the pull of outliers.
     loss_scale : float, optional
         Huber/Tukey threshold, in robust standard deviations (1.4826 x median residual).
     max_distance : float, optional

@@ -56,8 +56,8 @@ fn to_array(t: &Transform) -> Array2<f64> {
 /// dict
 ///     transform (4, 4) float64, rms, iterations, converged, inliers, fitness, points.
 #[pyfunction]
-#[pyo3(signature = (reference, moving, ellipsoid, extent, init, *, mask=None, method="point_to_point",
-    max_iterations=50, tolerance=1e-6, trim=0.9, loss="l2", loss_scale=3.0, max_distance=10.0))]
+#[pyo3(signature = (reference, moving, ellipsoid, extent, init, *, mask=None, method="point_to_plane",
+    max_iterations=50, tolerance=1e-4, trim=1.0, loss="huber", loss_scale=3.0, max_distance=10.0))]
 #[allow(clippy::too_many_arguments)]
 fn icp_maps<'py>(
     py: Python<'py>,

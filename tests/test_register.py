@@ -1,0 +1,234 @@
+"""Registration (§3.1): map-lookup ICP against the true poses of a ray-cast head, side by side
+with Open3D and OpenCV; resampling into the reference pose against ray-cast truth; no drift
+over a long sequence; bad input; thread-count independence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import temporal_truth as tt
+
+import facesynth
+
+SHAPE = (192, 256)
+NOISE = 0.3  # mm, per pixel, in both maps
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    """Five (reference, moving, true transform) triples: noisy maps with holes."""
+    e = tt.ellipsoid()
+    rng = np.random.default_rng(1)
+    D0 = tt.cast(np.eye(4), SHAPE)
+    out = []
+    for _ in range(5):
+        M = tt.pose(rng.uniform(1, 3), rng.normal(size=3), rng.uniform(-2, 2, 3))
+        D1 = tt.cast(M, SHAPE)
+        out.append((tt.noisy(D0, rng, sigma=NOISE), tt.noisy(D1, rng, sigma=NOISE), np.linalg.inv(M)))
+    return e, out
+
+
+def errors(transforms, pairs):
+    rot = [tt.rotation_error_deg(T, truth) for T, (_, _, truth) in zip(transforms, pairs)]
+    tra = [tt.translation_error(T, truth) for T, (_, _, truth) in zip(transforms, pairs)]
+    return float(np.median(rot)), float(np.median(tra))
+
+
+@pytest.fixture(scope="module")
+def ours(pairs):
+    e, ps = pairs
+    return [facesynth.icp(a, b, ellipsoid=e) for a, b, _ in ps]
+
+
+def test_accuracy_against_true_poses(pairs, ours):
+    _, ps = pairs
+    rot, tra = errors([r.transform for r in ours], ps)
+    assert rot <= 0.05, f"median rotation error {rot:.4f} deg"
+    assert tra <= 0.1, f"median translation error {tra:.4f} mm"
+    for r in ours:
+        assert r.converged
+        # Both maps carry NOISE: the residual of a right registration is about sqrt(2) NOISE
+        # (less the trimmed tail), and it is near the noise level, not above it.
+        assert NOISE <= r.rms <= 1.5 * NOISE, r.rms
+        assert r.fitness > 0.9
+
+
+def _clouds(e, reference, moving):
+    import open3d as o3d
+
+    mask = facesynth.upper_face_mask(reference, e)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tt.points(moving, e, mask)))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tt.points(reference, e)))
+    return src, dst
+
+
+def test_at_least_as_good_as_open3d(pairs, ours):
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    e, ps = pairs
+    crit = reg.ICPConvergenceCriteria(max_iteration=50, relative_fitness=1e-9, relative_rmse=1e-9)
+    ps = ps[:3]  # Open3D's point-to-point takes seconds per pair
+    plane, point = [], []
+    for a, b, _ in ps:
+        src, dst = _clouds(e, a, b)
+        dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8.0, max_nn=30))
+        plane.append(reg.registration_icp(src, dst, 5.0, np.eye(4), reg.TransformationEstimationPointToPlane(), crit).transformation)
+        point.append(reg.registration_icp(src, dst, 5.0, np.eye(4), reg.TransformationEstimationPointToPoint(), crit).transformation)
+    our_rot, our_tra = errors([r.transform for r in ours[:3]], ps)
+    for name, found in (("point_to_plane", plane), ("point_to_point", point)):
+        rot, tra = errors(found, ps)
+        assert our_rot <= rot and our_tra <= tra, f"Open3D {name}: {rot:.4f} deg {tra:.4f} mm vs ours {our_rot:.4f} deg {our_tra:.4f} mm"
+    # Our point-to-point (the paper's) against Open3D's, at equal iterations.
+    p2p = [facesynth.icp(a, b, ellipsoid=e, method="point_to_point").transform for a, b, _ in ps]
+    assert errors(p2p, ps)[0] <= errors(point, ps)[0]
+
+
+def test_at_least_as_good_as_opencv(pairs, ours):
+    import cv2
+
+    e, ps = pairs
+    found = []
+    for a, b, _ in ps[:3]:  # OpenCV's ICP takes seconds per pair
+        mask = facesynth.upper_face_mask(a, e)
+        src = tt.points(b, e, mask).astype(np.float32)[::2]
+        dst = tt.points(a, e).astype(np.float32)[::2]
+        _, src_n = cv2.ppf_match_3d.computeNormalsPC3d(src, 12, False, (0.0, 0.0, 0.0))
+        _, dst_n = cv2.ppf_match_3d.computeNormalsPC3d(dst, 12, False, (0.0, 0.0, 0.0))
+        icp = cv2.ppf_match_3d_ICP(50, 1e-6, 2.5, 4)
+        status, _, pose = icp.registerModelToScene(src_n, dst_n)
+        assert status == 0
+        found.append(pose)
+    rot, tra = errors(found, ps[:3])
+    our_rot, our_tra = errors([r.transform for r in ours[:3]], ps[:3])
+    # Translations of both are at the noise limit (~0.02 mm): equal within 5% counts.
+    assert our_rot <= rot and our_tra <= 1.05 * tra, f"OpenCV: {rot:.4f} deg {tra:.4f} mm vs ours {our_rot:.4f} deg {our_tra:.4f} mm"
+
+
+def test_robust_losses_and_trim_also_register(pairs):
+    e, ps = pairs
+    a, b, truth = ps[0]
+    # Gross outliers: a patch of the forehead pushed out by 4 mm (hair, a hand).
+    b = b.copy()
+    b[20:45, 100:150] += 4.0
+    for options in ({"loss": "tukey"}, {"loss": "huber", "trim": 0.8}, {"loss": "l2", "max_distance": 2.0}):
+        r = facesynth.icp(a, b, ellipsoid=e, **options)
+        assert tt.rotation_error_deg(r.transform, truth) < 0.2, options
+        assert tt.translation_error(r.transform, truth) < 0.3, options
+
+
+def test_default_mask_is_the_rows_above_the_nose_tip():
+    e = tt.ellipsoid()
+    D = tt.cast(np.eye(4), SHAPE)
+    mask = facesynth.upper_face_mask(D, e)
+    # The nose tip as the mesh knows it: its most forward vertex.
+    mesh = tt.head()
+    tip = mesh.vertices[np.argmax(mesh.vertices[:, 2])]
+    tip_row = e.project(tip[None], SHAPE)[0, 1]
+    rows = np.flatnonzero(mask.any(axis=1))
+    assert rows[0] == 0 and tip_row - 6 <= rows[-1] < tip_row
+    assert not mask[int(np.ceil(tip_row)) :].any()
+    assert (mask <= np.isfinite(D)).all()
+
+
+def test_resample_into_the_reference_pose_matches_truth():
+    e = tt.ellipsoid()
+    shape = (96, 128)
+    D0, mat0 = tt.cast(np.eye(4), shape, material=True)
+    M = tt.pose(3.0, [0.2, 1.0, -0.3], [2.0, -1.5, 1.0])
+    D1, mat1 = tt.cast(M, shape, material=True)
+    D, ch = facesynth.resample_map(D1, np.linalg.inv(M), ellipsoid=e, channels=mat1)
+    assert ch is not None
+    both = np.isfinite(D) & np.isfinite(D0)
+    assert both.mean() > 0.95
+    # Away from the map's edge (where rays leave the moved frame's coverage).
+    inner = both.copy()
+    inner[:4], inner[-4:], inner[:, :4], inner[:, -4:] = False, False, False, False
+    err = np.abs(D - D0)[inner]
+    assert np.sqrt(np.mean(err**2)) < 0.02 and np.percentile(err, 99) < 0.1
+    # Texture-like channels: the head-frame point each reference ray sees.
+    cerr = np.linalg.norm(ch - mat0, axis=-1)[inner & np.isfinite(ch).all(-1)]
+    assert np.median(cerr) < 0.05 and np.percentile(cerr, 95) < 0.3
+
+
+def test_no_drift_over_200_frames():
+    e = tt.ellipsoid()
+    shape = (64, 80)
+    rng = np.random.default_rng(7)
+    # A head swaying about its rest pose (a mean-reverting random walk), as in speech:
+    # ~0.2 deg and 0.15 mm a frame, up to a few degrees and millimetres in all.
+    motions = [np.eye(4)]
+    rot, shift = np.zeros(3), np.zeros(3)
+    for _ in range(199):
+        rot = 0.97 * rot + rng.normal(0, 0.2, 3)
+        shift = 0.97 * shift + rng.normal(0, 0.15, 3)
+        motions.append(tt.pose(np.linalg.norm(rot), rot + 1e-12, shift))
+    maps = np.stack([tt.noisy(tt.cast(M, shape), rng, sigma=NOISE, holes=2) for M in motions])
+    mask = facesynth.upper_face_mask(maps[0], e)
+    poses, results = facesynth.register_sequence(maps, ellipsoid=e, mask=mask)
+    chained, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask, refine=False)
+    truth = [np.linalg.inv(M) for M in motions]
+    rot = np.array([tt.rotation_error_deg(P, T) for P, T in zip(poses, truth)])
+    rot_chained = np.array([tt.rotation_error_deg(P, T) for P, T in zip(chained, truth)])
+    tra = np.array([tt.translation_error(P, T) for P, T in zip(poses, truth)])
+    assert np.array_equal(poses[0], np.eye(4)) and len(results) == 200
+    # Refined poses do not drift: the last 50 frames are as good as the first 50.
+    assert np.median(rot[-50:]) <= 1.5 * np.median(rot[1:51]) + 0.01
+    assert np.median(tra[-50:]) <= 1.5 * np.median(tra[1:51]) + 0.01
+    # At this low resolution a frame's error is noise-limited; it stays bounded.
+    assert rot.max() < 0.5 and tra.max() < 0.5
+    # Chaining alone does drift; refinement removes it.
+    assert np.median(rot_chained[-50:]) > np.median(rot[-50:])
+
+
+def test_bad_input():
+    e = tt.ellipsoid()
+    D = tt.cast(np.eye(4), (32, 40))
+    with pytest.raises(ValueError, match="moving"):
+        facesynth.icp(D, D[:, :30], ellipsoid=e)
+    with pytest.raises(ValueError, match="all NaN"):
+        facesynth.icp(np.full_like(D, np.nan), D, ellipsoid=e)
+    with pytest.raises(ValueError, match="all NaN"):
+        facesynth.icp(D, np.full_like(D, np.nan), ellipsoid=e, mask=np.ones(D.shape, bool))
+    with pytest.raises(ValueError, match="mask"):
+        facesynth.icp(D, D, ellipsoid=e, mask=np.zeros(D.shape, bool))
+    with pytest.raises(ValueError, match="mask"):
+        facesynth.icp(D, D, ellipsoid=e, mask=np.ones((3, 3), bool))
+    bad = np.eye(4)
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="init"):
+        facesynth.icp(D, D, ellipsoid=e, init=bad)
+    with pytest.raises(ValueError, match="init"):
+        facesynth.icp(D, D, ellipsoid=e, init=np.diag([2.0, 1, 1, 1]))
+    with pytest.raises(ValueError, match="method"):
+        facesynth.icp(D, D, ellipsoid=e, method="nearest")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="trim"):
+        facesynth.icp(D, D, ellipsoid=e, trim=0.0)
+    with pytest.raises(ValueError, match="reference"):
+        facesynth.icp(D.astype(np.int32), D, ellipsoid=e)
+    with pytest.raises(ValueError, match="ellipsoid"):
+        facesynth.icp(D, D, ellipsoid=e.packed())  # type: ignore[arg-type]
+    far = tt.pose(0, [0, 0, 1], [0, 0, 50])
+    with pytest.raises(facesynth.ConvergenceError):
+        facesynth.icp(D, D, ellipsoid=e, init=far, max_distance=2.0)
+    with pytest.raises(ValueError, match="transform"):
+        facesynth.resample_map(D, np.full((4, 4), np.inf), ellipsoid=e)
+    with pytest.raises(ValueError, match="maps"):
+        facesynth.register_sequence([], ellipsoid=e)
+
+
+def test_bitwise_identical_for_any_thread_count(pairs):
+    e, ps = pairs
+    a, b, truth = ps[1]
+    outs = []
+    try:
+        for n in (1, 2):
+            facesynth.set_num_threads(n)
+            r = facesynth.icp(a, b, ellipsoid=e)
+            r2 = facesynth.icp(a, b, ellipsoid=e, method="point_to_point", loss="tukey")
+            D, ch = facesynth.resample_map(b, r.transform, ellipsoid=e, channels=np.dstack([a, b, a]))
+            outs.append((r.transform, r.rms, r2.transform, D, ch))
+    finally:
+        facesynth.set_num_threads(0)
+    for x, y in zip(*outs):
+        assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
