@@ -199,17 +199,30 @@ pub fn smooth(
     let ky = gaussian_kernel(params.sigma[1], params.truncate);
     let kx = gaussian_kernel(params.sigma[2], params.truncate);
 
-    // Mean of the finite values, by rows in order (deterministic).
-    let row_sums: Vec<(f64, usize)> = stack
+    // Mean of the values that carry weight, by frames in order (deterministic).
+    let frame_sums: Vec<(f64, usize)> = stack
         .axis_iter(Axis(0))
         .into_par_iter()
-        .map(|f| f.iter().filter(|v| v.is_finite()).fold((0.0, 0), |(s, n), &v| (s + v as f64, n + 1)))
+        .enumerate()
+        .map(|(t, f)| {
+            let mut acc = (0.0, 0);
+            match &weights {
+                None => f.iter().filter(|v| v.is_finite()).for_each(|&v| acc = (acc.0 + v as f64, acc.1 + 1)),
+                Some(w) => Zip::from(&f).and(w.index_axis(Axis(0), t)).for_each(|&v, &w| {
+                    if v.is_finite() && w > 0.0 {
+                        acc = (acc.0 + v as f64, acc.1 + 1);
+                    }
+                }),
+            }
+            acc
+        })
         .collect();
-    let (sum, count) = row_sums.iter().fold((0.0, 0), |(s, n), &(a, b)| (s + a, n + b));
-    if count == 0 {
-        return Err(Error::invalid("stack", "has no finite value (all NaN)"));
+    let (sum, used) = frame_sums.iter().fold((0.0, 0), |(s, n), &(a, b)| (s + a, n + b));
+    let count = stack.iter().filter(|v| v.is_finite()).count();
+    if used == 0 {
+        return Err(Error::invalid("stack", "has no finite value with weight > 0 (all NaN)"));
     }
-    let offset = (sum / count as f64) as f32;
+    let offset = (sum / used as f64) as f32;
     let nan_aware = weights.is_some() || count < dim.0 * dim.1 * dim.2;
 
     let mut num = Array3::<f32>::zeros(dim);

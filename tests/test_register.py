@@ -232,3 +232,70 @@ def test_bitwise_identical_for_any_thread_count(pairs):
         facesynth.set_num_threads(0)
     for x, y in zip(*outs):
         assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+
+
+def _colour(material):
+    m = material.astype(np.float64)
+    return np.stack([0.5 + 0.3 * np.sin(m[..., 0] / 17.0), 0.4 + 0.2 * np.cos(m[..., 1] / 13.0),
+                     0.3 + 0.1 * np.sin(m[..., 2] / 7.0)], axis=-1).astype(np.float32)
+
+
+def make_video(folder, motions, shape=(96, 128), noise=NOISE, seed=5):
+    """A 3D video of the head under ``motions``, as the build stage would leave it."""
+    e = tt.ellipsoid()
+    rng = np.random.default_rng(seed)
+    video = facesynth.Video3D.create(folder, ellipsoid=e, shape=shape, fps=25.0)
+    with video.batch():
+        for i, M in enumerate(motions):
+            D, material = tt.cast(M, shape, material=True)
+            D = tt.noisy(D, rng, sigma=noise, holes=3)
+            W = np.isfinite(D).astype(np.float32)
+            tex = _colour(material)
+            tex[~np.isfinite(D)] = np.nan
+            video.write_frame(i, D, W, tex)
+    return facesynth.Video3D.load(folder)
+
+
+def test_register_video_writes_poses_and_resamples(tmp_path):
+    motions = [np.eye(4), tt.pose(1.5, [0, 1, 0.2], [1.0, -0.5, 0.8]), tt.pose(2.5, [0.3, 1, 0], [-1.0, 0.5, 1.5])]
+    video = make_video(tmp_path / "clip", motions)
+    results = facesynth.register_video(video)
+    assert len(results) == 3
+    video = facesynth.Video3D.load(tmp_path / "clip")
+    D0, mat0 = tt.cast(np.eye(4), video.shape, material=True)
+    for t, M in enumerate(motions):
+        # Rig to reference: the inverse of the head's motion.
+        assert tt.rotation_error_deg(video.pose(t), np.linalg.inv(M)) < 0.2
+        assert tt.translation_error(video.pose(t), np.linalg.inv(M)) < 0.2
+        D = video.displacement(t)
+        both = np.isfinite(D) & np.isfinite(D0)
+        both[:, :6] = both[:, -6:] = False
+        err = (D - D0)[both]
+        assert both.mean() > 0.8 and np.sqrt(np.mean(err**2)) < 1.5 * NOISE  # the noise, not the motion
+        tex = video.texture(t)
+        ok = both & np.isfinite(tex).all(-1)
+        assert np.median(np.abs(tex - _colour(mat0))[ok]) < 0.01
+        assert np.array_equal(video.confidence(t) == 0, ~np.isfinite(D))
+    entry = video.provenance[-1]
+    assert entry["stage"] == "register" and entry["settings"]["method"] == "point_to_plane"
+    assert entry["rms_mm_median"] < 1.5 * NOISE
+
+
+def test_register_command_and_atomicity(tmp_path):
+    from facesynth.cli import main
+
+    motions = [np.eye(4), tt.pose(1.0, [0, 1, 0], [0.5, 0, 0])]
+    video = make_video(tmp_path / "clip", motions, shape=(64, 80))
+    before = (tmp_path / "clip" / "meta.json").read_text()
+    frame_before = video.displacement(1)
+    np.save(tmp_path / "none.npy", np.zeros(video.shape, bool))
+    assert main(["register", str(tmp_path / "clip"), "--mask", str(tmp_path / "none.npy"), "--quiet"]) == 2
+    assert (tmp_path / "clip" / "meta.json").read_text() == before
+    assert np.array_equal(facesynth.Video3D.load(tmp_path / "clip").displacement(1), frame_before, equal_nan=True)
+    assert main(["register", str(tmp_path / "clip"), "--quiet"]) == 0
+    video = facesynth.Video3D.load(tmp_path / "clip")
+    assert tt.translation_error(video.pose(1), np.linalg.inv(motions[1])) < 0.3
+    # Registering again changes (almost) nothing: the maps are already in the reference pose.
+    facesynth.register_video(video)
+    again = facesynth.Video3D.load(tmp_path / "clip")
+    assert tt.translation_error(again.pose(1), video.pose(1)) < 0.05

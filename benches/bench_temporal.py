@@ -1,0 +1,186 @@
+"""Temporal processing benchmark: facesynth's ICP, smoothing and hole filling side by side with
+what a user would otherwise pick (Open3D, OpenCV, scipy, scikit-image). Plain script:
+
+    PYTHONPATH=python python benches/bench_temporal.py [--quick]
+
+Prints a table of times and ratios (theirs / ours: > 1 means facesynth is faster).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+import temporal_truth as tt  # noqa: E402
+
+import facesynth  # noqa: E402
+
+
+def best_of(fn, repeat):
+    times = []
+    out = None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def row(table, task, ours_name, ours_t, rivals):
+    table.append((task, ours_name, ours_t, None))
+    for name, t in rivals:
+        table.append((task, name, t, t / ours_t))
+
+
+def bench_icp(table, quick):
+    import cv2
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    e = tt.ellipsoid()
+    shape = (200, 256) if quick else (400, 512)
+    rng = np.random.default_rng(0)
+    D0 = tt.noisy(tt.cast(np.eye(4), shape), rng, sigma=0.3)
+    M = tt.pose(2.0, [0.2, 1.0, 0.1], [1.0, -1.0, 1.5])
+    D1 = tt.noisy(tt.cast(M, shape), rng, sigma=0.3)
+    mask = facesynth.upper_face_mask(D0, e)
+    n_points = int((mask & np.isfinite(D1)).sum())
+    iters = 30
+    task = f"ICP, {n_points // 1000}k points, {iters} iterations"
+    t_pl, r = best_of(lambda: facesynth.icp(D0, D1, ellipsoid=e, mask=mask, max_iterations=iters, tolerance=0.0), 3)
+    assert r.iterations == iters
+    t_pp, _ = best_of(
+        lambda: facesynth.icp(D0, D1, ellipsoid=e, mask=mask, max_iterations=iters, tolerance=0.0, method="point_to_point"), 3
+    )
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tt.points(D1, e, mask)))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tt.points(D0, e)))
+    crit = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=iters)
+    t_normals, _ = best_of(lambda: dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8.0, max_nn=30)), 2)
+    t_o3d_pl, _ = best_of(
+        lambda: reg.registration_icp(src, dst, 5.0, np.eye(4), reg.TransformationEstimationPointToPlane(), crit), 2
+    )
+    t_o3d_pp, _ = best_of(
+        lambda: reg.registration_icp(src, dst, 5.0, np.eye(4), reg.TransformationEstimationPointToPoint(), crit), 2
+    )
+    s32 = tt.points(D1, e, mask).astype(np.float32)
+    d32 = tt.points(D0, e).astype(np.float32)
+    _, s_n = cv2.ppf_match_3d.computeNormalsPC3d(s32, 12, False, (0.0, 0.0, 0.0))
+    _, d_n = cv2.ppf_match_3d.computeNormalsPC3d(d32, 12, False, (0.0, 0.0, 0.0))
+    cv_icp = cv2.ppf_match_3d_ICP(iters, 0.0, 2.5, 1)
+    t_cv, _ = best_of(lambda: cv_icp.registerModelToScene(s_n, d_n), 1)
+    row(
+        table,
+        task,
+        "facesynth point_to_plane (normals included)",
+        t_pl,
+        [
+            ("Open3D point_to_plane (normals excluded)", t_o3d_pl),
+            ("Open3D point_to_plane + estimate_normals", t_o3d_pl + t_normals),
+            ("OpenCV ppf_match_3d_ICP (point-to-plane)", t_cv),
+        ],
+    )
+    row(table, task, "facesynth point_to_point", t_pp, [("Open3D point_to_point", t_o3d_pp)])
+
+
+def bench_smooth(table, quick):
+    import cv2
+    from scipy import ndimage
+
+    shape = (10, 256, 256) if quick else (50, 512, 512)
+    rng = np.random.default_rng(1)
+    stack = (100 + rng.normal(0, 0.5, shape)).astype(np.float32)
+    holed = stack.copy()
+    holed[rng.random(shape) < 0.05] = np.nan
+    sigma = (1.0, 1.5, 1.5)
+    task = f"smooth {shape} float32, sigma {sigma}"
+    t_nan, _ = best_of(lambda: facesynth.smooth(holed, sigma=sigma), 3)
+    t_clean, _ = best_of(lambda: facesynth.smooth(stack, sigma=sigma), 3)
+    t_scipy, _ = best_of(lambda: ndimage.gaussian_filter(stack, sigma, truncate=4.0), 2)
+
+    def kernel(s):
+        r = int(4.0 * s + 0.5)
+        x = np.arange(-r, r + 1)
+        k = np.exp(-0.5 * x * x / (s * s))
+        return (k / k.sum()).astype(np.float32)
+
+    kt, ky, kx = (kernel(s) for s in sigma)
+
+    def opencv():
+        out = np.empty_like(stack)
+        for i in range(shape[0]):
+            out[i] = cv2.sepFilter2D(stack[i], -1, kx, ky, borderType=cv2.BORDER_REFLECT)
+        flat = out.reshape(shape[0], -1)
+        return cv2.sepFilter2D(flat, -1, np.ones(1, np.float32), kt, borderType=cv2.BORDER_REFLECT).reshape(shape)
+
+    t_cv, _ = best_of(opencv, 3)
+    row(
+        table,
+        task,
+        "facesynth.smooth, NaN-aware (5% NaN)",
+        t_nan,
+        [("scipy.ndimage.gaussian_filter (no NaN)", t_scipy), ("OpenCV sepFilter2D + temporal pass (no NaN)", t_cv)],
+    )
+    row(table, task, "facesynth.smooth, input without NaN", t_clean, [("scipy.ndimage.gaussian_filter", t_scipy), ("OpenCV separable", t_cv)])
+
+
+def bench_fill(table, quick):
+    import cv2
+    from skimage.restoration import inpaint_biharmonic
+
+    shape = (256, 320) if quick else (512, 640)
+    D = tt.cast(np.eye(4), shape)
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w]
+    holes = np.zeros(shape, bool)
+    rng = np.random.default_rng(2)
+    for _ in range(12):
+        cy, cx, r = rng.uniform(0.15 * h, 0.85 * h), rng.uniform(0.15 * w, 0.85 * w), rng.uniform(0.01, 0.03) * w
+        holes |= (y - cy) ** 2 + (x - cx) ** 2 < r * r
+    holed = D.copy()
+    holed[holes] = np.nan
+    task = f"fill {int(holes.sum())} hole pixels in a {shape} map"
+    t_ours, ours = best_of(lambda: facesynth.fill_holes(holed), 3)
+    lo = float(np.nanmin(holed))
+    src = np.nan_to_num(holed - lo, nan=0.0).astype(np.float32)
+    m8 = holes.astype(np.uint8)
+    t_telea, telea = best_of(lambda: cv2.inpaint(src, m8, 5, cv2.INPAINT_TELEA) + lo, 3)
+    t_ns, ns = best_of(lambda: cv2.inpaint(src, m8, 5, cv2.INPAINT_NS) + lo, 3)
+    t_bh, bh = best_of(lambda: inpaint_biharmonic(src.astype(np.float64), holes) + lo, 1)
+    row(
+        table,
+        task,
+        "facesynth.fill_holes (MLS)",
+        t_ours,
+        [("cv2.inpaint TELEA", t_telea), ("cv2.inpaint NS", t_ns), ("skimage inpaint_biharmonic", t_bh)],
+    )
+    rmse = {
+        name: float(np.sqrt(np.mean((out - D)[holes] ** 2)))
+        for name, out in (("facesynth", ours), ("TELEA", telea), ("NS", ns), ("biharmonic", bh))
+    }
+    return rmse
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true", help="smaller sizes")
+    args = parser.parse_args()
+    table = []
+    bench_icp(table, args.quick)
+    bench_smooth(table, args.quick)
+    rmse = bench_fill(table, args.quick)
+    print(f"threads: {facesynth.get_num_threads()}")
+    print(f"{'task':44s} {'method':46s} {'time ms':>9s} {'ratio':>7s}")
+    for task, name, t, ratio in table:
+        r = "" if ratio is None else f"{ratio:7.1f}x"
+        print(f"{task:44s} {name:46s} {1000 * t:9.1f} {r:>7s}")
+    print("hole-filling RMSE vs truth (mm): " + ", ".join(f"{k} {v:.4f}" for k, v in rmse.items()))
+
+
+if __name__ == "__main__":
+    main()
