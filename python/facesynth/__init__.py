@@ -36,6 +36,8 @@ from .warp import backward_warp, forward_warp
 from .audio import load_audio, read_wav, write_wav
 from .segment import AlignmentError, AlignmentWarning, Segments, align_speech
 # --- temporal processing (issue 5) ---
+from .filter import fill_holes, filter_video, smooth
+from .register import IcpResult, icp, register_sequence, register_video, resample_map, upper_face_mask
 # --- build (issue 4) ---
 # --- synthesis (issue 8) ---
 
@@ -48,6 +50,16 @@ __all__ = [
     "load_audio",
     "read_wav",
     "write_wav",
+    # --- temporal processing (issue 5) ---
+    "IcpResult",
+    "fill_holes",
+    "filter_video",
+    "icp",
+    "register_sequence",
+    "register_video",
+    "resample_map",
+    "smooth",
+    "upper_face_mask",
     # ---
     "ConvergenceError",
     "Ellipsoid",
