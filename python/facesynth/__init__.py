@@ -22,35 +22,48 @@ _os.register_at_fork(after_in_child=_core._after_fork_in_child)
 
 __version__: str = _core.__version__
 
-# --- representation (issue 2) ---
-from .mapping import displacement_map, displacement_map_from_points, fuse_maps
-from .mesh import map_to_mesh, texture_image
-# --- io / Video3D (issue 2) ---
-from ._core import exr_info, read_exr, read_png, write_exr, write_png
-from .video import Frame, Video3D
-# --- flow and warping (issue 6) ---
-from .flow import hybrid_flow, matching_quality
-from .warp import backward_warp, forward_warp
-
-# --- speech (issue 7) ---
-from .audio import load_audio, read_wav, write_wav
-from .segment import AlignmentError, AlignmentWarning, Segments, align_speech
-# --- temporal processing (issue 5) ---
-from .filter import fill_holes, filter_video, smooth
-from .register import IcpResult, icp, register_sequence, register_video, resample_map, upper_face_mask
-# --- build (issue 4) ---
-# --- synthesis (issue 8) ---
-
 __all__ = [
-    # --- speech (issue 7) ---
-    "AlignmentError",
-    "AlignmentWarning",
-    "Segments",
-    "align_speech",
-    "load_audio",
-    "read_wav",
-    "write_wav",
-    # --- temporal processing (issue 5) ---
+    "ConvergenceError",
+    "Ellipsoid",
+    "FormatError",
+    "__version__",
+    "get_num_threads",
+    "set_num_threads",
+]
+
+# Each section imports its stage's public names and adds them to __all__ beside the import.
+# --- representation (issue 2) ---
+from .mapping import displacement_map, displacement_map_from_points, fuse_maps  # noqa: E402
+from .mesh import map_to_mesh, texture_image  # noqa: E402
+
+__all__ += ["displacement_map", "displacement_map_from_points", "fuse_maps", "map_to_mesh", "texture_image"]
+# --- io / Video3D (issue 2) ---
+from ._core import exr_info, read_exr, read_png, write_exr, write_png  # noqa: E402
+from .video import Frame, Video3D  # noqa: E402
+
+__all__ += ["Frame", "Video3D", "exr_info", "read_exr", "read_png", "write_exr", "write_png"]
+# --- flow and warping (issue 6) ---
+from .flow import hybrid_flow, matching_quality  # noqa: E402
+from .warp import backward_warp, forward_warp  # noqa: E402
+
+__all__ += ["backward_warp", "forward_warp", "hybrid_flow", "matching_quality"]
+# --- speech (issue 7) ---
+from .audio import load_audio, read_wav, write_wav  # noqa: E402
+from .segment import AlignmentError, AlignmentWarning, Segments, align_speech  # noqa: E402
+
+__all__ += ["AlignmentError", "AlignmentWarning", "Segments", "align_speech", "load_audio", "read_wav", "write_wav"]
+# --- temporal processing (issue 5) ---
+from .filter import fill_holes, filter_video, smooth  # noqa: E402
+from .register import (  # noqa: E402
+    IcpResult,
+    icp,
+    register_sequence,
+    register_video,
+    resample_map,
+    upper_face_mask,
+)
+
+__all__ += [
     "IcpResult",
     "fill_holes",
     "filter_video",
@@ -60,27 +73,6 @@ __all__ = [
     "resample_map",
     "smooth",
     "upper_face_mask",
-    # ---
-    "ConvergenceError",
-    "Ellipsoid",
-    "FormatError",
-    "Frame",
-    "Video3D",
-    "__version__",
-    "backward_warp",
-    "exr_info",
-    "displacement_map",
-    "displacement_map_from_points",
-    "fuse_maps",
-    "map_to_mesh",
-    "texture_image",
-    "forward_warp",
-    "hybrid_flow",
-    "matching_quality",
-    "get_num_threads",
-    "read_exr",
-    "read_png",
-    "set_num_threads",
-    "write_exr",
-    "write_png",
 ]
+# --- build (issue 4) ---
+# --- synthesis (issue 8) ---
