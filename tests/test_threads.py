@@ -87,7 +87,56 @@ def _mesh_arrays():
     return _core.map_to_mesh_arrays(e.packed(), e.extent_radians, d, w)
 
 
+def _smooth_maps(shape=(48, 64), seed=0):
+    rng = np.random.default_rng(RNG_SEED + seed)
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]] / shape[1]
+    d = (90 + 5 * np.sin(4 * xx + seed) * np.cos(3 * yy) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
+    d[rng.random(shape) < 0.05] = np.nan
+    t = rng.random(shape, dtype=np.float32)
+    return d, t
+
+
+def _pose():
+    T = np.eye(4)
+    c, s = np.cos(0.02), np.sin(0.02)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = [0.5, -0.3, 0.2]
+    return T
+
+
+def _flow(shape=(48, 64)):
+    rng = np.random.default_rng(RNG_SEED)
+    return (rng.standard_normal(shape + (2,)) * 1.5).astype(np.float32)
+
+
+def _hybrid_flow():
+    d_p, t_p = _smooth_maps()
+    d_q, t_q = _smooth_maps(seed=1)
+    return _core.hybrid_flow(
+        np.nan_to_num(d_p, nan=90.0), t_p[..., None], np.nan_to_num(d_q, nan=90.0), t_q[..., None],
+        window=5, fraction=0.5, shape_weight=0.5, search=3, levels=2, sigma=1.0,
+        consistency=True, refine=True, refine_alpha=1.0, refine_iterations=5,
+    )
+
+
 CASES: dict[str, Callable[[Path], Any]] = {
+    "map_normals": lambda tmp: _core.map_normals(_smooth_maps()[0], _ellipsoid().packed(), _ellipsoid().extent_radians),
+    "resample_map": lambda tmp: _core.resample_map(
+        _smooth_maps()[0], _ellipsoid().packed(), _ellipsoid().extent_radians, _pose(),
+        channels=np.stack([_smooth_maps()[1]] * 3, axis=-1),
+    ),
+    "icp_maps": lambda tmp: {
+        k: v for k, v in _core.icp_maps(
+            _smooth_maps()[0], _smooth_maps(seed=1)[0], _ellipsoid().packed(), _ellipsoid().extent_radians, np.eye(4),
+            max_iterations=10,
+        ).items() if k not in ("time", "seconds", "elapsed")
+    },
+    "smooth_stack": lambda tmp: _core.smooth_stack(np.stack([_smooth_maps(seed=k)[0] for k in range(5)]), (1.5, 1.5, 1.0)),
+    "fill_holes_mls": lambda tmp: _core.fill_holes_mls(_smooth_maps()[0][..., None]),
+    "matching_quality": lambda tmp: _core.matching_quality(_smooth_maps()[1][..., None], 5),
+    "hybrid_flow": lambda tmp: _hybrid_flow(),
+    "backward_warp": lambda tmp: _core.backward_warp(_smooth_maps()[1][..., None], _flow(), border="replicate", cval=0.0, min_weight=0.5),
+    "forward_warp": lambda tmp: _core.forward_warp(_smooth_maps()[1][..., None], _flow(), min_weight=0.5, max_gap=2, cval=0.0),
     "displacement_map_mesh": lambda tmp: _map_of_sphere(),
     "displacement_map_points": lambda tmp: _points_map(),
     "fuse_maps": lambda tmp: _fused(),
@@ -110,6 +159,15 @@ CASES: dict[str, Callable[[Path], Any]] = {
 
 # The kernel function each case needs, to skip what is not built yet.
 NEEDS = {
+    "map_normals": "map_normals",
+    "resample_map": "resample_map",
+    "icp_maps": "icp_maps",
+    "smooth_stack": "smooth_stack",
+    "fill_holes_mls": "fill_holes_mls",
+    "matching_quality": "matching_quality",
+    "hybrid_flow": "hybrid_flow",
+    "backward_warp": "backward_warp",
+    "forward_warp": "forward_warp",
     "displacement_map_mesh": "displacement_map_mesh",
     "displacement_map_points": "displacement_map_points",
     "fuse_maps": "fuse_maps",

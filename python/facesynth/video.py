@@ -1044,6 +1044,5 @@ def _grey(d: NDArray[np.float32], depth_range: tuple[float, float] | None) -> ND
 
 
 def _srgb8(linear: NDArray[np.float32]) -> NDArray[np.uint8]:
-    x = np.clip(np.nan_to_num(linear.astype(np.float64), nan=0.0), 0.0, 1.0)
-    encoded = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.rint(encoded * 255.0).astype(np.uint8)
+    # IEC 61966-2-1 encoding, clipped to [0, 1], NaN as 0 (the Rust kernel of the mesh module)
+    return _core.texture_to_srgb8(np.ascontiguousarray(linear, dtype=np.float32))
