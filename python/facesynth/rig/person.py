@@ -386,7 +386,7 @@ class Person:
         rho, sigma, lam_lo = self._mouth_fields(u, v, sheet)
         lam_up = _softpos(-rho)
         # fade the jaw's pull towards the neck and behind the jaw angle
-        sigma = sigma * smoothstep((lat - math.radians(-70.0)) / math.radians(14.0))
+        sigma = sigma * smoothstep((lat - math.radians(-74.0)) / math.radians(26.0))
         sigma = sigma * smoothstep((L + 62.0 - np.abs(u)) / 30.0)
         ce = smoothstep(ms.closure / 0.85)
         w_cl = bump(v / 20.0) * smoothstep((L + 14.0 - np.abs(u)) / 10.0)
@@ -394,6 +394,9 @@ class Person:
         ca, sa = np.cos(alpha), np.sin(alpha)
         d = P - self.hinge
         rot = np.stack([d[:, 0], d[:, 1] * ca - d[:, 2] * sa, d[:, 1] * sa + d[:, 2] * ca], -1) + self.hinge
+        glide = np.degrees(alpha)
+        rot[:, 1] -= self.GLIDE[0] * glide
+        rot[:, 2] += self.GLIDE[1] * glide
         X = P + sigma[:, None] * (rot - P)
         # lip fields
         wv = bump(v / 20.0)
@@ -455,28 +458,32 @@ class Person:
                 "upper": {"A": 21.0, "C": 20.0, "z0": float(front[2]) - 20.0, "edge": y_st - 1.2, "height": 16.0},
                 "lower": {"A": 19.8, "C": 19.0, "z0": float(front[2]) - 1.6 - 19.0, "edge": y_st + 0.6, "height": 16.0},
                 "tongue": {
-                    "centre": np.array([0.0, y_st - 10.0, float(front[2]) - 24.0]),
+                    "centre": np.array([0.0, y_st - 8.0, float(front[2]) - 23.0]),
                     "radii": np.array([21.0, 8.5, 22.0]),
                 },
                 "cavity": {"radius": float(np.linalg.norm(front)) - 36.0},
                 "box": (
                     lon_m - (self.Lc + 14.0) / self.mouth_kx,
                     lon_m + (self.Lc + 14.0) / self.mouth_kx,
-                    lat_m - 24.0 / self.mouth_ky,
+                    lat_m - 36.0 / self.mouth_ky,
                     lat_m + 16.0 / self.mouth_ky,
                 ),
                 "mouth_z": float(lm.stomion[2]),
             }
         return self._mouth_geometry
 
+    #: Condylar glide (mm per degree of jaw rotation): down, forwards.
+    GLIDE = (0.15, 0.4)
+
     def jaw_rotation(self, ms: MouthState) -> F64:
-        """4x4 rigid motion of the mandible (lower teeth, tongue) for a mouth state."""
+        """4x4 rigid motion of the mandible (lower teeth, tongue): rotation about the hinge
+        axis plus the condyle's glide forwards and down."""
         a = math.radians(ms.jaw)
         ca, sa = math.cos(a), math.sin(a)
         R = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
         T = np.eye(4)
         T[:3, :3] = R
-        T[:3, 3] = self.hinge - R @ self.hinge
+        T[:3, 3] = self.hinge - R @ self.hinge + np.array([0.0, -self.GLIDE[0] * ms.jaw, self.GLIDE[1] * ms.jaw])
         return T
 
     def tongue_motion(self, ms: MouthState) -> F64:

@@ -304,6 +304,19 @@ class HeadShape:
 
         local((np.abs(Y - yb - 20) < 40) & (np.abs(X) < 75), brow)
 
+        def nasion(X: F64, Y: F64) -> F64:
+            return -2.0 * bump(np.hypot(X / 12.0, (Y - y_nasion - 2.0) / 9.0))
+
+        local((np.abs(X) < 12) & (np.abs(Y - y_nasion - 2.0) < 9), nasion)
+
+        def zygoma(X: F64, Y: F64) -> F64:
+            out = np.zeros_like(X)
+            for side in (1.0, -1.0):
+                out += 3.0 * bump(np.hypot((X - side * 46.0) / 18.0, (Y - y_eye + 14.0) / 11.0))
+            return out
+
+        local((np.abs(np.abs(X) - 46.0) < 18) & (np.abs(Y - y_eye + 14.0) < 11), zygoma)
+
         def sockets(X: F64, Y: F64) -> F64:
             out = np.zeros_like(X)
             for side in (1.0, -1.0):
@@ -357,10 +370,10 @@ class HeadShape:
         y_pog = y_menton + 14.0 * s
 
         def chin(X: F64, Y: F64) -> F64:
-            out = -3.0 * bump((Y - y_lmf) / 7.0) * bump(X / 24.0)
-            return out + (p.chin_protrusion + 1.0) * bump(np.hypot(X / 22.0, (Y - y_pog) / 15.0))
+            out = -3.5 * bump((Y - y_lmf) / 7.0) * bump(X / 24.0)
+            return out + (p.chin_protrusion + 3.0) * bump(np.hypot(X / 22.0, (Y - y_pog) / 17.0))
 
-        local((np.abs(X) < 24) & (Y > y_pog - 15) & (Y < y_lmf + 7), chin)
+        local((np.abs(X) < 24) & (Y > y_pog - 17) & (Y < y_lmf + 7), chin)
         return h
 
     def lips(self, X: F64, Y: F64, y_st: float, y_sn: float) -> F64:
@@ -430,5 +443,5 @@ class HeadShape:
             ap = self.eyelid_aperture(u, v)
             crease = 0.6 * np.exp(-(((v - self.EYE_UPPER - 3.5) / 1.0) ** 2)) * bump(u / 16.0)
             lid = np.where(has_ball, np.where(has_ball, ball, 0.0) + 1.1 - 4.5 * ap - crease, -1e3)
-            out[idx] = np.where(has_ball, smax([out[idx], lid], 0.8), out[idx])
+            out[idx] = np.where(has_ball, smax([out[idx], lid], 1.4), out[idx])
         return out

@@ -97,18 +97,31 @@ def make_texture(person: Person) -> F32:
     return out
 
 
+def _noise_tiled(shape: tuple[int, int], rng: np.random.Generator, sy: float, sx: float, tile: int = 512) -> F32:
+    """Fine noise from one periodic tile repeated (seamless; the period is ~15 cm on the face)."""
+    t = _noise((tile, tile), rng, sy, sx)
+    reps = (-(-shape[0] // tile), -(-shape[1] // tile))
+    return np.tile(t, reps)[: shape[0], : shape[1]]
+
+
+def _noise_coarse(shape: tuple[int, int], rng: np.random.Generator, sy: float, sx: float, factor: int) -> F32:
+    """Smooth noise made at 1/factor resolution and upsampled bilinearly (periodic)."""
+    from scipy.ndimage import zoom
+
+    small = _noise((shape[0] // factor, shape[1] // factor), rng, sy / factor, sx / factor)
+    big = zoom(small, factor, order=1, mode="grid-wrap", grid_mode=True)
+    return big[: shape[0], : shape[1]].astype(np.float32)
+
+
 def _skin(person: Person, rng: np.random.Generator, shape: tuple[int, int]) -> F32:
     sk = person.skin
     sh = person.shape
     p = person.params
     h, w = shape
-    lon = ((np.arange(w) + 0.5) / w * 2 * math.pi - math.pi).astype(np.float32)
-    lat = (LAT_MAX - (np.arange(h) + 0.5) / h * (LAT_MAX - LAT_MIN)).astype(np.float32)
+    lon_all = ((np.arange(w) + 0.5) / w * 2 * math.pi - math.pi).astype(np.float32)
+    lat_all = (LAT_MAX - (np.arange(h) + 0.5) / h * (LAT_MAX - LAT_MIN)).astype(np.float32)
     R = sh.R_ANG
-    X = (R * lon[None, :] * np.cos(lat)[:, None]).astype(np.float32)
-    Y = np.broadcast_to((R * lat)[:, None], shape).astype(np.float32)
-    # mm per texel: x ~ 0.31 mm, y ~ 0.16 mm on the face
-    mx, my = 2 * math.pi * R / w, (LAT_MAX - LAT_MIN) * R / h
+    mx, my = 2 * math.pi * R / w, (LAT_MAX - LAT_MIN) * R / h  # mm per texel on the face
     lm = sh.lm
     y_eye = sh._y(lm.eye_centre)
     y_sn = sh._y(lm.subnasale)
@@ -116,106 +129,124 @@ def _skin(person: Person, rng: np.random.Generator, shape: tuple[int, int]) -> F
     y_nasion = sh._y(lm.nasion)
     e_lon, e_lat = sh.angles_of(lm.eye_centre)
     ex = R * e_lon * math.cos(e_lat)
-    front = np.cos(lon)[None, :] > 0.0
 
+    # ---- whole head: tone, broad mottling, fine texture, pores, scalp hair
     tone = np.array(sk["tone"], np.float32)
-    broad = _noise(shape, rng, 25 / my, 25 / mx)
-    mid = _noise(shape, rng, 4 / my, 4 / mx)
-    fine = _noise(shape, rng, 0.9 / my, 0.9 / mx)
-    pores = _noise(shape, rng, 0.25 / my, 0.25 / mx)
-    lum = 1.0 + 0.06 * broad + 0.035 * mid
-    col = tone[None, None, :] * lum[..., None]
-    # hue drift: a little more red or yellow in patches
-    col[..., 0] *= 1.0 + 0.03 * broad
-    col[..., 2] *= 1.0 - 0.03 * broad
+    broad = _noise_coarse(shape, rng, 25 / my, 25 / mx, 8)
+    mid = _noise_coarse(shape, rng, 4 / my, 4 / mx, 2)
+    fine = _noise_tiled(shape, rng, 0.9 / my, 0.9 / mx)
+    pores = _noise_tiled(shape, rng, 0.25 / my, 0.25 / mx)
+    lum = 1.0 + 0.06 * broad + 0.035 * mid + 0.02 * fine + 0.035 * pores
+    col = np.empty((h, w, 3), np.float32)
+    col[..., 0] = tone[0] * lum * (1.0 + 0.03 * broad)
+    col[..., 1] = tone[1] * lum
+    col[..., 2] = tone[2] * lum * (1.0 - 0.03 * broad)
+    hair = np.array(sk["hair"], np.float32)
+    LONd = np.degrees(np.abs(lon_all))[None, :]
+    LATd = np.degrees(lat_all)[:, None]
+    front_line = math.degrees((y_nasion + 55.0 + sk["hairline"]) / R)
+    temple = 1.0 + 0.6 * (person.sex == "male") * smoothstep((np.float32(sk["hairline"]) - 5.0) / 10.0)
+    line = front_line + 6.0 * temple * smoothstep((LONd - 8.0) / 30.0)  # receding at the temples
+    line = line - (front_line + 8.0) * smoothstep((LONd - 55.0) / 30.0)  # down over the ears
+    line = line - 25.0 * smoothstep((LONd - 110.0) / 50.0)  # to the nape
+    hairmask = smoothstep((LATd - line) / 2.5)
+    ear = bump(np.hypot((LONd - 90.0) / 10.0, (LATd - 0.0) / 9.0))  # keep the ears bare
+    hairmask = hairmask * (1.0 - ear)
+    strands = _noise_tiled(shape, rng, 5.0 / my, 0.35 / mx)
+    hairlum = 1.0 + 0.2 * strands + 0.1 * mid
+    col = col + hairmask[..., None] * (hair[None, None, :] * hairlum[..., None] - col)
+
+    # ---- the face: everything else lives within this crop
+    r1 = int(h * (LAT_MAX - math.radians(-80.0)) / (LAT_MAX - LAT_MIN))
+    r0 = int(h * (LAT_MAX - math.radians(60.0)) / (LAT_MAX - LAT_MIN))
+    c0 = int(w * (math.pi - math.radians(85.0)) / (2 * math.pi))
+    c1 = w - c0
+    lon = lon_all[c0:c1]
+    lat = lat_all[r0:r1]
+    fshape = (r1 - r0, c1 - c0)
+    X = (R * lon[None, :] * np.cos(lat)[:, None]).astype(np.float32)
+    Y = np.broadcast_to((R * lat)[:, None], fshape).astype(np.float32)
+    fc = col[r0:r1, c0:c1]
+    fmid = mid[r0:r1, c0:c1]
+    front = np.cos(lon)[None, :] > 0.0
     # redness: cheeks, nose, chin, plus blotches
-    red = np.zeros(shape, np.float32)
+    red = np.zeros(fshape, np.float32)
     for side in (1.0, -1.0):
         red += bump(np.hypot((X - side * 36.0) / 22.0, (Y - y_sn - 8.0) / 16.0))
     red += 0.8 * bump(np.hypot(X / 12.0, (Y - y_sn - 8.0) / 10.0))
     red += 0.4 * bump(np.hypot(X / 20.0, (Y - y_st + 35.0) / 14.0))
-    red = red * front + 0.6 * np.clip(mid - 0.6, 0, None)
-    red *= sk["redness"]
-    col[..., 0] *= 1.0 + 0.10 * red
-    col[..., 1] *= 1.0 - 0.10 * red
-    col[..., 2] *= 1.0 - 0.06 * red
-    # pores (strongest on nose and cheeks) and fine texture
-    porous = 0.6 + 0.8 * (bump(np.hypot(X / 45.0, (Y - y_sn - 5.0) / 25.0)) * front)
-    col *= (1.0 + 0.045 * pores * porous + 0.02 * fine)[..., None]
-    # freckles: dark spots where band-passed noise peaks
+    red = (red + 0.6 * np.clip(fmid - 0.6, 0, None)) * sk["redness"] * (1.0 - hairmask[r0:r1, c0:c1])
+    fc[..., 0] *= 1.0 + 0.10 * red
+    fc[..., 1] *= 1.0 - 0.10 * red
+    fc[..., 2] *= 1.0 - 0.06 * red
+    porous = bump(np.hypot(X / 45.0, (Y - y_sn - 5.0) / 25.0))
+    fc *= (1.0 + 0.03 * pores[r0:r1, c0:c1] * porous)[..., None]
     if sk["freckles"] > 0.02:
-        spots = _noise(shape, rng, 0.6 / my, 0.6 / mx) - 0.5 * mid
-        where = bump(np.hypot(X / 55.0, (Y - y_sn - 10.0) / 30.0)) * front
-        thr = 2.9 - 0.9 * sk["freckles"]
-        fr = smoothstep((spots - thr) / 0.5) * where * sk["freckles"]
-        col *= (1.0 - 0.35 * fr)[..., None]
-        col[..., 2] *= 1.0 - 0.15 * fr
-    # wrinkles (age): forehead lines and crow's feet darken slightly
+        spots = _noise_tiled(fshape, rng, 0.6 / my, 0.6 / mx) - 0.5 * fmid
+        where = bump(np.hypot(X / 55.0, (Y - y_sn - 10.0) / 30.0))
+        fr = smoothstep((spots - (2.9 - 0.9 * sk["freckles"])) / 0.5) * where * sk["freckles"]
+        fc *= (1.0 - 0.35 * fr)[..., None]
+        fc[..., 2] *= 1.0 - 0.15 * fr
     if p.wrinkles > 0:
         yb = y_eye + 12.0
         wr = np.maximum(np.sin((Y - yb) * (2 * math.pi / 9.0)), 0) ** 6 * bump((Y - yb - 25.0) / 18.0) * bump(X / 40.0)
-        col *= (1.0 - 0.12 * p.wrinkles * wr * front)[..., None]
-    hair = np.array(sk["hair"], np.float32)
-    # scalp hair above the hairline and at the back
-    strands = _noise(shape, rng, 6.0 / my, 0.35 / mx)
-    y_hair = y_nasion + 62.0 + sk["hairline"]
-    hairmask = np.where(
-        front,
-        smoothstep((Y - y_hair + 3.0 * np.abs(X) / 20.0 - 6.0 * (np.abs(X) > 55)) / 4.0),
-        smoothstep((Y - (y_eye - 10.0)) / 6.0),
-    )
-    hairmask = hairmask * smoothstep((Y - (y_sn - 30.0)) / 5.0)
-    side_burn = front & (np.abs(X) > 62)
-    hairmask = np.where(side_burn, np.maximum(hairmask, smoothstep((Y - (y_eye - 15.0)) / 5.0)), hairmask)
-    hair_col = hair[None, None, :] * (1.0 + 0.35 * strands)[..., None]
-    col = col * (1.0 - hairmask[..., None]) + hair_col * hairmask[..., None]
-    # eyebrows: hair strokes along an arch above each eye
+        fc *= (1.0 - 0.12 * p.wrinkles * wr)[..., None]
+    # eyebrows: dense hair strokes along an arch above each eye
+    hairs = _noise_tiled(fshape, rng, 0.22 / my, 2.0 / mx, tile=256)
     for side in (1.0, -1.0):
         xb = (X - side * ex) * side  # positive laterally
-        arch = y_eye + 11.0 + 3.0 * np.cos(np.clip(xb / 24.0, -1.5, 1.5) * 1.2) - 1.0
-        thick = 3.2 * (1.0 - 0.5 * smoothstep((xb - 5.0) / 20.0)) + 0.6
-        inside = bump((Y - arch) / thick) * smoothstep((xb + 21.0) / 4.0) * smoothstep((26.0 - xb) / 5.0)
-        hairs = _noise(shape, rng, 0.25 / my, 2.2 / mx)
-        stroke = smoothstep((hairs + 0.2 - 1.2 * (1.0 - inside)) / 0.8) * sk["brow_density"] * (inside > 0)
-        col = col * (1.0 - 0.85 * stroke[..., None]) + hair[None, None, :] * 0.85 * stroke[..., None]
-    # lash line and lid margins
+        arch = y_eye + 11.5 + 2.5 * np.cos(np.clip(xb / 22.0, -1.5, 1.5) * 1.3) - 1.0
+        thick = 3.4 * (1.0 - 0.55 * smoothstep((xb - 4.0) / 20.0)) + 0.8
+        inside = bump((Y - arch) / thick) * smoothstep((xb + 22.0) / 4.0) * smoothstep((25.0 - xb) / 5.0)
+        cover = np.clip(1.6 * inside, 0, 1) * sk["brow_density"]
+        stroke = smoothstep((hairs + 1.2 * cover - 0.6) / 0.7) * (inside > 0) * np.clip(cover * 1.5, 0, 1)
+        stroke = np.clip(stroke, 0, 0.92)
+        fc += stroke[..., None] * (hair[None, None, :] * 0.8 - fc)
+    # lash line, lid margins and crease
+    LON, LAT = np.broadcast_to(lon[None, :], fshape), np.broadcast_to(lat[:, None], fshape)
     for side in (1, -1):
-        u, v = sh.eye_coords(np.broadcast_to(lon[None, :], shape), np.broadcast_to(lat[:, None], shape), side)
+        u, v = sh.eye_coords(LON, LAT, side)
+        box = (np.abs(u) < 26) & (np.abs(v) < 22)
+        rows = np.nonzero(box.any(1))[0]
+        cols = np.nonzero(box.any(0))[0]
+        if not rows.size:
+            continue
+        rs, cs = slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+        u, v = u[rs, cs], v[rs, cs]
         L = sh.EYE_HALF_WIDTH
         xc = np.clip(u / L, -1, 1)
         base = np.clip(1 - xc * xc, 0, 1)
         top = sh.EYE_UPPER * base**0.75 * (1 + 0.25 * xc)
         bottom = -sh.EYE_LOWER * base**0.9
-        lash = np.exp(-(((v - top) / 0.7) ** 2)) * (np.abs(u) < L + 1.5)
+        lash = np.exp(-(((v - top) / 0.8) ** 2)) * smoothstep((L + 2.0 - np.abs(u)) / 1.5)
         lash += 0.5 * np.exp(-(((v - bottom) / 0.5) ** 2)) * (np.abs(u) < L)
         inner = sh.eyelid_aperture(u, v)
-        col *= (1.0 - 0.8 * np.clip(lash, 0, 1) - 0.3 * inner)[..., None] * 1.0
         crease = np.exp(-(((v - sh.EYE_UPPER - 3.5) / 1.2) ** 2)) * bump(u / 16.0)
-        col *= (1.0 - 0.15 * crease)[..., None]
+        sub = fc[rs, cs]
+        sub *= (1.0 - 0.85 * np.clip(lash, 0, 1) - 0.3 * inner - 0.15 * crease)[..., None]
         lid = bump(np.hypot(u / 18.0, (v - 6.0) / 7.0)) * (v > top)
-        col[..., 0] *= 1.0 + 0.06 * lid
-        col[..., 2] *= 1.0 + 0.02 * lid
+        sub[..., 0] *= 1.0 + 0.06 * lid
+        under = bump(np.hypot(u / 14.0, (v + 7.0) / 4.0))  # a little shadow-coloured skin under the eye
+        sub *= (1.0 - 0.08 * under * (0.5 + p.sag))[..., None]
     # nostrils and alar creases
     for side in (1.0, -1.0):
         nos = bump(np.hypot((X - side * 5.5) / 3.4, (Y - y_sn - 2.0) / 2.0))
-        col *= (1.0 - 0.8 * nos)[..., None]
+        fc *= (1.0 - 0.8 * nos)[..., None]
         ala = bump(np.hypot((X - side * (p.nose_width / 2 - 5.0)) / 3.0, (Y - y_sn - 6.5) / 3.0))
-        col *= (1.0 - 0.15 * ala)[..., None]
+        fc *= (1.0 - 0.15 * ala)[..., None]
     # stubble
     if sk["beard"] > 0:
-        dots = _noise(shape, rng, 0.22 / my, 0.22 / mx)
+        dots = _noise_tiled(fshape, rng, 0.22 / my, 0.22 / mx)
         beard = (
             smoothstep((y_sn - 3.0 - Y) / 4.0)
             * smoothstep((Y - (y_st - 95.0)) / 10.0)
             * smoothstep((75.0 - np.abs(X)) / 10.0)
-            * front
         )
-        # keep the lips and a band around them clean
         lipzone = bump(np.hypot(X / (p.mouth_width / 2 + 1.0), (Y - y_st + 1.5) / 9.5))
         beard *= 1.0 - smoothstep(lipzone / 0.3)
         stub = smoothstep((dots - 0.4) / 0.8) * beard * sk["beard"]
-        col = col * (1.0 - 0.55 * stub[..., None]) + hair[None, None, :] * 0.55 * stub[..., None]
-    # lips: vermilion darker and redder, lip lines, darker inner lip
+        fc += (0.55 * stub)[..., None] * (hair[None, None, :] - fc)
+    # lips: vermilion darker and redder, vertical lip lines, darker inner lip
     lc = p.mouth_width / 2.0
     th = p.lip_thickness * (1.0 - 0.25 * p.sag)
     across = np.clip(1.0 - (X / lc) ** 2, 0.0, 1.0)
@@ -225,18 +256,17 @@ def _skin(person: Person, rng: np.random.Generator, shape: tuple[int, int]) -> F
     lo_border = (9.5 * th + 1.0) * (0.35 + 0.65 * np.sqrt(across))
     inside = (np.abs(X) < lc) & (v < up_border) & (v > -lo_border)
     edge = np.minimum(up_border - v, v + lo_border)
-    verm = smoothstep(edge / 0.5) * inside * front
-    verm *= smoothstep((lc - np.abs(X)) / 1.5)
+    verm = smoothstep(edge / 0.5) * inside * smoothstep((lc - np.abs(X)) / 1.5)
     lipcol = np.array(sk["lip"], np.float32)
-    lines = _noise(shape, rng, 1.6 / my, 0.18 / mx)
-    lipshade = lipcol[None, None, :] * (1.0 + 0.10 * lines + 0.05 * mid)[..., None]
-    innerlip = np.exp(-np.abs(v) / 1.2)[..., None] * inside[..., None]
+    lines = _noise_tiled(fshape, rng, 1.6 / my, 0.18 / mx)
+    lipshade = lipcol[None, None, :] * (1.0 + 0.10 * lines + 0.05 * fmid)[..., None]
+    innerlip = (np.exp(-np.abs(v) / 1.2) * inside)[..., None]
     lipshade = lipshade * (1.0 - 0.45 * innerlip)
-    col = col * (1.0 - verm[..., None]) + lipshade * verm[..., None]
-    # the white roll above the upper border
-    roll = np.exp(-(((v - up_border) / 0.6) ** 2)) * (np.abs(X) < lc) * front
-    col *= (1.0 + 0.08 * roll)[..., None]
-    return col.astype(np.float32)
+    fc += verm[..., None] * (lipshade - fc)
+    roll = np.exp(-(((v - up_border) / 0.6) ** 2)) * (np.abs(X) < lc)
+    fc *= (1.0 + 0.08 * roll)[..., None]
+    col[r0:r1, c0:c1] = fc
+    return col
 
 
 def _inner_tiles(person: Person, rng: np.random.Generator, out: F32) -> None:

@@ -152,46 +152,56 @@ def _neutral_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64, NDArray[np.
 
 
 def _solve_skin(
-    person: Person, state: FrameState, c: F64, d: F64, e1: F64, e2: F64, m0: F64, sheet: int, iters: int = 12
+    person: Person, state: FrameState, c: F64, d: F64, e1: F64, e2: F64, m0: F64, sheet: int, iters: int = 14
 ) -> tuple[F64, F64, NDArray[np.bool_]]:
-    """Newton solve of ``X(m)`` on the rays (c, d): returns (t, material, converged)."""
+    """Newton solve of ``X(m)`` on the rays (c, d): returns (t, material, converged).
+
+    Each step evaluates the warp once; the Jacobian (finite differences) is refreshed on the
+    first two steps and every third one after (a chord method in between).
+    """
     m = m0.copy()
     n = len(m)
-    done = np.zeros(n, dtype=bool)
     h = 1e-6
+    J = np.zeros((n, 4))
+    X_last = np.zeros((n, 3))
     todo = np.arange(n)
+
+    def residual(idx: NDArray[np.intp], lon: F64, lat: F64) -> tuple[F64, F64, F64]:
+        X = person.skin_points(lon, lat, sheet, state)
+        rel = X - c
+        return (rel * e1[idx]).sum(1), (rel * e2[idx]).sum(1), X
+
     for it in range(iters):
         if todo.size == 0:
             break
         mm = m[todo]
-        k = len(todo)
-        lon = np.concatenate([mm[:, 0], mm[:, 0] + h, mm[:, 0]])
-        lat = np.concatenate([mm[:, 1], mm[:, 1], mm[:, 1] + h])
-        X = person.skin_points(lon, lat, np.full(3 * k, sheet), state)
-        rel = X - c
-        E1 = np.tile(e1[todo], (3, 1))
-        E2 = np.tile(e2[todo], (3, 1))
-        r1 = (rel * E1).sum(1).reshape(3, k)
-        r2 = (rel * E2).sum(1).reshape(3, k)
-        R1, R2 = r1[0], r2[0]
+        R1, R2, X = residual(todo, mm[:, 0], mm[:, 1])
+        X_last[todo] = X
         conv = np.hypot(R1, R2) < 2e-5
-        J11, J12 = (r1[1] - R1) / h, (r1[2] - R1) / h
-        J21, J22 = (r2[1] - R2) / h, (r2[2] - R2) / h
+        hopeless = np.hypot(R1, R2) > (2.0 if it >= 5 else 1e9)
+        keep = ~conv & ~hopeless
+        todo, mm, R1, R2 = todo[keep], mm[keep], R1[keep], R2[keep]
+        if todo.size == 0:
+            break
+        if it < 2 or it % 3 == 0:
+            lon = np.concatenate([mm[:, 0] + h, mm[:, 0]])
+            lat = np.concatenate([mm[:, 1], mm[:, 1] + h])
+            idx2 = np.concatenate([todo, todo])
+            a1, a2, _ = residual(idx2, lon, lat)
+            k = len(todo)
+            J[todo] = np.stack([(a1[:k] - R1) / h, (a1[k:] - R1) / h, (a2[:k] - R2) / h, (a2[k:] - R2) / h], -1)
+        J11, J12, J21, J22 = J[todo].T
         det = J11 * J22 - J12 * J21
         det = np.where(np.abs(det) < 1e-9, 1e-9, det)
         dl = -(J22 * R1 - J12 * R2) / det
         db = -(-J21 * R1 + J11 * R2) / det
-        step = np.hypot(dl, db)
-        scale = np.minimum(1.0, 0.05 / np.maximum(step, 1e-15))
-        mm[:, 0] += np.where(conv, 0.0, dl * scale)
-        mm[:, 1] += np.where(conv, 0.0, db * scale)
+        scale = np.minimum(1.0, 0.05 / np.maximum(np.hypot(dl, db), 1e-15))
+        mm[:, 0] += dl * scale
+        mm[:, 1] += db * scale
         m[todo] = mm
-        done[todo[conv]] = True
-        # rays with no solution on this sheet (between parted lips) stop early
-        hopeless = np.hypot(R1, R2) > (2.0 if it >= 4 else 1e9)
-        todo = todo[~conv & ~hopeless]
-    X = person.skin_points(m[:, 0], m[:, 1], np.full(n, sheet), state)
-    rel = X - c
+    if todo.size:
+        X_last[todo] = person.skin_points(m[todo, 0], m[todo, 1], sheet, state)
+    rel = X_last - c
     t = (rel * d).sum(1)
     miss = np.hypot((rel * e1).sum(1), (rel * e2).sum(1))
     ok = (miss < 1e-3) & (t > 0)
