@@ -131,11 +131,46 @@ class Performance:
         return FrameState(MouthState.from_array(self.mouth[i]), float(self.blink[i]))
 
     def to_dict(self) -> dict[str, Any]:
+        """Everything, JSON-ready and exact (floats round-trip), for ``truth/`` provenance."""
         return {
             "fps": self.fps,
             "frames": len(self),
-            "blinks": [[round(s, 4), round(d, 4)] for s, d in self.blinks],
+            "mouth_names": list(MouthState.names()),
+            "mouth": self.mouth.tolist(),
+            "blink": self.blink.tolist(),
+            "head_pose": self.head_pose.tolist(),
+            "phones": self.phones,
+            "blinks": [list(b) for b in self.blinks],
         }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Performance:
+        """The inverse of :meth:`to_dict`.
+
+        Raises
+        ------
+        ValueError
+            If a key is missing or an array has the wrong shape.
+        """
+        try:
+            fps = float(data["fps"])
+            mouth = np.asarray(data["mouth"], dtype=np.float64)
+            blink = np.asarray(data["blink"], dtype=np.float64)
+            poses = np.asarray(data["head_pose"], dtype=np.float64)
+            n = len(blink)
+            if mouth.shape != (n, len(MouthState.names())) or poses.shape != (n, 4, 4):
+                raise ValueError(f"performance: inconsistent shapes {mouth.shape}, {blink.shape}, {poses.shape}")
+            return cls(
+                fps=fps,
+                times=np.arange(n) / fps,
+                mouth=mouth,
+                blink=blink,
+                head_pose=poses,
+                phones=list(data["phones"]),
+                blinks=[(float(a), float(b)) for a, b in data["blinks"]],
+            )
+        except KeyError as missing:
+            raise ValueError(f"performance: missing key {missing}") from None
 
 
 def performance(

@@ -99,6 +99,8 @@ class _RayCache:
         self.eye_px = np.nonzero(eye_px)[0]
         self.eye_t, self.eye_m = _eyeball_hits(person, self.c, rays[self.eye_px])
         self.warm: dict[int, tuple[F64, F64]] = {}
+        self.static_tex: NDArray[np.float32] | None = None
+        self.changed = np.zeros(0, np.intp)
 
 
 def _ref_angles(person: Person, pts: F64) -> tuple[F64, F64]:
@@ -114,29 +116,34 @@ def _neutral_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64, NDArray[np.
         lon, lat, dist = person.shape.angles(P)
         return dist - person.r0(lon, lat)
 
-    t = np.full(len(d), 150.0)
-    # a coarse march inwards finds the outermost crossing robustly
-    prev = f(t, d)
+    # a march inwards from just outside a first guess finds the outermost crossing
+    lon0, lat0, _ = person.shape.angles(d)
+    guess = person.r0(lon0, lat0) - d @ c
     found = np.zeros(len(d), dtype=bool)
     lo = np.zeros(len(d))
-    hi = np.full(len(d), 150.0)
-    for tt in np.arange(300.0, 20.0, -6.0):
-        cur = f(np.full(len(d), tt), d)
-        if tt == 300.0:
-            prev = cur
-            hi[:] = tt
-            continue
-        hit = (~found) & (prev > 0) & (cur <= 0)
-        lo[hit] = tt
-        hi[hit] = tt + 6.0
-        found |= hit
-        prev = np.where(found, prev, cur)
-        if found.all():
+    hi = np.zeros(len(d))
+    for offsets in (np.arange(30.0, -45.0, -3.0), None):
+        todo = np.nonzero(~found)[0]
+        if todo.size == 0:
             break
+        steps = offsets if offsets is not None else np.arange(300.0, 10.0, -4.0)
+        base = guess[todo] if offsets is not None else np.zeros(todo.size)
+        prev = f(base + steps[0], d[todo])
+        got = np.zeros(todo.size, dtype=bool)
+        for a_, b_ in zip(steps[:-1], steps[1:]):
+            cur = f(base + b_, d[todo])
+            hit = (~got) & (prev > 0) & (cur <= 0)
+            lo[todo[hit]] = base[hit] + b_
+            hi[todo[hit]] = base[hit] + a_
+            got |= hit
+            prev = cur
+            if got.all():
+                break
+        found[todo] = got
     # bisection then secant polish inside [lo, hi]
     a, b = lo.copy(), hi.copy()
     fa, fb = f(a, d), f(b, d)
-    for _ in range(30):
+    for _ in range(16):
         m = 0.5 * (a + b)
         fm = f(m, d)
         left = fm > 0  # outside: root is below m
@@ -164,6 +171,7 @@ def _solve_skin(
     h = 1e-6
     J = np.zeros((n, 4))
     X_last = np.zeros((n, 3))
+    prev_res = np.full(n, np.inf)
     todo = np.arange(n)
 
     def residual(idx: NDArray[np.intp], lon: F64, lat: F64) -> tuple[F64, F64, F64]:
@@ -177,8 +185,13 @@ def _solve_skin(
         mm = m[todo]
         R1, R2, X = residual(todo, mm[:, 0], mm[:, 1])
         X_last[todo] = X
-        conv = np.hypot(R1, R2) < 2e-5
-        hopeless = np.hypot(R1, R2) > (2.0 if it >= 5 else 1e9)
+        res = np.hypot(R1, R2)
+        conv = res < 1e-4
+        # rays with no solution on this sheet (between parted lips) stall: stop them early
+        hopeless = (res > 2.0) if it >= 5 else np.zeros(len(res), dtype=bool)
+        if it >= 3:
+            hopeless |= res > 0.5 * prev_res[todo]
+        prev_res[todo] = res
         keep = ~conv & ~hopeless
         todo, mm, R1, R2 = todo[keep], mm[keep], R1[keep], R2[keep]
         if todo.size == 0:
@@ -416,15 +429,23 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
             best_t[sel] = t[better]
             mat[sel] = m[better]
             layer[sel] = lay
-    # albedo
-    uv = np.zeros((n, 2))
-    skin = layer == SKIN
-    uv[skin] = person.skin_uv(mat[skin, 0], mat[skin, 1])
-    for lay in (EYEBALL, UPPER_TEETH, LOWER_TEETH, TONGUE, CAVITY):
-        sel = layer == lay
+    # albedo: the pixels that never change keep the neutral skin's, sampled once
+    if rc.static_tex is None:
+        uv0 = person.skin_uv(rc.m_n[:, 0], rc.m_n[:, 1])
+        rc.static_tex = sample(person.texture, uv0)
+        rc.changed = np.unique(np.concatenate([rc.active, rc.eye_px, rc.mouth_px]))
+    tex = rc.static_tex.copy()
+    ch = rc.changed
+    lay_c, mat_c = layer[ch], mat[ch]
+    uv = np.zeros((len(ch), 2))
+    for lay in (SKIN, EYEBALL, UPPER_TEETH, LOWER_TEETH, TONGUE, CAVITY):
+        sel = lay_c == lay
         if sel.any():
-            uv[sel] = person.layer_uv(lay, mat[sel, 0], mat[sel, 1])
-    tex = sample(person.texture, uv)
+            if lay == SKIN:
+                uv[sel] = person.skin_uv(mat_c[sel, 0], mat_c[sel, 1])
+            else:
+                uv[sel] = person.layer_uv(lay, mat_c[sel, 0], mat_c[sel, 1])
+    tex[ch] = sample(person.texture, uv)
     none = layer == NO_LAYER
     tex[none] = 0.0
     mat[none] = np.nan
