@@ -1,6 +1,7 @@
 """The virtual capture rig: people who speak, captured by three stereo units, with the truth.
 
-Sections belong to their authors: people and articulation, capture, speech.
+Sections belong to their authors: people and articulation, capture, speech. Its speech comes
+from eSpeak NG (the optional ``rig`` extra), loaded only when the rig speaks.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ _PERSON_ALL = [
 # --- capture ---
 _CAPTURE_ALL: list[str] = []
 # --- speech ---
-_SPEECH_ALL: list[str] = []
+from .speech import PAPER_SENTENCE, SENTENCES, VOICES, Utterance, speak  # noqa: E402
+
+_SPEECH_ALL = ["PAPER_SENTENCE", "SENTENCES", "VOICES", "Utterance", "speak"]
 
 __all__ = _PERSON_ALL + _CAPTURE_ALL + _SPEECH_ALL
