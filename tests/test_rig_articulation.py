@@ -1,5 +1,7 @@
 """The rig's articulation: viseme poses measured on the truth maps, coarticulation, blinks, head motion."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -129,6 +131,20 @@ def test_performance_states(person):
     assert isinstance(s, FrameState) and isinstance(s.mouth, MouthState)
     with pytest.raises(IndexError):
         perf.state(len(perf))
+    back = type(perf).from_dict(json.loads(json.dumps(perf.to_dict())))
+    assert np.array_equal(back.mouth, perf.mouth) and np.array_equal(back.head_pose, perf.head_pose)
+    assert back.state(7) == perf.state(7)
+
+
+def test_gaze_saccades():
+    perf = performance([{"phone": "sil", "start": 0.0, "end": 20.0}], fps=25, seed=4)
+    g = perf.gaze
+    assert g.shape == (500, 2) and np.abs(g).max() < np.radians(10)
+    speed = np.linalg.norm(np.diff(g, axis=0), axis=1) * 25
+    saccades = np.count_nonzero(speed > np.radians(30))  # fast moves between fixations
+    assert 5 <= saccades <= 60
+    still = performance([{"phone": "sil", "start": 0.0, "end": 2.0}], eye_motion=False)
+    assert not still.gaze.any()
 
 
 @pytest.mark.parametrize(

@@ -113,12 +113,12 @@ def test_mesh_agrees_with_truth(person, ellipsoid, viseme):
 
 
 def test_true_flow_matches_moved_vertices(person, ellipsoid):
-    sp, sq = state(0), state(10)
+    sp, sq = state(0), FrameState(VISEME_POSES[10], 0.0, (0.08, -0.04))
     flow = true_flow(person, sp, sq, ellipsoid, SHAPE)
     assert flow.shape == SHAPE + (2,) and flow.dtype == np.float32
     mp = person.mesh(sp)
     mq = person.mesh(sq)
-    skin = mp.layer == SKIN
+    skin = np.isin(mp.layer, [SKIN, EYEBALL])
     pp = ellipsoid.project(mp.vertices[skin], SHAPE)
     pq = ellipsoid.project(mq.vertices[skin], SHAPE)
     tp = truth_maps(person, sp, ellipsoid, SHAPE)

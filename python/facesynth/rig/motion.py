@@ -44,6 +44,31 @@ def blink_curve(times: F64, blinks: list[tuple[float, float]]) -> F64:
     return out
 
 
+def gaze_path(n: int, fps: float, rng: np.random.Generator, *, mean_fixation: float = 1.1) -> F64:
+    """Eye movements: fixations (0.3-3 s) joined by fast saccades (~40 ms), (n, 2) radians.
+
+    Targets stay within about 8 degrees of straight ahead (a talker looking at a listener),
+    with slow drift during fixations.
+    """
+    t = np.arange(n) / fps
+    out = np.zeros((n, 2))
+    start, current = 0.0, np.zeros(2)
+    events = []
+    end = float(t[-1]) + 1.0 if n else 0.0
+    while start < end:
+        target = np.clip(rng.normal(0.0, [0.06, 0.04]), -0.14, 0.14)
+        events.append((start, current.copy(), target))
+        current = target
+        start += max(0.3, rng.exponential(mean_fixation))
+    for s0, a, b in events:
+        k = np.clip((t - s0) / 0.04, 0.0, 1.0)
+        k = k * k * (3 - 2 * k)
+        sel = t >= s0
+        out[sel] = a + (b - a) * k[sel, None]
+    drift = np.stack([_smooth_noise(n, fps, rng, 0.8), _smooth_noise(n, fps, rng, 0.8)], 1) * 0.004 if n > 1 else 0
+    return out + drift
+
+
 def _smooth_noise(n: int, fps: float, rng: np.random.Generator, cutoff_hz: float) -> F64:
     """Unit-RMS smooth noise: white noise low-passed by a Gaussian in frequency."""
     pad = n + int(4 * fps / cutoff_hz) + 8
@@ -103,6 +128,8 @@ class Performance:
         Mouth parameters, columns as :meth:`MouthState.names`.
     blink : ndarray, float64, (T,)
         Lid closure 0..1.
+    gaze : ndarray, float64, (T, 2)
+        Eyeball yaw and pitch, radians.
     head_pose : ndarray, float64, (T, 4, 4)
         Rigid motion of the head about its rest placement (head frame -> rest frame): the
         capture maps a head point ``x`` to ``placement @ head_pose[i] @ x``.
@@ -116,6 +143,7 @@ class Performance:
     times: F64
     mouth: F64
     blink: F64
+    gaze: F64
     head_pose: F64
     phones: list[dict[str, Any]]
     blinks: list[tuple[float, float]]
@@ -128,7 +156,7 @@ class Performance:
         n = len(self.times)
         if not isinstance(i, (int, np.integer)) or isinstance(i, bool) or not -n <= i < n:
             raise IndexError(f"frame: expected an integer in 0..{n - 1}, got {i!r}")
-        return FrameState(MouthState.from_array(self.mouth[i]), float(self.blink[i]))
+        return FrameState(MouthState.from_array(self.mouth[i]), float(self.blink[i]), tuple(self.gaze[i].tolist()))
 
     def to_dict(self) -> dict[str, Any]:
         """Everything, JSON-ready and exact (floats round-trip), for ``truth/`` provenance."""
@@ -138,6 +166,7 @@ class Performance:
             "mouth_names": list(MouthState.names()),
             "mouth": self.mouth.tolist(),
             "blink": self.blink.tolist(),
+            "gaze": self.gaze.tolist(),
             "head_pose": self.head_pose.tolist(),
             "phones": self.phones,
             "blinks": [list(b) for b in self.blinks],
@@ -165,6 +194,7 @@ class Performance:
                 times=np.arange(n) / fps,
                 mouth=mouth,
                 blink=blink,
+                gaze=np.asarray(data["gaze"], dtype=np.float64).reshape(n, 2),
                 head_pose=poses,
                 phones=list(data["phones"]),
                 blinks=[(float(a), float(b)) for a, b in data["blinks"]],
@@ -181,6 +211,7 @@ def performance(
     seed: int = 0,
     head_motion: bool = True,
     blinks: bool = True,
+    eye_motion: bool = True,
 ) -> Performance:
     """The rig's motion for a phone timeline: coarticulated mouth, blinks, head motion.
 
@@ -194,8 +225,8 @@ def performance(
         Frame rate (25 for PAL).
     seed : int, keyword-only
         Seeds blinks and head motion.
-    head_motion, blinks : bool, keyword-only
-        Switch either off (identity poses / open eyes).
+    head_motion, blinks, eye_motion : bool, keyword-only
+        Switch any off (identity poses / open eyes / eyes straight ahead).
 
     Returns
     -------
@@ -234,11 +265,13 @@ def performance(
     blist = blink_times(duration, rng) if blinks else []
     blink = blink_curve(times, blist)
     poses = head_poses(n, fps, rng) if head_motion else np.tile(np.eye(4), (n, 1, 1))
+    gaze = gaze_path(n, fps, rng) if eye_motion else np.zeros((n, 2))
     return Performance(
         fps=fps,
         times=times,
         mouth=mouth,
         blink=blink,
+        gaze=gaze,
         head_pose=poses,
         phones=[{"phone": p, "start": s, "end": e} for p, s, e in checked],
         blinks=blist,

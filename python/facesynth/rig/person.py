@@ -64,21 +64,43 @@ class FrameState:
     mouth : MouthState
     blink : float
         0 open .. 1 shut.
+    gaze : (float, float)
+        Eyeball rotation (yaw towards the face's left, pitch up), radians.
     """
 
     mouth: MouthState = field(default_factory=MouthState)
     blink: float = 0.0
+    gaze: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not isinstance(self.mouth, MouthState):
             raise ValueError(f"FrameState.mouth: expected a MouthState, got {type(self.mouth).__name__}")
-        b = float(self.blink)
+        try:
+            b = float(self.blink)
+        except (TypeError, ValueError):
+            raise ValueError(f"FrameState.blink: expected 0..1, got {self.blink!r}") from None
         if not (np.isfinite(b) and -0.01 <= b <= 1.01):
             raise ValueError(f"FrameState.blink: expected 0..1, got {self.blink!r}")
         object.__setattr__(self, "blink", min(max(b, 0.0), 1.0))
+        try:
+            yaw, pitch = (float(g) for g in self.gaze)
+        except (TypeError, ValueError):
+            raise ValueError(f"FrameState.gaze: expected (yaw, pitch) in radians, got {self.gaze!r}") from None
+        if not (abs(yaw) <= 0.6 and abs(pitch) <= 0.6):
+            raise ValueError(f"FrameState.gaze: (yaw, pitch) must be within 0.6 rad, got {self.gaze!r}")
+        object.__setattr__(self, "gaze", (yaw, pitch))
 
     def key(self) -> tuple[float, ...]:
-        return (*self.mouth.to_array().tolist(), self.blink)
+        return (*self.mouth.to_array().tolist(), self.blink, *self.gaze)
+
+    def gaze_rotation(self) -> F64:
+        """3x3 rotation of the eyeballs: yaw (towards +x) about y, then pitch (up) about x."""
+        yaw, pitch = self.gaze
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+        rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+        return ry @ rx
 
 
 @dataclass
@@ -508,7 +530,8 @@ class Person:
             az = a - 10.0 * side
             c = self.eye_centres[side]
             ce = np.cos(b)
-            return c + self.eye_radius * np.stack([ce * np.sin(az), np.sin(b), ce * np.cos(az)], -1)
+            unit = np.stack([ce * np.sin(az), np.sin(b), ce * np.cos(az)], -1) @ state.gaze_rotation().T
+            return c + self.eye_radius * unit
         if layer in (UPPER_TEETH, LOWER_TEETH):
             t = g["upper" if layer == UPPER_TEETH else "lower"]
             pts = np.stack([t["A"] * np.sin(a), t["edge"] + b, t["z0"] + t["C"] * np.cos(a)], -1)

@@ -64,7 +64,7 @@ class TruthMaps:
 
 
 class _RayCache:
-    """Per (person, ellipsoid, shape): the rays, the neutral skin hits and warm starts."""
+    """Per (person, ellipsoid, shape): the rays, the neutral skin hits, the static albedo."""
 
     def __init__(self, person: Person, ellipsoid: Ellipsoid, shape: tuple[int, int]) -> None:
         self.shape = shape
@@ -98,7 +98,6 @@ class _RayCache:
             eye_px |= (np.abs(ue) < 30.0) & (np.abs(ve) < 26.0)
         self.eye_px = np.nonzero(eye_px)[0]
         self.eye_t, self.eye_m = _eyeball_hits(person, self.c, rays[self.eye_px])
-        self.warm: dict[int, tuple[F64, F64]] = {}
         self.static_tex: NDArray[np.float32] | None = None
         self.changed = np.zeros(0, np.intp)
 
@@ -234,8 +233,9 @@ def _onto_sheet(person: Person, m: F64, sheet: int) -> F64:
     return m
 
 
-def _eyeball_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64]:
+def _eyeball_hits(person: Person, c: F64, d: F64, gaze: F64 | None = None) -> tuple[F64, F64]:
     """Outer hit with either eyeball: (t (NaN if none), material (side*10 + az, el))."""
+    G = np.eye(3) if gaze is None else gaze
     t_best = np.full(len(d), np.nan)
     mat = np.full((len(d), 2), np.nan)
     R = person.eye_radius
@@ -246,7 +246,7 @@ def _eyeball_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64]:
         t = b + np.sqrt(np.maximum(disc, 0.0))
         hit = disc > 0
         better = hit & ~(t_best >= t)
-        q = (c + t[:, None] * d - centre) / R
+        q = ((c + t[:, None] * d - centre) / R) @ G
         az = np.arctan2(q[:, 0], q[:, 2])
         el = np.arcsin(np.clip(q[:, 1], -1, 1))
         t_best = np.where(better, t, t_best)
@@ -374,7 +374,6 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
         c, d, e1, e2 = rc.c, rc.d[act], rc.e1[act], rc.e2[act]
         cand = []
         for s in (0, 1):
-            warm = rc.warm.get(s)
             if s == 0:
                 idx = np.arange(len(act))
             else:
@@ -386,11 +385,8 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
                     ue, ve, Le = person._cut_coords(m_up[:, 0], m_up[:, 1], which)
                     near |= (np.abs(ue) < Le + 6.0) & (np.abs(ve) < 16.0)
                 idx = np.nonzero(near | ~ok_up)[0]
-            m0 = rc.m_n[act][idx]
-            if warm is not None:
-                wm, wok = warm
-                m0 = np.where(wok[idx, None], wm[idx], m0)
-            m0 = _onto_sheet(person, m0, s)
+            # start from the neutral hit: the result is a function of the state alone
+            m0 = _onto_sheet(person, rc.m_n[act][idx], s)
             t, m, ok = _solve_skin(person, state, c, d[idx], e1[idx], e2[idx], m0, s)
             ok &= person.sheet_valid(m[:, 0], m[:, 1], np.full(len(m), s))
             full_t = np.full(len(act), np.nan)
@@ -398,7 +394,6 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
             full_ok = np.zeros(len(act), dtype=bool)
             full_t[idx], full_m[idx], full_ok[idx] = t, m, ok
             full_m[~np.isfinite(full_m[:, 0])] = rc.m_n[act][~np.isfinite(full_m[:, 0])]
-            rc.warm[s] = (full_m.copy(), full_ok.copy())
             cand.append((full_t, full_m, full_ok))
         bt = np.full(len(act), np.nan)
         bm = np.full((len(act), 2), np.nan)
@@ -415,11 +410,13 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
     # eyeballs (fixed gaze)
     ep = rc.eye_px
     if ep.size:
-        t = rc.eye_t
+        t, eye_m = rc.eye_t, rc.eye_m
+        if state.gaze != (0.0, 0.0):
+            t, eye_m = _eyeball_hits(person, rc.c, rc.d[ep], state.gaze_rotation())
         better = np.isfinite(t) & ~(best_t[ep] >= t)
         sel = ep[better]
         best_t[sel] = t[better]
-        mat[sel] = rc.eye_m[better]
+        mat[sel] = eye_m[better]
         layer[sel] = EYEBALL
     mp = rc.mouth_px
     if mp.size:
