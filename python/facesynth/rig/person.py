@@ -423,7 +423,8 @@ class Person:
         # lip fields
         wv = bump(v / 20.0)
         corner = 6.0 * ms.spread - 13.0 * ms.rounding
-        phi = (u / L) * bump(u / (L + 22.0)) / float(bump(np.array(L / (L + 22.0))))
+        # linear between the corners (slope corner/L, never folding), a C1 Gaussian tail beyond
+        phi = (u / L) * np.exp(-((np.maximum(np.abs(u) - L, 0.0) / 20.0) ** 2))
         X[:, 0] += corner * phi * wv
         w_lips = bump(u / (L + 10.0)) * bump(v / 17.0)
         forward = 8.0 * ms.protrusion + 3.0 * ms.rounding - 1.5 * ms.spread - 1.5 * ms.press

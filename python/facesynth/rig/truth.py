@@ -188,8 +188,8 @@ def _solve_skin(
         conv = res < 1e-4
         # rays with no solution on this sheet (between parted lips) stall: stop them early
         hopeless = (res > 2.0) if it >= 5 else np.zeros(len(res), dtype=bool)
-        if it >= 3:
-            hopeless |= res > 0.5 * prev_res[todo]
+        if it >= 4:
+            hopeless |= res > 0.9 * prev_res[todo]
         prev_res[todo] = res
         keep = ~conv & ~hopeless
         todo, mm, R1, R2 = todo[keep], mm[keep], R1[keep], R2[keep]
@@ -207,7 +207,7 @@ def _solve_skin(
         det = np.where(np.abs(det) < 1e-9, 1e-9, det)
         dl = -(J22 * R1 - J12 * R2) / det
         db = -(-J21 * R1 + J11 * R2) / det
-        scale = np.minimum(1.0, 0.05 / np.maximum(np.hypot(dl, db), 1e-15))
+        scale = np.minimum(1.0, 0.08 / np.maximum(np.hypot(dl, db), 1e-15))
         mm[:, 0] += dl * scale
         mm[:, 1] += db * scale
         m[todo] = mm
