@@ -241,7 +241,7 @@ class HeadShape:
         )
         # Neck: an elliptic cylinder, active only for downward rays.
         nz0 = -12.0
-        nx, nzr = 0.37 * p.head_width, 0.33 * p.head_length
+        nx, nzr = 0.335 * p.head_width, 0.31 * p.head_length
         dx, dz = d[..., 0], d[..., 2]
         A = (dx / nx) ** 2 + (dz / nzr) ** 2
         B = -2.0 * dz * nz0 / nzr**2
@@ -370,8 +370,8 @@ class HeadShape:
         y_pog = y_menton + 14.0 * s
 
         def chin(X: F64, Y: F64) -> F64:
-            out = -3.5 * bump((Y - y_lmf) / 7.0) * bump(X / 24.0)
-            return out + (p.chin_protrusion + 3.0) * bump(np.hypot(X / 22.0, (Y - y_pog) / 17.0))
+            out = -3.0 * bump((Y - y_lmf) / 6.0) * bump(X / 24.0)
+            return out + (p.chin_protrusion + 4.0) * bump(np.hypot(X / 23.0, (Y - y_pog) / 15.0))
 
         local((np.abs(X) < 24) & (Y > y_pog - 17) & (Y < y_lmf + 7), chin)
         return h
@@ -391,16 +391,16 @@ class HeadShape:
         up = v > 0
         # vermilion: rises from the seam to a peak just below the border, sharp edge at the border
         s_up = np.clip(v / np.maximum(v_border, 1e-3), 0.0, 1.3)
-        verm_u = (2.6 * th + 0.8) * np.where(s_up <= 1.0, np.sin(s_up * math.pi * 0.55) ** 0.8, 0.0)
+        verm_u = (3.0 * th + 1.0) * np.where(s_up <= 1.0, np.sin(s_up * math.pi * 0.55) ** 0.8, 0.0)
         ridge_u = 0.9 * np.exp(-((v - v_border) / 0.7) ** 2)  # white roll at the border
         skin_u = np.where(s_up > 1.0, 1.2 * bump((v - v_border) / (y_sn - y_st - v_border + 2.0)), 0.0)
         phil = 0.7 * np.exp(-((np.abs(X) - 5.0) / 1.6) ** 2) * bump((v - v_border) / 14.0) * (v > v_border)
         upper = (verm_u + ridge_u + skin_u + phil) * np.sqrt(across)
         # Lower lip: fuller vermilion, softer border.
-        hl_border = (9.5 * th + 1.0) * (0.35 + 0.65 * np.sqrt(across))
+        hl_border = (8.5 * th + 1.0) * (0.35 + 0.65 * np.sqrt(across))
         s_lo = np.clip(-v / np.maximum(hl_border, 1e-3), 0.0, 1.6)
-        verm_l = (3.4 * th + 1.0) * np.where(s_lo <= 1.0, np.sin(s_lo * math.pi * 0.6) ** 0.9, 0.0)
-        verm_l += np.where(s_lo > 1.0, (3.4 * th + 1.0) * np.sin(math.pi * 0.6) ** 0.9 * bump((s_lo - 1.0) / 0.6), 0.0)
+        verm_l = (2.6 * th + 0.6) * np.where(s_lo <= 1.0, np.sin(s_lo * math.pi * 0.6) ** 0.9, 0.0)
+        verm_l += np.where(s_lo > 1.0, (2.6 * th + 0.6) * np.sin(math.pi * 0.6) ** 0.9 * bump((s_lo - 1.0) / 0.35), 0.0)
         ridge_l = 0.5 * np.exp(-((-v - hl_border) / 1.0) ** 2)
         lower = (verm_l + ridge_l) * np.sqrt(across)
         relief = np.where(up, upper, lower) * bump(X / (lc + 4.0)) ** 0.3

@@ -144,7 +144,7 @@ def _skin(person: Person, rng: np.random.Generator, shape: tuple[int, int]) -> F
     hair = np.array(sk["hair"], np.float32)
     LONd = np.degrees(np.abs(lon_all))[None, :]
     LATd = np.degrees(lat_all)[:, None]
-    front_line = math.degrees((y_nasion + 55.0 + sk["hairline"]) / R)
+    front_line = math.degrees((y_nasion + 46.0 + sk["hairline"]) / R)
     temple = 1.0 + 0.6 * (person.sex == "male") * smoothstep((np.float32(sk["hairline"]) - 5.0) / 10.0)
     line = front_line + 6.0 * temple * smoothstep((LONd - 8.0) / 30.0)  # receding at the temples
     line = line - (front_line + 8.0) * smoothstep((LONd - 55.0) / 30.0)  # down over the ears
@@ -253,7 +253,7 @@ def _skin(person: Person, rng: np.random.Generator, shape: tuple[int, int]) -> F
     v = Y - y_st
     bow = 1.2 * np.exp(-(((np.abs(X) - 5.5) / 3.0) ** 2)) - 0.8 * np.exp(-((X / 2.0) ** 2))
     up_border = (7.5 * th + 1.0) * (0.45 + 0.55 * np.sqrt(across)) + bow * across
-    lo_border = (9.5 * th + 1.0) * (0.35 + 0.65 * np.sqrt(across))
+    lo_border = (8.5 * th + 1.0) * (0.35 + 0.65 * np.sqrt(across))
     inside = (np.abs(X) < lc) & (v < up_border) & (v > -lo_border)
     edge = np.minimum(up_border - v, v + lo_border)
     verm = smoothstep(edge / 0.5) * inside * smoothstep((lc - np.abs(X)) / 1.5)
