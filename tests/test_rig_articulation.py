@@ -125,7 +125,7 @@ def test_head_motion_small_and_smooth():
 
 def test_performance_states(person):
     tl = _timeline(["sil", "w", "ow", "sil"])
-    perf = performance(tl, fps=25, seed=0)
+    perf = performance(tl, fps=25, seed=0, eye_motion=True)
     assert len(perf) == round(tl[-1]["end"] * 25)
     s = perf.state(5)
     assert isinstance(s, FrameState) and isinstance(s.mouth, MouthState)
@@ -137,13 +137,13 @@ def test_performance_states(person):
 
 
 def test_gaze_saccades():
-    perf = performance([{"phone": "sil", "start": 0.0, "end": 20.0}], fps=25, seed=4)
+    perf = performance([{"phone": "sil", "start": 0.0, "end": 20.0}], fps=25, seed=4, eye_motion=True)
     g = perf.gaze
     assert g.shape == (500, 2) and np.abs(g).max() < np.radians(10)
     speed = np.linalg.norm(np.diff(g, axis=0), axis=1) * 25
     saccades = np.count_nonzero(speed > np.radians(30))  # fast moves between fixations
     assert 5 <= saccades <= 60
-    still = performance([{"phone": "sil", "start": 0.0, "end": 2.0}], eye_motion=False)
+    still = performance([{"phone": "sil", "start": 0.0, "end": 2.0}])
     assert not still.gaze.any()
 
 

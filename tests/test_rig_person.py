@@ -220,3 +220,11 @@ def test_texture_detail():
     cheek = tex[r, c]
     assert lip[0] / lip[1] > cheek[0] / cheek[1]
     assert math.isfinite(float(tex.sum()))
+
+
+def test_truth_depends_on_the_state_only(person, ellipsoid):
+    a = truth_maps(person, state(12), ellipsoid, SHAPE)
+    truth_maps(person, state(10), ellipsoid, SHAPE)
+    b = truth_maps(person, state(12), ellipsoid, SHAPE)
+    assert np.array_equal(a.displacement, b.displacement, equal_nan=True)
+    assert np.array_equal(a.layer, b.layer) and np.array_equal(a.texture, b.texture)

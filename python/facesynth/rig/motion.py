@@ -211,7 +211,7 @@ def performance(
     seed: int = 0,
     head_motion: bool = True,
     blinks: bool = True,
-    eye_motion: bool = True,
+    eye_motion: bool = False,
 ) -> Performance:
     """The rig's motion for a phone timeline: coarticulated mouth, blinks, head motion.
 
@@ -225,8 +225,12 @@ def performance(
         Frame rate (25 for PAL).
     seed : int, keyword-only
         Seeds blinks and head motion.
-    head_motion, blinks, eye_motion : bool, keyword-only
-        Switch any off (identity poses / open eyes / eyes straight ahead).
+    head_motion, blinks : bool, keyword-only
+        Switch either off (identity poses / open eyes).
+    eye_motion : bool, keyword-only
+        Fixations and saccades of the eyeballs (``gaze``). Off by default: a capture that
+        turns it on must keep ``Performance.gaze`` (or :meth:`Performance.to_dict`) with its
+        truth so that the states it rebuilds carry the gaze.
 
     Returns
     -------
