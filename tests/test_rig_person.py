@@ -228,3 +228,22 @@ def test_truth_depends_on_the_state_only(person, ellipsoid):
     b = truth_maps(person, state(12), ellipsoid, SHAPE)
     assert np.array_equal(a.displacement, b.displacement, equal_nan=True)
     assert np.array_equal(a.layer, b.layer) and np.array_equal(a.texture, b.texture)
+
+
+def test_truth_from_threads_matches_serial(person, ellipsoid):
+    from concurrent.futures import ThreadPoolExecutor
+
+    flat = person._texture
+    person._texture = np.random.default_rng(0).random((2048, 2048, 3), dtype=np.float32)
+    try:
+        shape = (64, 80)  # a fresh cache, built while the threads race
+        states = [state(v) for v in (0, 10, 12, 13)]
+        with ThreadPoolExecutor(2) as pool:
+            threaded = list(pool.map(lambda s: truth_maps(person, s, ellipsoid, shape), states))
+        for s, t in zip(states, threaded):
+            serial = truth_maps(person, s, ellipsoid, shape)
+            assert np.array_equal(serial.texture, t.texture)
+            assert np.array_equal(serial.displacement, t.displacement, equal_nan=True)
+    finally:
+        person._texture = flat
+        person.__dict__.get("_truth_caches", {}).clear()

@@ -427,11 +427,13 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
             mat[sel] = m[better]
             layer[sel] = lay
     # albedo: the pixels that never change keep the neutral skin's, sampled once
-    if rc.static_tex is None:
-        uv0 = person.skin_uv(rc.m_n[:, 0], rc.m_n[:, 1])
-        rc.static_tex = sample(person.texture, uv0)
+    static_tex = rc.static_tex
+    if static_tex is None:
+        # threads may share the cache: publish `changed` before the albedo that signals it
         rc.changed = np.unique(np.concatenate([rc.active, rc.eye_px, rc.mouth_px]))
-    tex = rc.static_tex.copy()
+        static_tex = sample(person.texture, person.skin_uv(rc.m_n[:, 0], rc.m_n[:, 1]))
+        rc.static_tex = static_tex
+    tex = static_tex.copy()
     ch = rc.changed
     lay_c, mat_c = layer[ch], mat[ch]
     uv = np.zeros((len(ch), 2))
