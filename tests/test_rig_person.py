@@ -113,12 +113,12 @@ def test_mesh_agrees_with_truth(person, ellipsoid, viseme):
 
 
 def test_true_flow_matches_moved_vertices(person, ellipsoid):
-    sp, sq = state(0), state(10)
+    sp, sq = state(0), FrameState(VISEME_POSES[10], 0.0, (0.08, -0.04))
     flow = true_flow(person, sp, sq, ellipsoid, SHAPE)
     assert flow.shape == SHAPE + (2,) and flow.dtype == np.float32
     mp = person.mesh(sp)
     mq = person.mesh(sq)
-    skin = mp.layer == SKIN
+    skin = np.isin(mp.layer, [SKIN, EYEBALL])
     pp = ellipsoid.project(mp.vertices[skin], SHAPE)
     pq = ellipsoid.project(mq.vertices[skin], SHAPE)
     tp = truth_maps(person, sp, ellipsoid, SHAPE)
@@ -220,3 +220,30 @@ def test_texture_detail():
     cheek = tex[r, c]
     assert lip[0] / lip[1] > cheek[0] / cheek[1]
     assert math.isfinite(float(tex.sum()))
+
+
+def test_truth_depends_on_the_state_only(person, ellipsoid):
+    a = truth_maps(person, state(12), ellipsoid, SHAPE)
+    truth_maps(person, state(10), ellipsoid, SHAPE)
+    b = truth_maps(person, state(12), ellipsoid, SHAPE)
+    assert np.array_equal(a.displacement, b.displacement, equal_nan=True)
+    assert np.array_equal(a.layer, b.layer) and np.array_equal(a.texture, b.texture)
+
+
+def test_truth_from_threads_matches_serial(person, ellipsoid):
+    from concurrent.futures import ThreadPoolExecutor
+
+    flat = person._texture
+    person._texture = np.random.default_rng(0).random((2048, 2048, 3), dtype=np.float32)
+    try:
+        shape = (64, 80)  # a fresh cache, built while the threads race
+        states = [state(v) for v in (0, 10, 12, 13)]
+        with ThreadPoolExecutor(2) as pool:
+            threaded = list(pool.map(lambda s: truth_maps(person, s, ellipsoid, shape), states))
+        for s, t in zip(states, threaded):
+            serial = truth_maps(person, s, ellipsoid, shape)
+            assert np.array_equal(serial.texture, t.texture)
+            assert np.array_equal(serial.displacement, t.displacement, equal_nan=True)
+    finally:
+        person._texture = flat
+        person.__dict__.get("_truth_caches", {}).clear()
