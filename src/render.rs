@@ -1,1 +1,825 @@
-//! (to be written)
+//! A z-buffer triangle rasteriser for a pinhole camera with OpenCV's lens distortion.
+//!
+//! Conventions (OpenCV): a world point `x` is at `x_cam = R x + t` in the camera; its
+//! normalised image point is `(x_cam / z, y_cam / z)`, distorted by `k1 k2 p1 p2 [k3 [k4 k5
+//! k6]]` and mapped by `K` to pixels `(u, v)`; pixel (row `r`, column `c`) has its centre at
+//! `(u, v) = (c, r)`, so `cv2.projectPoints` gives the same coordinates.
+//!
+//! Distortion is exact per pixel: each output pixel looks along the ray of its *undistorted*
+//! normalised point (the distortion model inverted by Newton's method, cached per camera),
+//! and a triangle covers a pixel when that point lies inside the triangle's projection onto
+//! the normalised plane, where a planar triangle's edges are straight. Depth and barycentrics
+//! are then exact for the pixel's ray (1/z is affine on the normalised plane), so curved
+//! edges, depth and attributes all agree with `cv2.projectPoints` to float precision.
+//!
+//! Coverage uses edge functions computed from each edge's endpoints in a canonical order, so
+//! the two triangles that share an edge see exactly opposite values, and a top-left rule for
+//! pixel centres exactly on an edge: a shared edge is drawn once, with no gaps and no double
+//! hits. Triangles with a vertex closer than the near plane are culled. The image is split
+//! into bands of rows, each owned by one task, and every band visits its triangles in
+//! increasing index with a strict depth test, so the nearest triangle wins and a tie in depth
+//! goes to the lowest index: the same output for any number of threads.
+
+use std::sync::{Arc, Mutex};
+
+use ndarray::{Array2, Array3, ArrayView2, ArrayView3, Axis};
+use rayon::prelude::*;
+
+use crate::error::{require_finite, Error, Result};
+
+/// Rows per band of the parallel raster pass.
+const BAND: usize = 8;
+
+/// A calibrated pinhole camera with OpenCV's distortion model.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub skew: f64,
+    /// k1 k2 p1 p2 k3 k4 k5 k6 (missing ones are zero).
+    pub dist: [f64; 8],
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+    pub height: usize,
+    pub width: usize,
+}
+
+impl Camera {
+    /// Builds a camera, checking every number: `k` (3, 3) upper triangular with positive
+    /// focal lengths, `dist` of 0, 4, 5 or 8 coefficients, `rotation` a rotation matrix.
+    pub fn new(
+        k: [[f64; 3]; 3],
+        dist: &[f64],
+        rotation: [[f64; 3]; 3],
+        translation: [f64; 3],
+        size: (usize, usize),
+    ) -> Result<Self> {
+        require_finite("K", k.iter().flatten())?;
+        require_finite("dist", dist.iter())?;
+        require_finite("R", rotation.iter().flatten())?;
+        require_finite("t", translation.iter())?;
+        if k[1][0] != 0.0 || k[2][0] != 0.0 || k[2][1] != 0.0 || k[2][2] != 1.0 {
+            return Err(Error::invalid("K", "expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"));
+        }
+        if k[0][0] <= 0.0 || k[1][1] <= 0.0 {
+            return Err(Error::invalid("K", format!("focal lengths must be > 0, got fx={} fy={}", k[0][0], k[1][1])));
+        }
+        if !matches!(dist.len(), 0 | 4 | 5 | 8) {
+            return Err(Error::invalid(
+                "dist",
+                format!("expected 0, 4, 5 or 8 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6]]), got {}", dist.len()),
+            ));
+        }
+        for i in 0..3 {
+            for j in 0..3 {
+                let d: f64 = (0..3).map(|m| rotation[i][m] * rotation[j][m]).sum();
+                let expected = if i == j { 1.0 } else { 0.0 };
+                if (d - expected).abs() > 1e-6 {
+                    return Err(Error::invalid("R", "must be a rotation matrix (orthonormal rows)"));
+                }
+            }
+        }
+        let det = rotation[0][0] * (rotation[1][1] * rotation[2][2] - rotation[1][2] * rotation[2][1])
+            - rotation[0][1] * (rotation[1][0] * rotation[2][2] - rotation[1][2] * rotation[2][0])
+            + rotation[0][2] * (rotation[1][0] * rotation[2][1] - rotation[1][1] * rotation[2][0]);
+        if det < 0.0 {
+            return Err(Error::invalid("R", "must be a proper rotation (determinant +1)"));
+        }
+        let (height, width) = size;
+        if height == 0 || width == 0 || height > 1 << 15 || width > 1 << 15 {
+            return Err(Error::invalid("size", format!("(H, W) must be within 1..32768, got {size:?}")));
+        }
+        let mut d = [0.0; 8];
+        d[..dist.len()].copy_from_slice(dist);
+        Ok(Camera {
+            fx: k[0][0],
+            fy: k[1][1],
+            cx: k[0][2],
+            cy: k[1][2],
+            skew: k[0][1],
+            dist: d,
+            rotation,
+            translation,
+            height,
+            width,
+        })
+    }
+
+    fn has_distortion(&self) -> bool {
+        self.dist.iter().any(|&v| v != 0.0)
+    }
+
+    /// A world point in camera coordinates.
+    #[inline]
+    pub fn to_camera(&self, p: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        let t = &self.translation;
+        [
+            r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0],
+            r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1],
+            r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2],
+        ]
+    }
+
+    /// Distorts a normalised image point (OpenCV's model).
+    #[inline]
+    pub fn distort(&self, x: f64, y: f64) -> (f64, f64) {
+        let [k1, k2, p1, p2, k3, k4, k5, k6] = self.dist;
+        let r2 = x * x + y * y;
+        let radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)));
+        (
+            x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
+        )
+    }
+
+    /// The distortion and its Jacobian at (x, y).
+    fn distort_with_jacobian(&self, x: f64, y: f64) -> ((f64, f64), [[f64; 2]; 2]) {
+        let [k1, k2, p1, p2, k3, k4, k5, k6] = self.dist;
+        let r2 = x * x + y * y;
+        let num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        let den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6));
+        let dnum = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3);
+        let dden = k4 + r2 * (2.0 * k5 + 3.0 * r2 * k6);
+        let radial = num / den;
+        let dradial = (dnum * den - num * dden) / (den * den); // d radial / d r2
+        let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+        let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+        let j = [
+            [
+                radial + x * dradial * 2.0 * x + 2.0 * p1 * y + p2 * 6.0 * x,
+                x * dradial * 2.0 * y + 2.0 * p1 * x + p2 * 2.0 * y,
+            ],
+            [
+                y * dradial * 2.0 * x + p1 * 2.0 * x + 2.0 * p2 * y,
+                radial + y * dradial * 2.0 * y + p1 * 6.0 * y + 2.0 * p2 * x,
+            ],
+        ];
+        ((xd, yd), j)
+    }
+
+    /// Pixel coordinates of a distorted normalised point.
+    #[inline]
+    fn to_pixel(&self, xd: f64, yd: f64) -> (f64, f64) {
+        (self.fx * xd + self.skew * yd + self.cx, self.fy * yd + self.cy)
+    }
+
+    /// Projects a point in camera coordinates (z > 0) to pixels, with distortion.
+    #[inline]
+    pub fn project_camera(&self, p: [f64; 3]) -> (f64, f64) {
+        let (xd, yd) = self.distort(p[0] / p[2], p[1] / p[2]);
+        self.to_pixel(xd, yd)
+    }
+
+    /// The undistorted normalised point seen by pixel (u, v), by Newton's method on the
+    /// distortion model; `None` where it does not converge or the model folds over.
+    pub fn undistort_pixel(&self, u: f64, v: f64) -> Option<(f64, f64)> {
+        let yd = (v - self.cy) / self.fy;
+        let xd = (u - self.cx - self.skew * yd) / self.fx;
+        if !self.has_distortion() {
+            return Some((xd, yd));
+        }
+        let (mut x, mut y) = (xd, yd);
+        for _ in 0..50 {
+            let ((fx, fy), j) = self.distort_with_jacobian(x, y);
+            let (ex, ey) = (fx - xd, fy - yd);
+            let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
+            if det <= 1e-9 || !det.is_finite() {
+                return None;
+            }
+            let dx = (j[1][1] * ex - j[0][1] * ey) / det;
+            let dy = (-j[1][0] * ex + j[0][0] * ey) / det;
+            x -= dx;
+            y -= dy;
+            if dx.abs() < 1e-14 && dy.abs() < 1e-14 {
+                break;
+            }
+        }
+        let ((fx, fy), j) = self.distort_with_jacobian(x, y);
+        let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
+        let residual = (fx - xd).abs().max((fy - yd).abs());
+        if residual < 1e-10 && det > 0.0 && x.is_finite() && y.is_finite() {
+            Some((x, y))
+        } else {
+            None
+        }
+    }
+
+    /// The largest normalised radius below which the radial part of the distortion keeps
+    /// increasing (beyond it the model folds back and a far point can land in the image).
+    fn monotonic_radius(&self) -> f64 {
+        if !self.has_distortion() {
+            return f64::INFINITY;
+        }
+        let mut last = 0.0;
+        let steps = 4000;
+        let r_end = 4.0;
+        for i in 1..=steps {
+            let r = r_end * i as f64 / steps as f64;
+            let (xd, _) = self.distort(r, 0.0);
+            let (_, yd) = self.distort(0.0, r);
+            let (xn, _) = self.distort(-r, 0.0);
+            let (_, yn) = self.distort(0.0, -r);
+            let m = xd.min(yd).min(-xn).min(-yn);
+            if m <= last {
+                return r_end * (i - 1) as f64 / steps as f64;
+            }
+            last = m;
+        }
+        r_end
+    }
+}
+
+/// The undistorted normalised coordinates of every pixel centre, (H, W, 2) float32 (NaN where
+/// the distortion model cannot be inverted).
+pub fn pixel_rays(camera: &Camera) -> Array3<f32> {
+    let table = ray_table(camera);
+    let mut out = Array3::<f32>::zeros((camera.height, camera.width, 2));
+    out.as_slice_mut()
+        .expect("fresh array is contiguous")
+        .par_chunks_mut(2 * camera.width)
+        .zip(table.par_chunks(camera.width))
+        .for_each(|(row, src)| {
+            for (o, s) in row.chunks_exact_mut(2).zip(src) {
+                o[0] = s[0];
+                o[1] = s[1];
+            }
+        });
+    out
+}
+
+type RayKey = [u64; 16];
+
+/// Recently used ray tables: the inversion of the distortion model is the costliest part of
+/// a small render, and a rig renders through the same few cameras again and again.
+static RAY_CACHE: Mutex<Vec<(RayKey, Arc<Vec<[f32; 2]>>)>> = Mutex::new(Vec::new());
+const RAY_CACHE_SIZE: usize = 12;
+
+fn ray_key(c: &Camera) -> RayKey {
+    let mut key = [0u64; 16];
+    let values = [c.fx, c.fy, c.cx, c.cy, c.skew];
+    for (k, v) in key.iter_mut().zip(values.iter().chain(c.dist.iter())) {
+        *k = v.to_bits();
+    }
+    key[13] = c.height as u64;
+    key[14] = c.width as u64;
+    key
+}
+
+fn ray_table(camera: &Camera) -> Arc<Vec<[f32; 2]>> {
+    let key = ray_key(camera);
+    if let Ok(cache) = RAY_CACHE.lock() {
+        if let Some((_, table)) = cache.iter().find(|(k, _)| *k == key) {
+            return table.clone();
+        }
+    }
+    let (h, w) = (camera.height, camera.width);
+    let mut table = vec![[f32::NAN; 2]; h * w];
+    table.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+        for (c, out) in row.iter_mut().enumerate() {
+            if let Some((x, y)) = camera.undistort_pixel(c as f64, r as f64) {
+                *out = [x as f32, y as f32];
+            }
+        }
+    });
+    let table = Arc::new(table);
+    if let Ok(mut cache) = RAY_CACHE.lock() {
+        if cache.len() >= RAY_CACHE_SIZE {
+            cache.remove(0);
+        }
+        cache.push((key, table.clone()));
+    }
+    table
+}
+
+/// Options of [`rasterize`].
+#[derive(Clone, Copy, Debug)]
+pub struct Options {
+    /// Triangles with a vertex at z below this (mm, camera frame) are culled.
+    pub near: f64,
+    /// Skip triangles whose front (counter-clockwise as seen from outside) faces away.
+    pub cull_backfaces: bool,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options { near: 1.0, cull_backfaces: false }
+    }
+}
+
+/// The z-buffer: per pixel the camera depth (NaN for background) and triangle index (-1).
+#[derive(Clone, Debug)]
+pub struct Raster {
+    pub depth: Array2<f32>,
+    pub triangle: Array2<i32>,
+}
+
+/// Per-triangle set-up for the raster pass: its projection on the normalised plane as three
+/// edge functions `e(x, y) = a x + b y + c` (positive inside, `owns` saying whether the
+/// triangle owns pixel centres exactly on the edge), 1 / z at its vertices and its pixel box.
+#[derive(Clone, Copy, Debug)]
+struct Setup {
+    edges: [[f64; 3]; 3],
+    owns: [bool; 3],
+    inv_area: f64,
+    inv_z: [f64; 3],
+    bbox: [u32; 4], // c0, c1, r0, r1 inclusive
+}
+
+/// One edge from `p` to `q` as coefficients computed in a canonical order of the endpoints,
+/// and the sign that turns it into "positive towards `opposite`"'s side.
+#[inline]
+fn edge(p: [f64; 2], q: [f64; 2]) -> ([f64; 3], f64, bool) {
+    let swapped = (q[0], q[1]) < (p[0], p[1]);
+    let (a, b) = if swapped { (q, p) } else { (p, q) };
+    let coef = [a[1] - b[1], b[0] - a[0], a[0] * b[1] - a[1] * b[0]];
+    // Top-left rule in image coordinates (y down). The canonical edge runs with dx >= 0;
+    // its positive side is below a horizontal edge (a top edge of the triangle there) and
+    // to the right of an edge going up (a left edge of the triangle there).
+    let dy = b[1] - a[1];
+    let positive_owns = if dy == 0.0 { true } else { dy < 0.0 };
+    (coef, if swapped { -1.0 } else { 1.0 }, positive_owns)
+}
+
+fn setup_triangle(
+    tri: [usize; 3],
+    cam_pts: &[[f64; 3]],
+    pix: &[(f64, f64)],
+    camera: &Camera,
+    options: &Options,
+    trust_radius: f64,
+    fov: [f64; 4],
+) -> Option<Setup> {
+    let p = [cam_pts[tri[0]], cam_pts[tri[1]], cam_pts[tri[2]]];
+    if p.iter().any(|v| v[2] <= options.near) {
+        return None;
+    }
+    if options.cull_backfaces {
+        let e1 = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
+        let e2 = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
+        let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
+        if n[0] * p[0][0] + n[1] * p[0][1] + n[2] * p[0][2] >= 0.0 {
+            return None;
+        }
+    }
+    let q: [[f64; 2]; 3] = [
+        [p[0][0] / p[0][2], p[0][1] / p[0][2]],
+        [p[1][0] / p[1][2], p[1][1] / p[1][2]],
+        [p[2][0] / p[2][2], p[2][1] / p[2][2]],
+    ];
+    // Outside the field of view on the normalised plane: nothing to draw.
+    let (nx0, nx1) = (q[0][0].min(q[1][0]).min(q[2][0]), q[0][0].max(q[1][0]).max(q[2][0]));
+    let (ny0, ny1) = (q[0][1].min(q[1][1]).min(q[2][1]), q[0][1].max(q[1][1]).max(q[2][1]));
+    if nx1 < fov[0] || nx0 > fov[1] || ny1 < fov[2] || ny0 > fov[3] {
+        return None;
+    }
+    let mut edges = [[0.0; 3]; 3];
+    let mut owns = [false; 3];
+    let mut signs = [0.0; 3];
+    for k in 0..3 {
+        // Edge k is opposite vertex k, so its function is vertex k's barycentric numerator.
+        let (coef, sign, positive_owns) = edge(q[(k + 1) % 3], q[(k + 2) % 3]);
+        edges[k] = coef;
+        signs[k] = sign;
+        owns[k] = positive_owns;
+    }
+    let value = |k: usize, pt: [f64; 2]| signs[k] * (edges[k][0] * pt[0] + edges[k][1] * pt[1] + edges[k][2]);
+    let area = value(0, q[0]);
+    if area == 0.0 || !area.is_finite() {
+        return None;
+    }
+    // Orient every edge function positive inside.
+    let orient = area.signum();
+    for k in 0..3 {
+        let s = signs[k] * orient;
+        edges[k] = [edges[k][0] * s, edges[k][1] * s, edges[k][2] * s];
+        owns[k] = if s > 0.0 { owns[k] } else { !owns[k] };
+    }
+    let area = area.abs();
+
+    // Pixel box: the distorted boundary, sampled finely on long edges, padded by a pixel.
+    let (w, h) = (camera.width as f64, camera.height as f64);
+    let within_trust = q.iter().all(|v| v[0] * v[0] + v[1] * v[1] < trust_radius * trust_radius);
+    let (mut u0, mut u1, mut v0, mut v1);
+    if within_trust {
+        let pv = [pix[tri[0]], pix[tri[1]], pix[tri[2]]];
+        u0 = pv[0].0.min(pv[1].0).min(pv[2].0);
+        u1 = pv[0].0.max(pv[1].0).max(pv[2].0);
+        v0 = pv[0].1.min(pv[1].1).min(pv[2].1);
+        v1 = pv[0].1.max(pv[1].1).max(pv[2].1);
+        if camera.has_distortion() && (u1 - u0).max(v1 - v0) > 6.0 {
+            for k in 0..3 {
+                let (a, b) = (q[k], q[(k + 1) % 3]);
+                let (pa, pb) = (pv[k], pv[(k + 1) % 3]);
+                let len = ((pb.0 - pa.0).powi(2) + (pb.1 - pa.1).powi(2)).sqrt();
+                let n = ((len / 4.0).ceil() as usize).clamp(1, 512);
+                for i in 1..n {
+                    let s = i as f64 / n as f64;
+                    let (xd, yd) = camera.distort(a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1]));
+                    let (u, v) = camera.to_pixel(xd, yd);
+                    u0 = u0.min(u);
+                    u1 = u1.max(u);
+                    v0 = v0.min(v);
+                    v1 = v1.max(v);
+                }
+            }
+        }
+        u0 -= 1.0;
+        v0 -= 1.0;
+        u1 += 1.0;
+        v1 += 1.0;
+    } else {
+        // The distortion model is not trusted this far out: test the whole image.
+        u0 = 0.0;
+        v0 = 0.0;
+        u1 = w - 1.0;
+        v1 = h - 1.0;
+    }
+    if !(u0.is_finite() && u1.is_finite() && v0.is_finite() && v1.is_finite()) {
+        return None;
+    }
+    if u1 < 0.0 || v1 < 0.0 || u0 > w - 1.0 || v0 > h - 1.0 {
+        return None;
+    }
+    let c0 = u0.ceil().max(0.0) as u32;
+    let c1 = u1.floor().min(w - 1.0) as u32;
+    let r0 = v0.ceil().max(0.0) as u32;
+    let r1 = v1.floor().min(h - 1.0) as u32;
+    if c0 > c1 || r0 > r1 {
+        return None;
+    }
+    Some(Setup {
+        edges,
+        owns,
+        inv_area: 1.0 / area,
+        inv_z: [1.0 / p[0][2], 1.0 / p[1][2], 1.0 / p[2][2]],
+        bbox: [c0, c1, r0, r1],
+    })
+}
+
+/// 2D barycentrics of a normalised point, if the point is covered by the triangle.
+#[inline]
+fn cover(s: &Setup, x: f64, y: f64) -> Option<[f64; 3]> {
+    let mut w = [0.0; 3];
+    for k in 0..3 {
+        let e = s.edges[k][0] * x + s.edges[k][1] * y + s.edges[k][2];
+        if e < 0.0 || (e == 0.0 && !s.owns[k]) {
+            return None;
+        }
+        w[k] = e;
+    }
+    Some([w[0] * s.inv_area, w[1] * s.inv_area, w[2] * s.inv_area])
+}
+
+/// Checks vertices (N, 3) finite and faces (M, 3) within range.
+fn check_mesh(vertices: ArrayView2<f64>, faces: ArrayView2<i32>) -> Result<()> {
+    if vertices.ncols() != 3 {
+        return Err(Error::invalid("vertices", format!("expected shape (N, 3), got {:?}", vertices.shape())));
+    }
+    if faces.ncols() != 3 {
+        return Err(Error::invalid("faces", format!("expected shape (M, 3), got {:?}", faces.shape())));
+    }
+    require_finite("vertices", vertices.iter())?;
+    let n = vertices.nrows() as i64;
+    if let Some(bad) = faces.iter().find(|&&f| (f as i64) < 0 || (f as i64) >= n) {
+        return Err(Error::invalid("faces", format!("vertex index {bad} out of range for {n} vertices")));
+    }
+    Ok(())
+}
+
+struct Prepared {
+    setups: Vec<Option<Setup>>,
+}
+
+fn prepare(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options, table: &[[f32; 2]]) -> Prepared {
+    let cam_pts: Vec<[f64; 3]> = vertices
+        .axis_iter(Axis(0))
+        .into_par_iter()
+        .map(|v| camera.to_camera([v[0], v[1], v[2]]))
+        .collect();
+    let pix: Vec<(f64, f64)> = cam_pts
+        .par_iter()
+        .map(|p| if p[2] > options.near { camera.project_camera(*p) } else { (f64::NAN, f64::NAN) })
+        .collect();
+    // The field of view on the normalised plane, from the ray table.
+    let fov = table
+        .par_chunks(4096)
+        .map(|chunk| {
+            let mut b = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+            for r in chunk {
+                if r[0].is_finite() {
+                    b[0] = b[0].min(r[0] as f64);
+                    b[1] = b[1].max(r[0] as f64);
+                    b[2] = b[2].min(r[1] as f64);
+                    b[3] = b[3].max(r[1] as f64);
+                }
+            }
+            b
+        })
+        .reduce(
+            || [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY],
+            |a, b| [a[0].min(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].max(b[3])],
+        );
+    let trust_radius = camera.monotonic_radius();
+    let setups: Vec<Option<Setup>> = faces
+        .axis_iter(Axis(0))
+        .into_par_iter()
+        .map(|f| {
+            let tri = [f[0] as usize, f[1] as usize, f[2] as usize];
+            setup_triangle(tri, &cam_pts, &pix, camera, options, trust_radius, fov)
+        })
+        .collect();
+    Prepared { setups }
+}
+
+/// Draws the mesh's triangles: per pixel the nearest surface's camera depth z (NaN where
+/// nothing is hit) and the index of its triangle (-1).
+///
+/// `vertices` (N, 3) in world coordinates (mm), `faces` (M, 3) vertex indices.
+pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options) -> Result<Raster> {
+    check_mesh(vertices, faces)?;
+    if !(options.near > 0.0 && options.near.is_finite()) {
+        return Err(Error::invalid("near", format!("must be > 0, got {}", options.near)));
+    }
+    let table = ray_table(camera);
+    let prepared = prepare(vertices, faces, camera, options, &table);
+    let (h, w) = (camera.height, camera.width);
+    let bands = h.div_ceil(BAND);
+
+    // Bin triangles by band, in chunks of triangle indices so the lists come out sorted.
+    let chunk = 8192;
+    let binned: Vec<Vec<Vec<u32>>> = prepared
+        .setups
+        .par_chunks(chunk)
+        .enumerate()
+        .map(|(ci, setups)| {
+            let mut lists = vec![Vec::new(); bands];
+            for (i, s) in setups.iter().enumerate() {
+                if let Some(s) = s {
+                    let id = (ci * chunk + i) as u32;
+                    for list in &mut lists[s.bbox[2] as usize / BAND..=s.bbox[3] as usize / BAND] {
+                        list.push(id);
+                    }
+                }
+            }
+            lists
+        })
+        .collect();
+
+    let mut depth = Array2::<f32>::from_elem((h, w), f32::NAN);
+    let mut triangle = Array2::<i32>::from_elem((h, w), -1);
+    let depth_slice = depth.as_slice_mut().expect("fresh array is contiguous");
+    let tri_slice = triangle.as_slice_mut().expect("fresh array is contiguous");
+    depth_slice
+        .par_chunks_mut(BAND * w)
+        .zip(tri_slice.par_chunks_mut(BAND * w))
+        .enumerate()
+        .for_each(|(band, (dbuf, tbuf))| {
+            let row0 = band * BAND;
+            let rows = dbuf.len() / w;
+            let mut zbuf = vec![f64::INFINITY; rows * w];
+            for lists in &binned {
+                for &id in &lists[band] {
+                    let s = prepared.setups[id as usize].as_ref().expect("binned triangles have a set-up");
+                    let r0 = (s.bbox[2] as usize).max(row0);
+                    let r1 = (s.bbox[3] as usize).min(row0 + rows - 1);
+                    for r in r0..=r1 {
+                        let base = (r - row0) * w;
+                        for c in s.bbox[0] as usize..=s.bbox[1] as usize {
+                            let ray = table[r * w + c];
+                            let Some(b) = cover(s, ray[0] as f64, ray[1] as f64) else { continue };
+                            let z = 1.0 / (b[0] * s.inv_z[0] + b[1] * s.inv_z[1] + b[2] * s.inv_z[2]);
+                            if z < zbuf[base + c] {
+                                zbuf[base + c] = z;
+                                tbuf[base + c] = id as i32;
+                            }
+                        }
+                    }
+                }
+            }
+            for (d, z) in dbuf.iter_mut().zip(&zbuf) {
+                if z.is_finite() {
+                    *d = *z as f32;
+                }
+            }
+        });
+    Ok(Raster { depth, triangle })
+}
+
+/// Perspective-correct barycentrics of every drawn pixel, (H, W, 3) float32 (NaN for
+/// background). `raster` must come from [`rasterize`] with the same mesh and camera.
+pub fn barycentrics(
+    vertices: ArrayView2<f64>,
+    faces: ArrayView2<i32>,
+    camera: &Camera,
+    raster: &Raster,
+) -> Result<Array3<f32>> {
+    check_mesh(vertices, faces)?;
+    let (h, w) = (camera.height, camera.width);
+    if raster.triangle.dim() != (h, w) {
+        return Err(Error::invalid("raster", "its size differs from the camera's"));
+    }
+    let table = ray_table(camera);
+    let cam_pts: Vec<[f64; 3]> = vertices
+        .axis_iter(Axis(0))
+        .into_par_iter()
+        .map(|v| camera.to_camera([v[0], v[1], v[2]]))
+        .collect();
+    let mut out = Array3::<f32>::from_elem((h, w, 3), f32::NAN);
+    out.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(r, mut row)| {
+        for c in 0..w {
+            let id = raster.triangle[[r, c]];
+            if id < 0 {
+                continue;
+            }
+            let f = faces.row(id as usize);
+            let p = [cam_pts[f[0] as usize], cam_pts[f[1] as usize], cam_pts[f[2] as usize]];
+            let ray = table[r * w + c];
+            let b = ray_barycentrics(&p, ray[0] as f64, ray[1] as f64);
+            for k in 0..3 {
+                row[[c, k]] = b[k] as f32;
+            }
+        }
+    });
+    Ok(out)
+}
+
+/// Barycentrics of the point where the ray through normalised (x, y) meets the plane of the
+/// camera-frame triangle `p`: the 2D barycentrics on the normalised plane weighted by 1/z.
+#[inline]
+fn ray_barycentrics(p: &[[f64; 3]; 3], x: f64, y: f64) -> [f64; 3] {
+    let q = [
+        [p[0][0] / p[0][2], p[0][1] / p[0][2]],
+        [p[1][0] / p[1][2], p[1][1] / p[1][2]],
+        [p[2][0] / p[2][2], p[2][1] / p[2][2]],
+    ];
+    let area = (q[1][0] - q[0][0]) * (q[2][1] - q[0][1]) - (q[1][1] - q[0][1]) * (q[2][0] - q[0][0]);
+    let b0 = ((q[1][0] - x) * (q[2][1] - y) - (q[1][1] - y) * (q[2][0] - x)) / area;
+    let b1 = ((q[2][0] - x) * (q[0][1] - y) - (q[2][1] - y) * (q[0][0] - x)) / area;
+    let b2 = 1.0 - b0 - b1;
+    let (w0, w1, w2) = (b0 / p[0][2], b1 / p[1][2], b2 / p[2][2]);
+    let s = w0 + w1 + w2;
+    [w0 / s, w1 / s, w2 / s]
+}
+
+/// Interpolates per-vertex values (N, C) at every drawn pixel with the barycentrics
+/// (H, W, 3) of [`barycentrics`]: (H, W, C) float32, NaN for background.
+pub fn interpolate(
+    faces: ArrayView2<i32>,
+    triangle: ArrayView2<i32>,
+    bary: ArrayView3<f32>,
+    values: ArrayView2<f32>,
+) -> Result<Array3<f32>> {
+    let (h, w) = triangle.dim();
+    let ch = values.ncols();
+    if bary.dim() != (h, w, 3) {
+        return Err(Error::invalid("barycentric", "expected (H, W, 3) matching the triangle image"));
+    }
+    let n = values.nrows() as i64;
+    if let Some(bad) = faces.iter().find(|&&f| (f as i64) < 0 || (f as i64) >= n) {
+        return Err(Error::invalid("attributes", format!("has {n} rows but faces index vertex {bad}")));
+    }
+    let mut out = Array3::<f32>::from_elem((h, w, ch), f32::NAN);
+    out.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(r, mut row)| {
+        for c in 0..w {
+            let id = triangle[[r, c]];
+            if id < 0 {
+                continue;
+            }
+            let f = faces.row(id as usize);
+            let b = [bary[[r, c, 0]], bary[[r, c, 1]], bary[[r, c, 2]]];
+            for k in 0..ch {
+                row[[c, k]] = b[0] * values[[f[0] as usize, k]]
+                    + b[1] * values[[f[1] as usize, k]]
+                    + b[2] * values[[f[2] as usize, k]];
+            }
+        }
+    });
+    Ok(out)
+}
+
+/// Samples `texture` (Ht, Wt, C) bilinearly (clamped at the border) at texture coordinates
+/// `uv` (H, W, 2): u to the right, v up (OpenGL's and trimesh's convention, texel centres at
+/// half-integers), so texel row `(1 - v) Ht - 0.5`. NaN uv gives NaN.
+pub fn sample_texture(uv: ArrayView3<f32>, texture: ArrayView3<f32>) -> Result<Array3<f32>> {
+    let (h, w, two) = uv.dim();
+    if two != 2 {
+        return Err(Error::invalid("uv", "expected (H, W, 2)"));
+    }
+    let (th, tw, ch) = texture.dim();
+    if th == 0 || tw == 0 || ch == 0 {
+        return Err(Error::invalid("texture", "must not be empty"));
+    }
+    let mut out = Array3::<f32>::from_elem((h, w, ch), f32::NAN);
+    out.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(r, mut row)| {
+        for c in 0..w {
+            let (u, v) = (uv[[r, c, 0]], uv[[r, c, 1]]);
+            if !(u.is_finite() && v.is_finite()) {
+                continue;
+            }
+            let x = (u * tw as f32 - 0.5).clamp(0.0, (tw - 1) as f32);
+            let y = ((1.0 - v) * th as f32 - 0.5).clamp(0.0, (th - 1) as f32);
+            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
+            let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+            for k in 0..ch {
+                let top = texture[[y0, x0, k]] * (1.0 - fx) + texture[[y0, x1, k]] * fx;
+                let bottom = texture[[y1, x0, k]] * (1.0 - fx) + texture[[y1, x1, k]] * fx;
+                row[[c, k]] = top * (1.0 - fy) + bottom * fy;
+            }
+        }
+    });
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::array;
+
+    fn camera(dist: &[f64]) -> Camera {
+        Camera::new(
+            [[500.0, 0.0, 80.0], [0.0, 510.0, 60.0], [0.0, 0.0, 1.0]],
+            dist,
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            [0.0, 0.0, 0.0],
+            (120, 160),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn undistort_inverts_distort() {
+        let cam = camera(&[-0.2, 0.05, 0.001, -0.002, 0.01]);
+        for &(x, y) in &[(0.0, 0.0), (0.1, -0.05), (-0.15, 0.12)] {
+            let (xd, yd) = cam.distort(x, y);
+            let (u, v) = cam.to_pixel(xd, yd);
+            let (xu, yu) = cam.undistort_pixel(u, v).unwrap();
+            assert!((xu - x).abs() < 1e-12 && (yu - y).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn plane_depth_is_exact() {
+        // A fronto-parallel square at z = 400 covering the whole view.
+        let v = array![[-500.0, -500.0, 400.0], [500.0, -500.0, 400.0], [500.0, 500.0, 400.0], [-500.0, 500.0, 400.0]];
+        let f = array![[0, 1, 2], [0, 2, 3]];
+        let r = rasterize(v.view(), f.view(), &camera(&[-0.1, 0.01, 0.0, 0.0]), &Options::default()).unwrap();
+        assert!(r.depth.iter().all(|&d| (d - 400.0).abs() < 1e-3));
+        assert!(r.triangle.iter().all(|&t| t == 0 || t == 1));
+    }
+
+    #[test]
+    fn shared_edges_are_drawn_once() {
+        // A fan of triangles around a centre in one plane: every pixel inside is drawn by
+        // exactly one triangle, so rendering each alone and counting gives no overlaps.
+        let cam = camera(&[]);
+        let n = 7;
+        let mut v = vec![[0.0, 0.0, 300.0]];
+        for i in 0..n {
+            let a = i as f64 * std::f64::consts::TAU / n as f64;
+            v.push([60.0 * a.cos(), 60.0 * a.sin(), 300.0]);
+        }
+        let verts = Array2::from_shape_vec((n + 1, 3), v.concat()).unwrap();
+        let mut counts = Array2::<i32>::zeros((120, 160));
+        let mut all = Vec::new();
+        for i in 0..n {
+            let tri = [0, (i + 1) as i32, ((i + 1) % n + 1) as i32];
+            all.extend_from_slice(&tri);
+            let f = Array2::from_shape_vec((1, 3), tri.to_vec()).unwrap();
+            let r = rasterize(verts.view(), f.view(), &cam, &Options::default()).unwrap();
+            counts += &r.triangle.mapv(|t| i32::from(t >= 0));
+        }
+        assert!(counts.iter().all(|&c| c <= 1));
+        let f = Array2::from_shape_vec((n, 3), all).unwrap();
+        let r = rasterize(verts.view(), f.view(), &cam, &Options::default()).unwrap();
+        let drawn = r.triangle.iter().filter(|&&t| t >= 0).count() as i32;
+        assert_eq!(drawn, counts.sum());
+    }
+
+    #[test]
+    fn nearer_triangle_wins_and_ties_go_to_lower_index() {
+        let cam = camera(&[]);
+        let v = array![
+            [-100.0, -100.0, 500.0], [100.0, -100.0, 500.0], [0.0, 100.0, 500.0],
+            [-100.0, -100.0, 400.0], [100.0, -100.0, 400.0], [0.0, 100.0, 400.0]
+        ];
+        let f = array![[0, 1, 2], [3, 4, 5], [0, 1, 2]];
+        let r = rasterize(v.view(), f.view(), &cam, &Options::default()).unwrap();
+        assert_eq!(r.triangle[[60, 80]], 1);
+        let f = array![[2, 1, 0], [0, 1, 2]];
+        let r = rasterize(v.view(), f.view(), &cam, &Options::default()).unwrap();
+        assert_eq!(r.triangle[[60, 80]], 0);
+    }
+
+    #[test]
+    fn bad_input_is_refused() {
+        let cam = camera(&[]);
+        let v = array![[0.0, 0.0, 1.0]];
+        let f = array![[0, 0, 1]];
+        assert!(rasterize(v.view(), f.view(), &cam, &Options::default()).is_err());
+        assert!(Camera::new([[0.0; 3]; 3], &[], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [0.0; 3], (4, 4)).is_err());
+    }
+}
