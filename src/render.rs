@@ -701,8 +701,9 @@ pub fn interpolate(
 }
 
 /// Samples `texture` (Ht, Wt, C) bilinearly (clamped at the border) at texture coordinates
-/// `uv` (H, W, 2): u to the right, v up (OpenGL's and trimesh's convention, texel centres at
-/// half-integers), so texel row `(1 - v) Ht - 0.5`. NaN uv gives NaN.
+/// `uv` (H, W, 2): `(x / Wt, y / Ht)` with `(x, y)` continuous image coordinates from the
+/// texture's top-left corner (texel centres at half-integers; v grows downwards, so use
+/// `1 - v` for OpenGL/trimesh coordinates). NaN uv gives NaN.
 pub fn sample_texture(uv: ArrayView3<f32>, texture: ArrayView3<f32>) -> Result<Array3<f32>> {
     let (h, w, two) = uv.dim();
     if two != 2 {
@@ -720,7 +721,7 @@ pub fn sample_texture(uv: ArrayView3<f32>, texture: ArrayView3<f32>) -> Result<A
                 continue;
             }
             let x = (u * tw as f32 - 0.5).clamp(0.0, (tw - 1) as f32);
-            let y = ((1.0 - v) * th as f32 - 0.5).clamp(0.0, (th - 1) as f32);
+            let y = (v * th as f32 - 0.5).clamp(0.0, (th - 1) as f32);
             let (x0, y0) = (x.floor() as usize, y.floor() as usize);
             let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
             let (fx, fy) = (x - x0 as f32, y - y0 as f32);

@@ -26,6 +26,23 @@ def ellipsoid_project(
 # --- mapping / fusion / mesh ---
 # --- io ---
 # --- render ---
+def render(
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.int32],
+    *,
+    K: NDArray[np.float64],
+    dist: NDArray[np.float64],
+    R: NDArray[np.float64],
+    t: NDArray[np.float64],
+    size: tuple[int, int],
+    attributes: NDArray[np.float32] | None = None,
+    uv: NDArray[np.float32] | None = None,
+    texture: NDArray[np.float32] | None = None,
+    near: float = 1.0,
+    cull_backfaces: bool = False,
+    barycentric: bool = True,
+) -> dict[str, NDArray[np.float32] | NDArray[np.int32]]: ...
+def pixel_rays(K: NDArray[np.float64], dist: NDArray[np.float64], size: tuple[int, int]) -> NDArray[np.float32]: ...
 # --- register ---
 # --- filter ---
 # --- flow ---

@@ -64,19 +64,24 @@ fn camera(
 /// attributes : ndarray, float32, shape (N, C), optional
 ///     Per-vertex values interpolated perspective-correctly at every pixel.
 /// uv : ndarray, float32, shape (N, 2), optional
-///     Per-vertex texture coordinates (u right, v up, in [0, 1]); needs ``texture``.
+///     Per-vertex texture coordinates ``(x / Wt, y / Ht)`` from the texture's top-left
+///     corner (v grows downwards: use ``1 - v`` for trimesh's); needs ``texture``.
 /// texture : ndarray, float32, shape (Ht, Wt, C), optional
 ///     Sampled bilinearly at the interpolated ``uv``.
 /// near : float
 ///     Near plane in mm.
 /// cull_backfaces : bool
 ///     Skip triangles whose counter-clockwise front faces away from the camera.
+/// barycentric : bool
+///     Return the barycentrics (computed anyway for ``attributes`` or ``texture``); False
+///     saves a pass when only depth and triangle are wanted.
 ///
 /// Returns
 /// -------
 /// dict
 ///     ``depth`` (H, W) float32 camera z in mm (NaN for background), ``triangle`` (H, W)
-///     int32 (-1 for background), ``barycentric`` (H, W, 3) float32, and ``attributes``
+///     int32 (-1 for background), ``barycentric`` (H, W, 3) float32 (unless
+///     ``barycentric=False``), and ``attributes``
 ///     (H, W, C) and ``texture`` (H, W, C) float32 when asked for (NaN for background).
 ///
 /// Raises
@@ -84,7 +89,7 @@ fn camera(
 /// ValueError
 ///     On a wrong shape or dtype, a non-finite vertex, an index out of range or a bad camera.
 #[pyfunction]
-#[pyo3(signature = (vertices, faces, *, K, dist, R, t, size, attributes=None, uv=None, texture=None, near=1.0, cull_backfaces=false))]
+#[pyo3(signature = (vertices, faces, *, K, dist, R, t, size, attributes=None, uv=None, texture=None, near=1.0, cull_backfaces=false, barycentric=true))]
 #[allow(non_snake_case, clippy::too_many_arguments)]
 fn render<'py>(
     py: Python<'py>,
@@ -100,6 +105,7 @@ fn render<'py>(
     texture: Option<&Bound<'py, PyAny>>,
     near: f64,
     cull_backfaces: bool,
+    barycentric: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cam = camera(K, dist, R, t, size)?;
     let v = arrays::array::<f64, numpy::Ix2>(vertices, "vertices", "(N, 3)")?;
@@ -137,6 +143,9 @@ fn render<'py>(
     let options = Options { near, cull_backfaces };
     let (raster, bary, attr_img, tex_img) = super::run(py, move || {
         let raster = render::rasterize(v, f, &cam, &options)?;
+        if !barycentric && attr.is_none() && uv.is_none() {
+            return Ok((raster, None, None, None));
+        }
         let bary = render::barycentrics(v, f, &cam, &raster)?;
         let attr_img = match attr {
             Some(a) => Some(render::interpolate(f, raster.triangle.view(), bary.view(), a)?),
@@ -149,12 +158,14 @@ fn render<'py>(
             }
             _ => None,
         };
-        Ok((raster, bary, attr_img, tex_img))
+        Ok((raster, Some(bary).filter(|_| barycentric), attr_img, tex_img))
     })?;
     let out = PyDict::new(py);
     out.set_item("depth", raster.depth.into_pyarray(py))?;
     out.set_item("triangle", raster.triangle.into_pyarray(py))?;
-    out.set_item("barycentric", bary.into_pyarray(py))?;
+    if let Some(b) = bary {
+        out.set_item("barycentric", b.into_pyarray(py))?;
+    }
     if let Some(a) = attr_img {
         out.set_item("attributes", a.into_pyarray(py))?;
     }

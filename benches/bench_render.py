@@ -1,0 +1,118 @@
+"""Rasteriser speed: facesynth.rig.render vs. ray casting the same camera rays.
+
+A 100k-triangle mesh at PAL 720x576 through a rig camera (with distortion), against what a
+user would pick otherwise: trimesh's Embree ray caster (``mesh.ray.intersects_first``) and
+Open3D's ``RaycastingScene.cast_rays``, both given the same (undistorted) pixel rays. Then
+the virtual rig's time per frame (person mesh, 3 units x 4 renders + faults, truth maps).
+
+Run: ``PYTHONPATH=python python benches/bench_render.py [--threads N] [--no-sim]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def best(fn, repeat: int = 5) -> float:  # type: ignore[no-untyped-def]
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-sim", action="store_true", help="skip the per-frame simulation timing")
+    args = parser.parse_args()
+
+    import trimesh
+
+    import facesynth
+    from facesynth.rig import Rig
+
+    facesynth.set_num_threads(args.threads)
+    cam = Rig.random(0).units[1].colour
+    mesh = trimesh.creation.uv_sphere(radius=130.0, count=[225, 225])
+    centre = (np.array([0.0, 0.0, 700.0]) - cam.t) @ cam.R
+    verts = np.asarray(mesh.vertices) + centre
+    faces = np.asarray(mesh.faces, np.int32)
+    H, W = cam.size
+    rows = []
+
+    t_depth = best(lambda: cam.render(verts, faces, barycentric=False))
+    rows.append(("render depth + triangle", t_depth))
+    t_bary = best(lambda: cam.render(verts, faces))
+    rows.append(("render + barycentrics", t_bary))
+    uv = np.random.default_rng(0).random((len(verts), 2)).astype(np.float32)
+    tex = np.random.default_rng(1).random((2048, 2048, 3)).astype(np.float32)
+    t_tex = best(lambda: cam.render(verts, faces, uv=uv, texture=tex, barycentric=False))
+    rows.append(("render + texture 2048^2", t_tex))
+
+    rays = cam.rays().reshape(-1, 2)
+    dirs = np.column_stack([rays, np.ones(len(rays))]) @ cam.R  # rig frame
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = np.broadcast_to(cam.centre, dirs.shape).copy()
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    engine = type(tm.ray).__module__
+    t_embree = best(lambda: tm.ray.intersects_first(origins, dirs), repeat=2)
+    rows.append((f"trimesh intersects_first ({engine.split('.')[-1]})", t_embree))
+    try:
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+        rays_o3d = o3d.core.Tensor(np.concatenate([origins, dirs], 1).astype(np.float32))
+        t_o3d = best(lambda: scene.cast_rays(rays_o3d), repeat=3)
+        rows.append(("Open3D RaycastingScene.cast_rays", t_o3d))
+    except Exception as err:  # noqa: BLE001
+        print(f"(Open3D unavailable: {err})")
+
+    print(f"\n{len(faces)} triangles at {W}x{H}, {args.threads} threads, cpus={os.cpu_count()}")
+    print(f"{'method':44s} {'ms':>9s} {'vs render':>10s}")
+    for name, t in rows:
+        print(f"{name:44s} {t * 1e3:9.2f} {t / t_depth:9.1f}x")
+
+    if args.no_sim:
+        return
+    try:
+        from facesynth.rig.person import Person
+    except ImportError:
+        print("\n(person model not available: no simulation timing)")
+        return
+    import tempfile
+
+    from facesynth.rig.capture import SceneMesh, colour_image, measure_unit
+
+    person = Person.random(0)
+    _ = person.texture
+    rig = Rig.random(0)
+    t0 = time.perf_counter()
+    m = person.mesh()
+    t_mesh = time.perf_counter() - t0
+    scene = SceneMesh(m.vertices, m.faces, m.uv, person.texture, m.layer)
+    rng = np.random.default_rng(0)
+    t_units = best(lambda: [measure_unit(u, scene, rng) for u in rig.units], repeat=2)
+    t_colour = best(lambda: [colour_image(u, scene, rng) for u in rig.units], repeat=2)
+    print(f"\nrig per frame ({len(m.faces)} triangles): person mesh {t_mesh * 1e3:.0f} ms, "
+          f"3 stereo units {t_units * 1e3:.0f} ms, 3 colour cameras {t_colour * 1e3:.0f} ms")
+    try:
+        from facesynth.rig import simulate
+
+        with tempfile.TemporaryDirectory() as tmp:
+            s = simulate(f"{tmp}/cap", frames=25, progress=False)
+            print(f"simulate, 25 frames end to end: {s.seconds:.1f} s ({s.seconds / 25 * 1e3:.0f} ms per frame, "
+                  f"{s.seconds / 25 * 200:.0f} s projected for the paper's 200 frames)")
+    except Exception as err:  # noqa: BLE001
+        print(f"(simulate unavailable: {err})")
+
+
+if __name__ == "__main__":
+    main()

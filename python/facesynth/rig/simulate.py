@@ -1,0 +1,394 @@
+"""The virtual rig end to end: a person says a sentence, three units capture it, with the truth.
+
+:func:`simulate` writes a raw capture folder exactly as the real rig would (DESIGN.md,
+"On-disk formats")::
+
+    OUT/
+      rig.json                   calibration, OpenCV convention, mm
+      audio.wav                  48 kHz 16-bit mono
+      transcript.txt
+      frames/NNNNNN/unitK.ply    unit K's measured surface (rig frame, per-vertex confidence)
+      frames/NNNNNN/unitK.png    unit K's colour image (8-bit sRGB)
+      truth/                     a 3D video folder (facesynth.Video3D.load opens it):
+        meta.json, frames/NNNNNN.exr   true registered D, W, R, G, B in the reference pose
+        poses.npy                (T, 4, 4) rig -> reference, per frame
+        phones.json              {"phones": [...], "words": [...]} in seconds
+        person.json              the person, voice, seeds and blinks: enough to rebuild it
+        states.npy               (T, 10) the person model's mouth parameters and blink
+        rig_faults.json          the hidden camera responses and stereo faults
+
+The whole folder is built beside ``OUT`` and renamed into place at the end, so an
+interrupted run leaves nothing half-written. Frames are rendered in parallel threads (the
+Rust kernels release the GIL); everything is seeded, so the same arguments give the same
+files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .capture import PAL_SIZE, Rig, SceneMesh, colour_image, measure_unit, write_json_atomic
+from .ply import write_ply
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CaptureSummary:
+    """What :func:`simulate` wrote."""
+
+    path: Path
+    frames: int
+    units: int
+    duration: float
+    voice: str
+    seconds: float
+
+
+def default_voice(seed: int, sex: str) -> str:
+    """The voice a person of ``seed`` and ``sex`` speaks with (matching sex, accent by seed)."""
+    from .speech import VOICES
+
+    names = sorted(VOICES)
+    own = [v for v in names if v.endswith("-" + sex)] or names
+    return own[seed % len(own)]
+
+
+def _placement(seed: int) -> F64:
+    """Where the head sits in the rig at rest: a few mm and degrees off the rig's axes."""
+    import cv2
+
+    rng = np.random.default_rng([seed, 0x51A7])
+    r, _ = cv2.Rodrigues(np.radians(rng.normal(0, 1.5, 3)))
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = rng.normal(0, 4.0, 3)
+    return m
+
+
+def reference_ellipsoid(person: Any) -> Any:
+    """The person's reference ellipsoid (head frame, reference pose) as a facesynth.Ellipsoid."""
+    from ..ellipsoid import Ellipsoid
+
+    for name in ("reference_ellipsoid", "ellipsoid"):
+        found = getattr(person, name, None)
+        if found is not None:
+            e = found() if callable(found) else found
+            if isinstance(e, Ellipsoid):
+                return e
+    return Ellipsoid(centre=[0.0, 0.0, 0.0], axes=np.eye(3), radii=[person.a, person.b, person.c])
+
+
+def _check_shape(name: str, value: Any, low: int, high: int) -> tuple[int, int]:
+    try:
+        h, w = (int(value[0]), int(value[1]))
+        if len(value) != 2:
+            raise TypeError
+    except (TypeError, ValueError, IndexError):
+        raise ValueError(f"{name}: expected (H, W), got {value!r}") from None
+    if not (low <= h <= high and low <= w <= high):
+        raise ValueError(f"{name}: (H, W) must be within {low}..{high}, got {(h, w)}")
+    return h, w
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() or out.is_symlink():
+        if out.is_dir() and not any(out.iterdir()):
+            return
+        if not overwrite:
+            raise FileExistsError(f"{out}: already exists (pass overwrite=True to replace a capture)")
+        if not (out / "rig.json").is_file():
+            raise ValueError(f"{out}: is not a raw capture folder (no rig.json); refusing to replace it")
+    if not out.parent.exists():
+        raise FileNotFoundError(f"{out.parent}: the output's parent folder does not exist")
+
+
+def simulate(
+    out: str | os.PathLike[str],
+    *,
+    seed: int = 0,
+    text: str | None = None,
+    voice: str | None = None,
+    fps: float = 25.0,
+    map_shape: tuple[int, int] = (512, 512),
+    frames: int | None = None,
+    size: tuple[int, int] = PAL_SIZE,
+    mesh_resolution: float = 1.0,
+    workers: int | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> CaptureSummary:
+    """Simulates a raw capture of one person saying ``text``, with its truth.
+
+    Parameters
+    ----------
+    out : str or path
+        The capture folder to write (its parent must exist).
+    seed : int, keyword-only
+        The person (``Person.random(seed)``), the rig's calibration and every noise.
+    text : str, optional
+        What is said; default the paper's sentence (about 8 s).
+    voice : str, optional
+        One of :data:`facesynth.rig.VOICES`; default by the person's sex and seed.
+    fps : float
+        Frame rate (PAL: 25).
+    map_shape : tuple of 2 ints
+        (H, W) of the truth maps.
+    frames : int, optional
+        Capture only the first ``frames`` frames (the audio stays whole).
+    size : tuple of 2 ints
+        (H, W) of every camera (PAL 576 x 720).
+    mesh_resolution : float
+        Scale of the person's mesh density (1.0: about 100k triangles).
+    workers : int, optional
+        Frames rendered at once (default: the number of CPUs).
+    progress : bool
+        Show a tqdm progress bar.
+    overwrite : bool
+        Replace an existing capture at ``out``.
+
+    Returns
+    -------
+    CaptureSummary
+
+    Raises
+    ------
+    ValueError
+        Empty text, unknown voice, impossible resolution or frame count.
+    FileExistsError
+        If ``out`` exists and ``overwrite`` is false.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> s = simulate(tempfile.mkdtemp() + "/cap", text="Hello.", frames=2, size=(144, 180),
+    ...              map_shape=(64, 64), progress=False)  # doctest: +SKIP
+    >>> s.frames, s.units  # doctest: +SKIP
+    (2, 3)
+    """
+    import time as _time
+
+    started = _time.perf_counter()
+    from .speech import PAPER_SENTENCE, VOICES, speak
+
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    text = PAPER_SENTENCE if text is None else text
+    if not isinstance(text, str) or not any(ch.isalnum() for ch in text):
+        raise ValueError(f"text: nothing to say in {text!r}")
+    if voice is not None and voice not in VOICES:
+        raise ValueError(f"voice: {voice!r} is not a rig voice; choose one of {', '.join(VOICES)}")
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and 1 <= fps <= 240):
+        raise ValueError(f"fps: expected 1..240, got {fps!r}")
+    map_shape = _check_shape("map_shape", map_shape, 8, 8192)
+    size = _check_shape("size", size, 32, 8192)
+    if frames is not None and (isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1):
+        raise ValueError(f"frames: expected a positive integer, got {frames!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers: expected a positive integer, got {workers!r}")
+    out = Path(out)
+    _check_out(out, overwrite)
+
+    from .motion import performance
+    from .person import Person
+
+    person = Person.random(seed)
+    voice = voice or default_voice(seed, person.sex)
+    utterance = speak(text, voice=voice)
+    perf = performance(utterance.phones, utterance.duration, fps=float(fps), seed=seed)
+    n = len(perf) if frames is None else min(int(frames), len(perf))
+    rig = Rig.random(seed, fps=float(fps), size=size)
+    placement = _placement(seed)
+    ellipsoid = reference_ellipsoid(person)
+    texture = person.texture  # made once, before the threads share it
+
+    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
+    try:
+        rig.save(staging / "rig.json")
+        utterance.write_wav(staging / "audio.wav")
+        (staging / "transcript.txt").write_text(text.strip() + "\n")
+        (staging / "frames").mkdir()
+        from ..video import Video3D
+
+        truth_dir = staging / "truth"
+        video = Video3D.create(truth_dir, ellipsoid=ellipsoid, shape=map_shape, fps=float(fps), transcript=text)
+        utterance.write_phones(truth_dir / "phones.json")
+        head_to_rig = np.stack([placement @ perf.head_pose[i] for i in range(n)])
+        rig_to_reference = np.linalg.inv(head_to_rig)
+        states = np.concatenate([perf.mouth[:n], perf.blink[:n, None]], axis=1)
+        np.save(truth_dir / "poses.npy", rig_to_reference)
+        np.save(truth_dir / "states.npy", states)
+        write_json_atomic(
+            truth_dir / "person.json",
+            {
+                "person": person.to_dict(),
+                "seed": seed,
+                "voice": voice,
+                "text": text,
+                "placement": placement.tolist(),
+                "performance": perf.to_dict(),
+                "mesh_resolution": mesh_resolution,
+            },
+        )
+        write_json_atomic(truth_dir / "rig_faults.json", rig.faults_json())
+
+        def one_frame(i: int) -> Any:
+            state = perf.state(i)
+            mesh = person.mesh(state, resolution=mesh_resolution)
+            m = head_to_rig[i]
+            scene = SceneMesh(
+                vertices=mesh.vertices @ m[:3, :3].T + m[:3, 3],
+                faces=mesh.faces,
+                uv=mesh.uv,
+                texture=texture,
+                layer=mesh.layer,
+            )
+            folder = staging / "frames" / f"{i:06d}"
+            folder.mkdir()
+            for k, unit in enumerate(rig.units):
+                rng = np.random.default_rng([seed, i, k, 0xCA9])
+                scan = measure_unit(unit, scene, rng)
+                write_ply(folder / f"unit{k}.ply", scan.vertices, scan.faces, scan.confidence)
+                image = colour_image(unit, scene, rng)
+                _write_png(folder / f"unit{k}.png", image)
+            return person.truth(state, ellipsoid, map_shape)
+
+        count = workers or min(os.cpu_count() or 1, 4)
+        with ThreadPoolExecutor(max_workers=count) as pool:
+            for i, truth in enumerate(_progress(pool.map(one_frame, range(n)), n, progress, out.name)):
+                video.write_frame(
+                    i,
+                    truth.displacement,
+                    truth.confidence,
+                    truth.texture,
+                    time=float(perf.times[i]),
+                    pose=rig_to_reference[i],
+                )
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
+            os.rename(out, trash / "old")
+            os.rename(staging, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.rename(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return CaptureSummary(
+        path=out,
+        frames=n,
+        units=len(rig.units),
+        duration=utterance.duration,
+        voice=voice,
+        seconds=_time.perf_counter() - started,
+    )
+
+
+def _progress(items: Iterator[Any], total: int, show: bool, name: str) -> Iterator[Any]:
+    if not show:
+        return items
+    from tqdm.auto import tqdm
+
+    return iter(tqdm(items, total=total, desc=f"simulate {name}", unit="frame"))
+
+
+def _write_png(path: Path, rgb: NDArray[np.uint8]) -> None:
+    import cv2
+
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    if not cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise OSError(f"{path}: could not write the PNG")
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------- the truth
+
+
+class CaptureTruth:
+    """The truth of a simulated capture: the person model and its per-frame states.
+
+    Parameters
+    ----------
+    capture : str or path
+        A folder written by :func:`simulate`.
+    """
+
+    def __init__(self, capture: str | os.PathLike[str]) -> None:
+        from ..video import Video3D
+        from .articulation import MouthState
+        from .person import FrameState, Person
+
+        root = Path(capture)
+        truth = root / "truth"
+        if not (truth / "person.json").is_file():
+            raise ValueError(f"{root}: not a simulated capture (no truth/person.json)")
+        info = json.loads((truth / "person.json").read_text())
+        self.path = root
+        self.person = Person.from_dict(info["person"])
+        self.video = Video3D.load(truth)
+        self.poses: F64 = np.load(truth / "poses.npy")
+        raw = np.load(truth / "states.npy")
+        self.states = [FrameState(MouthState.from_array(row[:-1]), float(row[-1])) for row in raw]
+        self.info = info
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def mesh(self, i: int, *, resolution: float | None = None) -> Any:
+        """The true surface of frame ``i`` in the rig frame: a RigMesh moved by the pose."""
+        m = self.person.mesh(self.states[i], resolution=resolution or self.info.get("mesh_resolution", 1.0))
+        to_rig = np.linalg.inv(self.poses[i])
+        m.vertices = m.vertices @ to_rig[:3, :3].T + to_rig[:3, 3]
+        return m
+
+    def flow(self, p: int, q: int) -> NDArray[np.float32]:
+        """True flow between truth frames ``p`` and ``q``, (H, W, 2) float32."""
+        from .truth import true_flow as model_flow
+
+        n = len(self.states)
+        for name, i in (("p", p), ("q", q)):
+            if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < n:
+                raise IndexError(f"{name}: expected a frame index in 0..{n - 1}, got {i!r}")
+        return model_flow(self.person, self.states[p], self.states[q], self.video.ellipsoid, self.video.shape)
+
+
+def true_flow(capture: str | os.PathLike[str] | CaptureTruth, p: int, q: int) -> NDArray[np.float32]:
+    """The exact flow between truth frames ``p`` and ``q`` of a simulated capture.
+
+    Pixel ``(x, y)`` of truth frame p goes to ``(x, y) + F[y, x]`` in frame q (OpenCV's
+    convention), computed from the person model's material points, never from the maps.
+
+    Parameters
+    ----------
+    capture : str, path or CaptureTruth
+        A folder written by :func:`simulate` (or its loaded truth, to reuse it).
+    p, q : int
+        Frame indices.
+
+    Returns
+    -------
+    ndarray, float32, shape (H, W, 2)
+        NaN where p sees nothing that q shows.
+
+    Raises
+    ------
+    ValueError
+        If ``capture`` is not a simulated capture.
+    IndexError
+        If a frame index is out of range.
+    """
+    truth = capture if isinstance(capture, CaptureTruth) else CaptureTruth(capture)
+    return truth.flow(p, q)
