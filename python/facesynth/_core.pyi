@@ -47,4 +47,5 @@ def pixel_rays(K: NDArray[np.float64], dist: NDArray[np.float64], size: tuple[in
 # --- filter ---
 # --- flow ---
 # --- warp ---
+# --- texture ---
 # --- synth ---
