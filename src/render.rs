@@ -44,6 +44,30 @@ pub struct Camera {
     pub translation: [f64; 3],
     pub height: usize,
     pub width: usize,
+    distorted: bool,
+}
+
+#[inline(always)]
+fn min2(a: f64, b: f64) -> f64 {
+    if b < a { b } else { a }
+}
+
+#[inline(always)]
+fn max2(a: f64, b: f64) -> f64 {
+    if b > a { b } else { a }
+}
+
+/// Floor of a finite value within i64 range (no libm call on baseline x86-64).
+#[inline(always)]
+fn floor_fast(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x { t - 1.0 } else { t }
+}
+
+#[inline(always)]
+fn ceil_fast(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t < x { t + 1.0 } else { t }
 }
 
 impl Camera {
@@ -104,11 +128,13 @@ impl Camera {
             translation,
             height,
             width,
+            distorted: d.iter().any(|&v| v != 0.0),
         })
     }
 
+    #[inline]
     fn has_distortion(&self) -> bool {
-        self.dist.iter().any(|&v| v != 0.0)
+        self.distorted
     }
 
     /// A world point in camera coordinates.
@@ -240,7 +266,7 @@ pub fn pixel_rays(camera: &Camera) -> Array3<f32> {
     out.as_slice_mut()
         .expect("fresh array is contiguous")
         .par_chunks_mut(2 * camera.width)
-        .zip(table.par_chunks(camera.width))
+        .zip(table.rays.par_chunks(camera.width))
         .for_each(|(row, src)| {
             for (o, s) in row.chunks_exact_mut(2).zip(src) {
                 o[0] = s[0];
@@ -252,9 +278,18 @@ pub fn pixel_rays(camera: &Camera) -> Array3<f32> {
 
 type RayKey = [u64; 16];
 
+/// A camera's pixel rays (undistorted normalised points, row-major) with the bounding box
+/// of the field of view on the normalised plane and the radius within which distortion is
+/// monotonic.
+struct RayTable {
+    rays: Vec<[f32; 2]>,
+    fov: [f64; 4],
+    trust_radius: f64,
+}
+
 /// Recently used ray tables: the inversion of the distortion model is the costliest part of
 /// a small render, and a rig renders through the same few cameras again and again.
-static RAY_CACHE: Mutex<Vec<(RayKey, Arc<Vec<[f32; 2]>>)>> = Mutex::new(Vec::new());
+static RAY_CACHE: Mutex<Vec<(RayKey, Arc<RayTable>)>> = Mutex::new(Vec::new());
 const RAY_CACHE_SIZE: usize = 12;
 
 fn ray_key(c: &Camera) -> RayKey {
@@ -268,7 +303,7 @@ fn ray_key(c: &Camera) -> RayKey {
     key
 }
 
-fn ray_table(camera: &Camera) -> Arc<Vec<[f32; 2]>> {
+fn ray_table(camera: &Camera) -> Arc<RayTable> {
     let key = ray_key(camera);
     if let Ok(cache) = RAY_CACHE.lock() {
         if let Some((_, table)) = cache.iter().find(|(k, _)| *k == key) {
@@ -284,7 +319,25 @@ fn ray_table(camera: &Camera) -> Arc<Vec<[f32; 2]>> {
             }
         }
     });
-    let table = Arc::new(table);
+    let fov = table
+        .par_chunks(4096)
+        .map(|chunk| {
+            let mut b = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+            for r in chunk {
+                if r[0].is_finite() {
+                    b[0] = b[0].min(r[0] as f64);
+                    b[1] = b[1].max(r[0] as f64);
+                    b[2] = b[2].min(r[1] as f64);
+                    b[3] = b[3].max(r[1] as f64);
+                }
+            }
+            b
+        })
+        .reduce(
+            || [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY],
+            |a, b| [a[0].min(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].max(b[3])],
+        );
+    let table = Arc::new(RayTable { rays: table, fov, trust_radius: camera.monotonic_radius() });
     if let Ok(mut cache) = RAY_CACHE.lock() {
         if cache.len() >= RAY_CACHE_SIZE {
             cache.remove(0);
@@ -321,6 +374,7 @@ pub struct Raster {
 /// triangle owns pixel centres exactly on the edge), 1 / z at its vertices and its pixel box.
 #[derive(Clone, Copy, Debug)]
 struct Setup {
+    id: u32,
     edges: [[f64; 3]; 3],
     owns: [bool; 3],
     inv_area: f64,
@@ -332,7 +386,7 @@ struct Setup {
 /// and the sign that turns it into "positive towards `opposite`"'s side.
 #[inline]
 fn edge(p: [f64; 2], q: [f64; 2]) -> ([f64; 3], f64, bool) {
-    let swapped = (q[0], q[1]) < (p[0], p[1]);
+    let swapped = q[0] < p[0] || (q[0] == p[0] && q[1] < p[1]);
     let (a, b) = if swapped { (q, p) } else { (p, q) };
     let coef = [a[1] - b[1], b[0] - a[0], a[0] * b[1] - a[1] * b[0]];
     // Top-left rule in image coordinates (y down). The canonical edge runs with dx >= 0;
@@ -343,20 +397,29 @@ fn edge(p: [f64; 2], q: [f64; 2]) -> ([f64; 3], f64, bool) {
     (coef, if swapped { -1.0 } else { 1.0 }, positive_owns)
 }
 
+/// A vertex seen by the camera: its normalised image point, depth and distorted pixel.
+#[derive(Clone, Copy, Debug)]
+struct Projected {
+    q: [f64; 2],
+    z: f64,
+    pix: (f64, f64),
+}
+
 fn setup_triangle(
     tri: [usize; 3],
-    cam_pts: &[[f64; 3]],
-    pix: &[(f64, f64)],
+    verts: &[Projected],
     camera: &Camera,
     options: &Options,
     trust_radius: f64,
     fov: [f64; 4],
 ) -> Option<Setup> {
-    let p = [cam_pts[tri[0]], cam_pts[tri[1]], cam_pts[tri[2]]];
-    if p.iter().any(|v| v[2] <= options.near) {
+    let vp = [verts[tri[0]], verts[tri[1]], verts[tri[2]]];
+    if vp.iter().any(|v| !(v.z > options.near)) {
         return None;
     }
+    let q: [[f64; 2]; 3] = [vp[0].q, vp[1].q, vp[2].q];
     if options.cull_backfaces {
+        let p: Vec<[f64; 3]> = vp.iter().map(|v| [v.q[0] * v.z, v.q[1] * v.z, v.z]).collect();
         let e1 = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
         let e2 = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
         let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
@@ -364,14 +427,9 @@ fn setup_triangle(
             return None;
         }
     }
-    let q: [[f64; 2]; 3] = [
-        [p[0][0] / p[0][2], p[0][1] / p[0][2]],
-        [p[1][0] / p[1][2], p[1][1] / p[1][2]],
-        [p[2][0] / p[2][2], p[2][1] / p[2][2]],
-    ];
     // Outside the field of view on the normalised plane: nothing to draw.
-    let (nx0, nx1) = (q[0][0].min(q[1][0]).min(q[2][0]), q[0][0].max(q[1][0]).max(q[2][0]));
-    let (ny0, ny1) = (q[0][1].min(q[1][1]).min(q[2][1]), q[0][1].max(q[1][1]).max(q[2][1]));
+    let (nx0, nx1) = (min2(min2(q[0][0], q[1][0]), q[2][0]), max2(max2(q[0][0], q[1][0]), q[2][0]));
+    let (ny0, ny1) = (min2(min2(q[0][1], q[1][1]), q[2][1]), max2(max2(q[0][1], q[1][1]), q[2][1]));
     if nx1 < fov[0] || nx0 > fov[1] || ny1 < fov[2] || ny0 > fov[3] {
         return None;
     }
@@ -404,12 +462,12 @@ fn setup_triangle(
     let within_trust = q.iter().all(|v| v[0] * v[0] + v[1] * v[1] < trust_radius * trust_radius);
     let (mut u0, mut u1, mut v0, mut v1);
     if within_trust {
-        let pv = [pix[tri[0]], pix[tri[1]], pix[tri[2]]];
-        u0 = pv[0].0.min(pv[1].0).min(pv[2].0);
-        u1 = pv[0].0.max(pv[1].0).max(pv[2].0);
-        v0 = pv[0].1.min(pv[1].1).min(pv[2].1);
-        v1 = pv[0].1.max(pv[1].1).max(pv[2].1);
-        if camera.has_distortion() && (u1 - u0).max(v1 - v0) > 6.0 {
+        let pv = [vp[0].pix, vp[1].pix, vp[2].pix];
+        u0 = min2(min2(pv[0].0, pv[1].0), pv[2].0);
+        u1 = max2(max2(pv[0].0, pv[1].0), pv[2].0);
+        v0 = min2(min2(pv[0].1, pv[1].1), pv[2].1);
+        v1 = max2(max2(pv[0].1, pv[1].1), pv[2].1);
+        if camera.has_distortion() && max2(u1 - u0, v1 - v0) > 4.0 {
             for k in 0..3 {
                 let (a, b) = (q[k], q[(k + 1) % 3]);
                 let (pa, pb) = (pv[k], pv[(k + 1) % 3]);
@@ -419,17 +477,20 @@ fn setup_triangle(
                     let s = i as f64 / n as f64;
                     let (xd, yd) = camera.distort(a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1]));
                     let (u, v) = camera.to_pixel(xd, yd);
-                    u0 = u0.min(u);
-                    u1 = u1.max(u);
-                    v0 = v0.min(v);
-                    v1 = v1.max(v);
+                    u0 = min2(u0, u);
+                    u1 = max2(u1, u);
+                    v0 = min2(v0, v);
+                    v1 = max2(v1, v);
                 }
             }
         }
-        u0 -= 1.0;
-        v0 -= 1.0;
-        u1 += 1.0;
-        v1 += 1.0;
+        // Between boundary samples at most 4 px apart a distorted edge leaves its chord by
+        // well under 0.01 px for any lens of the rig's kind; the rays are float32 (1e-4 px).
+        let pad = if camera.has_distortion() { 0.02 } else { 1e-3 };
+        u0 -= pad;
+        v0 -= pad;
+        u1 += pad;
+        v1 += pad;
     } else {
         // The distortion model is not trusted this far out: test the whole image.
         u0 = 0.0;
@@ -443,18 +504,20 @@ fn setup_triangle(
     if u1 < 0.0 || v1 < 0.0 || u0 > w - 1.0 || v0 > h - 1.0 {
         return None;
     }
-    let c0 = u0.ceil().max(0.0) as u32;
-    let c1 = u1.floor().min(w - 1.0) as u32;
-    let r0 = v0.ceil().max(0.0) as u32;
-    let r1 = v1.floor().min(h - 1.0) as u32;
+    // The box is within the image by now, so the fast floor and ceil are safe.
+    let c0 = ceil_fast(max2(u0, 0.0)) as u32;
+    let c1 = floor_fast(min2(u1, w - 1.0)) as u32;
+    let r0 = ceil_fast(max2(v0, 0.0)) as u32;
+    let r1 = floor_fast(min2(v1, h - 1.0)) as u32;
     if c0 > c1 || r0 > r1 {
         return None;
     }
     Some(Setup {
+        id: 0,
         edges,
         owns,
         inv_area: 1.0 / area,
-        inv_z: [1.0 / p[0][2], 1.0 / p[1][2], 1.0 / p[2][2]],
+        inv_z: [1.0 / vp[0].z, 1.0 / vp[1].z, 1.0 / vp[2].z],
         bbox: [c0, c1, r0, r1],
     })
 }
@@ -490,47 +553,40 @@ fn check_mesh(vertices: ArrayView2<f64>, faces: ArrayView2<i32>) -> Result<()> {
 }
 
 struct Prepared {
-    setups: Vec<Option<Setup>>,
+    /// The triangles left to draw, in increasing index.
+    setups: Vec<Setup>,
 }
 
-fn prepare(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options, table: &[[f32; 2]]) -> Prepared {
-    let cam_pts: Vec<[f64; 3]> = vertices
+fn prepare(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options, table: &RayTable) -> Prepared {
+    let verts: Vec<Projected> = vertices
         .axis_iter(Axis(0))
         .into_par_iter()
-        .map(|v| camera.to_camera([v[0], v[1], v[2]]))
-        .collect();
-    let pix: Vec<(f64, f64)> = cam_pts
-        .par_iter()
-        .map(|p| if p[2] > options.near { camera.project_camera(*p) } else { (f64::NAN, f64::NAN) })
-        .collect();
-    // The field of view on the normalised plane, from the ray table.
-    let fov = table
-        .par_chunks(4096)
-        .map(|chunk| {
-            let mut b = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
-            for r in chunk {
-                if r[0].is_finite() {
-                    b[0] = b[0].min(r[0] as f64);
-                    b[1] = b[1].max(r[0] as f64);
-                    b[2] = b[2].min(r[1] as f64);
-                    b[3] = b[3].max(r[1] as f64);
-                }
+        .map(|v| {
+            let p = camera.to_camera([v[0], v[1], v[2]]);
+            if p[2] > options.near {
+                let q = [p[0] / p[2], p[1] / p[2]];
+                let (xd, yd) = camera.distort(q[0], q[1]);
+                Projected { q, z: p[2], pix: camera.to_pixel(xd, yd) }
+            } else {
+                Projected { q: [f64::NAN; 2], z: p[2], pix: (f64::NAN, f64::NAN) }
             }
-            b
-        })
-        .reduce(
-            || [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY],
-            |a, b| [a[0].min(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].max(b[3])],
-        );
-    let trust_radius = camera.monotonic_radius();
-    let setups: Vec<Option<Setup>> = faces
-        .axis_iter(Axis(0))
-        .into_par_iter()
-        .map(|f| {
-            let tri = [f[0] as usize, f[1] as usize, f[2] as usize];
-            setup_triangle(tri, &cam_pts, &pix, camera, options, trust_radius, fov)
         })
         .collect();
+    let (fov, trust_radius) = (table.fov, table.trust_radius);
+    // Set up every triangle in place (an indexed pass: no intermediate lists to copy),
+    // then keep those left to draw, in index order.
+    let mut all: Vec<Option<Setup>> = vec![None; faces.nrows()];
+    all.par_chunks_mut(4096).enumerate().for_each(|(ci, out)| {
+        let rows = faces.slice(ndarray::s![ci * 4096..ci * 4096 + out.len(), ..]);
+        for (k, (o, f)) in out.iter_mut().zip(rows.outer_iter()).enumerate() {
+            let tri = [f[0] as usize, f[1] as usize, f[2] as usize];
+            *o = setup_triangle(tri, &verts, camera, options, trust_radius, fov).map(|mut s| {
+                s.id = (ci * 4096 + k) as u32;
+                s
+            });
+        }
+    });
+    let setups: Vec<Setup> = all.into_iter().flatten().collect();
     Prepared { setups }
 }
 
@@ -545,6 +601,7 @@ pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Cam
     }
     let table = ray_table(camera);
     let prepared = prepare(vertices, faces, camera, options, &table);
+    let rays = &table.rays;
     let (h, w) = (camera.height, camera.width);
     let bands = h.div_ceil(BAND);
 
@@ -557,11 +614,9 @@ pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Cam
         .map(|(ci, setups)| {
             let mut lists = vec![Vec::new(); bands];
             for (i, s) in setups.iter().enumerate() {
-                if let Some(s) = s {
-                    let id = (ci * chunk + i) as u32;
-                    for list in &mut lists[s.bbox[2] as usize / BAND..=s.bbox[3] as usize / BAND] {
-                        list.push(id);
-                    }
+                let index = (ci * chunk + i) as u32;
+                for list in &mut lists[s.bbox[2] as usize / BAND..=s.bbox[3] as usize / BAND] {
+                    list.push(index);
                 }
             }
             lists
@@ -581,19 +636,22 @@ pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Cam
             let rows = dbuf.len() / w;
             let mut zbuf = vec![f64::INFINITY; rows * w];
             for lists in &binned {
-                for &id in &lists[band] {
-                    let s = prepared.setups[id as usize].as_ref().expect("binned triangles have a set-up");
+                for &index in &lists[band] {
+                    let s = &prepared.setups[index as usize];
                     let r0 = (s.bbox[2] as usize).max(row0);
                     let r1 = (s.bbox[3] as usize).min(row0 + rows - 1);
+                    let (c0, c1) = (s.bbox[0] as usize, s.bbox[1] as usize);
                     for r in r0..=r1 {
                         let base = (r - row0) * w;
-                        for c in s.bbox[0] as usize..=s.bbox[1] as usize {
-                            let ray = table[r * w + c];
+                        let ray_row = &rays[r * w + c0..=r * w + c1];
+                        let z_row = &mut zbuf[base + c0..=base + c1];
+                        let t_row = &mut tbuf[base + c0..=base + c1];
+                        for ((ray, zb), tb) in ray_row.iter().zip(z_row.iter_mut()).zip(t_row.iter_mut()) {
                             let Some(b) = cover(s, ray[0] as f64, ray[1] as f64) else { continue };
                             let z = 1.0 / (b[0] * s.inv_z[0] + b[1] * s.inv_z[1] + b[2] * s.inv_z[2]);
-                            if z < zbuf[base + c] {
-                                zbuf[base + c] = z;
-                                tbuf[base + c] = id as i32;
+                            if z < *zb {
+                                *zb = z;
+                                *tb = s.id as i32;
                             }
                         }
                     }
@@ -636,7 +694,7 @@ pub fn barycentrics(
             }
             let f = faces.row(id as usize);
             let p = [cam_pts[f[0] as usize], cam_pts[f[1] as usize], cam_pts[f[2] as usize]];
-            let ray = table[r * w + c];
+            let ray = table.rays[r * w + c];
             let b = ray_barycentrics(&p, ray[0] as f64, ray[1] as f64);
             for k in 0..3 {
                 row[[c, k]] = b[k] as f32;
@@ -822,5 +880,64 @@ mod tests {
         let f = array![[0, 0, 1]];
         assert!(rasterize(v.view(), f.view(), &cam, &Options::default()).is_err());
         assert!(Camera::new([[0.0; 3]; 3], &[], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [0.0; 3], (4, 4)).is_err());
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn time_raster() {
+        let cam = Camera::new(
+            [[1343.0, 0.0, 360.0], [0.0, 1343.0, 288.0], [0.0, 0.0, 1.0]],
+            &[-0.1, 0.05, 0.0, 0.0, 0.0],
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            [0.0, 0.0, 0.0],
+            (576, 720),
+        )
+        .unwrap();
+        let n = 225;
+        let mut v = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                let x = -130.0 + 260.0 * j as f64 / (n - 1) as f64;
+                let y = -130.0 + 260.0 * i as f64 / (n - 1) as f64;
+                v.extend_from_slice(&[x, y, 700.0 + 0.001 * (x * x + y * y)]);
+            }
+        }
+        let mut f = Vec::new();
+        for i in 0..n - 1 {
+            for j in 0..n - 1 {
+                let a = (i * n + j) as i32;
+                f.extend_from_slice(&[a, a + n as i32, a + 1, a + 1, a + n as i32, a + n as i32 + 1]);
+            }
+        }
+        let verts = Array2::from_shape_vec((n * n, 3), v).unwrap();
+        let faces = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        pool.install(|| {
+            let _ = rasterize(verts.view(), faces.view(), &cam, &Options::default()).unwrap();
+            let table = ray_table(&cam);
+            let mut best = (f64::INFINITY, f64::INFINITY);
+            let mut p = prepare(verts.view(), faces.view(), &cam, &Options::default(), &table);
+            let mut r = rasterize(verts.view(), faces.view(), &cam, &Options::default()).unwrap();
+            let loops: usize = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(30);
+            for _ in 0..loops {
+                let t1 = std::time::Instant::now();
+                p = prepare(verts.view(), faces.view(), &cam, &Options::default(), &table);
+                let t2 = std::time::Instant::now();
+                r = rasterize(verts.view(), faces.view(), &cam, &Options::default()).unwrap();
+                let t3 = std::time::Instant::now();
+                best = (best.0.min((t2 - t1).as_secs_f64()), best.1.min((t3 - t2).as_secs_f64()));
+            }
+            let tests: u64 = p.setups.iter().map(|s| ((s.bbox[1] - s.bbox[0] + 1) * (s.bbox[3] - s.bbox[2] + 1)) as u64).sum();
+            let drawn = r.triangle.iter().filter(|&&t| t >= 0).count();
+            eprintln!(
+                "faces {} prepare {:.2} ms rasterize {:.2} ms tests {} drawn {}",
+                faces.nrows(), best.0 * 1e3, best.1 * 1e3, tests, drawn
+            );
+        });
     }
 }

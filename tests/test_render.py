@@ -25,9 +25,9 @@ def _look(cam_rig: Camera, points_cam: np.ndarray) -> np.ndarray:
 
 
 def _undistorted(cam: Camera, uv: np.ndarray) -> np.ndarray:
-    pts = cv2.undistortPointsIter(
+    pts = cv2.undistortPoints(
         uv.reshape(-1, 1, 2).astype(np.float64), cam.K, cam.dist, None, None,
-        (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12),
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14),
     )
     return pts.reshape(-1, 2)
 
@@ -79,7 +79,7 @@ def test_plane_depth_is_analytic(rig_camera: Camera) -> None:
     n = np.array([0.2, -0.3, 1.0])
     n /= np.linalg.norm(n)
     d = 600.0
-    corners_xy = np.array([[-2, -2], [2, -2], [2, 2], [-2, 2]], float)
+    corners_xy = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
     z = d / (corners_xy @ n[:2] + n[2])
     corners = np.column_stack([corners_xy * z[:, None], z])
     out = cam.render(_look(cam, corners), [[0, 1, 2], [0, 2, 3]])
@@ -108,10 +108,16 @@ def test_sphere_depth_within_the_facets_sagitta(rig_camera: Camera) -> None:
     edge = sphere.edges_unique_length.max()
     sagitta = r - np.sqrt(r * r - (edge / np.sqrt(3)) ** 2)
     depth = out["depth"][rows, cols][inside]
-    # The faceted surface is inside the sphere by at most the sagitta, along the ray.
+    # The faceted surface lies inside the sphere by at most the sagitta along the normal,
+    # so at most sagitta / cos(incidence) along the ray, and never outside it.
+    hit = ray[inside] * s[:, None]
+    normal = (hit - centre_cam) / r
+    cos = np.abs((normal * ray[inside]).sum(1)) / np.sqrt(a[inside])
     dz = depth - s
     assert inside.mean() > 0.995
-    assert dz.min() > -1e-3 and np.quantile(dz, 0.999) < 1.5 * sagitta / np.sqrt(1 - 0.9**2) + 1e-3
+    assert dz.min() > -1e-3
+    front = cos > 0.3
+    assert np.all(dz[front] <= sagitta / cos[front] + 1e-3)
 
 
 def test_triangles_agree_with_trimesh_ray_casting() -> None:

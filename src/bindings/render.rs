@@ -5,7 +5,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use super::arrays;
-use crate::render::{self, Camera, Options};
+use crate::render::{self as kernel, Camera, Options};
 
 fn matrix3(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<[[f64; 3]; 3]> {
     let a = arrays::array::<f64, numpy::Ix2>(obj, name, "(3, 3)")?;
@@ -142,19 +142,19 @@ fn render<'py>(
     let tex = tex.as_ref().map(|a| a.as_array());
     let options = Options { near, cull_backfaces };
     let (raster, bary, attr_img, tex_img) = super::run(py, move || {
-        let raster = render::rasterize(v, f, &cam, &options)?;
+        let raster = kernel::rasterize(v, f, &cam, &options)?;
         if !barycentric && attr.is_none() && uv.is_none() {
             return Ok((raster, None, None, None));
         }
-        let bary = render::barycentrics(v, f, &cam, &raster)?;
+        let bary = kernel::barycentrics(v, f, &cam, &raster)?;
         let attr_img = match attr {
-            Some(a) => Some(render::interpolate(f, raster.triangle.view(), bary.view(), a)?),
+            Some(a) => Some(kernel::interpolate(f, raster.triangle.view(), bary.view(), a)?),
             None => None,
         };
         let tex_img = match (uv, tex) {
             (Some(u), Some(tx)) => {
-                let uv_img = render::interpolate(f, raster.triangle.view(), bary.view(), u)?;
-                Some(render::sample_texture(uv_img.view(), tx)?)
+                let uv_img = kernel::interpolate(f, raster.triangle.view(), bary.view(), u)?;
+                Some(kernel::sample_texture(uv_img.view(), tx)?)
             }
             _ => None,
         };
@@ -205,7 +205,7 @@ fn pixel_rays<'py>(
     let dist = vector(dist, "dist", "(0,), (4,), (5,) or (8,)")?;
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let cam = Camera::new(k, &dist, identity, [0.0; 3], size)?;
-    let rays = super::run(py, move || Ok(render::pixel_rays(&cam)))?;
+    let rays = super::run(py, move || Ok(kernel::pixel_rays(&cam)))?;
     Ok(rays.into_pyarray(py))
 }
 

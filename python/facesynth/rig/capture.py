@@ -52,6 +52,13 @@ PAL_SIZE: tuple[int, int] = (576, 720)
 FACE_TARGET = np.array([0.0, -25.0, 60.0])
 
 
+def affine(points: ArrayLike, R: ArrayLike, t: ArrayLike) -> F64:
+    """``points @ R.T + t`` for (N, 3) points, without BLAS: numpy's threaded matmul on
+    tall-thin arrays spins its threads and is many times slower on a busy machine."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return np.einsum("ij,kj->ik", p, np.asarray(R, dtype=np.float64), optimize=False) + np.asarray(t, dtype=np.float64)
+
+
 def _matrix(name: str, value: ArrayLike, shape: tuple[int, ...]) -> F64:
     arr = np.array(value, dtype=np.float64)
     if arr.shape != shape:
@@ -236,8 +243,29 @@ class Camera:
 
     def to_camera(self, points: ArrayLike) -> F64:
         """Rig points (N, 3) in this camera's frame."""
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return p @ self.R.T + self.t
+        return affine(points, self.R, self.t)
+
+    def to_rig(self, points: ArrayLike) -> F64:
+        """Camera-frame points (N, 3) in the rig frame."""
+        return affine(np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.t, self.R.T, np.zeros(3))
+
+    def project_fast(self, points: ArrayLike) -> tuple[F64, F64]:
+        """Pixel coordinates (N, 2) and camera depth (N,) of rig points: OpenCV's model
+        evaluated in numpy (the same numbers as :meth:`project`, several times faster)."""
+        pc = self.to_camera(points)
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = pc[:, 0] / z, pc[:, 1] / z
+        d = np.zeros(8)
+        d[: self.dist.size] = self.dist
+        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        r2 = x * x + y * y
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        K = self.K
+        uv = np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], 1)
+        return uv, z
 
     def project(self, points: ArrayLike) -> F64:
         """Pixel coordinates (N, 2) of rig points, as ``cv2.projectPoints`` gives them."""
@@ -262,7 +290,8 @@ def look_at(centre: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 1.0, 0.0
     c = np.asarray(centre, dtype=np.float64)
     z = np.asarray(target, dtype=np.float64) - c
     z /= np.linalg.norm(z)
-    x = np.cross(z, -np.asarray(up, dtype=np.float64))  # image x to the right, y down
+    down = -np.asarray(up, dtype=np.float64)
+    x = np.cross(down, z)  # image x to the right, y down, z forwards: x = y cross z
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R = np.stack([x, y, z])
@@ -532,11 +561,15 @@ class SceneMesh:
     layer: NDArray[np.uint8] | None = None
 
     def face_normals(self) -> F64:
-        v = self.vertices
-        f = self.faces
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        norm = np.linalg.norm(n, axis=1, keepdims=True)
-        return n / np.maximum(norm, 1e-20)
+        """Unit normals (M, 3) of the triangles (computed once)."""
+        cached = self.__dict__.get("_normals")
+        if cached is None:
+            v = self.vertices
+            f = self.faces
+            n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+            norm = np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
+            cached = self.__dict__["_normals"] = n / np.maximum(norm, 1e-20)
+        return cached
 
     def face_layer(self) -> NDArray[np.uint8]:
         if self.layer is None:
@@ -571,21 +604,18 @@ def _rays(cam: Camera) -> F32:
 
 def _visible_from(cam: Camera, depth_image: F32, points_rig: F64, tolerance: float) -> NDArray[np.bool_]:
     """Whether rig points are the nearest surface seen by ``cam`` (to ``tolerance`` mm)."""
-    pc = cam.to_camera(points_rig)
-    ok = pc[:, 2] > 1.0
-    uv = np.full((len(points_rig), 2), -1.0)
-    if ok.any():
-        uv[ok] = cam.project(points_rig[ok])
+    uv, z = cam.project_fast(points_rig)
+    ok = z > 1.0
     H, W = cam.size
-    c = np.rint(uv[:, 0]).astype(np.int64)
-    r = np.rint(uv[:, 1]).astype(np.int64)
+    with np.errstate(invalid="ignore"):
+        c = np.rint(np.where(ok, uv[:, 0], -1)).astype(np.int64)
+        r = np.rint(np.where(ok, uv[:, 1], -1)).astype(np.int64)
     inside = ok & (c >= 0) & (c < W) & (r >= 0) & (r < H)
     vis = np.zeros(len(points_rig), bool)
     idx = np.flatnonzero(inside)
-    # The nearest surface around the projected pixel: the least depth of the 2x2 cell
-    # around the exact position would be stricter; one pixel is what block matching resolves.
+    # The surface seen at the nearest pixel: one pixel is what block matching resolves.
     d = depth_image[r[idx], c[idx]]
-    vis[idx] = np.isfinite(d) & (pc[idx, 2] <= d + tolerance)
+    vis[idx] = np.isfinite(d) & (z[idx] <= d + tolerance)
     return vis
 
 
@@ -621,7 +651,7 @@ def measure_unit(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> Rang
     z = depth[rows, cols].astype(np.float64)
     ray = ray3[rows, cols].astype(np.float64)
     p_cam = ray * z[:, None]
-    p_rig = (p_cam - left.t) @ left.R
+    p_rig = left.to_rig(p_cam)
 
     # Visibility from the right camera and the projector.
     seen_right = _visible_from(right, Rr["depth"], p_rig, 2.5)
@@ -679,7 +709,7 @@ def measure_unit(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> Rang
     conf = confidence[keep].astype(np.float32)
     measured = np.full((H, W), np.nan, np.float32)
     measured[rows_k, cols_k] = pts_cam[:, 2]
-    pts_rig = ((pts_cam - left.t) @ left.R).astype(np.float32)
+    pts_rig = left.to_rig(pts_cam).astype(np.float32)
     faces = grid_faces(measured, max_jump=4.0)
     # Vertex index of each measured pixel, in the same row-major order as rows_k/cols_k.
     return RangeScan(
@@ -752,17 +782,43 @@ def colour_image(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> NDAr
     rows, cols = np.nonzero(hit)
     normals = scene.face_normals()[tri[rows, cols]]
     rays = _rays(cam)[rows, cols]
-    d = np.concatenate([rays, np.ones((len(rows), 1), np.float32)], 1) @ cam.R  # rig frame
+    d = affine(np.concatenate([rays, np.ones((len(rows), 1), np.float32)], 1), cam.R.T, np.zeros(3))  # rig frame
     cos_view = np.abs(np.einsum("ij,ij->i", normals, d)) / np.linalg.norm(d, axis=1)
     shade = (0.9 + 0.1 * cos_view).astype(np.float32)
     radiance[rows, cols] = albedo[rows, cols] * shade[:, None]
 
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    r2 = ((xx - cam.K[0, 2]) ** 2 + (yy - cam.K[1, 2]) ** 2) / np.float32((W / 2) ** 2 + (H / 2) ** 2)
-    vignette = (1.0 - faults.vignetting * r2)[..., None]
     gain = np.float32(faults.gain) * np.asarray(faults.white_balance, np.float32)
-    signal = radiance * vignette * gain + np.asarray(faults.offset, np.float32)
-    signal = np.clip(signal, 0.0, None)
-    noise_sd = np.sqrt(faults.shot_noise * signal + faults.read_noise**2)
-    signal = signal + noise_sd * rng.standard_normal(signal.shape, dtype=np.float32)
-    return np.rint(linear_to_srgb(signal) * 255.0).astype(np.uint8)
+    signal = radiance * _vignette(cam, faults.vignetting)[..., None]
+    signal *= gain
+    signal += np.asarray(faults.offset, np.float32)
+    np.clip(signal, 0.0, None, out=signal)
+    noise_sd = np.sqrt(np.float32(faults.shot_noise) * signal + np.float32(faults.read_noise**2))
+    signal += noise_sd * rng.standard_normal(signal.shape, dtype=np.float32)
+    return _srgb8(signal)
+
+
+_SRGB_LUT = np.rint(linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535.0) * 255.0).astype(np.uint8)
+
+
+def _srgb8(linear: F32) -> NDArray[np.uint8]:
+    """8-bit sRGB of linear values, through a 16-bit table (exact to the code value)."""
+    index = np.clip(linear * np.float32(65535.0) + np.float32(0.5), 0, 65535).astype(np.uint16)
+    return _SRGB_LUT[index]
+
+
+_VIGNETTE: dict[tuple[Any, ...], F32] = {}
+
+
+def _vignette(cam: Camera, strength: float) -> F32:
+    """Relative illumination (H, W): 1 - strength r^2, r = 1 at the corners."""
+    key = (cam.K.tobytes(), cam.size, strength)
+    v = _VIGNETTE.get(key)
+    if v is None:
+        H, W = cam.size
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        r2 = ((xx - cam.K[0, 2]) ** 2 + (yy - cam.K[1, 2]) ** 2) / np.float32((W / 2) ** 2 + (H / 2) ** 2)
+        v = (1.0 - strength * r2).astype(np.float32)
+        if len(_VIGNETTE) > 32:
+            _VIGNETTE.clear()
+        _VIGNETTE[key] = v
+    return v

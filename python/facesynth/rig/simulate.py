@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .capture import PAL_SIZE, Rig, SceneMesh, colour_image, measure_unit, write_json_atomic
+from .capture import PAL_SIZE, Rig, SceneMesh, affine, colour_image, measure_unit, write_json_atomic
 from .ply import write_ply
 
 F64 = NDArray[np.float64]
@@ -250,7 +250,7 @@ def simulate(
             mesh = person.mesh(state, resolution=mesh_resolution)
             m = head_to_rig[i]
             scene = SceneMesh(
-                vertices=mesh.vertices @ m[:3, :3].T + m[:3, 3],
+                vertices=affine(mesh.vertices, m[:3, :3], m[:3, 3]),
                 faces=mesh.faces,
                 uv=mesh.uv,
                 texture=texture,
@@ -351,7 +351,7 @@ class CaptureTruth:
         """The true surface of frame ``i`` in the rig frame: a RigMesh moved by the pose."""
         m = self.person.mesh(self.states[i], resolution=resolution or self.info.get("mesh_resolution", 1.0))
         to_rig = np.linalg.inv(self.poses[i])
-        m.vertices = m.vertices @ to_rig[:3, :3].T + to_rig[:3, 3]
+        m.vertices = affine(m.vertices, to_rig[:3, :3], to_rig[:3, 3])
         return m
 
     def flow(self, p: int, q: int) -> NDArray[np.float32]:
