@@ -25,10 +25,12 @@ def _look(cam_rig: Camera, points_cam: np.ndarray) -> np.ndarray:
 
 
 def _undistorted(cam: Camera, uv: np.ndarray) -> np.ndarray:
-    pts = cv2.undistortPoints(
-        uv.reshape(-1, 1, 2).astype(np.float64), cam.K, cam.dist, None, None,
-        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14),
-    )
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+    src = uv.reshape(-1, 1, 2).astype(np.float64)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4
+        pts = cv2.undistortPointsIter(src, cam.K, cam.dist, None, None, criteria)
+    else:  # OpenCV 5
+        pts = cv2.undistortPoints(src, cam.K, cam.dist, None, None, criteria=criteria)
     return pts.reshape(-1, 2)
 
 
