@@ -24,17 +24,37 @@ __version__: str = _core.__version__
 
 # --- representation (issue 2) ---
 # --- io / Video3D (issue 2) ---
+from ._core import exr_info, read_exr, read_png, write_exr, write_png
+from .video import Frame, Video3D
 # --- flow and warping (issue 6) ---
 # --- speech (issue 7) ---
+from .audio import load_audio, read_wav, write_wav
+from .segment import AlignmentError, AlignmentWarning, Segments, align_speech
 # --- temporal processing (issue 5) ---
 # --- build (issue 4) ---
 # --- synthesis (issue 8) ---
 
 __all__ = [
+    # --- speech (issue 7) ---
+    "AlignmentError",
+    "AlignmentWarning",
+    "Segments",
+    "align_speech",
+    "load_audio",
+    "read_wav",
+    "write_wav",
+    # ---
     "ConvergenceError",
     "Ellipsoid",
     "FormatError",
+    "Frame",
+    "Video3D",
     "__version__",
+    "exr_info",
     "get_num_threads",
+    "read_exr",
+    "read_png",
     "set_num_threads",
+    "write_exr",
+    "write_png",
 ]

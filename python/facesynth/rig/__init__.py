@@ -1,21 +1,36 @@
 """The virtual capture rig: people who speak, captured by three stereo units, with the truth.
 
-Its speech comes from eSpeak NG (the optional ``rig`` extra), loaded only when the rig speaks.
+Sections belong to their authors: people and articulation, capture, speech. Its speech comes
+from eSpeak NG (the optional ``rig`` extra), loaded only when the rig speaks.
 """
 
 from __future__ import annotations
 
 # --- person ---
+from .articulation import VISEME_POSES, MouthState, coarticulate
+from .motion import Performance, performance
+from .person import LAYER_NAMES, FrameState, Person, RigMesh
+from .truth import TruthMaps, truth_maps
+
+_PERSON_ALL = [
+    "FrameState",
+    "LAYER_NAMES",
+    "MouthState",
+    "Performance",
+    "Person",
+    "RigMesh",
+    "TruthMaps",
+    "VISEME_POSES",
+    "coarticulate",
+    "performance",
+    "truth_maps",
+]
 # --- capture ---
-from .capture import Calibration, Camera, Rig, Unit, load_rig, render
-from .ply import read_ply, write_ply
-from .simulate import CaptureSummary, CaptureTruth, simulate, true_flow
+from .capture import Calibration, Camera, Rig, Unit, load_rig, render  # noqa: E402
+from .ply import read_ply, write_ply  # noqa: E402
+from .simulate import CaptureSummary, CaptureTruth, simulate, true_flow  # noqa: E402
 
-# --- speech ---
-
-__all__ = [
-    # --- person ---
-    # --- capture ---
+_CAPTURE_ALL = [
     "Calibration",
     "Camera",
     "CaptureSummary",
@@ -28,5 +43,10 @@ __all__ = [
     "simulate",
     "true_flow",
     "write_ply",
-    # --- speech ---
 ]
+# --- speech ---
+from .speech import PAPER_SENTENCE, SENTENCES, VOICES, Utterance, speak  # noqa: E402
+
+_SPEECH_ALL = ["PAPER_SENTENCE", "SENTENCES", "VOICES", "Utterance", "speak"]
+
+__all__ = _PERSON_ALL + _CAPTURE_ALL + _SPEECH_ALL
