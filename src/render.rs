@@ -414,7 +414,7 @@ fn setup_triangle(
     fov: [f64; 4],
 ) -> Option<Setup> {
     let vp = [verts[tri[0]], verts[tri[1]], verts[tri[2]]];
-    if vp.iter().any(|v| !(v.z > options.near)) {
+    if vp.iter().any(|v| v.z.is_nan() || v.z <= options.near) {
         return None;
     }
     let q: [[f64; 2]; 3] = [vp[0].q, vp[1].q, vp[2].q];
@@ -526,12 +526,12 @@ fn setup_triangle(
 #[inline]
 fn cover(s: &Setup, x: f64, y: f64) -> Option<[f64; 3]> {
     let mut w = [0.0; 3];
-    for k in 0..3 {
-        let e = s.edges[k][0] * x + s.edges[k][1] * y + s.edges[k][2];
-        if e < 0.0 || (e == 0.0 && !s.owns[k]) {
+    for ((wk, edge), &owns) in w.iter_mut().zip(&s.edges).zip(&s.owns) {
+        let e = edge[0] * x + edge[1] * y + edge[2];
+        if e < 0.0 || (e == 0.0 && !owns) {
             return None;
         }
-        w[k] = e;
+        *wk = e;
     }
     Some([w[0] * s.inv_area, w[1] * s.inv_area, w[2] * s.inv_area])
 }

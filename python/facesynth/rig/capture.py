@@ -399,7 +399,8 @@ class Rig:
             angle = math.radians(angle_deg + rng.normal(0, 1.5))
             distance = rng.uniform(650, 750)
             heading = np.array([math.sin(angle), 0.0, math.cos(angle)])
-            centre = FACE_TARGET + distance * heading + np.array([0.0, rng.normal(0, 10), 0.0])
+            # At about eye level, looking a little down at the middle of the face.
+            centre = FACE_TARGET + distance * heading + np.array([0.0, 90.0 + rng.normal(0, 8), 0.0])
             R0, _ = look_at(centre, FACE_TARGET)
             x_axis, y_axis = R0[0], R0[1]
 
@@ -430,7 +431,7 @@ class Rig:
             colour = cam(np.array([0.0, -45.0]), 1350.0, 1.0)  # above the IR pair
             left = cam(np.array([-baseline / 2, 0.0]), 1250.0, 0.6)
             right = cam(np.array([baseline / 2, 0.0]), 1250.0, 0.6)
-            pR, pt = look_at(centre + 10 * y_axis, FACE_TARGET)
+            pR, pt = look_at(centre - 30 * y_axis, FACE_TARGET)  # 30 mm above the pair
             ph, pw = max(H // 2, 16), max(W // 2, 16)
             projector = Camera(
                 K=[[600.0 * pw / 360, 0, (pw - 1) / 2], [0, 600.0 * pw / 360, (ph - 1) / 2], [0, 0, 1]],
@@ -546,7 +547,7 @@ def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
 #: IR reflectance of each layer of the person model (skin, eyeball, upper teeth, lower teeth,
 #: tongue, mouth cavity): the speckle's contrast on it. The glossy eyeball and the dark,
 #: soft cavity give the stereo matcher little to lock on.
-IR_ALBEDO = np.array([0.85, 0.25, 0.8, 0.8, 0.45, 0.06], dtype=np.float32)
+IR_ALBEDO = np.array([0.85, 0.05, 0.8, 0.8, 0.45, 0.06], dtype=np.float32)
 
 
 @dataclass
@@ -675,10 +676,10 @@ def measure_unit(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> Rang
     ir_albedo = IR_ALBEDO[np.minimum(scene.face_layer()[tri[rows, cols]], len(IR_ALBEDO) - 1)]
     irradiance = cos_proj * (700.0 / dist_proj) ** 2
     contrast = ir_albedo * irradiance * np.exp(-cavity / 6.0)
-    grazing = np.clip((cos_view - 0.17) / 0.45, 0.0, 1.0)  # 0 beyond ~80 degrees
+    grazing = np.clip((cos_view - 0.26) / 0.45, 0.0, 1.0)  # 0 beyond ~75 degrees
     confidence = np.clip(grazing**0.8 * np.clip(contrast / 0.55, 0.0, 1.0), 0.0, 1.0)
     # Speckle matching needs a least contrast and view; below it, no measurement.
-    matched = seen_right & lit & (confidence > 0.12) & (cos_view > 0.2)
+    matched = seen_right & lit & (confidence > 0.12) & (cos_view > 0.34)  # ~70 degrees
 
     # Random speckle dropouts: small blobs and single pixels.
     blobs = _smooth_noise(rng, (H, W), 1.6)

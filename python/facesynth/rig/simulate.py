@@ -78,8 +78,13 @@ def _placement(seed: int) -> F64:
     return m
 
 
+#: Angular extent (degrees) of the truth maps: the face from ear to ear, brow to chin.
+TRUTH_EXTENT = (-90.0, 90.0, -70.0, 60.0)
+
+
 def reference_ellipsoid(person: Any) -> Any:
-    """The person's reference ellipsoid (head frame, reference pose) as a facesynth.Ellipsoid."""
+    """The person's reference ellipsoid (head frame, reference pose): centred a little below
+    and in front of the head's centre, radii a few mm outside the head's half sizes."""
     from ..ellipsoid import Ellipsoid
 
     for name in ("reference_ellipsoid", "ellipsoid"):
@@ -88,7 +93,13 @@ def reference_ellipsoid(person: Any) -> Any:
             e = found() if callable(found) else found
             if isinstance(e, Ellipsoid):
                 return e
-    return Ellipsoid(centre=[0.0, 0.0, 0.0], axes=np.eye(3), radii=[person.a, person.b, person.c])
+    s = float(person.b) / 115.0
+    return Ellipsoid(
+        centre=[0.0, -20.0 * s, 4.0 * s],
+        axes=np.eye(3),
+        radii=[float(person.a) + 5.0, float(person.b) - 3.0, float(person.c) + 3.0],
+        extent=TRUTH_EXTENT,
+    )
 
 
 def _check_shape(name: str, value: Any, low: int, high: int) -> tuple[int, int]:
@@ -203,9 +214,9 @@ def simulate(
     _check_out(out, overwrite)
 
     from .motion import performance
-    from .person import Person
+    from .person import cached_person
 
-    person = Person.random(seed)
+    person = cached_person(seed)
     voice = voice or default_voice(seed, person.sex)
     utterance = speak(text, voice=voice)
     perf = performance(utterance.phones, utterance.duration, fps=float(fps), seed=seed)
@@ -337,7 +348,12 @@ class CaptureTruth:
             raise ValueError(f"{root}: not a simulated capture (no truth/person.json)")
         info = json.loads((truth / "person.json").read_text())
         self.path = root
-        self.person = Person.from_dict(info["person"])
+        from .person import cached_person
+
+        # The cached person of that seed (its texture and tables are made already) if it is
+        # the one recorded, else the recorded one rebuilt.
+        person = cached_person(int(info["seed"]))
+        self.person = person if person.to_dict() == info["person"] else Person.from_dict(info["person"])
         self.video = Video3D.load(truth)
         self.poses: F64 = np.load(truth / "poses.npy")
         raw = np.load(truth / "states.npy")
