@@ -313,3 +313,28 @@ def test_cli_refuses_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture
     assert status == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_units_are_deterministic_for_any_thread_count() -> None:
+    from facesynth.rig.capture import FACE_TARGET, SceneMesh, colour_image, measure_unit
+
+    rig = Rig.random(5, size=(144, 180))
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=90.0)
+    tex = np.random.default_rng(2).random((64, 64, 3)).astype(np.float32)
+    uv = (np.asarray(ball.vertices)[:, :2] / 180.0 + 0.5).astype(np.float32)
+    scene = SceneMesh(np.asarray(ball.vertices) + FACE_TARGET, np.asarray(ball.faces, np.int32), uv, tex, None)
+    results = []
+    try:
+        for n in (1, 2):
+            facesynth.set_num_threads(n)
+            rng = np.random.default_rng(11)
+            scans = [measure_unit(u, scene, rng) for u in rig.units]
+            images = [colour_image(u, scene, rng) for u in rig.units]
+            results.append((scans, images))
+    finally:
+        facesynth.set_num_threads(0)
+    for a, b in zip(results[0][0], results[1][0]):
+        assert a.vertices.tobytes() == b.vertices.tobytes() and a.faces.tobytes() == b.faces.tobytes()
+        assert len(a.vertices) > 1000
+    for a, b in zip(results[0][1], results[1][1]):
+        assert a.tobytes() == b.tobytes()
