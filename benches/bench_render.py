@@ -17,14 +17,17 @@ import time
 import numpy as np
 
 
-def best(fn, repeat: int = 5) -> float:  # type: ignore[no-untyped-def]
+def best(fn, repeat: int = 5) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Best wall time and best process CPU time (all threads) of ``repeat`` calls: on a shared
+    machine the CPU time is the steadier figure."""
     fn()
-    times = []
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return min(walls), min(cpus)
 
 
 def main() -> None:
@@ -40,7 +43,7 @@ def main() -> None:
 
     facesynth.set_num_threads(args.threads)
     cam = Rig.random(0).units[1].colour
-    mesh = trimesh.creation.uv_sphere(radius=130.0, count=[225, 225])
+    mesh = trimesh.creation.uv_sphere(radius=130.0, count=[160, 160])
     centre = (np.array([0.0, 0.0, 700.0]) - cam.t) @ cam.R
     verts = np.asarray(mesh.vertices) + centre
     faces = np.asarray(mesh.faces, np.int32)
@@ -76,9 +79,9 @@ def main() -> None:
         print(f"(Open3D unavailable: {err})")
 
     print(f"\n{len(faces)} triangles at {W}x{H}, {args.threads} threads, cpus={os.cpu_count()}")
-    print(f"{'method':44s} {'ms':>9s} {'vs render':>10s}")
-    for name, t in rows:
-        print(f"{name:44s} {t * 1e3:9.2f} {t / t_depth:9.1f}x")
+    print(f"{'method':44s} {'wall ms':>9s} {'cpu ms':>9s} {'wall ratio':>11s} {'cpu ratio':>10s}")
+    for name, (wall, cpu) in rows:
+        print(f"{name:44s} {wall * 1e3:9.2f} {cpu * 1e3:9.2f} {wall / t_depth[0]:10.1f}x {cpu / t_depth[1]:9.1f}x")
 
     if args.no_sim:
         return
@@ -101,13 +104,21 @@ def main() -> None:
     rng = np.random.default_rng(0)
     t_units = best(lambda: [measure_unit(u, scene, rng) for u in rig.units], repeat=2)
     t_colour = best(lambda: [colour_image(u, scene, rng) for u in rig.units], repeat=2)
-    print(f"\nrig per frame ({len(m.faces)} triangles): person mesh {t_mesh * 1e3:.0f} ms, "
-          f"3 stereo units {t_units * 1e3:.0f} ms, 3 colour cameras {t_colour * 1e3:.0f} ms")
+    from facesynth.rig.person import FrameState
+    from facesynth.rig.simulate import reference_ellipsoid
+
+    t_truth = best(lambda: person.truth(FrameState(), reference_ellipsoid(person), (512, 512)), repeat=2)
+    print(f"\nrig per frame ({len(m.faces)} triangles), wall / cpu ms: person mesh {t_mesh * 1e3:.0f}, "
+          f"3 stereo units {t_units[0] * 1e3:.0f} / {t_units[1] * 1e3:.0f}, "
+          f"3 colour cameras {t_colour[0] * 1e3:.0f} / {t_colour[1] * 1e3:.0f}, "
+          f"truth maps 512x512 {t_truth[0] * 1e3:.0f} / {t_truth[1] * 1e3:.0f}")
     try:
         from facesynth.rig import simulate
 
         with tempfile.TemporaryDirectory() as tmp:
+            c0 = time.process_time()
             s = simulate(f"{tmp}/cap", frames=25, progress=False)
+            print(f"simulate, 25 frames: process CPU {time.process_time() - c0:.1f} s")
             print(f"simulate, 25 frames end to end: {s.seconds:.1f} s ({s.seconds / 25 * 1e3:.0f} ms per frame, "
                   f"{s.seconds / 25 * 200:.0f} s projected for the paper's 200 frames)")
     except Exception as err:  # noqa: BLE001

@@ -39,7 +39,7 @@ def corpus_plan(people: int) -> list[dict[str, Any]]:
     from ..rig.speech import PAPER_SENTENCE, SENTENCES, VOICES
 
     extras = [s for s in SENTENCES if s != PAPER_SENTENCE]
-    plan = []
+    plan: list[dict[str, Any]] = []
     for seed in range(people):
         sex = Person.random(seed).sex
         own = sorted(v for v in VOICES if v.endswith("-" + sex)) or sorted(VOICES)
