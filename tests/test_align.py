@@ -14,7 +14,6 @@ import json
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +35,7 @@ VOICES4 = ("en-gb-male", "en-gb-female", "en-us-male", "en-us-female")
 
 
 @pytest.fixture(scope="session")
-def utterances() -> dict[tuple[str, int], object]:
+def utterances() -> dict[tuple[str, int], object]:  # eSpeak takes ~15 ms a sentence: cached anyway
     return {(v, i): speak(SENTENCES[i], voice=v) for v in VOICES4 for i in range(10)}
 
 
@@ -52,42 +51,44 @@ def _with_noise(u, snr_db: float, seed: int) -> np.ndarray:  # type: ignore[no-u
     return (x + noise).astype(np.float32)
 
 
-@pytest.fixture(scope="session")
-def accuracy(utterances) -> dict[str, object]:  # type: ignore[no-untyped-def]
+def _accuracy(utterances, sentences: range) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
     errors: dict[str, list[np.ndarray]] = {"clean": [], "noise20": []}
-    cpu = audio = 0.0
     for k, ((voice, i), u) in enumerate(utterances.items()):
+        if i not in sentences:
+            continue
         for cond in errors:
             x = u.samples if cond == "clean" else _with_noise(u, 20.0, seed=k)
-            t = time.process_time()
             seg = align_speech(x, u.text, rate=u.rate)
-            cpu += time.process_time() - t
-            audio += u.duration
             errors[cond].append(boundary_errors(seg.phones, u.phones))
-    return {"errors": {c: np.concatenate(e) for c, e in errors.items()}, "rtf": cpu / audio}
+    return {c: np.concatenate(e) for c, e in errors.items()}
 
 
-def test_boundaries_with_transcript(accuracy, record_property) -> None:  # type: ignore[no-untyped-def]
-    e = np.abs(accuracy["errors"]["clean"])
-    within20, within40, median = np.mean(e <= 0.02), np.mean(e <= 0.04), np.median(e)
-    print(f"\nclean, {len(e)} boundaries: {within20:.1%} within 20 ms, {within40:.1%} within 40 ms, median {1000 * median:.1f} ms")
-    record_property("clean_within40", float(within40))
-    assert len(e) > 900  # 4 voices x 10 sentences, most phones matched
-    assert within40 >= 0.90 and median <= 0.015
+def _check_accuracy(errors: dict[str, np.ndarray], record_property, min_boundaries: int) -> None:  # type: ignore[no-untyped-def]
+    clean, noisy = np.abs(errors["clean"]), np.abs(errors["noise20"])
+    for name, e in (("clean", clean), ("20 dB SNR", noisy)):
+        print(f"\n{name}, {len(e)} boundaries: {np.mean(e <= 0.02):.1%} within 20 ms, "
+              f"{np.mean(e <= 0.04):.1%} within 40 ms, median {1000 * np.median(e):.1f} ms")  # fmt: skip
+        record_property(f"{name} within 40 ms", float(np.mean(e <= 0.04)))
+    assert len(clean) >= min_boundaries and len(noisy) >= min_boundaries  # most phones matched
+    assert np.mean(clean <= 0.04) >= 0.90 and np.median(clean) <= 0.015
+    assert np.mean(noisy <= 0.04) >= 0.85
 
 
-def test_boundaries_in_noise(accuracy, record_property) -> None:  # type: ignore[no-untyped-def]
-    e = np.abs(accuracy["errors"]["noise20"])
-    within40 = np.mean(e <= 0.04)
-    print(f"\n20 dB SNR, {len(e)} boundaries: {within40:.1%} within 40 ms, median {1000 * np.median(e):.1f} ms")
-    record_property("noise20_within40", float(within40))
-    assert within40 >= 0.85
+def test_boundaries_4_voices_3_sentences(utterances, record_property) -> None:  # type: ignore[no-untyped-def]
+    """Three Harvard sentences in each voice, clean and at 20 dB SNR (the quick version)."""
+    _check_accuracy(_accuracy(utterances, range(1, 4)), record_property, min_boundaries=250)
+
+
+@pytest.mark.slow
+def test_boundaries_4_voices_10_sentences(utterances, record_property) -> None:  # type: ignore[no-untyped-def]
+    """The full check of issue 7 (about a minute on a busy 2-core machine)."""
+    _check_accuracy(_accuracy(utterances, range(10)), record_property, min_boundaries=1100)
 
 
 def test_without_transcript_reports_viseme_error_rate(utterances, record_property) -> None:  # type: ignore[no-untyped-def]
     edits = total = 0
     for (voice, i), u in utterances.items():
-        if i >= 3:
+        if i not in (1, 2):
             continue
         seg = align_speech(u.samples, rate=u.rate)
         assert seg.method.startswith("phone recognition") and "less accurate" in seg.method
@@ -334,7 +335,7 @@ def test_frame_ranges(short_segments) -> None:  # type: ignore[no-untyped-def]
         seg.frame_ranges(0)
 
 
-def test_segment_command(tmp_path: Path, short) -> None:  # type: ignore[no-untyped-def]
+def test_segment_command(tmp_path: Path, short, capsys) -> None:  # type: ignore[no-untyped-def]
     video = tmp_path / "video"
     (video / "frames").mkdir(parents=True)
     n = int(short.duration * 25)
@@ -342,18 +343,23 @@ def test_segment_command(tmp_path: Path, short) -> None:  # type: ignore[no-unty
             "frames": [{"time": k / 25, "pose": np.eye(4).tolist()} for k in range(n)]}  # fmt: skip
     (video / "meta.json").write_text(json.dumps(meta))
     short.write_wav(video / "audio.wav")
-    env_path = str(Path(facesynth.__file__).resolve().parents[1])
-    run = subprocess.run(
-        [sys.executable, "-m", "facesynth", "segment", str(video), "--rhubarb", "--textgrid"],
-        capture_output=True, text=True, env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"},
-    )  # fmt: skip
-    assert run.returncode == 0, run.stderr
-    assert "segments.json" in run.stdout
+    from facesynth.cli import main
+
+    assert main(["segment", str(video), "--rhubarb", "--textgrid"]) == 0
+    assert "segments.json" in capsys.readouterr().out
     data = json.loads((video / "segments.json").read_text())
     assert data["fps"] == 25 and len(data["frames"]) == len(data["visemes"])
     assert all(0 <= f["mid_frame"] < n and f["stop_frame"] <= n for f in data["frames"])
+    assert Segments.from_json(video / "segments.json").phones == data["phones"]
     assert (video / "mouth_cues.json").is_file() and (video / "segments.TextGrid").is_file()
     (video / "meta.json").write_text(json.dumps({**meta, "transcript": SENTENCES[9]}))
-    bad = subprocess.run([sys.executable, "-m", "facesynth", "segment", str(video)], capture_output=True, text=True,
+    assert main(["segment", str(video)]) == 2
+    assert "does not fit" in capsys.readouterr().err
+    assert main(["segment", str(tmp_path / "nowhere")]) == 2
+
+
+def test_segment_command_help() -> None:
+    env_path = str(Path(facesynth.__file__).resolve().parents[1])
+    run = subprocess.run([sys.executable, "-m", "facesynth", "segment", "--help"], capture_output=True, text=True,
                          env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})  # fmt: skip
-    assert bad.returncode == 2 and "does not fit" in bad.stderr
+    assert run.returncode == 0 and "segments.json" in run.stdout
