@@ -24,11 +24,135 @@ def ellipsoid_project(
 ) -> NDArray[np.float64]: ...
 
 # --- mapping / fusion / mesh ---
+def displacement_map_mesh(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.int64],
+    confidence: NDArray[np.float32] | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def displacement_map_points(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    points: NDArray[np.float64],
+    confidence: NDArray[np.float32] | None = None,
+    *,
+    radius_px: float = 1.5,
+    sigma_px: float = 0.75,
+    layer_mm: float = 4.0,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def fuse_maps(
+    displacements: NDArray[np.float32], confidences: NDArray[np.float32], *, combine: str = "max"
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def map_to_mesh_arrays(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    displacement: NDArray[np.float32],
+    confidence: NDArray[np.float32] | None = None,
+    *,
+    max_jump: float = 5.0,
+    min_confidence: float = 0.0,
+) -> tuple[
+    NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]
+]: ...
+def texture_to_srgb8(texture: NDArray[np.float32]) -> NDArray[np.uint8]: ...
 # --- io ---
+import os as _os
+from collections.abc import Mapping as _Mapping, Sequence as _Sequence
+from typing import Any as _Any
+
+def write_exr(
+    path: str | _os.PathLike[str],
+    channels: _Mapping[str, NDArray[np.float32]] | _Sequence[tuple[str, NDArray[np.float32]]],
+    *,
+    compression: str = "zip",
+    half: bool = False,
+    zip_level: int = 1,
+) -> None: ...
+def read_exr(path: str | _os.PathLike[str]) -> dict[str, NDArray[np.float32]]: ...
+def exr_info(path: str | _os.PathLike[str]) -> dict[str, _Any]: ...
+def write_png(path: str | _os.PathLike[str], image: NDArray[np.uint8] | NDArray[np.uint16]) -> None: ...
+def read_png(path: str | _os.PathLike[str]) -> NDArray[np.uint8] | NDArray[np.uint16]: ...
 # --- render ---
 # --- register ---
+from typing import Any as _Any
+
+def icp_maps(
+    reference: NDArray[np.float32],
+    moving: NDArray[np.float32],
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    init: NDArray[np.float64],
+    *,
+    mask: NDArray[np.bool_] | None = None,
+    method: str = "point_to_plane",
+    max_iterations: int = 50,
+    tolerance: float = 1e-4,
+    trim: float = 1.0,
+    loss: str = "huber",
+    loss_scale: float = 3.0,
+    max_distance: float = 10.0,
+) -> dict[str, _Any]: ...
+def resample_map(
+    moving: NDArray[np.float32],
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    transform: NDArray[np.float64],
+    *,
+    channels: NDArray[np.float32] | None = None,
+    tolerance: float = 1e-4,
+    max_iterations: int = 30,
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]: ...
+def map_normals(
+    map: NDArray[np.float32], ellipsoid: NDArray[np.float64], extent: tuple[float, float, float, float]
+) -> NDArray[np.float32]: ...
+
 # --- filter ---
+def smooth_stack(
+    stack: NDArray[np.float32],
+    sigma: tuple[float, float, float],
+    *,
+    weights: NDArray[np.float32] | None = None,
+    truncate: float = 4.0,
+    mode: str = "reflect",
+    min_weight: float = 0.5,
+) -> NDArray[np.float32]: ...
+def fill_holes_mls(
+    values: NDArray[np.float32],
+    *,
+    mask: NDArray[np.bool_] | None = None,
+    ring: int = 4,
+    degree: int = 2,
+    max_hole: int = 0,
+) -> tuple[NDArray[np.float32], int, int, int]: ...
+
 # --- flow ---
+def matching_quality(image: NDArray[np.float32], window: int) -> NDArray[np.float32]: ...
+def hybrid_flow(
+    D_p: NDArray[np.float32],
+    T_p: NDArray[np.float32],
+    D_q: NDArray[np.float32],
+    T_q: NDArray[np.float32],
+    *,
+    window: int,
+    fraction: float,
+    shape_weight: float,
+    search: int,
+    levels: int,
+    sigma: float,
+    consistency: bool,
+    refine: bool,
+    refine_alpha: float,
+    refine_iterations: int,
+) -> NDArray[np.float32]: ...
 # --- warp ---
+def backward_warp(
+    image: NDArray[np.float32], flow: NDArray[np.float32], *, border: str, cval: float, min_weight: float
+) -> NDArray[np.float32]: ...
+def forward_warp(
+    image: NDArray[np.float32], flow: NDArray[np.float32], *, min_weight: float, max_gap: int, cval: float
+) -> NDArray[np.float32]: ...
 # --- texture ---
 # --- synth ---
