@@ -336,24 +336,29 @@ def test_frame_ranges(short_segments) -> None:  # type: ignore[no-untyped-def]
 
 
 def test_segment_command(tmp_path: Path, short, capsys) -> None:  # type: ignore[no-untyped-def]
-    video = tmp_path / "video"
-    (video / "frames").mkdir(parents=True)
-    n = int(short.duration * 25)
-    meta = {"fps": 25, "audio": "audio.wav", "transcript": short.text,
-            "frames": [{"time": k / 25, "pose": np.eye(4).tolist()} for k in range(n)]}  # fmt: skip
-    (video / "meta.json").write_text(json.dumps(meta))
-    short.write_wav(video / "audio.wav")
     from facesynth.cli import main
 
-    assert main(["segment", str(video), "--rhubarb", "--textgrid"]) == 0
+    n = int(short.duration * 25)
+    e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [75, 115, 95])
+    video = facesynth.Video3D.create(tmp_path / "video", ellipsoid=e, shape=(2, 3), transcript=short.text)
+    with video.batch():
+        for k in range(n):
+            video.write_frame(k, np.full((2, 3), 100.0), np.ones((2, 3)), np.full((2, 3, 3), 0.5), time=k / 25 + 0.003)
+        video.set_audio(short.samples, short.rate)
+    assert main(["segment", str(video.path), "--rhubarb", "--textgrid"]) == 0
     assert "segments.json" in capsys.readouterr().out
-    data = json.loads((video / "segments.json").read_text())
+    again = facesynth.Video3D.load(video.path)
+    data = again.segments
     assert data["fps"] == 25 and len(data["frames"]) == len(data["visemes"])
-    assert all(0 <= f["mid_frame"] < n and f["stop_frame"] <= n for f in data["frames"])
-    assert Segments.from_json(video / "segments.json").phones == data["phones"]
-    assert (video / "mouth_cues.json").is_file() and (video / "segments.TextGrid").is_file()
-    (video / "meta.json").write_text(json.dumps({**meta, "transcript": SENTENCES[9]}))
-    assert main(["segment", str(video)]) == 2
+    times = again.times
+    for f in data["frames"]:  # frame ranges from the video's own timestamps
+        assert 0 <= f["mid_frame"] < n and f["stop_frame"] <= n
+        assert all(f["start"] <= times[k] < f["end"] for k in range(f["first_frame"], f["stop_frame"]))
+    assert Segments.from_json(video.segments_path).phones == data["phones"]
+    assert again.provenance[-1]["stage"] == "segment"
+    assert (video.path / "mouth_cues.json").is_file() and (video.path / "segments.TextGrid").is_file()
+    again.set_transcript(SENTENCES[9])
+    assert main(["segment", str(video.path)]) == 2
     assert "does not fit" in capsys.readouterr().err
     assert main(["segment", str(tmp_path / "nowhere")]) == 2
 

@@ -7,12 +7,15 @@ shape:
 - ``ao`` (caught) is open and rounded: viseme 16 (O), beside ``oh``/``ow``/``oy``.
 - ``ay`` (bite) starts open: viseme 10 (A); ``ey`` (bait) starts mid-front: viseme 11 (e).
   Diphthongs may be split into two halves with :data:`DIPHTHONG_SPLIT`.
-- ``hh`` has no mouth shape of its own: it takes the viseme of the following vowel
-  (``resolve_hh``); at the end of an utterance it is 0.
+- ``hh`` has no mouth shape of its own: it takes the viseme of the phone after it, in
+  English a vowel or a glide ("hue": y) (``resolve_hh``); at the end of an utterance it is 0.
 - ``y`` (yes) is a spread palatal glide like ``iy``: viseme 12 (I).
 - ``zh`` (measure) is post-alveolar like ``sh``: viseme 6.
 - ``ng`` (sing) is velar like ``k``/``g``: viseme 5.
-- ``ax``/``ah`` follow Table 1 (11 and 10); ``ih``/``iy`` 12; ``uh``/``uw``/``aw`` 13.
+- ``ax``/``ah`` follow Table 1 (11 and 10); ``ih``/``iy`` 12; ``uh``/``uw``/``aw`` 13. The
+  recogniser's CMU set has no ``ax`` (nor ``oh``): it says ``ah`` for a schwa and ``aa`` for
+  the British "top" vowel, so those come out as viseme 10; the rig's eSpeak truth keeps
+  ``ax`` (11) and ``oh`` (16).
 """
 
 from __future__ import annotations
@@ -114,7 +117,7 @@ def phone_viseme(phone: str) -> int:
 
 
 def resolve_hh(phones: Sequence[str]) -> list[int]:
-    """Visemes of a phone sequence, ``hh`` taking the viseme of the next vowel.
+    """Visemes of a phone sequence, ``hh`` taking the viseme of the next phone that has one.
 
     Examples
     --------

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -30,61 +29,39 @@ def add_parser(subparsers: Any) -> None:
     p.set_defaults(run=run)
 
 
-def _video_info(folder: Path) -> dict[str, Any]:
-    """Audio path, transcript, fps and frame times from a 3D video folder (see DESIGN.md)."""
-    meta_path = folder / "meta.json"
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: no such 3D video folder")
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{folder}: not a 3D video (no meta.json)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta_path}: not JSON: {err}") from None
-    audio = meta.get("audio", "audio.wav")
-    if isinstance(audio, dict):
-        audio = audio.get("file") or audio.get("path") or "audio.wav"
-    transcript = meta.get("transcript")
-    if isinstance(transcript, dict):
-        transcript = transcript.get("text")
-    if not transcript and (folder / "transcript.txt").is_file():
-        transcript = (folder / "transcript.txt").read_text().strip() or None
-    frames = meta.get("frames") or []
-    times = [float(f["time"]) for f in frames if isinstance(f, dict) and "time" in f]
-    return {
-        "audio": folder / str(audio),
-        "transcript": transcript,
-        "fps": float(meta.get("fps", 25.0)),
-        "times": times if times and len(times) == len(frames) else None,
-        "n_frames": len(frames) or None,
-    }
-
-
 def run(args: argparse.Namespace) -> int:
     from ..segment import align_speech
+    from ..video import Video3D
 
-    info = _video_info(args.video)
-    audio = args.audio or info["audio"]
-    if not Path(audio).is_file():
+    video = Video3D.load(args.video)
+    if args.audio is not None:
+        audio: Path = args.audio
+    else:
+        name = video.meta.get("audio")
+        if not name:
+            raise ValueError(f"{args.video}: the 3D video has no audio (meta.json lists none); pass --audio")
+        audio = video.path / name
+    if not audio.is_file():
         raise FileNotFoundError(f"{audio}: no audio file")
-    transcript = None if args.no_transcript else (args.transcript or info["transcript"])
+    transcript = None if args.no_transcript else (args.transcript or video.transcript)
+    settings = {"transcript": transcript is not None, "split_diphthongs": args.split_diphthongs, "warn": args.warn}
     seg = align_speech(
         audio, transcript, on_mismatch="warn" if args.warn else "raise", split_diphthongs=args.split_diphthongs
     )
-    ranges = seg.frame_ranges(info["fps"], times=info["times"])
-    if info["n_frames"]:
-        for r in ranges:
-            r["stop_frame"] = min(r["stop_frame"], info["n_frames"])
-            r["mid_frame"] = min(r["mid_frame"], info["n_frames"] - 1)
-    out = args.video / "segments.json"
-    seg.to_json(out, extra={"fps": info["fps"], "frames": ranges, "audio": Path(audio).name})
+    times = video.times
+    ranges = seg.frame_ranges(video.fps, times=times if len(times) else None)
+    data = seg.to_dict()
+    data.update({"fps": video.fps, "frames": ranges, "audio": audio.name})
+    with video.batch():
+        video.set_segments(data)
+        video.add_provenance("segment", settings, inputs=[audio.name], method=seg.method, info=seg.info)
     if args.rhubarb:
-        seg.to_rhubarb_json(args.video / "mouth_cues.json", sound_file=Path(audio).name)
-        seg.to_rhubarb_tsv(args.video / "mouth_cues.tsv")
+        seg.to_rhubarb_json(video.path / "mouth_cues.json", sound_file=audio.name)
+        seg.to_rhubarb_tsv(video.path / "mouth_cues.tsv")
     if args.textgrid:
-        seg.to_textgrid(args.video / "segments.TextGrid")
+        seg.to_textgrid(video.path / "segments.TextGrid")
     print(
         f"segment: {len(seg.phones)} phones, {len(seg.words)} words, {len(seg.visemes)} visemes over "
-        f"{seg.duration:.2f} s ({seg.method}) -> {out}"
+        f"{seg.duration:.2f} s ({seg.method}) -> {video.segments_path}"
     )
     return 0
