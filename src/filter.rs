@@ -13,7 +13,7 @@
 //! with the distance to it, so the patch follows the nearby surface at its edge and the whole
 //! ring in its middle.
 
-use ndarray::{Array2, Array3, ArrayView2, ArrayView3, ArrayViewMut1, ArrayViewMut3, Axis, Zip};
+use ndarray::{Array2, ArrayView2, ArrayView3, ArrayViewMut3, Axis, Zip};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -82,8 +82,10 @@ fn line_pass(input: &[f32], k: &[f32], border: Border, pad: &mut Vec<f32>, out: 
     let n = input.len();
     let r = k.len() / 2;
     pad.clear();
-    pad.extend((0..n + 2 * r).map(|i| input[border.index(i as isize - r as isize, n)]));
-    out.iter_mut().for_each(|o| *o = 0.0);
+    pad.extend((0..r).map(|i| input[border.index(i as isize - r as isize, n)]));
+    pad.extend_from_slice(input);
+    pad.extend((n..n + r).map(|i| input[border.index(i as isize, n)]));
+    out.fill(0.0);
     for (j, &kj) in k.iter().enumerate() {
         for (o, &p) in out.iter_mut().zip(&pad[j..j + n]) {
             *o += kj * p;
@@ -91,78 +93,36 @@ fn line_pass(input: &[f32], k: &[f32], border: Border, pad: &mut Vec<f32>, out: 
     }
 }
 
-/// Smooths one (H, W) frame in place (columns, then rows).
-fn smooth_frame(frame: &mut Array2<f32>, kx: &[f32], ky: &[f32], border: Border) {
-    let (h, w) = frame.dim();
-    let mut pad = Vec::with_capacity(w + kx.len());
-    let mut line = vec![0.0f32; w];
+/// Smooths one (H, W) frame, row-major in `frame`, in place (columns, then rows), using
+/// `scratch` (H x W) and `pad`.
+fn smooth_frame(frame: &mut [f32], w: usize, kx: &[f32], ky: &[f32], border: Border, scratch: &mut [f32], pad: &mut Vec<f32>) {
+    let h = frame.len() / w;
     if kx.len() > 1 {
-        for mut row in frame.rows_mut() {
-            let src: Vec<f32> = row.iter().copied().collect();
-            line_pass(&src, kx, border, &mut pad, &mut line);
-            row.iter_mut().zip(&line).for_each(|(d, &s)| *d = s);
+        for (src, dst) in frame.chunks_exact(w).zip(scratch.chunks_exact_mut(w)) {
+            line_pass(src, kx, border, pad, dst);
         }
+        frame.copy_from_slice(scratch);
     }
     if ky.len() > 1 {
-        let src = frame.clone();
         let r = ky.len() / 2;
-        for y in 0..h {
-            let mut acc = vec![0.0f32; w];
+        for (y, dst) in scratch.chunks_exact_mut(w).enumerate() {
+            dst.fill(0.0);
             for (j, &kj) in ky.iter().enumerate() {
                 let sy = border.index(y as isize + j as isize - r as isize, h);
-                for (a, &s) in acc.iter_mut().zip(src.row(sy).iter()) {
-                    *a += kj * s;
-                }
-            }
-            frame.row_mut(y).iter_mut().zip(&acc).for_each(|(d, &s)| *d = s);
-        }
-    }
-}
-
-/// The temporal pass for one image row `y`: `dst` (T, W) gets the time-smoothed values of
-/// `num / den` (or `num` alone when `den` is `None`).
-fn time_pass(
-    num: &Array3<f32>,
-    den: Option<&Array3<f32>>,
-    y: usize,
-    kt: &[f32],
-    params: &SmoothParams,
-    offset: f32,
-    mut dst: ndarray::ArrayViewMut2<f32>,
-) {
-    let (t_len, _, w) = num.dim();
-    let r = kt.len() / 2;
-    let mut a = vec![0.0f32; w];
-    let mut b = vec![0.0f32; w];
-    for t in 0..t_len {
-        a.iter_mut().for_each(|v| *v = 0.0);
-        b.iter_mut().for_each(|v| *v = 0.0);
-        for (j, &kj) in kt.iter().enumerate() {
-            let st = params.border.index(t as isize + j as isize - r as isize, t_len);
-            for (acc, &s) in a.iter_mut().zip(num.index_axis(Axis(0), st).row(y).iter()) {
-                *acc += kj * s;
-            }
-            if let Some(den) = den {
-                for (acc, &s) in b.iter_mut().zip(den.index_axis(Axis(0), st).row(y).iter()) {
-                    *acc += kj * s;
+                for (d, &s) in dst.iter_mut().zip(&frame[sy * w..(sy + 1) * w]) {
+                    *d += kj * s;
                 }
             }
         }
-        let out: ArrayViewMut1<f32> = dst.row_mut(t);
-        match den {
-            None => out.into_iter().zip(&a).for_each(|(o, &v)| *o = v + offset),
-            Some(_) => out.into_iter().zip(a.iter().zip(&b)).for_each(|(o, (&v, &wt))| {
-                *o = if wt as f64 >= params.min_weight && wt > 0.0 { v / wt + offset } else { f32::NAN };
-            }),
-        }
+        frame.copy_from_slice(scratch);
     }
 }
 
 /// NaN-aware separable Gaussian smoothing of a (T, H, W) stack into `out`.
 ///
-/// `weights` (T, H, W), if given, are per-sample confidences in [0, 1]; NaN samples always
-/// have weight 0. The stack's mean is taken out before the passes and put back after, so the
-/// f32 arithmetic works on the variation, not on the ~100 mm of the distances themselves.
+/// `weights` (T, H, W), if given, are per-sample confidences >= 0; NaN samples always have
+/// weight 0. The mean of the weighted samples is taken out before the passes and put back
+/// after, so the f32 arithmetic works on the variation, not on the ~100 mm of the distances.
 pub fn smooth(
     stack: ArrayView3<f32>,
     weights: Option<ArrayView3<f32>>,
@@ -181,17 +141,18 @@ pub fn smooth(
         return Err(Error::invalid("min_weight", format!("must be > 0, got {}", params.min_weight)));
     }
     let dim = stack.dim();
-    if dim.0 == 0 || dim.1 == 0 || dim.2 == 0 {
+    let (t_len, h, w) = dim;
+    if t_len == 0 || h == 0 || w == 0 {
         return Err(Error::invalid("stack", format!("must not be empty, got shape {dim:?}")));
     }
     if out.dim() != dim {
         return Err(Error::invalid("out", format!("expected shape {dim:?}, got {:?}", out.dim())));
     }
-    if let Some(w) = &weights {
-        if w.dim() != dim {
-            return Err(Error::invalid("weights", format!("expected the shape of stack {dim:?}, got {:?}", w.dim())));
+    if let Some(wt) = &weights {
+        if wt.dim() != dim {
+            return Err(Error::invalid("weights", format!("expected the shape of stack {dim:?}, got {:?}", wt.dim())));
         }
-        if w.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
+        if wt.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
             return Err(Error::invalid("weights", "must be finite and >= 0"));
         }
     }
@@ -200,72 +161,108 @@ pub fn smooth(
     let kx = gaussian_kernel(params.sigma[2], params.truncate);
 
     // Mean of the values that carry weight, by frames in order (deterministic).
-    let frame_sums: Vec<(f64, usize)> = stack
-        .axis_iter(Axis(0))
+    let frame_sums: Vec<(f64, usize, usize)> = (0..t_len)
         .into_par_iter()
-        .enumerate()
-        .map(|(t, f)| {
-            let mut acc = (0.0, 0);
+        .map(|t| {
+            let f = stack.index_axis(Axis(0), t);
+            let mut acc = (0.0, 0, 0);
             match &weights {
-                None => f.iter().filter(|v| v.is_finite()).for_each(|&v| acc = (acc.0 + v as f64, acc.1 + 1)),
-                Some(w) => Zip::from(&f).and(w.index_axis(Axis(0), t)).for_each(|&v, &w| {
-                    if v.is_finite() && w > 0.0 {
-                        acc = (acc.0 + v as f64, acc.1 + 1);
+                None => f.iter().for_each(|&v| {
+                    if v.is_finite() {
+                        acc = (acc.0 + v as f64, acc.1 + 1, acc.2 + 1);
+                    }
+                }),
+                Some(wt) => Zip::from(&f).and(wt.index_axis(Axis(0), t)).for_each(|&v, &c| {
+                    if v.is_finite() {
+                        acc.2 += 1;
+                        if c > 0.0 {
+                            acc = (acc.0 + v as f64, acc.1 + 1, acc.2);
+                        }
                     }
                 }),
             }
             acc
         })
         .collect();
-    let (sum, used) = frame_sums.iter().fold((0.0, 0), |(s, n), &(a, b)| (s + a, n + b));
-    let count = stack.iter().filter(|v| v.is_finite()).count();
+    let (sum, used, finite) = frame_sums.iter().fold((0.0, 0, 0), |(s, n, f), &(a, b, c)| (s + a, n + b, f + c));
     if used == 0 {
         return Err(Error::invalid("stack", "has no finite value with weight > 0 (all NaN)"));
     }
     let offset = (sum / used as f64) as f32;
-    let nan_aware = weights.is_some() || count < dim.0 * dim.1 * dim.2;
+    let nan_aware = weights.is_some() || finite < t_len * h * w;
+    let plane = h * w;
 
-    let mut num = Array3::<f32>::zeros(dim);
-    let mut den = if nan_aware { Some(Array3::<f32>::zeros(dim)) } else { None };
-    match den.as_mut() {
-        None => {
-            num.axis_iter_mut(Axis(0)).into_par_iter().zip(stack.axis_iter(Axis(0))).for_each(|(mut dst, src)| {
-                let mut frame = src.mapv(|v| v - offset);
-                smooth_frame(&mut frame, &kx, &ky, params.border);
-                dst.assign(&frame);
-            });
-        }
-        Some(den) => {
-            num.axis_iter_mut(Axis(0))
-                .into_par_iter()
-                .zip(den.axis_iter_mut(Axis(0)))
-                .enumerate()
-                .for_each(|(t, (mut dst_n, mut dst_d))| {
-                    let src = stack.index_axis(Axis(0), t);
-                    let mut wf = Array2::<f32>::zeros(src.dim());
-                    let mut vf = Array2::<f32>::zeros(src.dim());
-                    Zip::from(&mut wf).and(&mut vf).and(&src).for_each(|w, v, &s| {
-                        if s.is_finite() {
-                            *w = 1.0;
-                            *v = s - offset;
-                        }
-                    });
-                    if let Some(weights) = &weights {
-                        Zip::from(&mut wf).and(&mut vf).and(weights.index_axis(Axis(0), t)).for_each(|w, v, &c| {
-                            *w *= c;
-                            *v *= c;
-                        });
+    // Spatial passes, frame by frame: values (times weights) and, NaN-aware, the weights.
+    let mut num = vec![0.0f32; t_len * plane];
+    let mut den = if nan_aware { vec![0.0f32; t_len * plane] } else { Vec::new() };
+    let spatial = |t: usize, n: &mut [f32], d: Option<&mut [f32]>| {
+        let src = stack.index_axis(Axis(0), t);
+        let mut scratch = vec![0.0f32; plane];
+        let mut pad = Vec::with_capacity(w + kx.len());
+        match d {
+            None => {
+                for (o, &v) in n.iter_mut().zip(src.iter()) {
+                    *o = v - offset;
+                }
+                smooth_frame(n, w, &kx, &ky, params.border, &mut scratch, &mut pad);
+            }
+            Some(d) => {
+                for ((o, c), &v) in n.iter_mut().zip(d.iter_mut()).zip(src.iter()) {
+                    *c = if v.is_finite() { 1.0 } else { 0.0 };
+                    *o = if v.is_finite() { v - offset } else { 0.0 };
+                }
+                if let Some(wt) = &weights {
+                    for ((o, c), &k) in n.iter_mut().zip(d.iter_mut()).zip(wt.index_axis(Axis(0), t).iter()) {
+                        *c *= k;
+                        *o *= k;
                     }
-                    smooth_frame(&mut vf, &kx, &ky, params.border);
-                    smooth_frame(&mut wf, &kx, &ky, params.border);
-                    dst_n.assign(&vf);
-                    dst_d.assign(&wf);
-                });
+                }
+                smooth_frame(n, w, &kx, &ky, params.border, &mut scratch, &mut pad);
+                smooth_frame(d, w, &kx, &ky, params.border, &mut scratch, &mut pad);
+            }
+        }
+    };
+    if nan_aware {
+        num.par_chunks_mut(plane).zip(den.par_chunks_mut(plane)).enumerate().for_each(|(t, (n, d))| spatial(t, n, Some(d)));
+    } else {
+        num.par_chunks_mut(plane).enumerate().for_each(|(t, n)| spatial(t, n, None));
+    }
+
+    // Temporal pass and division, output frame by output frame.
+    let r = kt.len() / 2;
+    let temporal = |t: usize, dst: &mut [f32]| {
+        let mut a = vec![0.0f32; plane];
+        let mut b = if nan_aware { vec![0.0f32; plane] } else { Vec::new() };
+        for (j, &kj) in kt.iter().enumerate() {
+            let st = params.border.index(t as isize + j as isize - r as isize, t_len);
+            for (acc, &s) in a.iter_mut().zip(&num[st * plane..(st + 1) * plane]) {
+                *acc += kj * s;
+            }
+            if nan_aware {
+                for (acc, &s) in b.iter_mut().zip(&den[st * plane..(st + 1) * plane]) {
+                    *acc += kj * s;
+                }
+            }
+        }
+        if nan_aware {
+            let min_w = params.min_weight as f32;
+            for ((o, &v), &wt) in dst.iter_mut().zip(&a).zip(&b) {
+                *o = if wt >= min_w && wt > 0.0 { v / wt + offset } else { f32::NAN };
+            }
+        } else {
+            for (o, &v) in dst.iter_mut().zip(&a) {
+                *o = v + offset;
+            }
+        }
+    };
+    match out.as_slice_mut() {
+        Some(slice) => slice.par_chunks_mut(plane).enumerate().for_each(|(t, dst)| temporal(t, dst)),
+        None => {
+            let mut tmp = vec![0.0f32; t_len * plane];
+            tmp.par_chunks_mut(plane).enumerate().for_each(|(t, dst)| temporal(t, dst));
+            out.assign(&ndarray::ArrayView3::from_shape(dim, &tmp).expect("shape matches"));
         }
     }
-    out.axis_iter_mut(Axis(1)).into_par_iter().enumerate().for_each(|(y, dst)| {
-        time_pass(&num, den.as_ref(), y, &kt, params, offset, dst);
-    });
     Ok(())
 }
 
@@ -513,6 +510,7 @@ pub fn fill_holes(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ndarray::Array3;
 
     #[test]
     fn kernel_matches_scipy_radius_and_sum() {
