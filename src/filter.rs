@@ -13,6 +13,9 @@
 //! with the distance to it, so the patch follows the nearby surface at its edge and the whole
 //! ring in its middle.
 
+// Small fixed-size matrix code reads best with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 use ndarray::{Array2, ArrayView2, ArrayView3, ArrayViewMut3, Axis, Zip};
 use rayon::prelude::*;
 
@@ -291,6 +294,9 @@ pub struct FillReport {
     pub skipped_holes: usize,
 }
 
+/// A hole's ring: pixel positions (x, y) and their values, channel-interleaved.
+type Ring = (Vec<(f64, f64)>, Vec<f32>);
+
 /// Solves the n x n (n <= 6) symmetric positive definite system in place; `None` if it is not.
 fn cholesky_solve(a: &[[f64; 6]; 6], b: &mut [[f64; 6]], n: usize) -> bool {
     let mut l = [[0.0; 6]; 6];
@@ -298,7 +304,7 @@ fn cholesky_solve(a: &[[f64; 6]; 6], b: &mut [[f64; 6]], n: usize) -> bool {
         for j in 0..=i {
             let s = a[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
             if i == j {
-                if !(s > 0.0) {
+                if s.is_nan() || s <= 0.0 {
                     return false;
                 }
                 l[i][i] = s.sqrt();
@@ -459,7 +465,7 @@ pub fn fill_holes(
     let r = params.ring as isize;
     let mut seen = Array2::<u32>::zeros((h, w));
     let mut jobs: Vec<(usize, usize, usize)> = Vec::new(); // (hole, y, x)
-    let mut rings: Vec<(Vec<(f64, f64)>, Vec<f32>)> = Vec::with_capacity(holes.len());
+    let mut rings: Vec<Ring> = Vec::with_capacity(holes.len());
     for (i, pixels) in holes.iter().enumerate() {
         let id = i as u32 + 1;
         let mut ring = Vec::new();

@@ -14,6 +14,9 @@
 //! [`CHUNK`] points and the chunks combined in order, so results are bitwise identical for
 //! any number of threads.
 
+// Small fixed-size matrix code reads best with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 use ndarray::{Array3, ArrayView2, ArrayView3, ArrayViewMut2, ArrayViewMut3, Axis};
 use rayon::prelude::*;
 
@@ -645,10 +648,10 @@ pub fn icp(
     if !(params.trim > 0.0 && params.trim <= 1.0) {
         return Err(Error::invalid("trim", format!("must be in (0, 1], got {}", params.trim)));
     }
-    if !(params.tolerance >= 0.0) {
+    if params.tolerance.is_nan() || params.tolerance < 0.0 {
         return Err(Error::invalid("tolerance", format!("must be >= 0, got {}", params.tolerance)));
     }
-    if !(params.max_distance > 0.0) {
+    if params.max_distance.is_nan() || params.max_distance <= 0.0 {
         return Err(Error::invalid("max_distance", format!("must be > 0, got {}", params.max_distance)));
     }
     match params.loss {

@@ -139,7 +139,7 @@ fn icp_maps<'py>(
 ///     (D (H, W) float32, channels (H, W, C) float32 or None).
 #[pyfunction]
 #[pyo3(signature = (moving, ellipsoid, extent, transform, *, channels=None, tolerance=1e-4, max_iterations=30))]
-#[allow(clippy::type_complexity)]
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn resample_map<'py>(
     py: Python<'py>,
     moving: &Bound<'py, PyAny>,
