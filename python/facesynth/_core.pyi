@@ -24,6 +24,40 @@ def ellipsoid_project(
 ) -> NDArray[np.float64]: ...
 
 # --- mapping / fusion / mesh ---
+def displacement_map_mesh(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.int64],
+    confidence: NDArray[np.float32] | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def displacement_map_points(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    points: NDArray[np.float64],
+    confidence: NDArray[np.float32] | None = None,
+    *,
+    radius_px: float = 1.5,
+    sigma_px: float = 0.75,
+    layer_mm: float = 4.0,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def fuse_maps(
+    displacements: NDArray[np.float32], confidences: NDArray[np.float32], *, combine: str = "max"
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def map_to_mesh_arrays(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    displacement: NDArray[np.float32],
+    confidence: NDArray[np.float32] | None = None,
+    *,
+    max_jump: float = 5.0,
+    min_confidence: float = 0.0,
+) -> tuple[
+    NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]
+]: ...
+def texture_to_srgb8(texture: NDArray[np.float32]) -> NDArray[np.uint8]: ...
 # --- io ---
 import os as _os
 from collections.abc import Mapping as _Mapping, Sequence as _Sequence
@@ -35,6 +69,7 @@ def write_exr(
     *,
     compression: str = "zip",
     half: bool = False,
+    zip_level: int = 1,
 ) -> None: ...
 def read_exr(path: str | _os.PathLike[str]) -> dict[str, NDArray[np.float32]]: ...
 def exr_info(path: str | _os.PathLike[str]) -> dict[str, _Any]: ...
@@ -94,6 +129,30 @@ def fill_holes_mls(
 ) -> tuple[NDArray[np.float32], int, int, int]: ...
 
 # --- flow ---
+def matching_quality(image: NDArray[np.float32], window: int) -> NDArray[np.float32]: ...
+def hybrid_flow(
+    D_p: NDArray[np.float32],
+    T_p: NDArray[np.float32],
+    D_q: NDArray[np.float32],
+    T_q: NDArray[np.float32],
+    *,
+    window: int,
+    fraction: float,
+    shape_weight: float,
+    search: int,
+    levels: int,
+    sigma: float,
+    consistency: bool,
+    refine: bool,
+    refine_alpha: float,
+    refine_iterations: int,
+) -> NDArray[np.float32]: ...
 # --- warp ---
+def backward_warp(
+    image: NDArray[np.float32], flow: NDArray[np.float32], *, border: str, cval: float, min_weight: float
+) -> NDArray[np.float32]: ...
+def forward_warp(
+    image: NDArray[np.float32], flow: NDArray[np.float32], *, min_weight: float, max_gap: int, cval: float
+) -> NDArray[np.float32]: ...
 # --- texture ---
 # --- synth ---
