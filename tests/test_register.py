@@ -299,3 +299,31 @@ def test_register_command_and_atomicity(tmp_path):
     facesynth.register_video(video)
     again = facesynth.Video3D.load(tmp_path / "clip")
     assert tt.translation_error(again.pose(1), video.pose(1)) < 0.05
+
+
+@pytest.mark.slow
+def test_register_a_talking_rig_head():
+    """The rig's own person speaking (jaw and lips moving, blinks) under its head motion:
+    maps from the rig's truth, 0.3 mm noise, against the rig's true poses."""
+    rig = pytest.importorskip("facesynth.rig")
+    person = rig.Person.random(3)
+    phones = [{"phone": "sil", "start": 0, "end": 0.2}, {"phone": "b", "start": 0.2, "end": 0.3},
+              {"phone": "aa", "start": 0.3, "end": 0.6}, {"phone": "m", "start": 0.6, "end": 0.7},
+              {"phone": "sil", "start": 0.7, "end": 1.0}]
+    perf = rig.performance(phones, fps=25, seed=2)
+    e = facesynth.Ellipsoid([0, -20, 0], np.eye(3), [80, 110, 100])
+    shape = (128, 160)
+    rng = np.random.default_rng(0)
+    frames = [0, 6, 9, 12, 18, 24]  # rest, then the open jaw of "aa", the closure of "m"
+    maps = []
+    for i in frames:
+        # The capture's fixed ellipsoid, seen from the head's frame at frame i.
+        seen = e.transformed(np.linalg.inv(perf.head_pose[i]))
+        D = rig.truth_maps(person, perf.state(i), seen, shape).displacement
+        maps.append((D + rng.normal(0, NOISE, shape)).astype(np.float32))
+    poses, results = facesynth.register_sequence(maps, ellipsoid=e)
+    truth = [perf.head_pose[0] @ np.linalg.inv(perf.head_pose[i]) for i in frames]
+    rot = [tt.rotation_error_deg(P, T) for P, T in zip(poses[1:], truth[1:])]
+    tra = [tt.translation_error(P, T) for P, T in zip(poses[1:], truth[1:])]
+    assert np.median(rot) <= 0.05 and np.median(tra) <= 0.1, (rot, tra)
+    assert max(r.rms for r in results[1:]) <= 1.5 * NOISE

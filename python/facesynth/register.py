@@ -99,9 +99,12 @@ def _transform(name: str, value: ArrayLike | None) -> NDArray[np.float64]:
 def upper_face_mask(reference: ArrayLike, ellipsoid: Ellipsoid, *, margin: int = 2) -> NDArray[np.bool_]:
     """The default ICP mask: the pixels with data in the rows above the nose tip.
 
-    The nose tip is the pixel of greatest height above the ellipsoid (D minus the
-    ellipsoid's own radius along that pixel's ray) within the middle half of the columns;
-    the mask keeps the rows at least ``margin`` rows above it. The lower face (mouth, jaw)
+    The nose tip is the most prominent point of the middle third of the columns (and the
+    middle two thirds of the rows, away from the neck and the crown): the
+    height above the ellipsoid (D minus the ellipsoid's own radius along each ray) minus its
+    Gaussian average over W/16 pixels, which singles out the nose rather than the chin or the
+    lips however the ellipsoid was fitted. The mask keeps the rows at least ``margin`` rows
+    above it. The lower face (mouth, jaw)
     moves non-rigidly in speech and is left out, as in the paper.
 
     Parameters
@@ -126,18 +129,27 @@ def upper_face_mask(reference: ArrayLike, ellipsoid: Ellipsoid, *, margin: int =
     --------
     >>> import numpy as np
     >>> e = Ellipsoid([0, 0, 0], np.eye(3), [75, 110, 95], extent=(-60, 60, -60, 60))
-    >>> D = np.full((6, 6), 100.0, np.float32); D[4, 3] = 120.0   # the "nose"
+    >>> D = np.full((8, 8), 100.0, np.float32); D[5, 4] = 120.0   # the "nose"
     >>> upper_face_mask(D, e, margin=1)[:, 0].tolist()
-    [True, True, True, False, False, False]
+    [True, True, True, True, False, False, False, False]
     """
     D = _map("reference", reference)
     e = _ellipsoid(ellipsoid)
     h, w = D.shape
     rays = e.rays((h, w)).astype(np.float64)
     local = rays @ e.axes.T / e.radii
-    height = D - 1.0 / np.linalg.norm(local, axis=-1)
-    middle = np.full_like(height, np.nan)
-    middle[:, w // 4 : w - w // 4] = height[:, w // 4 : w - w // 4]
+    height = (D - 1.0 / np.linalg.norm(local, axis=-1)).astype(np.float32)
+    if not np.isfinite(height[:, w // 3 : w - w // 3]).any():
+        raise ValueError("reference: no data in the middle columns to find the nose tip in; pass mask=")
+    # Prominence over the surrounding surface: the nose stands out more than anything else
+    # (the chin and the lips are broader or lower), whatever the ellipsoid's fit.
+    from .filter import smooth
+
+    s = max(2.0, w / 16.0)
+    prominence = height - smooth(height, sigma=(0.0, s, s), mode="nearest", min_weight=0.05)
+    middle = np.full_like(prominence, np.nan)
+    rows, cols = slice(h // 6, h - h // 6), slice(w // 3, w - w // 3)
+    middle[rows, cols] = prominence[rows, cols]
     if not np.isfinite(middle).any():
         raise ValueError("reference: no data in the middle columns to find the nose tip in; pass mask=")
     tip_row = int(np.unravel_index(np.nanargmax(middle), middle.shape)[0])
