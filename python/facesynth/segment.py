@@ -492,7 +492,9 @@ class _Decoders:
                 self._fit_loop = pocketsphinx.Decoder(allphone=lm, lw=2.0, beam=1e-10, pbeam=1e-10, ds=2, **self._common())
             return self._fit_loop
         if self._loop is None:
-            self._loop = pocketsphinx.Decoder(allphone=lm, lw=2.0, beam=1e-20, pbeam=1e-20, **self._common())
+            # lw=4 (PocketSphinx suggests 2) chosen on rig voices and sentences that the tests
+            # do not use: viseme error rate 0.59 against 0.62 at lw=2 and 0.65 at lw=1.
+            self._loop = pocketsphinx.Decoder(allphone=lm, lw=4.0, beam=1e-20, pbeam=1e-20, **self._common())
         return self._loop
 
 
@@ -753,6 +755,7 @@ def align_speech(
     pronunciations : mapping, optional
         word -> ARPAbet phones (``"F EY S"`` or a list) for words the dictionary lacks or
         that are said differently; otherwise eSpeak NG provides missing ones if installed.
+        Words added to the dictionary stay there for the rest of the process.
     split_diphthongs : bool, optional
         Split ay, ey, oy, aw, ow into two visemes.
 
