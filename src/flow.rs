@@ -944,6 +944,11 @@ fn sample(p: &Plane, x: f32, y: f32) -> f32 {
     (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0)) + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
 }
 
+/// Jacobi sweeps per linearisation of the refinement.
+const JACOBI_SWEEPS: usize = 30;
+/// Neighbour differences (in mean gradients) at which the smoothness link halves.
+const EDGE_SCALE: f32 = 2.0;
+
 /// Variational refinement of a dense field at one level: a few warping iterations of a
 /// linearised data term on both modalities (each scaled by its mean gradient magnitude and
 /// weighted by λ), with a robust (Charbonnier) penaliser, plus a quadratic smoothness term
@@ -973,6 +978,29 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
         .collect();
     let grads: Vec<(Plane, Plane)> = chans.iter().map(|(_, q, _)| gradients(q)).collect();
     let alpha = params.refine_alpha;
+    // Edge-aware smoothness: the link between 4-neighbours weakens where p changes a lot
+    // (in units of each channel's mean gradient), so the field may break along the lip line.
+    let mut links = vec![1f32; w * h * 4];
+    links.par_chunks_mut(4 * w).enumerate().for_each(|(y, row)| {
+        for x in 0..w {
+            let i = y * w + x;
+            for (k, (xx, yy)) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate() {
+                if xx >= w || yy >= h {
+                    continue;
+                }
+                let j = yy * w + xx;
+                let mut diff = 0f32;
+                for ((p, _, lambda), &s) in chans.iter().zip(&scales) {
+                    let d = (p.data[i] - p.data[j]) * s;
+                    if d.is_finite() {
+                        diff += lambda * d.abs();
+                    }
+                }
+                let r = diff / EDGE_SCALE;
+                row[x * 4 + k] = 1.0 / (1.0 + r * r);
+            }
+        }
+    });
     for _ in 0..params.refine_iterations {
         // Linearise at the current field: per pixel J^T J and J^T r summed over channels.
         let mut a11 = vec![0f32; w * h];
@@ -1005,22 +1033,23 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
                 b2[i] += psi * gy * r;
             }
         }
-        // Solve for the increment (du, dv): (A + 4 alpha) d = -b - A·0 + alpha (sum of
-        // neighbours' (u + du) - 4 u), by Jacobi sweeps.
+        // Solve for the increment (du, dv): (A + alpha sum_j w_ij) d_i = -b_i + alpha sum_j
+        // w_ij (u_j + d_j - u_i), by Jacobi sweeps.
         let mut du = vec![0f32; w * h];
         let mut dv = vec![0f32; w * h];
-        for _ in 0..30 {
+        for _ in 0..JACOBI_SWEEPS {
             let (pu, pv) = (du.clone(), dv.clone());
             du.par_chunks_mut(w).zip(dv.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
                 for x in 0..w {
                     let i = y * w + x;
                     let (mut su, mut sv, mut n) = (0f32, 0f32, 0f32);
-                    for (xx, yy) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)] {
+                    for (k, (xx, yy)) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate() {
                         if xx < w && yy < h {
                             let j = yy * w + xx;
-                            su += u0[j] + pu[j] - u0[i];
-                            sv += v0[j] + pv[j] - v0[i];
-                            n += 1.0;
+                            let wt = links[i * 4 + k];
+                            su += wt * (u0[j] + pu[j] - u0[i]);
+                            sv += wt * (v0[j] + pv[j] - v0[i]);
+                            n += wt;
                         }
                     }
                     let (m11, m12, m22) = (a11[i] + alpha * n, a12[i], a22[i] + alpha * n);
