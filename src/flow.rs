@@ -804,6 +804,34 @@ fn reject_outliers(matches: Vec<Match>, dense: &Field) -> Vec<Match> {
     matches.into_iter().filter(|m| dev(m) <= limit).collect()
 }
 
+/// A copy of a displacement map with its depth discontinuities (and `radius` pixels about
+/// them) set to NaN. Where the surface folds away (the chin's silhouette, the nose's side)
+/// D jumps by centimetres between neighbours; such contours score highest in eqs. 3-5, but
+/// they slide over the surface as the face moves, so they are not material features. A
+/// jump is a central-difference gradient above 10 times the map's median gradient.
+fn mask_discontinuities(d: &Plane, radius: usize) -> Plane {
+    let (gx, gy) = gradients(d);
+    let mut mags: Vec<f32> = gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).map(|(a, b)| a.hypot(*b)).collect();
+    if mags.is_empty() {
+        return d.clone();
+    }
+    let mid = mags.len() / 2;
+    let (_, median, _) = mags.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let limit = 10.0 * *median;
+    if limit <= 0.0 {
+        return d.clone();
+    }
+    let jumps: Vec<f32> = gx
+        .data
+        .iter()
+        .zip(&gy.data)
+        .map(|(a, b)| if !a.is_nan() && a.hypot(*b) > limit { 1.0 } else { 0.0 })
+        .collect();
+    let spread = box_pass(&box_pass(&jumps, d.w, d.h, radius, true), d.w, d.h, radius, false);
+    let data = d.data.iter().zip(&spread).map(|(&v, &j)| if j > 0.5 { f32::NAN } else { v }).collect();
+    Plane { w: d.w, h: d.h, data }
+}
+
 /// Checks of [`hybrid_flow`]'s arguments.
 fn check(dp: &ArrayView2<f32>, tp: &ArrayView3<f32>, dq: &ArrayView2<f32>, tq: &ArrayView3<f32>, params: &FlowParams) -> Result<()> {
     let hw = dp.dim();
@@ -852,9 +880,14 @@ pub fn hybrid_flow(
     let (h, w) = dp.dim();
     let use_shape = params.shape_weight > 0.0;
     let use_colour = params.shape_weight < 1.0;
-    let mut shape = vec![(Plane::from_view(dp), Plane::from_view(dq))];
+    let radius = params.window / 2;
+    let mut shape = vec![(
+        mask_discontinuities(&Plane::from_view(dp), radius),
+        mask_discontinuities(&Plane::from_view(dq), radius),
+    )];
     let mut colour = vec![(grey(tp)?, grey(tq)?)];
-    for (name, p) in [("D_p", &shape[0].0), ("D_q", &shape[0].1), ("T_p", &colour[0].0), ("T_q", &colour[0].1)] {
+    let (raw_p, raw_q) = (Plane::from_view(dp), Plane::from_view(dq));
+    for (name, p) in [("D_p", &raw_p), ("D_q", &raw_q), ("T_p", &colour[0].0), ("T_q", &colour[0].1)] {
         if p.data.iter().all(|v| v.is_nan()) {
             return Err(Error::invalid(name, "is all NaN: nothing to align"));
         }
@@ -961,16 +994,18 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
             chans.push((&pair.0, &pair.1, lambda));
         }
     }
-    // Per-channel scale: the mean gradient magnitude of p, so both modalities count alike.
+    // Per-channel scale: 1 / the RMS gradient of p, so that both modalities bring the same
+    // total gradient energy (a map whose structure is a few strong contours, as a face's
+    // shape detail is, must not outweigh a texture with detail everywhere).
     let scales: Vec<f32> = chans
         .iter()
         .map(|(p, _, _)| {
             let (gx, gy) = gradients(p);
             let (s, n) = gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).fold((0f64, 0usize), |(s, n), (a, b)| {
-                (s + ((a * a + b * b) as f64).sqrt(), n + 1)
+                (s + (a * a + b * b) as f64, n + 1)
             });
             if n > 0 && s > 0.0 {
-                (n as f64 / s) as f32
+                (n as f64 / s).sqrt() as f32
             } else {
                 0.0
             }
