@@ -89,58 +89,56 @@ fn gradients(img: &Plane) -> (Plane, Plane) {
     (gx, gy)
 }
 
-/// Summed-area tables of several per-pixel quantities, (h + 1) x (w + 1) each, in f64.
+/// Summed-area tables of several per-pixel quantities, (h + 1) x (w + 1) cells of `nq` f64
+/// each, interleaved so that a window's sums of all quantities read four contiguous runs.
 struct Sat {
     w1: usize,
-    tables: Vec<Vec<f64>>,
+    nq: usize,
+    data: Vec<f64>,
 }
 
 impl Sat {
-    fn build(w: usize, h: usize, quantities: usize, value: impl Fn(usize, usize, &mut [f64]) + Sync) -> Sat {
+    fn build(w: usize, h: usize, nq: usize, value: impl Fn(usize, usize, &mut [f64]) + Sync) -> Sat {
         let w1 = w + 1;
-        // Row prefix sums in parallel, then column prefix sums in parallel over column blocks.
-        let mut rows: Vec<Vec<f64>> = (0..quantities).map(|_| vec![0f64; w1 * (h + 1)]).collect();
-        {
-            let mut per_row: Vec<Vec<f64>> = (0..h)
-                .into_par_iter()
-                .map(|y| {
-                    let mut acc = vec![0f64; quantities];
-                    let mut v = vec![0f64; quantities];
-                    let mut out = vec![0f64; quantities * w1];
-                    for x in 0..w {
-                        value(x, y, &mut v);
-                        for q in 0..quantities {
-                            acc[q] += v[q];
-                            out[q * w1 + x + 1] = acc[q];
-                        }
-                    }
-                    out
-                })
-                .collect();
-            for (y, r) in per_row.iter_mut().enumerate() {
-                for (q, table) in rows.iter_mut().enumerate() {
-                    table[(y + 1) * w1..(y + 2) * w1].copy_from_slice(&r[q * w1..(q + 1) * w1]);
-                }
-            }
-        }
-        rows.par_iter_mut().for_each(|t| {
-            for y in 1..=h {
-                let (prev, cur) = t.split_at_mut(y * w1);
-                let prev = &prev[(y - 1) * w1..];
-                for x in 0..w1 {
-                    cur[x] += prev[x];
+        let stride = w1 * nq;
+        let mut data = vec![0f64; stride * (h + 1)];
+        // Row prefix sums in parallel, then the running sum down the rows.
+        data[stride..].par_chunks_mut(stride).enumerate().for_each(|(y, row)| {
+            let mut v = vec![0f64; nq];
+            for x in 0..w {
+                value(x, y, &mut v);
+                let (prev, cur) = row.split_at_mut((x + 1) * nq);
+                let prev = &prev[x * nq..];
+                for q in 0..nq {
+                    cur[q] = prev[q] + v[q];
                 }
             }
         });
-        Sat { w1, tables: rows }
+        for y in 1..=h {
+            let (prev, cur) = data.split_at_mut(y * stride);
+            let prev = &prev[(y - 1) * stride..];
+            for (c, p) in cur[..stride].iter_mut().zip(prev) {
+                *c += p;
+            }
+        }
+        Sat { w1, nq, data }
     }
 
     /// Sum of quantity `q` over columns [x0, x1) and rows [y0, y1).
     #[inline]
     fn sum(&self, q: usize, x0: usize, y0: usize, x1: usize, y1: usize) -> f64 {
-        let t = &self.tables[q];
-        let w1 = self.w1;
-        t[y1 * w1 + x1] - t[y0 * w1 + x1] - t[y1 * w1 + x0] + t[y0 * w1 + x0]
+        let (w1, nq, t) = (self.w1, self.nq, &self.data);
+        t[(y1 * w1 + x1) * nq + q] - t[(y0 * w1 + x1) * nq + q] - t[(y1 * w1 + x0) * nq + q] + t[(y0 * w1 + x0) * nq + q]
+    }
+
+    /// Sums of every quantity over columns [x0, x1) and rows [y0, y1), into `out`.
+    #[inline]
+    fn sums(&self, x0: usize, y0: usize, x1: usize, y1: usize, out: &mut [f64]) {
+        let (w1, nq, t) = (self.w1, self.nq, &self.data);
+        let (a, b, c, d) = ((y1 * w1 + x1) * nq, (y0 * w1 + x1) * nq, (y1 * w1 + x0) * nq, (y0 * w1 + x0) * nq);
+        for (q, o) in out.iter_mut().enumerate().take(nq) {
+            *o = t[a + q] - t[b + q] - t[c + q] + t[d + q];
+        }
     }
 }
 
@@ -207,13 +205,16 @@ pub fn matching_quality_raw(img: &Plane, window: usize) -> Vec<f32> {
         for (x, o) in row.iter_mut().enumerate() {
             let Some(x0) = window_origin(x, window) else { continue };
             let x1 = x0 + window;
-            if x1 > w || sat.sum(9, x0, y0, x1, y1) > 0.5 {
+            if x1 > w {
+                continue;
+            }
+            let mut sv = [0f64; 10];
+            sat.sums(x0, y0, x1, y1, &mut sv);
+            if sv[9] > 0.5 {
                 continue;
             }
             let cx = x0 as f64 + (n - 1.0) / 2.0;
-            let s = |q: usize| sat.sum(q, x0, y0, x1, y1);
-            let (sg, sxg, syg, sg2, sxg2, syg2, sx2g2, sy2g2, sxyg2) =
-                (s(0), s(1), s(2), s(3), s(4), s(5), s(6), s(7), s(8));
+            let [sg, sxg, syg, sg2, sxg2, syg2, sx2g2, sy2g2, sxyg2, _] = sv;
             if sg <= 0.0 {
                 continue;
             }

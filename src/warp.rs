@@ -36,6 +36,31 @@ fn check_min_weight(min_weight: f32) -> Result<()> {
     Ok(())
 }
 
+/// Bilinear blend of the 2 x 2 neighbourhood (`top`, `bottom`: two pixels of C channels
+/// each) into `d`; false if the result holds NaN. Monomorphised per channel count.
+#[inline(always)]
+fn interior<const C: usize>(top: &[f32], bottom: &[f32], w: [f32; 4], d: &mut [f32]) -> bool {
+    let (top, bottom, d) = (&top[..2 * C], &bottom[..2 * C], &mut d[..C]);
+    let mut clean = true;
+    for k in 0..C {
+        let v = w[0] * top[k] + w[1] * top[C + k] + w[2] * bottom[k] + w[3] * bottom[C + k];
+        clean &= !v.is_nan();
+        d[k] = v;
+    }
+    clean
+}
+
+fn interior_any(top: &[f32], bottom: &[f32], w: [f32; 4], d: &mut [f32]) -> bool {
+    let c = d.len();
+    let mut clean = true;
+    for k in 0..c {
+        let v = w[0] * top[k] + w[1] * top[c + k] + w[2] * bottom[k] + w[3] * bottom[c + k];
+        clean &= !v.is_nan();
+        d[k] = v;
+    }
+    clean
+}
+
 /// Samples `image` at `(x + flow_x, y + flow_y)` for every pixel of `flow`'s grid, writing
 /// `out` (standard layout, shape (Hf, Wf, C)). Pixel centres are at integer coordinates, as
 /// in `cv2.remap`. A NaN flow gives a NaN sample.
@@ -70,10 +95,10 @@ pub fn backward_warp_into(
     dst.par_chunks_mut(wf * c).enumerate().for_each(|(y, row)| {
         let mut acc = vec![0f32; c];
         let mut wsum = vec![0f32; c];
-        for x in 0..wf {
-            let d = &mut row[x * c..(x + 1) * c];
-            let sx = x as f32 + fl[(y * wf + x) * 2];
-            let sy = y as f32 + fl[(y * wf + x) * 2 + 1];
+        let frow = &fl[y * wf * 2..(y + 1) * wf * 2];
+        for (x, (d, f)) in row.chunks_exact_mut(c).zip(frow.chunks_exact(2)).enumerate() {
+            let sx = x as f32 + f[0];
+            let sy = y as f32 + f[1];
             if !(sx.is_finite() && sy.is_finite()) {
                 d.fill(f32::NAN);
                 continue;
@@ -89,12 +114,16 @@ pub fn backward_warp_into(
             if x0f >= 0.0 && y0f >= 0.0 && x0f + 1.0 < w as f32 && y0f + 1.0 < h as f32 {
                 let i00 = y0f as usize * stride + x0f as usize * c;
                 let i10 = i00 + stride;
-                let mut clean = true;
-                for k in 0..c {
-                    let v = w00 * src[i00 + k] + w01 * src[i00 + c + k] + w10 * src[i10 + k] + w11 * src[i10 + c + k];
-                    clean &= !v.is_nan();
-                    d[k] = v;
-                }
+                let top = &src[i00..i00 + 2 * c];
+                let bottom = &src[i10..i10 + 2 * c];
+                let ws = [w00, w01, w10, w11];
+                let clean = match c {
+                    1 => interior::<1>(top, bottom, ws, d),
+                    2 => interior::<2>(top, bottom, ws, d),
+                    3 => interior::<3>(top, bottom, ws, d),
+                    4 => interior::<4>(top, bottom, ws, d),
+                    _ => interior_any(top, bottom, ws, d),
+                };
                 if clean {
                     continue;
                 }
