@@ -54,11 +54,7 @@ pub fn grey(t: ArrayView3<f32>) -> Result<Plane> {
     }
     let mut out = Plane::new(w, h, 0.0);
     for ((y, x), o) in ndarray::indices((h, w)).into_iter().zip(out.data.iter_mut()) {
-        *o = if c == 1 {
-            t[[y, x, 0]]
-        } else {
-            0.2126 * t[[y, x, 0]] + 0.7152 * t[[y, x, 1]] + 0.0722 * t[[y, x, 2]]
-        };
+        *o = if c == 1 { t[[y, x, 0]] } else { 0.2126 * t[[y, x, 0]] + 0.7152 * t[[y, x, 1]] + 0.0722 * t[[y, x, 2]] };
     }
     Ok(out)
 }
@@ -68,24 +64,20 @@ fn gradients(img: &Plane) -> (Plane, Plane) {
     let (w, h) = (img.w, img.h);
     let mut gx = Plane::new(w, h, f32::NAN);
     let mut gy = Plane::new(w, h, f32::NAN);
-    gx.data
-        .par_chunks_mut(w)
-        .zip(gy.data.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(y, (rx, ry))| {
-            if y == 0 || y + 1 >= h {
-                return;
+    gx.data.par_chunks_mut(w).zip(gy.data.par_chunks_mut(w)).enumerate().for_each(|(y, (rx, ry))| {
+        if y == 0 || y + 1 >= h {
+            return;
+        }
+        for x in 1..w.saturating_sub(1) {
+            let c = img.at(x, y);
+            let dx = 0.5 * (img.at(x + 1, y) - img.at(x - 1, y));
+            let dy = 0.5 * (img.at(x, y + 1) - img.at(x, y - 1));
+            if c.is_finite() && dx.is_finite() && dy.is_finite() {
+                rx[x] = dx;
+                ry[x] = dy;
             }
-            for x in 1..w.saturating_sub(1) {
-                let c = img.at(x, y);
-                let dx = 0.5 * (img.at(x + 1, y) - img.at(x - 1, y));
-                let dy = 0.5 * (img.at(x, y + 1) - img.at(x, y - 1));
-                if c.is_finite() && dx.is_finite() && dy.is_finite() {
-                    rx[x] = dx;
-                    ry[x] = dy;
-                }
-            }
-        });
+        }
+    });
     (gx, gy)
 }
 
@@ -128,7 +120,8 @@ impl Sat {
     #[inline]
     fn sum(&self, q: usize, x0: usize, y0: usize, x1: usize, y1: usize) -> f64 {
         let (w1, nq, t) = (self.w1, self.nq, &self.data);
-        t[(y1 * w1 + x1) * nq + q] - t[(y0 * w1 + x1) * nq + q] - t[(y1 * w1 + x0) * nq + q] + t[(y0 * w1 + x0) * nq + q]
+        t[(y1 * w1 + x1) * nq + q] - t[(y0 * w1 + x1) * nq + q] - t[(y1 * w1 + x0) * nq + q]
+            + t[(y0 * w1 + x0) * nq + q]
     }
 
     /// Sums of every quantity over columns [x0, x1) and rows [y0, y1), into `out`.
@@ -377,7 +370,8 @@ impl Field {
             let (x0, y0) = (x.floor() as usize, y.floor() as usize);
             let (x1, y1) = ((x0 + 1).min(p.w - 1), (y0 + 1).min(p.h - 1));
             let (ax, ay) = (x - x0 as f32, y - y0 as f32);
-            (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0)) + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
+            (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0))
+                + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
         };
         out.u.data.par_chunks_mut(w).zip(out.v.data.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
             let cy = (y as f32 - 0.5) / 2.0;
@@ -512,7 +506,9 @@ fn lucas_kanade(t: &[f32], m: &Modality, x0: usize, y0: usize, window: usize, in
             let r0 = (by + j) * q.w + bx;
             let r1 = r0 + q.w;
             for i in 0..window {
-                let s = |p: &Plane| w00 * p.data[r0 + i] + w01 * p.data[r0 + i + 1] + w10 * p.data[r1 + i] + w11 * p.data[r1 + i + 1];
+                let s = |p: &Plane| {
+                    w00 * p.data[r0 + i] + w01 * p.data[r0 + i + 1] + w10 * p.data[r1 + i] + w11 * p.data[r1 + i + 1]
+                };
                 let e = s(q) - t[j * window + i];
                 let gx = s(&m.qx);
                 let gy = s(&m.qy);
@@ -565,7 +561,14 @@ fn select(w: &[f32], fraction: f32) -> Vec<u32> {
 }
 
 /// Matches the features of one modality from p to q, around the prediction `pred`.
-fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowParams, search: usize, lambda: f32) -> Vec<Match> {
+fn match_modality(
+    m: &Modality,
+    quality: &[f32],
+    pred: &Field,
+    params: &FlowParams,
+    search: usize,
+    lambda: f32,
+) -> Vec<Match> {
     let features = select(quality, params.fraction);
     if features.is_empty() || lambda <= 0.0 {
         return Vec::new();
@@ -812,7 +815,8 @@ fn reject_outliers(matches: Vec<Match>, dense: &Field) -> Vec<Match> {
 /// jump is a central-difference gradient above 10 times the map's median gradient.
 fn mask_discontinuities(d: &Plane, radius: usize) -> Plane {
     let (gx, gy) = gradients(d);
-    let mut mags: Vec<f32> = gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).map(|(a, b)| a.hypot(*b)).collect();
+    let mut mags: Vec<f32> =
+        gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).map(|(a, b)| a.hypot(*b)).collect();
     if mags.is_empty() {
         return d.clone();
     }
@@ -822,19 +826,21 @@ fn mask_discontinuities(d: &Plane, radius: usize) -> Plane {
     if limit <= 0.0 {
         return d.clone();
     }
-    let jumps: Vec<f32> = gx
-        .data
-        .iter()
-        .zip(&gy.data)
-        .map(|(a, b)| if !a.is_nan() && a.hypot(*b) > limit { 1.0 } else { 0.0 })
-        .collect();
+    let jumps: Vec<f32> =
+        gx.data.iter().zip(&gy.data).map(|(a, b)| if !a.is_nan() && a.hypot(*b) > limit { 1.0 } else { 0.0 }).collect();
     let spread = box_pass(&box_pass(&jumps, d.w, d.h, radius, true), d.w, d.h, radius, false);
     let data = d.data.iter().zip(&spread).map(|(&v, &j)| if j > 0.5 { f32::NAN } else { v }).collect();
     Plane { w: d.w, h: d.h, data }
 }
 
 /// Checks of [`hybrid_flow`]'s arguments.
-fn check(dp: &ArrayView2<f32>, tp: &ArrayView3<f32>, dq: &ArrayView2<f32>, tq: &ArrayView3<f32>, params: &FlowParams) -> Result<()> {
+fn check(
+    dp: &ArrayView2<f32>,
+    tp: &ArrayView3<f32>,
+    dq: &ArrayView2<f32>,
+    tq: &ArrayView3<f32>,
+    params: &FlowParams,
+) -> Result<()> {
     let hw = dp.dim();
     if hw.0 == 0 || hw.1 == 0 {
         return Err(Error::invalid("D_p", "must not be empty"));
@@ -931,7 +937,11 @@ pub fn hybrid_flow(
                 let search = if level + 1 == levels { 2 * params.search } else { params.search };
                 let found = match_modality(&m, &quality, &pred, params, search, lambda);
                 if std::env::var_os("FACESYNTH_FLOW_PROFILE").is_some() {
-                    eprintln!("level {level} {lw}x{lh} lambda {lambda}: quality {t1:?}, matching {:?}, {} matches", t0.elapsed() - t1, found.len());
+                    eprintln!(
+                        "level {level} {lw}x{lh} lambda {lambda}: quality {t1:?}, matching {:?}, {} matches",
+                        t0.elapsed() - t1,
+                        found.len()
+                    );
                 }
                 matches.extend(found);
             }
@@ -1002,9 +1012,12 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
         .iter()
         .map(|(p, _, _)| {
             let (gx, gy) = gradients(p);
-            let (s, n) = gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).fold((0f64, 0usize), |(s, n), (a, b)| {
-                (s + (a * a + b * b) as f64, n + 1)
-            });
+            let (s, n) = gx
+                .data
+                .iter()
+                .zip(&gy.data)
+                .filter(|(a, _)| !a.is_nan())
+                .fold((0f64, 0usize), |(s, n), (a, b)| (s + (a * a + b * b) as f64, n + 1));
             if n > 0 && s > 0.0 {
                 (n as f64 / s).sqrt() as f32
             } else {
@@ -1020,7 +1033,9 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
     links.par_chunks_mut(4 * w).enumerate().for_each(|(y, row)| {
         for x in 0..w {
             let i = y * w + x;
-            for (k, (xx, yy)) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate() {
+            for (k, (xx, yy)) in
+                [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate()
+            {
                 if xx >= w || yy >= h {
                     continue;
                 }
@@ -1079,7 +1094,9 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
                 for x in 0..w {
                     let i = y * w + x;
                     let (mut su, mut sv, mut n) = (0f32, 0f32, 0f32);
-                    for (k, (xx, yy)) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate() {
+                    for (k, (xx, yy)) in
+                        [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate()
+                    {
                         if xx < w && yy < h {
                             let j = yy * w + xx;
                             let wt = links[i * 4 + k];
@@ -1116,7 +1133,9 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 let (xf, yf) = (x as f32 - shift.0, y as f32 - shift.1);
-                p.data[y * w + x] = (0.31 * xf).sin() * (0.23 * yf).cos() + 0.5 * (0.11 * xf + 0.17 * yf).sin() + 0.3 * (0.53 * xf - 0.41 * yf).cos();
+                p.data[y * w + x] = (0.31 * xf).sin() * (0.23 * yf).cos()
+                    + 0.5 * (0.11 * xf + 0.17 * yf).sin()
+                    + 0.3 * (0.53 * xf - 0.41 * yf).cos();
             }
         }
         p
@@ -1192,7 +1211,10 @@ mod tests {
         assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("window"));
         p.window = 4;
         p.fraction = 0.0;
-        assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("fraction"));
+        assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p)
+            .unwrap_err()
+            .to_string()
+            .starts_with("fraction"));
         p.fraction = 0.05;
         let nan = Array2::<f32>::from_elem((20, 20), f32::NAN);
         assert!(hybrid_flow(nan.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("D_p"));

@@ -85,9 +85,7 @@ pub fn backward_warp_into(
     let src = image.as_slice().expect("standard layout");
     let flow = flow.as_standard_layout();
     let fl = flow.as_slice().expect("standard layout");
-    let dst = out
-        .as_slice_mut()
-        .ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
+    let dst = out.as_slice_mut().ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
     if hf == 0 || wf == 0 {
         return Ok(());
     }
@@ -175,7 +173,12 @@ pub fn backward_warp_into(
 }
 
 /// [`backward_warp_into`] into a new array of shape (Hf, Wf, C).
-pub fn backward_warp(image: ArrayView3<f32>, flow: ArrayView3<f32>, border: Border, min_weight: f32) -> Result<Array3<f32>> {
+pub fn backward_warp(
+    image: ArrayView3<f32>,
+    flow: ArrayView3<f32>,
+    border: Border,
+    min_weight: f32,
+) -> Result<Array3<f32>> {
     check_flow(&flow)?;
     let mut out = Array3::<f32>::zeros((flow.dim().0, flow.dim().1, image.dim().2));
     backward_warp_into(image, flow, border, min_weight, out.view_mut())?;
@@ -194,7 +197,13 @@ const BAND: usize = 8;
 /// diagonal are filled by linear interpolation between the two nearest filled pixels on each
 /// such line (weighted by the inverse of the line's span); the rest become `cval`.
 /// NaN values and NaN flows are not splatted.
-pub fn forward_warp(image: ArrayView3<f32>, flow: ArrayView3<f32>, min_weight: f32, max_gap: usize, cval: f32) -> Result<Array3<f32>> {
+pub fn forward_warp(
+    image: ArrayView3<f32>,
+    flow: ArrayView3<f32>,
+    min_weight: f32,
+    max_gap: usize,
+    cval: f32,
+) -> Result<Array3<f32>> {
     check_flow(&flow)?;
     check_min_weight(min_weight)?;
     let (h, w, c) = image.dim();
@@ -234,10 +243,8 @@ pub fn forward_warp(image: ArrayView3<f32>, flow: ArrayView3<f32>, min_weight: f
     let mut filled = vec![false; h * w];
     {
         let out = splat.as_slice_mut().expect("standard layout");
-        out.par_chunks_mut(BAND * w * c)
-            .zip(filled.par_chunks_mut(BAND * w))
-            .enumerate()
-            .for_each(|(b, (band, band_filled))| {
+        out.par_chunks_mut(BAND * w * c).zip(filled.par_chunks_mut(BAND * w)).enumerate().for_each(
+            |(b, (band, band_filled))| {
                 let rows = band_filled.len() / w;
                 let y_start = b * BAND;
                 let mut acc = vec![0f32; rows * w * c];
@@ -257,7 +264,8 @@ pub fn forward_warp(image: ArrayView3<f32>, flow: ArrayView3<f32>, min_weight: f
                         (x0, y0 + 1, (1.0 - ax) * ay),
                         (x0 + 1, y0 + 1, ax * ay),
                     ] {
-                        if wt <= 0.0 || xx < 0 || xx >= w as i64 || yy < y_start as i64 || yy >= (y_start + rows) as i64 {
+                        if wt <= 0.0 || xx < 0 || xx >= w as i64 || yy < y_start as i64 || yy >= (y_start + rows) as i64
+                        {
                             continue;
                         }
                         let o = ((yy as usize - y_start) * w + xx as usize) * c;
@@ -281,7 +289,8 @@ pub fn forward_warp(image: ArrayView3<f32>, flow: ArrayView3<f32>, min_weight: f
                     }
                     band_filled[p] = any;
                 }
-            });
+            },
+        );
     }
     if max_gap == 0 {
         if !cval.is_nan() {
@@ -354,7 +363,10 @@ mod tests {
     use ndarray::Array3;
 
     fn ramp(h: usize, w: usize) -> Array3<f32> {
-        Array3::from_shape_fn((h, w, 2), |(y, x, k)| if k == 0 { x as f32 * 0.5 + y as f32 } else { (x * y) as f32 * 0.01 })
+        Array3::from_shape_fn(
+            (h, w, 2),
+            |(y, x, k)| if k == 0 { x as f32 * 0.5 + y as f32 } else { (x * y) as f32 * 0.01 },
+        )
     }
 
     #[test]

@@ -313,8 +313,11 @@ def test_rig_hybrid_beats_most_opencv_flows_in_the_mouth(rig_results):
     assert rig_results["hybrid"][1] < rig_results["shape_only"][1]
 
 
-@pytest.mark.xfail(reason="issue 6 target not reached: on the rig the hybrid mouth EPE is about 1.0x the best "
-                   "OpenCV flow (DIS medium), not 0.7x; the shape term is the weak part", strict=True)
+@pytest.mark.xfail(
+    reason="issue 6 target not reached: on the rig the hybrid (shape_weight=0.5) mouth EPE is about 0.95x the "
+    "best OpenCV flow (DIS medium), not 0.7x; its colour term alone reaches 0.65x, the shape term drags it down",
+    strict=True,
+)
 def test_rig_hybrid_mouth_epe_at_most_0_7_of_best_opencv(rig_results):
     assert rig_results["hybrid"][1] <= 0.7 * min(rig_results[k][1] for k in PEERS)
 

@@ -113,6 +113,19 @@ def hybrid_flow(
     5. With ``refine``, a few warping iterations of a variational refinement (robust
        linearised data terms of both modalities, quadratic smoothness ``refine_alpha``).
 
+    Shape is matched on its detail (D minus its Gaussian mean of ``window / 2`` pixels),
+    and depth discontinuities (a gradient above 10x the map's median, and ``window / 2``
+    pixels about it) are not used as shape features: a silhouette slides over the surface.
+    Matches that fail the uniqueness test (SSD above 0.8 of the runner-up two pixels away) or
+    disagree with the field of the others (over max(1 px, 3x the median deviation)) are
+    dropped before G.
+
+    The defaults are the paper's (5 % of windows, no refinement). On the virtual rig
+    (neutral against visemes, 256 x 256) ``refine=True, fraction=0.5`` cuts the mouth
+    error about threefold (tests/test_flow.py prints the table; benches/bench_flow.py
+    compares with OpenCV), and ``shape_weight=0`` (colour only, refined) is the most
+    accurate there: the rig's shape detail is weak and changes where the mouth opens.
+
     Parameters
     ----------
     D_p, D_q : ndarray, float32, shape (H, W)

@@ -21,7 +21,11 @@ use crate::flow::{self, FlowParams};
 /// ndarray, float32, shape (H, W)
 #[pyfunction]
 #[pyo3(signature = (image, window))]
-fn matching_quality<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, window: usize) -> PyResult<Bound<'py, PyArray2<f32>>> {
+fn matching_quality<'py>(
+    py: Python<'py>,
+    image: &Bound<'py, PyAny>,
+    window: usize,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
     let img = arrays::array::<f32, numpy::Ix3>(image, "image", "(H, W, C)")?;
     let view = img.as_array();
     let out = super::run(py, move || {

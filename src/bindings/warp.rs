@@ -38,9 +38,7 @@ fn backward_warp<'py>(
         "constant" => Border::Constant(cval),
         "replicate" => Border::Replicate,
         other => {
-            return Err(PyValueError::new_err(format!(
-                "border: expected \"constant\" or \"replicate\", got {other:?}"
-            )))
+            return Err(PyValueError::new_err(format!("border: expected \"constant\" or \"replicate\", got {other:?}")))
         }
     };
     let (img, fl) = (img.as_array(), fl.as_array());
