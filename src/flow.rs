@@ -54,11 +54,7 @@ pub fn grey(t: ArrayView3<f32>) -> Result<Plane> {
     }
     let mut out = Plane::new(w, h, 0.0);
     for ((y, x), o) in ndarray::indices((h, w)).into_iter().zip(out.data.iter_mut()) {
-        *o = if c == 1 {
-            t[[y, x, 0]]
-        } else {
-            0.2126 * t[[y, x, 0]] + 0.7152 * t[[y, x, 1]] + 0.0722 * t[[y, x, 2]]
-        };
+        *o = if c == 1 { t[[y, x, 0]] } else { 0.2126 * t[[y, x, 0]] + 0.7152 * t[[y, x, 1]] + 0.0722 * t[[y, x, 2]] };
     }
     Ok(out)
 }
@@ -68,79 +64,74 @@ fn gradients(img: &Plane) -> (Plane, Plane) {
     let (w, h) = (img.w, img.h);
     let mut gx = Plane::new(w, h, f32::NAN);
     let mut gy = Plane::new(w, h, f32::NAN);
-    gx.data
-        .par_chunks_mut(w)
-        .zip(gy.data.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(y, (rx, ry))| {
-            if y == 0 || y + 1 >= h {
-                return;
+    gx.data.par_chunks_mut(w).zip(gy.data.par_chunks_mut(w)).enumerate().for_each(|(y, (rx, ry))| {
+        if y == 0 || y + 1 >= h {
+            return;
+        }
+        for x in 1..w.saturating_sub(1) {
+            let c = img.at(x, y);
+            let dx = 0.5 * (img.at(x + 1, y) - img.at(x - 1, y));
+            let dy = 0.5 * (img.at(x, y + 1) - img.at(x, y - 1));
+            if c.is_finite() && dx.is_finite() && dy.is_finite() {
+                rx[x] = dx;
+                ry[x] = dy;
             }
-            for x in 1..w.saturating_sub(1) {
-                let c = img.at(x, y);
-                let dx = 0.5 * (img.at(x + 1, y) - img.at(x - 1, y));
-                let dy = 0.5 * (img.at(x, y + 1) - img.at(x, y - 1));
-                if c.is_finite() && dx.is_finite() && dy.is_finite() {
-                    rx[x] = dx;
-                    ry[x] = dy;
-                }
-            }
-        });
+        }
+    });
     (gx, gy)
 }
 
-/// Summed-area tables of several per-pixel quantities, (h + 1) x (w + 1) each, in f64.
+/// Summed-area tables of several per-pixel quantities, (h + 1) x (w + 1) cells of `nq` f64
+/// each, interleaved so that a window's sums of all quantities read four contiguous runs.
 struct Sat {
     w1: usize,
-    tables: Vec<Vec<f64>>,
+    nq: usize,
+    data: Vec<f64>,
 }
 
 impl Sat {
-    fn build(w: usize, h: usize, quantities: usize, value: impl Fn(usize, usize, &mut [f64]) + Sync) -> Sat {
+    fn build(w: usize, h: usize, nq: usize, value: impl Fn(usize, usize, &mut [f64]) + Sync) -> Sat {
         let w1 = w + 1;
-        // Row prefix sums in parallel, then column prefix sums in parallel over column blocks.
-        let mut rows: Vec<Vec<f64>> = (0..quantities).map(|_| vec![0f64; w1 * (h + 1)]).collect();
-        {
-            let mut per_row: Vec<Vec<f64>> = (0..h)
-                .into_par_iter()
-                .map(|y| {
-                    let mut acc = vec![0f64; quantities];
-                    let mut v = vec![0f64; quantities];
-                    let mut out = vec![0f64; quantities * w1];
-                    for x in 0..w {
-                        value(x, y, &mut v);
-                        for q in 0..quantities {
-                            acc[q] += v[q];
-                            out[q * w1 + x + 1] = acc[q];
-                        }
-                    }
-                    out
-                })
-                .collect();
-            for (y, r) in per_row.iter_mut().enumerate() {
-                for (q, table) in rows.iter_mut().enumerate() {
-                    table[(y + 1) * w1..(y + 2) * w1].copy_from_slice(&r[q * w1..(q + 1) * w1]);
-                }
-            }
-        }
-        rows.par_iter_mut().for_each(|t| {
-            for y in 1..=h {
-                let (prev, cur) = t.split_at_mut(y * w1);
-                let prev = &prev[(y - 1) * w1..];
-                for x in 0..w1 {
-                    cur[x] += prev[x];
+        let stride = w1 * nq;
+        let mut data = vec![0f64; stride * (h + 1)];
+        // Row prefix sums in parallel, then the running sum down the rows.
+        data[stride..].par_chunks_mut(stride).enumerate().for_each(|(y, row)| {
+            let mut v = vec![0f64; nq];
+            for x in 0..w {
+                value(x, y, &mut v);
+                let (prev, cur) = row.split_at_mut((x + 1) * nq);
+                let prev = &prev[x * nq..];
+                for q in 0..nq {
+                    cur[q] = prev[q] + v[q];
                 }
             }
         });
-        Sat { w1, tables: rows }
+        for y in 1..=h {
+            let (prev, cur) = data.split_at_mut(y * stride);
+            let prev = &prev[(y - 1) * stride..];
+            for (c, p) in cur[..stride].iter_mut().zip(prev) {
+                *c += p;
+            }
+        }
+        Sat { w1, nq, data }
     }
 
     /// Sum of quantity `q` over columns [x0, x1) and rows [y0, y1).
     #[inline]
     fn sum(&self, q: usize, x0: usize, y0: usize, x1: usize, y1: usize) -> f64 {
-        let t = &self.tables[q];
-        let w1 = self.w1;
-        t[y1 * w1 + x1] - t[y0 * w1 + x1] - t[y1 * w1 + x0] + t[y0 * w1 + x0]
+        let (w1, nq, t) = (self.w1, self.nq, &self.data);
+        t[(y1 * w1 + x1) * nq + q] - t[(y0 * w1 + x1) * nq + q] - t[(y1 * w1 + x0) * nq + q]
+            + t[(y0 * w1 + x0) * nq + q]
+    }
+
+    /// Sums of every quantity over columns [x0, x1) and rows [y0, y1), into `out`.
+    #[inline]
+    fn sums(&self, x0: usize, y0: usize, x1: usize, y1: usize, out: &mut [f64]) {
+        let (w1, nq, t) = (self.w1, self.nq, &self.data);
+        let (a, b, c, d) = ((y1 * w1 + x1) * nq, (y0 * w1 + x1) * nq, (y1 * w1 + x0) * nq, (y0 * w1 + x0) * nq);
+        for (q, o) in out.iter_mut().enumerate().take(nq) {
+            *o = t[a + q] - t[b + q] - t[c + q] + t[d + q];
+        }
     }
 }
 
@@ -207,13 +198,16 @@ pub fn matching_quality_raw(img: &Plane, window: usize) -> Vec<f32> {
         for (x, o) in row.iter_mut().enumerate() {
             let Some(x0) = window_origin(x, window) else { continue };
             let x1 = x0 + window;
-            if x1 > w || sat.sum(9, x0, y0, x1, y1) > 0.5 {
+            if x1 > w {
+                continue;
+            }
+            let mut sv = [0f64; 10];
+            sat.sums(x0, y0, x1, y1, &mut sv);
+            if sv[9] > 0.5 {
                 continue;
             }
             let cx = x0 as f64 + (n - 1.0) / 2.0;
-            let s = |q: usize| sat.sum(q, x0, y0, x1, y1);
-            let (sg, sxg, syg, sg2, sxg2, syg2, sx2g2, sy2g2, sxyg2) =
-                (s(0), s(1), s(2), s(3), s(4), s(5), s(6), s(7), s(8));
+            let [sg, sxg, syg, sg2, sxg2, syg2, sx2g2, sy2g2, sxyg2, _] = sv;
             if sg <= 0.0 {
                 continue;
             }
@@ -376,7 +370,8 @@ impl Field {
             let (x0, y0) = (x.floor() as usize, y.floor() as usize);
             let (x1, y1) = ((x0 + 1).min(p.w - 1), (y0 + 1).min(p.h - 1));
             let (ax, ay) = (x - x0 as f32, y - y0 as f32);
-            (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0)) + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
+            (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0))
+                + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
         };
         out.u.data.par_chunks_mut(w).zip(out.v.data.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
             let cy = (y as f32 - 0.5) / 2.0;
@@ -511,7 +506,9 @@ fn lucas_kanade(t: &[f32], m: &Modality, x0: usize, y0: usize, window: usize, in
             let r0 = (by + j) * q.w + bx;
             let r1 = r0 + q.w;
             for i in 0..window {
-                let s = |p: &Plane| w00 * p.data[r0 + i] + w01 * p.data[r0 + i + 1] + w10 * p.data[r1 + i] + w11 * p.data[r1 + i + 1];
+                let s = |p: &Plane| {
+                    w00 * p.data[r0 + i] + w01 * p.data[r0 + i + 1] + w10 * p.data[r1 + i] + w11 * p.data[r1 + i + 1]
+                };
                 let e = s(q) - t[j * window + i];
                 let gx = s(&m.qx);
                 let gy = s(&m.qy);
@@ -564,7 +561,14 @@ fn select(w: &[f32], fraction: f32) -> Vec<u32> {
 }
 
 /// Matches the features of one modality from p to q, around the prediction `pred`.
-fn match_modality(m: &Modality, quality: &[f32], pred: &Field, params: &FlowParams, search: usize, lambda: f32) -> Vec<Match> {
+fn match_modality(
+    m: &Modality,
+    quality: &[f32],
+    pred: &Field,
+    params: &FlowParams,
+    search: usize,
+    lambda: f32,
+) -> Vec<Match> {
     let features = select(quality, params.fraction);
     if features.is_empty() || lambda <= 0.0 {
         return Vec::new();
@@ -804,8 +808,39 @@ fn reject_outliers(matches: Vec<Match>, dense: &Field) -> Vec<Match> {
     matches.into_iter().filter(|m| dev(m) <= limit).collect()
 }
 
+/// A copy of a displacement map with its depth discontinuities (and `radius` pixels about
+/// them) set to NaN. Where the surface folds away (the chin's silhouette, the nose's side)
+/// D jumps by centimetres between neighbours; such contours score highest in eqs. 3-5, but
+/// they slide over the surface as the face moves, so they are not material features. A
+/// jump is a central-difference gradient above 10 times the map's median gradient.
+fn mask_discontinuities(d: &Plane, radius: usize) -> Plane {
+    let (gx, gy) = gradients(d);
+    let mut mags: Vec<f32> =
+        gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).map(|(a, b)| a.hypot(*b)).collect();
+    if mags.is_empty() {
+        return d.clone();
+    }
+    let mid = mags.len() / 2;
+    let (_, median, _) = mags.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let limit = 10.0 * *median;
+    if limit <= 0.0 {
+        return d.clone();
+    }
+    let jumps: Vec<f32> =
+        gx.data.iter().zip(&gy.data).map(|(a, b)| if !a.is_nan() && a.hypot(*b) > limit { 1.0 } else { 0.0 }).collect();
+    let spread = box_pass(&box_pass(&jumps, d.w, d.h, radius, true), d.w, d.h, radius, false);
+    let data = d.data.iter().zip(&spread).map(|(&v, &j)| if j > 0.5 { f32::NAN } else { v }).collect();
+    Plane { w: d.w, h: d.h, data }
+}
+
 /// Checks of [`hybrid_flow`]'s arguments.
-fn check(dp: &ArrayView2<f32>, tp: &ArrayView3<f32>, dq: &ArrayView2<f32>, tq: &ArrayView3<f32>, params: &FlowParams) -> Result<()> {
+fn check(
+    dp: &ArrayView2<f32>,
+    tp: &ArrayView3<f32>,
+    dq: &ArrayView2<f32>,
+    tq: &ArrayView3<f32>,
+    params: &FlowParams,
+) -> Result<()> {
     let hw = dp.dim();
     if hw.0 == 0 || hw.1 == 0 {
         return Err(Error::invalid("D_p", "must not be empty"));
@@ -852,9 +887,14 @@ pub fn hybrid_flow(
     let (h, w) = dp.dim();
     let use_shape = params.shape_weight > 0.0;
     let use_colour = params.shape_weight < 1.0;
-    let mut shape = vec![(Plane::from_view(dp), Plane::from_view(dq))];
+    let radius = params.window / 2;
+    let mut shape = vec![(
+        mask_discontinuities(&Plane::from_view(dp), radius),
+        mask_discontinuities(&Plane::from_view(dq), radius),
+    )];
     let mut colour = vec![(grey(tp)?, grey(tq)?)];
-    for (name, p) in [("D_p", &shape[0].0), ("D_q", &shape[0].1), ("T_p", &colour[0].0), ("T_q", &colour[0].1)] {
+    let (raw_p, raw_q) = (Plane::from_view(dp), Plane::from_view(dq));
+    for (name, p) in [("D_p", &raw_p), ("D_q", &raw_q), ("T_p", &colour[0].0), ("T_q", &colour[0].1)] {
         if p.data.iter().all(|v| v.is_nan()) {
             return Err(Error::invalid(name, "is all NaN: nothing to align"));
         }
@@ -897,7 +937,11 @@ pub fn hybrid_flow(
                 let search = if level + 1 == levels { 2 * params.search } else { params.search };
                 let found = match_modality(&m, &quality, &pred, params, search, lambda);
                 if std::env::var_os("FACESYNTH_FLOW_PROFILE").is_some() {
-                    eprintln!("level {level} {lw}x{lh} lambda {lambda}: quality {t1:?}, matching {:?}, {} matches", t0.elapsed() - t1, found.len());
+                    eprintln!(
+                        "level {level} {lw}x{lh} lambda {lambda}: quality {t1:?}, matching {:?}, {} matches",
+                        t0.elapsed() - t1,
+                        found.len()
+                    );
                 }
                 matches.extend(found);
             }
@@ -944,6 +988,11 @@ fn sample(p: &Plane, x: f32, y: f32) -> f32 {
     (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0)) + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
 }
 
+/// Jacobi sweeps per linearisation of the refinement.
+const JACOBI_SWEEPS: usize = 30;
+/// Neighbour differences (in mean gradients) at which the smoothness link halves.
+const EDGE_SCALE: f32 = 2.0;
+
 /// Variational refinement of a dense field at one level: a few warping iterations of a
 /// linearised data term on both modalities (each scaled by its mean gradient magnitude and
 /// weighted by λ), with a robust (Charbonnier) penaliser, plus a quadratic smoothness term
@@ -956,16 +1005,21 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
             chans.push((&pair.0, &pair.1, lambda));
         }
     }
-    // Per-channel scale: the mean gradient magnitude of p, so both modalities count alike.
+    // Per-channel scale: 1 / the RMS gradient of p, so that both modalities bring the same
+    // total gradient energy (a map whose structure is a few strong contours, as a face's
+    // shape detail is, must not outweigh a texture with detail everywhere).
     let scales: Vec<f32> = chans
         .iter()
         .map(|(p, _, _)| {
             let (gx, gy) = gradients(p);
-            let (s, n) = gx.data.iter().zip(&gy.data).filter(|(a, _)| !a.is_nan()).fold((0f64, 0usize), |(s, n), (a, b)| {
-                (s + ((a * a + b * b) as f64).sqrt(), n + 1)
-            });
+            let (s, n) = gx
+                .data
+                .iter()
+                .zip(&gy.data)
+                .filter(|(a, _)| !a.is_nan())
+                .fold((0f64, 0usize), |(s, n), (a, b)| (s + (a * a + b * b) as f64, n + 1));
             if n > 0 && s > 0.0 {
-                (n as f64 / s) as f32
+                (n as f64 / s).sqrt() as f32
             } else {
                 0.0
             }
@@ -973,6 +1027,31 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
         .collect();
     let grads: Vec<(Plane, Plane)> = chans.iter().map(|(_, q, _)| gradients(q)).collect();
     let alpha = params.refine_alpha;
+    // Edge-aware smoothness: the link between 4-neighbours weakens where p changes a lot
+    // (in units of each channel's mean gradient), so the field may break along the lip line.
+    let mut links = vec![1f32; w * h * 4];
+    links.par_chunks_mut(4 * w).enumerate().for_each(|(y, row)| {
+        for x in 0..w {
+            let i = y * w + x;
+            for (k, (xx, yy)) in
+                [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate()
+            {
+                if xx >= w || yy >= h {
+                    continue;
+                }
+                let j = yy * w + xx;
+                let mut diff = 0f32;
+                for ((p, _, lambda), &s) in chans.iter().zip(&scales) {
+                    let d = (p.data[i] - p.data[j]) * s;
+                    if d.is_finite() {
+                        diff += lambda * d.abs();
+                    }
+                }
+                let r = diff / EDGE_SCALE;
+                row[x * 4 + k] = 1.0 / (1.0 + r * r);
+            }
+        }
+    });
     for _ in 0..params.refine_iterations {
         // Linearise at the current field: per pixel J^T J and J^T r summed over channels.
         let mut a11 = vec![0f32; w * h];
@@ -1005,22 +1084,25 @@ fn refine(shape: &(Plane, Plane), colour: &(Plane, Plane), mut f: Field, params:
                 b2[i] += psi * gy * r;
             }
         }
-        // Solve for the increment (du, dv): (A + 4 alpha) d = -b - A·0 + alpha (sum of
-        // neighbours' (u + du) - 4 u), by Jacobi sweeps.
+        // Solve for the increment (du, dv): (A + alpha sum_j w_ij) d_i = -b_i + alpha sum_j
+        // w_ij (u_j + d_j - u_i), by Jacobi sweeps.
         let mut du = vec![0f32; w * h];
         let mut dv = vec![0f32; w * h];
-        for _ in 0..30 {
+        for _ in 0..JACOBI_SWEEPS {
             let (pu, pv) = (du.clone(), dv.clone());
             du.par_chunks_mut(w).zip(dv.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
                 for x in 0..w {
                     let i = y * w + x;
                     let (mut su, mut sv, mut n) = (0f32, 0f32, 0f32);
-                    for (xx, yy) in [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)] {
+                    for (k, (xx, yy)) in
+                        [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)].into_iter().enumerate()
+                    {
                         if xx < w && yy < h {
                             let j = yy * w + xx;
-                            su += u0[j] + pu[j] - u0[i];
-                            sv += v0[j] + pv[j] - v0[i];
-                            n += 1.0;
+                            let wt = links[i * 4 + k];
+                            su += wt * (u0[j] + pu[j] - u0[i]);
+                            sv += wt * (v0[j] + pv[j] - v0[i]);
+                            n += wt;
                         }
                     }
                     let (m11, m12, m22) = (a11[i] + alpha * n, a12[i], a22[i] + alpha * n);
@@ -1051,7 +1133,9 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 let (xf, yf) = (x as f32 - shift.0, y as f32 - shift.1);
-                p.data[y * w + x] = (0.31 * xf).sin() * (0.23 * yf).cos() + 0.5 * (0.11 * xf + 0.17 * yf).sin() + 0.3 * (0.53 * xf - 0.41 * yf).cos();
+                p.data[y * w + x] = (0.31 * xf).sin() * (0.23 * yf).cos()
+                    + 0.5 * (0.11 * xf + 0.17 * yf).sin()
+                    + 0.3 * (0.53 * xf - 0.41 * yf).cos();
             }
         }
         p
@@ -1127,7 +1211,10 @@ mod tests {
         assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("window"));
         p.window = 4;
         p.fraction = 0.0;
-        assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("fraction"));
+        assert!(hybrid_flow(d.view(), t.view(), d.view(), t.view(), &p)
+            .unwrap_err()
+            .to_string()
+            .starts_with("fraction"));
         p.fraction = 0.05;
         let nan = Array2::<f32>::from_elem((20, 20), f32::NAN);
         assert!(hybrid_flow(nan.view(), t.view(), d.view(), t.view(), &p).unwrap_err().to_string().starts_with("D_p"));
