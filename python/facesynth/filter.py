@@ -295,7 +295,7 @@ def filter_video(
     smoothed = smooth(stack, sigma=sigma, window=window, weights=conf, min_weight=min_weight)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # type: ignore[import-untyped]
 
         bar = tqdm(total=n, desc="filter", unit="frame")
     filled_px = 0

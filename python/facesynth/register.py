@@ -502,7 +502,7 @@ def register_video(
     maps = [video.displacement(i) for i in range(n)]
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # type: ignore[import-untyped]
 
         bar = tqdm(total=2 * n if resample else n, desc="register", unit="frame")
     poses, results = register_sequence(
