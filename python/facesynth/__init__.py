@@ -28,13 +28,19 @@ __version__: str = _core.__version__
 # --- speech (issue 7) ---
 # --- temporal processing (issue 5) ---
 # --- build (issue 4) ---
+from .build import build_video, project_texture
+from .capture import Camera, RawCapture
 # --- synthesis (issue 8) ---
 
 __all__ = [
+    "Camera",
     "ConvergenceError",
     "Ellipsoid",
     "FormatError",
+    "RawCapture",
     "__version__",
+    "build_video",
     "get_num_threads",
+    "project_texture",
     "set_num_threads",
 ]

@@ -31,4 +31,17 @@ def ellipsoid_project(
 # --- flow ---
 # --- warp ---
 # --- texture ---
+def texture_project(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    displacement: NDArray[np.float32],
+    images: list[NDArray[np.uint8]],
+    cameras: NDArray[np.float64],
+    *,
+    depth_tolerance: float = 3.0,
+    min_cos: float = 0.15,
+    edge_ramp: float = 16.0,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def camera_project(camera: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]: ...
+def distance_to_edge(mask: NDArray[np.bool_]) -> NDArray[np.float32]: ...
 # --- synth ---

@@ -1,7 +1,169 @@
-//! Bindings for `crate::texture` (to be written).
+//! Bindings for `crate::texture`.
 
+use numpy::ndarray::{Array2, Array3, Array4, ArrayView3, Axis};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray3, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use super::arrays;
+use crate::texture::{self, Camera, TextureSettings, CAMERA_PACKED_LEN};
+
+fn camera_row(values: &[f64], width: usize, height: usize, index: usize) -> PyResult<Camera> {
+    Camera::from_packed(values, width, height)
+        .map_err(|e| PyValueError::new_err(format!("cameras[{index}]: {e}")))
+}
+
+/// Each colour camera's texture and blending weight over a displacement map.
+///
+/// Parameters
+/// ----------
+/// ellipsoid : ndarray, float64, shape (15,)
+///     Packed ellipsoid (centre 3, axes row-major 9, radii 3).
+/// extent : tuple of 4 floats
+///     (lon_min, lon_max, lat_min, lat_max) in radians.
+/// displacement : ndarray, float32, shape (H, W)
+///     Fused displacement in mm, NaN for no data.
+/// images : list of ndarray, uint8, shape (h_c, w_c, 3)
+///     Each camera's 8-bit sRGB image, RGB order.
+/// cameras : ndarray, float64, shape (C, 29)
+///     Per camera K row-major (9), distortion k1 k2 p1 p2 k3 k4 k5 k6 (8), R row-major (9),
+///     t (3), in OpenCV's convention x_cam = R x + t (mm).
+/// depth_tolerance : float
+///     Visibility tolerance against the z-buffer, mm.
+/// min_cos : float
+///     Cosine of the view angle at or below which a camera contributes nothing.
+/// edge_ramp : float
+///     Map pixels over which the weight rises from the edge of a camera's coverage.
+///
+/// Returns
+/// -------
+/// textures : ndarray, float32, shape (C, H, W, 3)
+///     Linear RGB, 0 where the camera sees nothing.
+/// weights : ndarray, float32, shape (C, H, W)
+///     In [0, 1], 0 where the camera sees nothing.
+#[pyfunction]
+#[pyo3(signature = (ellipsoid, extent, displacement, images, cameras, *, depth_tolerance=3.0, min_cos=0.15, edge_ramp=16.0))]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn texture_project<'py>(
+    py: Python<'py>,
+    ellipsoid: &Bound<'py, PyAny>,
+    extent: (f64, f64, f64, f64),
+    displacement: &Bound<'py, PyAny>,
+    images: Vec<Bound<'py, PyAny>>,
+    cameras: &Bound<'py, PyAny>,
+    depth_tolerance: f64,
+    min_cos: f64,
+    edge_ramp: f64,
+) -> PyResult<(Bound<'py, PyArray4<f32>>, Bound<'py, PyArray3<f32>>)> {
+    let e = arrays::ellipsoid(ellipsoid)?;
+    let d = arrays::array::<f32, numpy::Ix2>(displacement, "displacement", "(H, W)")?;
+    let g = arrays::grid(extent, (d.shape()[0], d.shape()[1]))?;
+    let cams = arrays::array::<f64, numpy::Ix2>(cameras, "cameras", "(C, 29)")?;
+    arrays::require_shape("cameras", cams.shape(), &[None, Some(CAMERA_PACKED_LEN)], "(C, 29)")?;
+    if cams.shape()[0] != images.len() {
+        return Err(PyValueError::new_err(format!(
+            "images: got {} images for {} cameras",
+            images.len(),
+            cams.shape()[0]
+        )));
+    }
+    if images.is_empty() {
+        return Err(PyValueError::new_err("images: need at least one camera"));
+    }
+    let mut imgs: Vec<PyReadonlyArray3<'py, u8>> = Vec::with_capacity(images.len());
+    let mut cam_list = Vec::with_capacity(images.len());
+    let cam_view = cams.as_array();
+    for (i, obj) in images.iter().enumerate() {
+        let a = arrays::array::<u8, numpy::Ix3>(obj, &format!("images[{i}]"), "(h, w, 3)")?;
+        arrays::require_shape(&format!("images[{i}]"), a.shape(), &[None, None, Some(3)], "(h, w, 3)")?;
+        let (h, w) = (a.shape()[0], a.shape()[1]);
+        if h < 2 || w < 2 {
+            return Err(PyValueError::new_err(format!("images[{i}]: must be at least 2x2 pixels, got {h}x{w}")));
+        }
+        let row: Vec<f64> = cam_view.row(i).iter().copied().collect();
+        cam_list.push(camera_row(&row, w, h, i)?);
+        imgs.push(a);
+    }
+    let settings = TextureSettings { depth_tolerance, min_cos, edge_ramp }.validated()?;
+    let views: Vec<ArrayView3<u8>> = imgs.iter().map(|a| a.as_array()).collect();
+    let dv = d.as_array();
+    let (h, w) = dv.dim();
+    let (tex, wts) = super::run(py, move || {
+        let per = texture::camera_textures(&e, &g, dv, &views, &cam_list, &settings)?;
+        let mut tex = Array4::<f32>::zeros((per.len(), h, w, 3));
+        let mut wts = Array3::<f32>::zeros((per.len(), h, w));
+        for (i, ct) in per.into_iter().enumerate() {
+            tex.index_axis_mut(Axis(0), i).assign(&ct.texture);
+            wts.index_axis_mut(Axis(0), i).assign(&ct.weight);
+        }
+        Ok((tex, wts))
+    })?;
+    Ok((tex.into_pyarray(py), wts.into_pyarray(py)))
+}
+
+/// Projects world points into a camera as ``cv2.projectPoints`` does.
+///
+/// Parameters
+/// ----------
+/// camera : ndarray, float64, shape (29,)
+///     K (9), distortion (8), R (9), t (3), as in ``texture_project``.
+/// points : ndarray, float64, shape (N, 3)
+///
+/// Returns
+/// -------
+/// ndarray, float64, shape (N, 3)
+///     (u, v, z): pixel position (centres at integers) and camera depth in mm; NaN for
+///     points at or behind the camera plane.
+#[pyfunction]
+#[pyo3(signature = (camera, points))]
+fn camera_project<'py>(
+    py: Python<'py>,
+    camera: &Bound<'py, PyAny>,
+    points: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let c = arrays::array::<f64, numpy::Ix1>(camera, "camera", "(29,)")?;
+    let row: Vec<f64> = c.as_array().iter().copied().collect();
+    let cam = Camera::from_packed(&row, 1, 1)?;
+    let pts = arrays::array::<f64, numpy::Ix2>(points, "points", "(N, 3)")?;
+    arrays::require_shape("points", pts.shape(), &[None, Some(3)], "(N, 3)")?;
+    let view = pts.as_array();
+    let out = super::run(py, move || {
+        let mut out = Array2::<f64>::from_elem((view.nrows(), 3), f64::NAN);
+        for (i, p) in view.outer_iter().enumerate() {
+            if let Some(q) = cam.project([p[0], p[1], p[2]]) {
+                out[[i, 0]] = q.u;
+                out[[i, 1]] = q.v;
+                out[[i, 2]] = q.z;
+            }
+        }
+        Ok(out)
+    })?;
+    Ok(out.into_pyarray(py))
+}
+
+/// Exact Euclidean distance from each ``True`` pixel to the nearest ``False`` one.
+///
+/// Parameters
+/// ----------
+/// mask : ndarray, bool, shape (H, W)
+///
+/// Returns
+/// -------
+/// ndarray, float32, shape (H, W)
+///     0 on ``False`` pixels; ``inf`` everywhere if there is no ``False`` pixel. Outside the
+///     array counts as ``True`` (the border is not an edge).
+#[pyfunction]
+#[pyo3(signature = (mask,))]
+fn distance_to_edge<'py>(py: Python<'py>, mask: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let m = arrays::array::<bool, numpy::Ix2>(mask, "mask", "(H, W)")?;
+    let view = m.as_array();
+    let out = super::run(py, move || Ok(texture::distance_to_false(view)))?;
+    Ok(out.into_pyarray(py))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(texture_project, m)?)?;
+    m.add_function(wrap_pyfunction!(camera_project, m)?)?;
+    m.add_function(wrap_pyfunction!(distance_to_edge, m)?)?;
     Ok(())
 }
