@@ -13,7 +13,7 @@
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
-use ndarray::{Array2, Array3, ArrayView2, ArrayView3, Axis, Zip};
+use ndarray::{Array2, Array3, Array4, ArrayView2, ArrayView3, ArrayViewMut2, ArrayViewMut3, ArrayViewMut4, Axis};
 use rayon::prelude::*;
 
 use crate::ellipsoid::{Ellipsoid, Grid};
@@ -172,12 +172,19 @@ impl TextureSettings {
     }
 }
 
-/// The surface of a displacement map: points (H, W, 3) in mm, outward unit normals
-/// (H, W, 3) and which pixels have both (D finite and > 0, and a normal).
+/// The surface of a displacement map, row-major over its pixels: points `c + D v` in mm
+/// (NaN where there is no displacement), outward unit normals, and which pixels have both.
 pub struct Surface {
-    pub points: Array3<f64>,
-    pub normals: Array3<f64>,
-    pub valid: Array2<bool>,
+    pub height: usize,
+    pub width: usize,
+    pub points: Vec<[f32; 3]>,
+    pub normals: Vec<[f32; 3]>,
+    pub valid: Vec<bool>,
+}
+
+#[inline]
+fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
 /// Points `c + D v` and outward normals of a displacement map. Normals come from central
@@ -191,55 +198,60 @@ pub fn surface(ellipsoid: &Ellipsoid, grid: &Grid, displacement: ArrayView2<f32>
             format!("shape ({h}, {w}) does not match the map shape ({}, {})", grid.height, grid.width),
         ));
     }
-    let mut points = Array3::<f64>::from_elem((h, w, 3), f64::NAN);
-    let c = ellipsoid.centre;
-    points.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
-        let lat = grid.lat(y as f64);
-        for x in 0..w {
+    // Each ray is the ellipsoid's direction(lon, lat); with the trigonometry of every column
+    // and row computed once.
+    let cols: Vec<(f64, f64)> = (0..w).map(|x| grid.lon(x as f64).sin_cos()).collect();
+    let (c, ax, r) = (ellipsoid.centre, ellipsoid.axes, ellipsoid.radii);
+    let mut points = vec![[f32::NAN; 3]; h * w];
+    points.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let (sp, cp) = grid.lat(y as f64).sin_cos();
+        for (x, out) in row.iter_mut().enumerate() {
             let d = displacement[[y, x]];
-            if d.is_finite() && d > 0.0 {
-                let v = ellipsoid.direction(grid.lon(x as f64), lat);
-                for k in 0..3 {
-                    row[[x, k]] = c[k] + d as f64 * v[k];
-                }
+            if !(d.is_finite() && d > 0.0) {
+                continue;
             }
+            let (sl, cl) = cols[x];
+            let local = [r[0] * cp * sl, r[1] * sp, r[2] * cp * cl];
+            let mut v = [0.0f64; 3];
+            for (k, vk) in v.iter_mut().enumerate() {
+                *vk = local[0] * ax[0][k] + local[1] * ax[1][k] + local[2] * ax[2][k];
+            }
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            let s = d as f64 / n;
+            *out = [(c[0] + s * v[0]) as f32, (c[1] + s * v[1]) as f32, (c[2] + s * v[2]) as f32];
         }
     });
-    let has = |y: usize, x: usize| points[[y, x, 0]].is_finite();
-    let at = |y: usize, x: usize| [points[[y, x, 0]], points[[y, x, 1]], points[[y, x, 2]]];
-    let mut normals = Array3::<f64>::from_elem((h, w, 3), f64::NAN);
-    let mut valid = Array2::<bool>::from_elem((h, w), false);
-    normals.axis_iter_mut(Axis(0)).into_par_iter().zip(valid.axis_iter_mut(Axis(0))).enumerate().for_each(
-        |(y, (mut nrow, mut vrow))| {
+    let mut normals = vec![[0.0f32; 3]; h * w];
+    let mut valid = vec![false; h * w];
+    {
+        let pts = &points;
+        let has = |i: usize| pts[i][0].is_finite();
+        normals.par_chunks_mut(w).zip(valid.par_chunks_mut(w)).enumerate().for_each(|(y, (nrow, vrow))| {
             for x in 0..w {
-                if !has(y, x) {
+                let i = y * w + x;
+                if !has(i) {
                     continue;
                 }
-                let tangent = |a: Option<(usize, usize)>, b: Option<(usize, usize)>| -> Option<[f64; 3]> {
-                    let a = a.filter(|&(yy, xx)| has(yy, xx)).unwrap_or((y, x));
-                    let b = b.filter(|&(yy, xx)| has(yy, xx)).unwrap_or((y, x));
-                    if a == b {
-                        return None;
-                    }
-                    let (pa, pb) = (at(a.0, a.1), at(b.0, b.1));
-                    Some([pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]])
-                };
-                let tx = tangent(x.checked_sub(1).map(|xx| (y, xx)), (x + 1 < w).then_some((y, x + 1)));
-                let ty = tangent(y.checked_sub(1).map(|yy| (yy, x)), (y + 1 < h).then_some((y + 1, x)));
-                let (Some(tx), Some(ty)) = (tx, ty) else { continue };
-                // Columns run towards the face's left and rows downwards, so ty x tx points out.
+                let l = if x > 0 && has(i - 1) { i - 1 } else { i };
+                let rr = if x + 1 < w && has(i + 1) { i + 1 } else { i };
+                let u = if y > 0 && has(i - w) { i - w } else { i };
+                let dn = if y + 1 < h && has(i + w) { i + w } else { i };
+                if l == rr || u == dn {
+                    continue;
+                }
+                let tx = sub(pts[rr], pts[l]);
+                let ty = sub(pts[dn], pts[u]);
+                // Columns run towards the face's left and rows downwards: ty x tx points out.
                 let n = [ty[1] * tx[2] - ty[2] * tx[1], ty[2] * tx[0] - ty[0] * tx[2], ty[0] * tx[1] - ty[1] * tx[0]];
                 let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
                 if len > 0.0 && len.is_finite() {
-                    for k in 0..3 {
-                        nrow[[x, k]] = n[k] / len;
-                    }
+                    nrow[x] = [n[0] / len, n[1] / len, n[2] / len];
                     vrow[x] = true;
                 }
             }
-        },
-    );
-    Ok(Surface { points, normals, valid })
+        });
+    }
+    Ok(Surface { height: h, width: w, points, normals, valid })
 }
 
 /// 8-bit sRGB to linear RGB (IEC 61966-2-1).
@@ -259,22 +271,50 @@ fn srgb_table() -> [f32; 256] {
 
 const EMPTY: u32 = u32::MAX;
 
-/// The depth of the nearest surface at each camera pixel: every triangle of the map's grid
-/// (two per quad of valid pixels) rasterised at the pixel centres, depth interpolated
-/// linearly in the image. Row-major (height, width); `f32::INFINITY` where nothing lands.
-/// Triangles whose image bounding box exceeds `max_extent` pixels on a side are left out
-/// (a sliver across the image from a point near the camera plane, never a face patch).
-pub fn zbuffer(camera: &Camera, projected: &Array3<f64>, max_extent: f64) -> Array2<f32> {
+/// Every surface point projected into `camera`: (u, v, z), z NaN where there is none.
+pub fn project_surface(surface: &Surface, camera: &Camera) -> Vec<[f32; 3]> {
+    let mut out = vec![[f32::NAN; 3]; surface.points.len()];
+    out.par_chunks_mut(surface.width.max(1)).enumerate().for_each(|(y, row)| {
+        for (x, o) in row.iter_mut().enumerate() {
+            let p = surface.points[y * surface.width + x];
+            if !p[0].is_finite() {
+                continue;
+            }
+            if let Some(q) = camera.project([p[0] as f64, p[1] as f64, p[2] as f64]) {
+                *o = [q.u as f32, q.v as f32, q.z as f32];
+            }
+        }
+    });
+    out
+}
+
+/// The map rows (or columns) that the z-buffer's mesh uses: every `stride`-th, and the last.
+fn lattice(n: usize, stride: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = (0..n).step_by(stride.max(1)).collect();
+    if n > 0 && v.last() != Some(&(n - 1)) {
+        v.push(n - 1);
+    }
+    v
+}
+
+/// The depth of the nearest surface at each camera pixel, row-major (height x width),
+/// `f32::INFINITY` where nothing lands. The mesh is the map's grid taken every `stride`
+/// pixels (two triangles per quad of valid corners), rasterised at the pixel centres with
+/// depth interpolated linearly in the image. Triangles whose image bounding box exceeds
+/// `max_extent` pixels on a side are left out (a sliver from a point near the camera plane,
+/// never a face patch); this bounds the work whatever the input.
+pub fn zbuffer(camera: &Camera, projected: &[[f32; 3]], height: usize, width: usize, stride: usize, max_extent: f64) -> Vec<f32> {
     let (ch, cw) = (camera.height, camera.width);
     let depth: Vec<AtomicU32> = (0..ch * cw).map(|_| AtomicU32::new(EMPTY)).collect();
-    let (h, w, _) = projected.dim();
+    let ys = lattice(height, stride);
+    let xs = lattice(width, stride);
     let vertex = |y: usize, x: usize| -> Option<[f64; 3]> {
-        let z = projected[[y, x, 2]];
-        z.is_finite().then(|| [projected[[y, x, 0]], projected[[y, x, 1]], z])
+        let p = projected[y * width + x];
+        p[2].is_finite().then(|| [p[0] as f64, p[1] as f64, p[2] as f64])
     };
-    (0..h.saturating_sub(1)).into_par_iter().for_each(|y| {
-        for x in 0..w - 1 {
-            let (a, b, c, d) = (vertex(y, x), vertex(y, x + 1), vertex(y + 1, x), vertex(y + 1, x + 1));
+    ys.par_windows(2).for_each(|yy| {
+        for xx in xs.windows(2) {
+            let (a, b, c, d) = (vertex(yy[0], xx[0]), vertex(yy[0], xx[1]), vertex(yy[1], xx[0]), vertex(yy[1], xx[1]));
             for tri in [[a, b, c], [c, b, d]] {
                 if let [Some(p0), Some(p1), Some(p2)] = tri {
                     raster_triangle(&depth, cw, ch, p0, p1, p2, max_extent);
@@ -282,17 +322,20 @@ pub fn zbuffer(camera: &Camera, projected: &Array3<f64>, max_extent: f64) -> Arr
             }
         }
     });
-    Array2::from_shape_fn((ch, cw), |(v, u)| {
-        let bits = depth[v * cw + u].load(Ordering::Relaxed);
-        if bits == EMPTY {
-            f32::INFINITY
-        } else {
-            f32::from_bits(bits)
-        }
-    })
+    depth
+        .into_iter()
+        .map(|a| {
+            let bits = a.into_inner();
+            if bits == EMPTY {
+                f32::INFINITY
+            } else {
+                f32::from_bits(bits)
+            }
+        })
+        .collect()
 }
 
-#[allow(clippy::too_many_arguments)]
+#[inline]
 fn raster_triangle(depth: &[AtomicU32], cw: usize, ch: usize, p0: [f64; 3], p1: [f64; 3], p2: [f64; 3], max_extent: f64) {
     let umin = p0[0].min(p1[0]).min(p2[0]);
     let umax = p0[0].max(p1[0]).max(p2[0]);
@@ -312,16 +355,17 @@ fn raster_triangle(depth: &[AtomicU32], cw: usize, ch: usize, p0: [f64; 3], p1: 
     if area.abs() < 1e-12 {
         return;
     }
+    let inv = 1.0 / area;
     // Inclusive edges with a little slack so that no pixel centre on a shared edge is lost.
-    let eps = -1e-9 * area.abs();
+    let eps = -1e-9;
     for v in v0 as usize..=v1 as usize {
         let pv = v as f64;
         for u in u0 as usize..=u1 as usize {
             let pu = u as f64;
-            let w0 = ((p1[0] - pu) * (p2[1] - pv) - (p1[1] - pv) * (p2[0] - pu)) / area;
-            let w1 = ((p2[0] - pu) * (p0[1] - pv) - (p2[1] - pv) * (p0[0] - pu)) / area;
+            let w0 = ((p1[0] - pu) * (p2[1] - pv) - (p1[1] - pv) * (p2[0] - pu)) * inv;
+            let w1 = ((p2[0] - pu) * (p0[1] - pv) - (p2[1] - pv) * (p0[0] - pu)) * inv;
             let w2 = 1.0 - w0 - w1;
-            if w0 * area.abs() < eps || w1 * area.abs() < eps || w2 * area.abs() < eps {
+            if w0 < eps || w1 < eps || w2 < eps {
                 continue;
             }
             let z = (w0 * p0[2] + w1 * p1[2] + w2 * p2[2]) as f32;
@@ -338,68 +382,110 @@ fn raster_triangle(depth: &[AtomicU32], cw: usize, ch: usize, p0: [f64; 3], p1: 
 /// parallel then columns in parallel.
 pub fn distance_to_false(mask: ArrayView2<bool>) -> Array2<f32> {
     let (h, w) = mask.dim();
-    let inf = f64::INFINITY;
-    // Squared distance along each row to the nearest false pixel of that row.
-    let mut g = Array2::<f64>::from_elem((h, w), inf);
-    g.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
-        let f: Vec<f64> = (0..w).map(|x| if mask[[y, x]] { inf } else { 0.0 }).collect();
-        let d = lower_envelope(&f);
-        for x in 0..w {
-            row[x] = d[x];
-        }
-    });
-    let mut out = Array2::<f32>::zeros((h, w));
-    out.axis_iter_mut(Axis(1)).into_par_iter().enumerate().for_each(|(x, mut col)| {
-        let f: Vec<f64> = (0..h).map(|y| g[[y, x]]).collect();
-        let d = lower_envelope(&f);
-        for y in 0..h {
-            col[y] = d[y].sqrt() as f32;
-        }
-    });
-    out
+    let flat: Vec<bool> = mask.iter().copied().collect();
+    Array2::from_shape_vec((h, w), distance_transform(&flat, h, w)).expect("shape matches")
 }
 
-/// min over q of (p - q)^2 + f(q), for every p (f may hold infinities).
-fn lower_envelope(f: &[f64]) -> Vec<f64> {
-    let n = f.len();
-    let sources: Vec<usize> = (0..n).filter(|&q| f[q].is_finite()).collect();
-    if sources.is_empty() {
-        return vec![f64::INFINITY; n];
-    }
-    let mut v: Vec<usize> = Vec::with_capacity(sources.len());
-    let mut z: Vec<f64> = Vec::with_capacity(sources.len() + 1);
-    let intersect = |q: usize, p: usize| -> f64 {
-        let (qf, pf) = (q as f64, p as f64);
-        ((f[q] + qf * qf) - (f[p] + pf * pf)) / (2.0 * (qf - pf))
-    };
-    for &q in &sources {
-        while let Some(&p) = v.last() {
-            let s = intersect(q, p);
-            if v.len() > 1 && s <= z[z.len() - 1] {
-                v.pop();
-                z.pop();
-            } else {
-                v.push(q);
-                z.push(s);
-                break;
+#[derive(Default)]
+struct Envelope {
+    f: Vec<f64>,
+    d: Vec<f64>,
+    v: Vec<usize>,
+    z: Vec<f64>,
+}
+
+impl Envelope {
+    /// d[p] = min over q of (p - q)^2 + f[q], for f already filled (infinities allowed).
+    fn run(&mut self) {
+        let n = self.f.len();
+        self.d.clear();
+        self.v.clear();
+        self.z.clear();
+        let f = &self.f;
+        for q in 0..n {
+            if !f[q].is_finite() {
+                continue;
+            }
+            loop {
+                match self.v.last() {
+                    None => {
+                        self.v.push(q);
+                        break;
+                    }
+                    Some(&p) => {
+                        let (qf, pf) = (q as f64, p as f64);
+                        let s = ((f[q] + qf * qf) - (f[p] + pf * pf)) / (2.0 * (qf - pf));
+                        if !self.z.is_empty() && s <= self.z[self.z.len() - 1] {
+                            self.v.pop();
+                            self.z.pop();
+                        } else {
+                            self.v.push(q);
+                            self.z.push(s);
+                            break;
+                        }
+                    }
+                }
             }
         }
-        if v.is_empty() {
-            v.push(q);
+        if self.v.is_empty() {
+            self.d.resize(n, f64::INFINITY);
+            return;
+        }
+        // z[i] is where parabola v[i + 1] takes over from v[i].
+        let mut k = 0;
+        for p in 0..n {
+            while k < self.z.len() && self.z[k] < p as f64 {
+                k += 1;
+            }
+            let q = self.v[k];
+            let diff = p as f64 - q as f64;
+            self.d.push(diff * diff + f[q]);
         }
     }
-    // z[i] is where parabola v[i + 1] takes over from v[i].
-    let mut d = vec![0.0; n];
-    let mut k = 0;
-    for (p, dp) in d.iter_mut().enumerate() {
-        while k < z.len() && z[k] < p as f64 {
-            k += 1;
-        }
-        let q = v[k];
-        let diff = p as f64 - q as f64;
-        *dp = diff * diff + f[q];
+}
+
+fn distance_transform(mask: &[bool], h: usize, w: usize) -> Vec<f32> {
+    let inf = f64::INFINITY;
+    let mut g = vec![inf; h * w];
+    if w == 0 || h == 0 {
+        return vec![];
     }
-    d
+    g.par_chunks_mut(w).enumerate().for_each_init(Envelope::default, |env, (y, row)| {
+        env.f.clear();
+        env.f.extend(mask[y * w..(y + 1) * w].iter().map(|&m| if m { inf } else { 0.0 }));
+        env.run();
+        row.copy_from_slice(&env.d);
+    });
+    // Columns, a block of them at a time so that the gathers stay in cache.
+    let mut out = vec![0.0f32; h * w];
+    let block = 16;
+    let columns: Vec<Vec<f32>> = (0..w.div_ceil(block))
+        .into_par_iter()
+        .map_init(Envelope::default, |env, b| {
+            let x0 = b * block;
+            let x1 = (x0 + block).min(w);
+            let mut col = vec![0.0f32; (x1 - x0) * h];
+            for x in x0..x1 {
+                env.f.clear();
+                env.f.extend((0..h).map(|y| g[y * w + x]));
+                env.run();
+                for (y, &d) in env.d.iter().enumerate() {
+                    col[(x - x0) * h + y] = d.sqrt() as f32;
+                }
+            }
+            col
+        })
+        .collect();
+    for (b, col) in columns.iter().enumerate() {
+        let x0 = b * block;
+        let n = col.len() / h;
+        for j in 0..n {
+            for y in 0..h {
+                out[y * w + x0 + j] = col[j * h + y];
+            }
+        }
+    }
+    out
 }
 
 fn smoothstep(t: f64) -> f64 {
@@ -414,97 +500,169 @@ pub struct CameraTexture {
     pub weight: Array2<f32>,
 }
 
-/// Samples one camera into the map of `surface` (see the module documentation).
-pub fn camera_texture(
+/// The mesh stride for the z-buffer: map quads are merged until they span about two camera
+/// pixels, which keeps the rasteriser's per-triangle cost low without coarsening the depth
+/// test noticeably (depth varies smoothly over a few map pixels of a face).
+fn zbuffer_stride(surface: &Surface, projected: &[[f32; 3]]) -> usize {
+    let (h, w) = (surface.height, surface.width);
+    let mut steps = Vec::new();
+    for y in (0..h).step_by((h / 16).max(1)) {
+        for x in (0..w.saturating_sub(1)).step_by((w / 16).max(1)) {
+            let (a, b) = (projected[y * w + x], projected[y * w + x + 1]);
+            if a[2].is_finite() && b[2].is_finite() {
+                steps.push(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt());
+            }
+        }
+    }
+    if steps.is_empty() {
+        return 1;
+    }
+    steps.sort_by(|a, b| a.total_cmp(b));
+    let median = steps[steps.len() / 2] as f64;
+    ((2.0 / median.max(1e-3)).floor() as usize).clamp(1, 4)
+}
+
+/// Samples one camera into the map of `surface` (see the module documentation), writing
+/// its texture (H, W, 3) and weight (H, W).
+pub fn camera_texture_into(
     surface: &Surface,
     image: ArrayView3<u8>,
     camera: &Camera,
     settings: &TextureSettings,
-) -> Result<CameraTexture> {
+    mut texture: ArrayViewMut3<f32>,
+    mut weight: ArrayViewMut2<f32>,
+) -> Result<()> {
     let settings = settings.validated()?;
     let (ih, iw, ic) = image.dim();
     if ic != 3 {
         return Err(Error::invalid("image", format!("expected 3 colour channels, got {ic}")));
     }
-    if (iw, ih) != (camera.width, camera.height) {
+    if (iw, ih) != (camera.width, camera.height) || iw < 2 || ih < 2 {
         return Err(Error::invalid(
             "image",
             format!("is {iw}x{ih} pixels but the camera is calibrated for {}x{}", camera.width, camera.height),
         ));
     }
-    let (h, w) = surface.valid.dim();
-    // (u, v, z) of every surface point in this camera, NaN where it has none.
-    let mut projected = Array3::<f64>::from_elem((h, w, 3), f64::NAN);
-    projected.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
-        for x in 0..w {
-            let p = [surface.points[[y, x, 0]], surface.points[[y, x, 1]], surface.points[[y, x, 2]]];
-            if !p[0].is_finite() {
-                continue;
-            }
-            if let Some(q) = camera.project(p) {
-                row[[x, 0]] = q.u;
-                row[[x, 1]] = q.v;
-                row[[x, 2]] = q.z;
-            }
+    let (h, w) = (surface.height, surface.width);
+    if texture.dim() != (h, w, 3) || weight.dim() != (h, w) {
+        return Err(Error::invalid("out", format!("expected texture ({h}, {w}, 3) and weight ({h}, {w})")));
+    }
+    let owned;
+    let pixels: &[u8] = match image.as_slice() {
+        Some(s) => s,
+        None => {
+            owned = image.to_owned();
+            owned.as_slice().expect("an owned array is contiguous")
         }
-    });
-    let zbuf = zbuffer(camera, &projected, 256.0);
+    };
+    let projected = project_surface(surface, camera);
+    let stride = zbuffer_stride(surface, &projected);
+    let zbuf = zbuffer(camera, &projected, h, w, stride, 256.0);
     let lut = srgb_table();
     let eye = camera.centre();
-    let mut texture = Array3::<f32>::zeros((h, w, 3));
-    let mut angular = Array2::<f32>::zeros((h, w));
+    let eye = [eye[0] as f32, eye[1] as f32, eye[2] as f32];
     let (cw, ch) = (camera.width, camera.height);
-    texture.axis_iter_mut(Axis(0)).into_par_iter().zip(angular.axis_iter_mut(Axis(0))).enumerate().for_each(
-        |(y, (mut trow, mut arow))| {
+    let (umax, vmax) = ((cw - 1) as f32, (ch - 1) as f32);
+    let min_cos = settings.min_cos as f32;
+    let tol = settings.depth_tolerance as f32;
+    texture.fill(0.0);
+    weight.fill(0.0);
+    texture.axis_iter_mut(Axis(0)).into_par_iter().zip(weight.axis_iter_mut(Axis(0))).enumerate().for_each(
+        |(y, (mut trow, mut wrow))| {
             for x in 0..w {
-                if !surface.valid[[y, x]] {
+                let i = y * w + x;
+                if !surface.valid[i] {
                     continue;
                 }
-                let (u, v, z) = (projected[[y, x, 0]], projected[[y, x, 1]], projected[[y, x, 2]]);
-                if !(z.is_finite() && u >= 0.0 && v >= 0.0 && u <= (cw - 1) as f64 && v <= (ch - 1) as f64) {
+                let [u, v, z] = projected[i];
+                if !(z.is_finite() && u >= 0.0 && v >= 0.0 && u <= umax && v <= vmax) {
                     continue;
                 }
-                let p = [surface.points[[y, x, 0]], surface.points[[y, x, 1]], surface.points[[y, x, 2]]];
-                let view = [eye[0] - p[0], eye[1] - p[1], eye[2] - p[2]];
+                let p = surface.points[i];
+                let n = surface.normals[i];
+                let view = sub(eye, p);
                 let dist = (view[0] * view[0] + view[1] * view[1] + view[2] * view[2]).sqrt();
-                let cos = (0..3).map(|k| surface.normals[[y, x, k]] * view[k]).sum::<f64>() / dist;
-                if cos <= settings.min_cos {
+                let cos = (n[0] * view[0] + n[1] * view[1] + n[2] * view[2]) / dist;
+                if cos <= min_cos {
                     continue;
                 }
-                let u0 = (u.floor() as usize).min(cw.saturating_sub(2));
-                let v0 = (v.floor() as usize).min(ch.saturating_sub(2));
-                let u1 = (u0 + 1).min(cw - 1);
-                let v1 = (v0 + 1).min(ch - 1);
-                let nearest = [zbuf[[v0, u0]], zbuf[[v0, u1]], zbuf[[v1, u0]], zbuf[[v1, u1]]]
-                    .into_iter()
-                    .fold(f32::INFINITY, f32::min);
-                if !(nearest.is_finite() && z <= nearest as f64 + settings.depth_tolerance) {
+                let u0 = (u as usize).min(cw - 2);
+                let v0 = (v as usize).min(ch - 2);
+                let nearest = zbuf[v0 * cw + u0]
+                    .min(zbuf[v0 * cw + u0 + 1])
+                    .min(zbuf[(v0 + 1) * cw + u0])
+                    .min(zbuf[(v0 + 1) * cw + u0 + 1]);
+                if !(nearest.is_finite() && z <= nearest + tol) {
                     continue;
                 }
-                let (fu, fv) = ((u - u0 as f64) as f32, (v - v0 as f64) as f32);
+                let (fu, fv) = (u - u0 as f32, v - v0 as f32);
+                let top = (v0 * cw + u0) * 3;
+                let bottom = top + cw * 3;
                 for k in 0..3 {
-                    let s = |vv: usize, uu: usize| lut[image[[vv, uu, k]] as usize];
-                    let top = s(v0, u0) * (1.0 - fu) + s(v0, u1) * fu;
-                    let bottom = s(v1, u0) * (1.0 - fu) + s(v1, u1) * fu;
-                    trow[[x, k]] = top * (1.0 - fv) + bottom * fv;
+                    let s = |o: usize| lut[pixels[o + k] as usize];
+                    let upper = s(top) + (s(top + 3) - s(top)) * fu;
+                    let lower = s(bottom) + (s(bottom + 3) - s(bottom)) * fu;
+                    trow[[x, k]] = upper + (lower - upper) * fv;
                 }
-                let a = (cos - settings.min_cos) / (1.0 - settings.min_cos);
-                arow[x] = (a * a) as f32;
+                let a = (cos - min_cos) / (1.0 - min_cos);
+                wrow[x] = a * a;
             }
         },
     );
-    let covered = angular.mapv(|a| a > 0.0);
-    let mut weight = angular;
     if settings.edge_ramp > 0.0 {
-        let edge = distance_to_false(covered.view());
-        Zip::from(&mut weight).and(&edge).par_for_each(|wt, &d| {
-            if *wt > 0.0 {
-                // A covered pixel is at least 1 from the edge; the ramp starts at 0 there.
-                *wt *= smoothstep((d as f64 - 0.5) / settings.edge_ramp) as f32;
+        let covered: Vec<bool> = weight.iter().map(|&a| a > 0.0).collect();
+        let edge = distance_transform(&covered, h, w);
+        let ramp = settings.edge_ramp;
+        weight.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
+            for x in 0..w {
+                let wt = &mut row[x];
+                if *wt > 0.0 {
+                    // A covered pixel is at least 1 from the edge; the ramp starts at 0.5.
+                    *wt *= smoothstep((edge[y * w + x] as f64 - 0.5) / ramp) as f32;
+                }
             }
         });
     }
+    Ok(())
+}
+
+/// [`camera_texture_into`] into new arrays.
+pub fn camera_texture(surface: &Surface, image: ArrayView3<u8>, camera: &Camera, settings: &TextureSettings) -> Result<CameraTexture> {
+    let mut texture = Array3::<f32>::zeros((surface.height, surface.width, 3));
+    let mut weight = Array2::<f32>::zeros((surface.height, surface.width));
+    camera_texture_into(surface, image, camera, settings, texture.view_mut(), weight.view_mut())?;
     Ok(CameraTexture { texture, weight })
+}
+
+/// Every camera's contribution to the map of displacement `D`, written into `textures`
+/// (C, H, W, 3) and `weights` (C, H, W), cameras in parallel.
+#[allow(clippy::too_many_arguments)]
+pub fn camera_textures_into(
+    ellipsoid: &Ellipsoid,
+    grid: &Grid,
+    displacement: ArrayView2<f32>,
+    images: &[ArrayView3<u8>],
+    cameras: &[Camera],
+    settings: &TextureSettings,
+    mut textures: ArrayViewMut4<f32>,
+    mut weights: ArrayViewMut3<f32>,
+) -> Result<()> {
+    if images.len() != cameras.len() {
+        return Err(Error::invalid("images", format!("got {} images for {} cameras", images.len(), cameras.len())));
+    }
+    let (h, w) = displacement.dim();
+    if textures.dim() != (cameras.len(), h, w, 3) || weights.dim() != (cameras.len(), h, w) {
+        return Err(Error::invalid("out", format!("expected textures ({}, {h}, {w}, 3) and weights ({}, {h}, {w})", cameras.len(), cameras.len())));
+    }
+    let surf = surface(ellipsoid, grid, displacement)?;
+    let results: Vec<Result<()>> = textures
+        .axis_iter_mut(Axis(0))
+        .into_par_iter()
+        .zip(weights.axis_iter_mut(Axis(0)))
+        .zip(images.par_iter().zip(cameras.par_iter()))
+        .map(|((t, wt), (img, cam))| camera_texture_into(&surf, *img, cam, settings, t, wt))
+        .collect();
+    results.into_iter().collect()
 }
 
 /// Every camera's contribution to the map of displacement `D` (cameras in parallel).
@@ -516,14 +674,15 @@ pub fn camera_textures(
     cameras: &[Camera],
     settings: &TextureSettings,
 ) -> Result<Vec<CameraTexture>> {
-    if images.len() != cameras.len() {
-        return Err(Error::invalid(
-            "images",
-            format!("got {} images for {} cameras", images.len(), cameras.len()),
-        ));
-    }
-    let surf = surface(ellipsoid, grid, displacement)?;
-    images.par_iter().zip(cameras.par_iter()).map(|(img, cam)| camera_texture(&surf, *img, cam, settings)).collect()
+    let (h, w) = displacement.dim();
+    let mut textures = Array4::<f32>::zeros((cameras.len(), h, w, 3));
+    let mut weights = Array3::<f32>::zeros((cameras.len(), h, w));
+    camera_textures_into(ellipsoid, grid, displacement, images, cameras, settings, textures.view_mut(), weights.view_mut())?;
+    Ok(textures
+        .outer_iter()
+        .zip(weights.outer_iter())
+        .map(|(t, w)| CameraTexture { texture: t.to_owned(), weight: w.to_owned() })
+        .collect())
 }
 
 #[cfg(test)]
@@ -697,5 +856,40 @@ mod tests {
         let first = covered[0];
         assert!(b[0].weight[[24, first]] < 0.05 * a[0].weight[[24, first]].max(1e-6) + 1e-6);
         assert_eq!(b[0].weight[[24, 32]], a[0].weight[[24, 32]]);
+    }
+}
+
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+    use crate::ellipsoid::Extent;
+    use std::time::Instant;
+
+    /// `cargo test --release timing -- --ignored --nocapture`: where a camera's time goes.
+    #[test]
+    #[ignore]
+    fn stage_timings() {
+        let e = Ellipsoid::new([0.0, 10.0, 0.0], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [78.0, 105.0, 95.0]).unwrap();
+        let g = Grid::new(Extent::new(-1.65, 1.65, -1.1, 1.0).unwrap(), 512, 512).unwrap();
+        let d = Array2::from_elem((512, 512), 95.0f32);
+        let r = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]];
+        let cam = Camera::new([[1300.0, 0.0, 360.0], [0.0, 1300.0, 288.0], [0.0, 0.0, 1.0]], [-0.1, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], r, [0.0, 0.0, 560.0], 720, 576).unwrap();
+        let image = Array3::<u8>::from_elem((576, 720, 3), 120);
+        for _ in 0..3 {
+            let t = Instant::now();
+            let s = surface(&e, &g, d.view()).unwrap();
+            let t0 = t.elapsed();
+            let p = project_surface(&s, &cam);
+            let t1 = t.elapsed();
+            let stride = zbuffer_stride(&s, &p);
+            let _z = zbuffer(&cam, &p, 512, 512, stride, 256.0);
+            let t2 = t.elapsed();
+            let _ = camera_texture(&s, image.view(), &cam, &TextureSettings::default()).unwrap();
+            let t3 = t.elapsed();
+            let _ = distance_transform(&s.valid, 512, 512);
+            let t4 = t.elapsed();
+            eprintln!("surface {t0:?} project {:?} zbuffer(stride {stride}) {:?} camera {:?} edt {:?}", t1 - t0, t2 - t1, t3 - t2, t4 - t3);
+        }
     }
 }

@@ -327,8 +327,6 @@ def build_video(
     >>> len(video), video.shape                                   # doctest: +SKIP
     (10, (512, 512))
     """
-    from . import Video3D
-
     started = _time.perf_counter()
     cap = capture if isinstance(capture, RawCapture) else RawCapture(capture)
     cameras = cap.cameras
@@ -384,6 +382,8 @@ def build_video(
             first = None
     if not good:
         raise FormatError(f"{cap.path}: no usable frame to build")
+
+    from . import Video3D
 
     target = Path(out)
     existed = target.exists()
