@@ -170,7 +170,7 @@ def test_corrupt_png_is_a_format_error(capture: Path) -> None:
 
 def test_calibration_that_does_not_match_the_images(capture: Path) -> None:
     rig = json.loads((capture / "rig.json").read_text())
-    rig["units"][1]["colour"]["size"] = [720, 576]
+    rig["units"][1]["colour"]["size"] = [576, 720]
     (capture / "rig.json").write_text(json.dumps(rig))
     cap = RawCapture(capture)
     with pytest.raises(FormatError, match="calibration does not match"):

@@ -108,8 +108,8 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     return R, -R @ eye
 
 
-def rig_cameras(size: tuple[int, int] = (360, 288), angle_deg: float = 40.0) -> list[Camera]:
-    w, h = size
+def rig_cameras(size: tuple[int, int] = (288, 360), angle_deg: float = 40.0) -> list[Camera]:
+    h, w = size
     f = 1.9 * w
     cams = []
     dists = [[-0.12, 0.05, 0.001, -0.0015, 0.0], [0.0] * 5, [-0.08, 0.02, -0.001, 0.001, 0.01]]
@@ -127,11 +127,15 @@ RESPONSES = [((1.22, 1.10, 0.86), (0.015, -0.01, 0.03)), ((1.0, 1.0, 1.0), (0.0,
 
 
 def render(mesh: trimesh.Trimesh, cam: Camera, response: tuple[tuple[float, ...], tuple[float, ...]], noise: float, rng: np.random.Generator) -> np.ndarray:
-    w, h = cam.size
+    h, w = cam.size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pix = np.stack([u.ravel(), v.ravel()], -1)[:, None, :]
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-    norm = cv2.undistortPoints(pix, cam.K, cam.dist[:5], None, None, None, criteria).reshape(-1, 2)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4
+        norm = cv2.undistortPointsIter(pix, cam.K, cam.dist[:5], None, None, criteria)
+    else:  # OpenCV 5 folded the iteration criteria into undistortPoints
+        norm = cv2.undistortPoints(pix, cam.K, cam.dist[:5], None, None, None, criteria)
+    norm = norm.reshape(-1, 2)
     rays_cam = np.concatenate([norm, np.ones((len(norm), 1))], 1)
     rays = rays_cam @ cam.R  # R^T applied to each row
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
@@ -208,7 +212,7 @@ def test_projection_matches_cv2_project_points() -> None:
         # cv2.projectPoints ignores K's skew term, so the comparison uses none (skew is
         # checked on its own below).
         K = np.array([[900 + trial, 0.0, 355.0], [0, 905.0, 290.0], [0, 0, 1]])
-        cam = Camera(K, dist, R, t, (720, 576))
+        cam = Camera(K, dist, R, t, (576, 720))
         pts = rng.uniform(-120, 120, (500, 3))
         ours = cam.project(pts)
         ref, _ = cv2.projectPoints(pts, rvec, t, K, dist)
@@ -220,7 +224,7 @@ def test_projection_matches_cv2_project_points() -> None:
 
 def test_skew_is_applied_as_k_says() -> None:
     K = np.array([[800.0, 2.5, 320], [0, 810, 240], [0, 0, 1]])
-    cam = Camera(K, [], np.eye(3), [0, 0, 500], (640, 480))
+    cam = Camera(K, [], np.eye(3), [0, 0, 500], (480, 640))
     p = np.array([[30.0, -20.0, 0.0]])
     x = K @ (p[0] + [0, 0, 500]) / 500
     np.testing.assert_allclose(cam.project(p)[0, :2], x[:2], atol=1e-9)
@@ -255,7 +259,7 @@ def test_visibility_agrees_with_ray_casting(scene: Scene, projected: tuple[np.nd
         truth = truly_visible(scene, cam)
         cos = facing_cos(scene, cam)
         proj = cam.project(scene.points.reshape(-1, 3)).reshape(*scene.shape, 3)
-        w, h = cam.size
+        h, w = cam.size
         inside = (proj[..., 0] >= 2) & (proj[..., 0] <= w - 3) & (proj[..., 1] >= 2) & (proj[..., 1] <= h - 3)
         # Nothing accepted is hidden from the camera or faces away from it.
         wrong = seen & ~(truth & (cos > 0))
@@ -307,7 +311,7 @@ def test_centre_camera_samples_the_true_colour(scene: Scene, projected: tuple[np
 def test_texture_is_linear_rgb_of_the_image() -> None:
     e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [90, 90, 90], extent=(-40, 40, -30, 30))
     D = np.full((12, 16), 90, np.float32)
-    cam = Camera(np.array([[700, 0, 99.5], [0, 700, 79.5], [0, 0, 1]]), [], np.diag([1.0, -1, -1]), [0, 0, 500], (200, 160))
+    cam = Camera(np.array([[700, 0, 99.5], [0, 700, 79.5], [0, 0, 1]]), [], np.diag([1.0, -1, -1]), [0, 0, 500], (160, 200))
     values = np.arange(256, dtype=np.uint8)
     for v in (0, 1, 10, 128, 200, 255):
         img = np.empty((160, 200, 3), np.uint8)
@@ -324,7 +328,7 @@ def test_sampling_is_bilinear_like_cv2_remap() -> None:
     e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [90, 90, 90], extent=(-30, 30, -25, 25))
     rng = np.random.default_rng(1)
     img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
-    cam = Camera(np.array([[300, 0, 79.5], [0, 300, 59.5], [0, 0, 1]]), [0.05, -0.01, 0, 0, 0], np.diag([1.0, -1, -1]), [0, 0, 400], (160, 120))
+    cam = Camera(np.array([[300, 0, 79.5], [0, 300, 59.5], [0, 0, 1]]), [0.05, -0.01, 0, 0, 0], np.diag([1.0, -1, -1]), [0, 0, 400], (120, 160))
     D = np.full((30, 40), 100, np.float32)
     tex, w = project_texture(D, [img], [cam], ellipsoid=e, edge_ramp=0)
     rays = e.rays((30, 40)).astype(np.float64)
@@ -334,9 +338,13 @@ def test_sampling_is_bilinear_like_cv2_remap() -> None:
     ref = cv2.remap(lin, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     seen = w[0] > 0
     assert seen.mean() > 0.5
-    # cv2.remap quantises the fractional position to 1/32 pixel.
-    assert np.abs(tex[0][seen] - ref[seen]).max() < 0.02
-    assert np.abs(tex[0][seen] - ref[seen]).mean() < 0.003
+    # cv2.remap quantises the fractional position to 1/32 pixel: on this noise image (steps
+    # up to 1 between pixels) that is up to 1/32 off.
+    assert np.abs(tex[0][seen] - ref[seen]).max() < 1 / 32 + 1e-3
+    assert np.abs(tex[0][seen] - ref[seen]).mean() < 0.006
+    # scipy's exact bilinear interpolation agrees to float precision.
+    exact = np.stack([ndimage.map_coordinates(lin[..., k], [uv[..., 1], uv[..., 0]], order=1) for k in range(3)], -1)
+    assert np.abs(tex[0][seen] - exact[seen]).max() < 1e-4
 
 
 # ----------------------------------------------------------------------------------------

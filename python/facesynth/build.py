@@ -100,7 +100,7 @@ def project_texture(
     >>> e = Ellipsoid([0, 0, 0], np.eye(3), [90, 90, 90], extent=(-60, 60, -45, 45))
     >>> D = np.full((24, 32), 90, np.float32)
     >>> cam = Camera(K=[[600, 0, 160], [0, 600, 120], [0, 0, 1]], dist=[0, 0, 0, 0, 0],
-    ...              R=np.diag([1.0, -1, -1]), t=[0, 0, 500], size=(320, 240))
+    ...              R=np.diag([1.0, -1, -1]), t=[0, 0, 500], size=(240, 320))
     >>> img = np.full((240, 320, 3), 188, np.uint8)
     >>> tex, w = project_texture(D, [img], [cam], ellipsoid=e)
     >>> tex.shape, w.shape, round(float(tex[0, 12, 16, 0]), 3)
@@ -119,10 +119,10 @@ def project_texture(
         a = np.asarray(img)
         if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
             raise ValueError(f"images[{k}]: expected a uint8 array of shape (h, w, 3), got {a.dtype} {a.shape}")
-        if (a.shape[1], a.shape[0]) != cam.size:
+        if a.shape[:2] != cam.size:
             raise ValueError(
-                f"images[{k}]: is {a.shape[1]}x{a.shape[0]} pixels but cameras[{k}] is calibrated for "
-                f"{cam.size[0]}x{cam.size[1]}"
+                f"images[{k}]: is {a.shape[1]}x{a.shape[0]} pixels (W x H) but cameras[{k}] is calibrated for "
+                f"{cam.size[1]}x{cam.size[0]}"
             )
         imgs.append(a)
     ramp = max(4.0, d.shape[1] / 32.0) if edge_ramp is None else float(edge_ramp)
@@ -179,16 +179,19 @@ class BuiltFrame(NamedTuple):
 def fuse_unit_maps(
     frame: CaptureFrame, *, ellipsoid: Ellipsoid, shape: tuple[int, int]
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """The fused displacement and confidence of one frame's unit surfaces (equation 1)."""
-    from . import displacement_map, fuse_maps
-
-    ds, ws = [], []
-    for s in frame.surfaces:
-        d, w = displacement_map(s.to_trimesh(), ellipsoid=ellipsoid, shape=shape, confidence=s.confidence)
-        ds.append(d)
-        ws.append(w)
-    d, w = fuse_maps(ds, ws)
-    return np.asarray(d, dtype=np.float32), np.asarray(w, dtype=np.float32)
+    """The fused displacement and confidence of one frame's unit surfaces (equation 1):
+    each surface rasterised into its own map with its per-vertex confidence
+    (:func:`facesynth.displacement_map`), then the maps fused (:func:`facesynth.fuse_maps`)."""
+    h, w = shape
+    ds = np.full((len(frame.surfaces), h, w), np.nan, dtype=np.float32)
+    ws = np.zeros((len(frame.surfaces), h, w), dtype=np.float32)
+    packed, extent = ellipsoid.packed(), ellipsoid.extent_radians
+    for k, s in enumerate(frame.surfaces):
+        if len(s.faces) == 0:
+            continue  # a unit that measured nothing contributes nothing
+        ds[k], ws[k] = _core.displacement_map_mesh(packed, extent, (h, w), s.vertices, s.faces, s.confidence)
+    d, c = _core.fuse_maps(ds, ws)
+    return d, c
 
 
 def build_frame(
@@ -241,10 +244,13 @@ def fit_capture_ellipsoid(frame: CaptureFrame, cameras: Sequence[Camera], *, cen
     points = np.concatenate([s.vertices for s in frame.surfaces if len(s.vertices)])
     if len(points) < 10:
         raise FormatError(f"frame {frame.number}: too few measured points ({len(points)}) to fit an ellipsoid")
+    weights = np.concatenate([s.confidence for s in frame.surfaces if len(s.vertices)])
     cam = cameras[centre]
-    forward = -cam.axis
-    up = -cam.R[1]
-    return Ellipsoid.fit(points, forward=forward, up=up)  # type: ignore[attr-defined, no-any-return]
+    out_of_face = -cam.axis  # the face looks at the central camera...
+    up = -cam.R[1]  # ...upright in its image (image rows run down)
+    left = np.cross(up, out_of_face)
+    orientation = np.stack([left, up, out_of_face])
+    return Ellipsoid.fit(points, weights=weights, orientation=orientation)  # type: ignore[attr-defined, no-any-return]
 
 
 def _settings_dict(settings: BuildSettings) -> dict[str, Any]:

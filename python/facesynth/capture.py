@@ -13,7 +13,8 @@ Layout::
 
 Calibration follows OpenCV: ``x_cam = R x_rig + t`` in mm, ``K`` the 3x3 intrinsics, ``dist``
 OpenCV's distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]) and ``size`` the image
-``[width, height]`` in pixels. ``K`` in ``unitK`` is the unit's position in ``units``.
+``[height, width]`` in pixels (as numpy's ``image.shape[:2]``; note that OpenCV's own size
+objects are (width, height)). ``K`` in ``unitK`` is the unit's position in ``units``.
 
 Every problem is reported with the file it concerns: a missing file raises
 :class:`FileNotFoundError`, a file that is there but wrong (corrupt PLY or PNG, calibration
@@ -69,7 +70,7 @@ class Camera:
     t : array_like, shape (3,)
         Translation in mm.
     size : tuple of 2 ints
-        Image (width, height) in pixels, as OpenCV gives sizes.
+        Image (height, width) in pixels, as ``image.shape[:2]`` (and rig.json) give it.
 
     Raises
     ------
@@ -80,7 +81,7 @@ class Camera:
     Examples
     --------
     >>> cam = Camera(K=[[800, 0, 320], [0, 800, 240], [0, 0, 1]], dist=[0, 0, 0, 0, 0],
-    ...              R=np.eye(3), t=[0, 0, 500], size=(640, 480))
+    ...              R=np.eye(3), t=[0, 0, 500], size=(480, 640))
     >>> cam.project([[10.0, 0.0, 0.0]]).round(3).tolist()
     [[336.0, 240.0, 500.0]]
     """
@@ -114,15 +115,15 @@ class Camera:
         full = np.zeros(8)
         full[: d.size] = d
         try:
-            w, h = (int(v) for v in self.size)
+            h, w = (int(v) for v in self.size)
         except (TypeError, ValueError):
-            raise ValueError(f"size: expected (width, height), got {self.size!r}") from None
+            raise ValueError(f"size: expected (height, width), got {self.size!r}") from None
         if w < 2 or h < 2:
-            raise ValueError(f"size: expected positive (width, height), got {(w, h)}")
+            raise ValueError(f"size: expected (height, width) of at least 2 pixels each, got {(h, w)}")
         for name, value in (("K", K), ("R", R), ("t", t), ("dist", full)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
-        object.__setattr__(self, "size", (w, h))
+        object.__setattr__(self, "size", (h, w))
 
     @classmethod
     def from_dict(cls, data: Any, *, where: str = "camera", name: str = "") -> Camera:
@@ -154,7 +155,7 @@ class Camera:
             or len(size) != 2
             or not all(isinstance(v, int) and not isinstance(v, bool) for v in size)
         ):
-            raise FormatError(f"{where}.size: expected [width, height] integers, got {size!r}")
+            raise FormatError(f"{where}.size: expected [height, width] integers, got {size!r}")
         try:
             return cls(K, dist[:8], R, t, (size[0], size[1]), name)
         except ValueError as err:
@@ -322,7 +323,7 @@ class RawCapture:
     >>> import tempfile, json, pathlib
     >>> root = pathlib.Path(tempfile.mkdtemp())
     >>> cam = {"K": [[800, 0, 360], [0, 800, 288], [0, 0, 1]], "dist": [0, 0, 0, 0, 0],
-    ...        "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 600], "size": [720, 576]}
+    ...        "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 600], "size": [576, 720]}
     >>> _ = (root / "rig.json").write_text(json.dumps({"fps": 25, "units": [{"name": "c", "colour": cam}]}))
     >>> (root / "frames" / "000000").mkdir(parents=True)
     >>> cap = RawCapture(root)
@@ -462,7 +463,7 @@ class RawCapture:
         """
         path = self._existing(self.image_path(i, k), f"unit {k}'s colour image of frame {i}")
         image = read_image(path)
-        self._check_size(path, (image.shape[1], image.shape[0]), k)
+        self._check_size(path, image.shape[:2], k)
         return image
 
     def load_frame(self, i: int, *, digests: bool = False) -> CaptureFrame:
@@ -495,19 +496,19 @@ class RawCapture:
             ply_bytes, png_bytes = ply.read_bytes(), png.read_bytes()
             surfaces.append(_parse_surface(ply, ply_bytes))
             image = _parse_image(png, png_bytes)
-            self._check_size(png, (image.shape[1], image.shape[0]), k)
+            self._check_size(png, image.shape[:2], k)
             images.append(image)
             if digests:
                 sums[ply.name] = "sha256:" + hashlib.sha256(ply_bytes).hexdigest()
                 sums[png.name] = "sha256:" + hashlib.sha256(png_bytes).hexdigest()
         return CaptureFrame(int(i), surfaces, images, sums)
 
-    def _check_size(self, path: Path, size: tuple[int, int], k: int) -> None:
+    def _check_size(self, path: Path, size: tuple[int, ...], k: int) -> None:
         expected = self._rig.units[k].colour.size
         if tuple(size) != expected:
             raise FormatError(
-                f"{path}: image is {size[0]}x{size[1]} pixels but rig.json calibrates unit {k} "
-                f"({self._rig.units[k].name!r}) for {expected[0]}x{expected[1]}: calibration does not match the images"
+                f"{path}: image is {size[1]}x{size[0]} pixels (W x H) but rig.json calibrates unit {k} "
+                f"({self._rig.units[k].name!r}) for {expected[1]}x{expected[0]}: calibration does not match the images"
             )
 
     def frame_problems(self, i: int) -> list[str]:
@@ -757,7 +758,7 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def _png_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the IHDR chunk, checking the signature, the chunk's CRC and
+    """(height, width) from the IHDR chunk, checking the signature, the chunk's CRC and
     that the image is 8-bit RGB or RGBA."""
     with open(path, "rb") as f:
         head = f.read(33)
@@ -773,7 +774,7 @@ def _png_size(path: Path) -> tuple[int, int]:
     width, height, depth, colour = struct.unpack(">IIBB", body[:10])
     if depth != 8 or colour not in (2, 6):
         raise FormatError(f"{path}: expected an 8-bit RGB PNG, got bit depth {depth}, colour type {colour}")
-    return int(width), int(height)
+    return int(height), int(width)
 
 
 def read_image(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
