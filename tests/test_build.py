@@ -14,6 +14,7 @@ import shutil
 from pathlib import Path
 
 import cv2
+from scipy import ndimage
 import numpy as np
 import pytest
 
@@ -202,3 +203,226 @@ def test_bad_rig_json_names_the_key(capture: Path, edit: object, message: str) -
 def test_not_a_capture() -> None:
     with pytest.raises(FileNotFoundError, match="no such capture folder"):
         RawCapture("/nonexistent/capture")
+
+
+def test_skip_bad_frames_logs_and_keeps_timing(capture: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from test_texture import HEAD
+
+    path = capture / "frames/000001/unit0.png"
+    path.write_bytes(path.read_bytes()[:500])
+    out = capture.parent / "video"
+    with pytest.raises(FormatError, match=r"000001.*unit0\.png"):
+        facesynth.build_video(capture, out, ellipsoid=HEAD, shape=(64, 64))
+    assert not out.exists()
+    with caplog.at_level(logging.WARNING, logger="facesynth.build"):
+        video = facesynth.build_video(capture, out, ellipsoid=HEAD, shape=(64, 64), skip_bad_frames=True, workers=2)
+    assert any("skipping frame 1" in r.getMessage() and "unit0.png" in r.getMessage() for r in caplog.records)
+    assert len(video) == 2
+    np.testing.assert_allclose(video.times, [0.0, 2 / 25])  # the capture's timing is kept
+    build = video.provenance[-1]
+    assert build["stage"] == "build" and [s["frame"] for s in build["skipped"]] == [1]
+    assert [f["source"] for f in build["frames"]] == ["frames/000000", "frames/000002"]
+
+
+def test_cli_builds_and_reports_errors(capture: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from facesynth.cli import main
+
+    out = capture.parent / "cli-video"
+    (capture / "frames/000002/unit1.ply").unlink()
+    assert main(["build", str(capture), str(out), "--resolution", "48", "64"]) == 2
+    err = capsys.readouterr().err
+    assert "facesynth build: error:" in err and "unit1.ply" in err
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------------------
+# Against the virtual rig's truth
+
+FRAMES = 5
+
+
+@pytest.fixture(scope="session")
+def rig_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from facesynth.rig import simulate
+
+    out = tmp_path_factory.mktemp("rig") / "capture"
+    simulate(out, seed=3, frames=FRAMES, text="she put the red book", map_shape=(256, 256), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def built(rig_capture: Path, tmp_path_factory: pytest.TempPathFactory) -> facesynth.Video3D:
+    return facesynth.build_video(rig_capture, tmp_path_factory.mktemp("built") / "video", workers=2)
+
+
+@pytest.fixture(scope="session")
+def truth(rig_capture: Path):  # type: ignore[no-untyped-def]
+    from facesynth.rig import CaptureTruth
+
+    return CaptureTruth(rig_capture)
+
+
+def _built_mesh(video: facesynth.Video3D, i: int):  # type: ignore[no-untyped-def]
+    import trimesh
+
+    e = video.ellipsoid
+    v, f, *_ = facesynth._core.map_to_mesh_arrays(e.packed(), e.extent_radians, video.displacement(i), video.confidence(i))
+    return trimesh.Trimesh(v, f, process=False)
+
+
+def _face(tm) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """True-mesh vertices of the face: skin within the frontal box of the person's neutral
+    (lon, lat) material coordinates (ear to ear is wider than any unit sees well)."""
+    lon, lat = np.degrees(tm.material[:, 0]), np.degrees(tm.material[:, 1])
+    return np.asarray((tm.layer == 0) & (np.abs(lon) < 55) & (lat > -45) & (lat < 35))
+
+
+def test_built_shape_matches_the_true_surface(built: facesynth.Video3D, truth) -> None:  # type: ignore[no-untyped-def]
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    for i in (0, FRAMES - 1):
+        tm = truth.mesh(i)  # the true surface of frame i, in the rig frame
+        true = trimesh.Trimesh(tm.vertices, tm.faces, process=False)
+        face_tri = _face(tm)[tm.faces].all(1)
+        mesh = _built_mesh(built, i)
+        sample = rng.choice(len(mesh.vertices), size=min(25000, len(mesh.vertices)), replace=False)
+        _, dist, tri = trimesh.proximity.closest_point(true, mesh.vertices[sample])
+        d = dist[face_tri[tri]]
+        assert len(d) > 5000
+        assert np.median(d) <= 0.2, (i, np.median(d))
+        assert np.percentile(d, 95) <= 0.6, (i, np.percentile(d, 95))
+        # Coverage: the share of the true face's area that the built surface reaches.
+        faces = np.nonzero(face_tri)[0]
+        pick = rng.choice(faces, size=min(20000, len(faces)), replace=False)
+        _, gap, _ = trimesh.proximity.closest_point(mesh, true.triangles_center[pick])
+        area = true.area_faces[pick]
+        assert area[gap < 1.0].sum() / area.sum() >= 0.97
+
+
+def _truth_texture_at(built: facesynth.Video3D, truth, i: int) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    """The true texture and face mask at every built pixel: its point moved by the true pose
+    into the reference frame, looked up in the truth maps (bilinear)."""
+    from facesynth.rig import truth_maps
+    from scipy import ndimage
+
+    e = built.ellipsoid
+    D = built.displacement(i)
+    pts = e.centre + D[..., None].astype(np.float64) * e.rays(built.shape)
+    P = truth.poses[i]
+    ref = pts.reshape(-1, 3) @ P[:3, :3].T + P[:3, 3]
+    tv = truth.video
+    ok = np.isfinite(ref[:, 0])
+    col_row = np.full((len(ref), 3), np.nan)
+    col_row[ok] = tv.ellipsoid.project(ref[ok], tv.shape)
+    coords = [col_row[:, 1].reshape(D.shape), col_row[:, 0].reshape(D.shape)]
+    true_tex = tv.texture(i)
+    sampled = np.stack([ndimage.map_coordinates(true_tex[..., k], np.nan_to_num(coords, nan=-1), order=1, cval=np.nan) for k in range(3)], -1)
+    layers = truth_maps(truth.person, truth.states[i], tv.ellipsoid, tv.shape).layer
+    layer = ndimage.map_coordinates(layers, np.nan_to_num(coords, nan=-1), order=0, cval=255)
+    h, w = tv.shape
+    lon0, lon1, lat0, lat1 = tv.ellipsoid.extent
+    lon = lon0 + (coords[1] + 0.5) * (lon1 - lon0) / w
+    lat = lat1 - (coords[0] + 0.5) * (lat1 - lat0) / h
+    face = (layer == 0) & (np.abs(lon) < 55) & (lat > -45) & (lat < 35) & np.isfinite(sampled[..., 0])
+    # Stay off the edges of the skin (lip and lid cuts, where one pixel may see two layers).
+    face = ndimage.binary_erosion(face, iterations=2)
+    return sampled, face
+
+
+def test_built_texture_matches_the_true_texture(built: facesynth.Video3D, truth) -> None:  # type: ignore[no-untyped-def]
+    for i in (0, FRAMES - 1):
+        true_tex, face = _truth_texture_at(built, truth, i)
+        tex = built.texture(i)
+        face &= np.isfinite(tex[..., 0])
+        assert face.sum() > 20000
+        a, t = tex[face].astype(np.float64), true_tex[face].astype(np.float64)
+        # The reference camera's own response is not observable from the capture (no colour
+        # chart): match it by one global gain and offset per channel, then compare.
+        aligned = np.empty_like(a)
+        for k in range(3):
+            A = np.stack([a[:, k], np.ones(len(a))], 1)
+            aligned[:, k] = A @ np.linalg.lstsq(A, t[:, k], rcond=None)[0]
+        psnr = 10 * np.log10(1 / np.mean((aligned - t) ** 2))
+        assert psnr >= 32, (i, psnr)
+
+
+def _local_mean(t: np.ndarray, m: np.ndarray, sigma: float = 4.0) -> np.ndarray:
+    num = cv2.GaussianBlur(t * m[..., None], (0, 0), sigma)
+    den = cv2.GaussianBlur(m, (0, 0), sigma)
+    return num / np.maximum(den, 1e-6)[..., None]
+
+
+def test_colour_correction_brings_cameras_together(rig_capture: Path, built: facesynth.Video3D) -> None:
+    from facesynth.build import BuildSettings, build_frame, central_camera
+    from facesynth.colour import apply_colour_response, overlap_mask
+
+    cap = RawCapture(rig_capture)
+    centre = central_camera(cap.cameras)
+    frame = build_frame(cap.load_frame(0), cap.cameras, ellipsoid=built.ellipsoid, settings=BuildSettings(centre=centre))
+    corrected = apply_colour_response(frame.textures, frame.response)
+    for side in range(3):
+        if side == centre:
+            continue
+        both = overlap_mask(frame.weights[side], frame.weights[centre])
+        inner = cv2.erode(both.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        m = both.astype(np.float32)
+        # The colour response is compared on local means (sigma 4 px): per-pixel sensor noise
+        # is not a difference of response and no correction can remove it.
+        before = np.abs(_local_mean(frame.textures[side], m) - _local_mean(frame.textures[centre], m))[inner].mean()
+        after = np.abs(_local_mean(corrected[side], m) - _local_mean(corrected[centre], m))[inner].mean()
+        assert after * 5 <= before, (side, before, after)
+    # What the build wrote is this correction (provenance).
+    record = built.provenance[-1]["frames"][0]
+    np.testing.assert_allclose(record["colour_gain"], frame.response.gain, atol=1e-5)
+
+
+def test_no_seams_between_cameras(rig_capture: Path, built: facesynth.Video3D) -> None:
+    from facesynth.build import BuildSettings, build_frame, central_camera
+
+    cap = RawCapture(rig_capture)
+    centre = central_camera(cap.cameras)
+    frame = build_frame(cap.load_frame(0), cap.cameras, ellipsoid=built.ellipsoid, settings=BuildSettings(centre=centre))
+    tex = cv2.GaussianBlur(np.nan_to_num(frame.texture), (0, 0), 1.0)  # below the sensor noise
+    grad = np.linalg.norm(np.diff(tex, axis=1), axis=-1)
+    for side in range(3):
+        if side == centre:
+            continue
+        cover = frame.weights[side] > 0
+        # Where the side camera's coverage starts or ends inside what the centre camera sees.
+        edge = (cover[:, 1:] != cover[:, :-1]) & (frame.weights[centre][:, 1:] > 0.2) & (frame.weights[centre][:, :-1] > 0.2)
+        assert edge.sum() > 50
+        ring = (ndimage.binary_dilation(edge, iterations=8) & ~ndimage.binary_dilation(edge, iterations=3))
+        assert grad[edge].mean() <= 1.1 * grad[ring].mean(), (side, grad[edge].mean(), grad[ring].mean())
+
+
+def test_built_video_opens_in_opencv_and_trimesh(built: facesynth.Video3D, rig_capture: Path, tmp_path: Path) -> None:
+    import trimesh
+
+    assert len(built) == FRAMES and built.shape == (512, 512)
+    path = built.frame_path(2)
+    if cv2.haveImageReader(str(path)):  # OpenCV built with OpenEXR
+        bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(bgr[..., ::-1], built.texture(2))
+    mesh = _built_mesh(built, 2)
+    mesh.export(tmp_path / "frame2.ply")
+    loaded = trimesh.load(tmp_path / "frame2.ply", process=False)
+    assert len(loaded.faces) == len(mesh.faces) > 100000
+    assert 100 < mesh.extents.min() and mesh.extents.max() < 400  # a head, in mm
+    # audio and transcript came along
+    assert built.audio is not None and built.transcript == "she put the red book"
+
+
+def test_provenance_records_inputs_settings_and_version(built: facesynth.Video3D, rig_capture: Path) -> None:
+    entry = built.provenance[-1]
+    assert entry["stage"] == "build" and entry["facesynth_version"] == facesynth.__version__
+    assert entry["inputs"]["capture"] == str(rig_capture.resolve())
+    assert entry["settings"]["shape"] == [512, 512] and entry["settings"]["centre_unit"] == "unit1"
+    assert entry["ellipsoid_source"].startswith("fitted")
+    for record in entry["frames"]:
+        folder = rig_capture / record["source"]
+        for name, digest in record["files"].items():
+            assert digest == "sha256:" + hashlib.sha256((folder / name).read_bytes()).hexdigest()
+        assert 0.3 < record["coverage"] < 1 and record["coloured"] > 0.95
+    meta = json.loads((built.path / "meta.json").read_text())
+    assert meta["frames"][1]["time"] == pytest.approx(1 / 25)
