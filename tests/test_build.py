@@ -243,6 +243,8 @@ FRAMES = 5
 
 @pytest.fixture(scope="session")
 def rig_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # The rig's capture half (issue 3) lands on main separately from this one.
+    pytest.importorskip("facesynth.rig.simulate", reason="the virtual rig's capture (facesynth.rig.simulate) is not merged yet")
     from facesynth.rig import simulate
 
     out = tmp_path_factory.mktemp("rig") / "capture"
@@ -272,9 +274,18 @@ def _built_mesh(video: facesynth.Video3D, i: int):  # type: ignore[no-untyped-de
 
 def _face(tm) -> np.ndarray:  # type: ignore[no-untyped-def]
     """True-mesh vertices of the face: skin within the frontal box of the person's neutral
-    (lon, lat) material coordinates (ear to ear is wider than any unit sees well)."""
+    (lon, lat) material coordinates (ear to ear is wider than any unit sees well), and at
+    least 2 mm from the eyeballs, teeth and mouth cavity, which active stereo cannot measure
+    (glossy or dark) and whose edge its matching window blurs."""
+    from scipy.spatial import cKDTree
+
     lon, lat = np.degrees(tm.material[:, 0]), np.degrees(tm.material[:, 1])
-    return np.asarray((tm.layer == 0) & (np.abs(lon) < 55) & (lat > -45) & (lat < 35))
+    face = (tm.layer == 0) & (np.abs(lon) < 55) & (lat > -45) & (lat < 35)
+    other = tm.vertices[tm.layer != 0]
+    if len(other):
+        near, _ = cKDTree(other).query(tm.vertices[face], distance_upper_bound=2.0)
+        face[np.nonzero(face)[0][np.isfinite(near)]] = False
+    return np.asarray(face)
 
 
 def test_built_shape_matches_the_true_surface(built: facesynth.Video3D, truth) -> None:  # type: ignore[no-untyped-def]
