@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import os
+
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # before cv2 is imported
 import statistics
 import tempfile
 import time
@@ -82,9 +84,10 @@ def reference_texture(D, images, cameras, ellipsoid, *, tol=3.0, min_cos=0.15, r
         rvec, _ = cv2.Rodrigues(cam.R)
         ok = valid.ravel()
         uv = np.full((flat.shape[0], 2), -1.0, np.float32)
-        uv[ok] = cv2.projectPoints(flat[ok], rvec, cam.t, cam.K, cam.dist).reshape(-1, 2)
+        uv[ok] = cv2.projectPoints(flat[ok], rvec, cam.t, cam.K, cam.dist)[0].reshape(-1, 2)
         z = np.full(flat.shape[0], np.inf, np.float32)
         z[ok] = (flat[ok] @ cam.R.T + cam.t)[:, 2]
+        uv = np.nan_to_num(uv, nan=-1.0)
         ui, vi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
         inside = ok & (ui >= 0) & (vi >= 0) & (ui < w) & (vi < h)
         zbuf = np.full(h * w, np.inf, np.float32)
@@ -170,7 +173,9 @@ def main() -> None:
     t_write, _ = timed(lambda: video.write_frame(0, built.displacement, built.confidence, built.texture), args.repeat)
 
     def cv2_write() -> None:
-        cv2.imwrite(str(Path(tmp.name) / "ref.exr"), np.dstack([built.texture[..., ::-1], built.confidence, np.nan_to_num(built.displacement)]))
+        d = np.nan_to_num(built.displacement)
+        cv2.imwrite(str(Path(tmp.name) / "ref_rgb.exr"), np.ascontiguousarray(built.texture[..., ::-1]))
+        cv2.imwrite(str(Path(tmp.name) / "ref_dw.exr"), np.dstack([d, built.confidence, np.zeros_like(d)]))
 
     t_write_ref, _ = timed(cv2_write, args.repeat)
     rows.append(("write frame (EXR)", t_write, t_write_ref, "cv2.imwrite EXR"))

@@ -760,7 +760,7 @@ mod tests {
         for &(h, w) in &[(1, 1), (7, 13), (20, 9), (32, 32)] {
             let mask = Array2::from_shape_fn((h, w), |_| {
                 seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                (seed >> 33) % 7 != 0
+                !(seed >> 33).is_multiple_of(7)
             });
             let fast = distance_to_false(mask.view());
             let slow = brute_distance(&mask);
