@@ -458,7 +458,7 @@ def _build_frames(
     bar = None
     report: Callable[[int, int], None] | None = progress if callable(progress) else None
     if progress is True:
-        from tqdm.auto import tqdm
+        from tqdm.auto import tqdm  # type: ignore[import-untyped]
 
         bar = tqdm(total=len(numbers), desc="build", unit="frame")
     records: list[dict[str, Any]] = []
