@@ -76,6 +76,23 @@ def exr_info(path: str | _os.PathLike[str]) -> dict[str, _Any]: ...
 def write_png(path: str | _os.PathLike[str], image: NDArray[np.uint8] | NDArray[np.uint16]) -> None: ...
 def read_png(path: str | _os.PathLike[str]) -> NDArray[np.uint8] | NDArray[np.uint16]: ...
 # --- render ---
+def render(
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.int32],
+    *,
+    K: NDArray[np.float64],
+    dist: NDArray[np.float64],
+    R: NDArray[np.float64],
+    t: NDArray[np.float64],
+    size: tuple[int, int],
+    attributes: NDArray[np.float32] | None = None,
+    uv: NDArray[np.float32] | None = None,
+    texture: NDArray[np.float32] | None = None,
+    near: float = 1.0,
+    cull_backfaces: bool = False,
+    barycentric: bool = True,
+) -> dict[str, NDArray[np.float32] | NDArray[np.int32]]: ...
+def pixel_rays(K: NDArray[np.float64], dist: NDArray[np.float64], size: tuple[int, int]) -> NDArray[np.float32]: ...
 # --- register ---
 from typing import Any as _Any
 

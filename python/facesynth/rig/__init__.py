@@ -26,7 +26,24 @@ _PERSON_ALL = [
     "truth_maps",
 ]
 # --- capture ---
-_CAPTURE_ALL: list[str] = []
+from .capture import Calibration, Camera, Rig, Unit, load_rig, render  # noqa: E402
+from .ply import read_ply, write_ply  # noqa: E402
+from .simulate import CaptureSummary, CaptureTruth, simulate, true_flow  # noqa: E402
+
+_CAPTURE_ALL = [
+    "Calibration",
+    "Camera",
+    "CaptureSummary",
+    "CaptureTruth",
+    "Rig",
+    "Unit",
+    "load_rig",
+    "read_ply",
+    "render",
+    "simulate",
+    "true_flow",
+    "write_ply",
+]
 # --- speech ---
 from .speech import PAPER_SENTENCE, SENTENCES, VOICES, Utterance, speak  # noqa: E402
 

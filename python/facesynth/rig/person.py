@@ -64,21 +64,43 @@ class FrameState:
     mouth : MouthState
     blink : float
         0 open .. 1 shut.
+    gaze : (float, float)
+        Eyeball rotation (yaw towards the face's left, pitch up), radians.
     """
 
     mouth: MouthState = field(default_factory=MouthState)
     blink: float = 0.0
+    gaze: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not isinstance(self.mouth, MouthState):
             raise ValueError(f"FrameState.mouth: expected a MouthState, got {type(self.mouth).__name__}")
-        b = float(self.blink)
+        try:
+            b = float(self.blink)
+        except (TypeError, ValueError):
+            raise ValueError(f"FrameState.blink: expected 0..1, got {self.blink!r}") from None
         if not (np.isfinite(b) and -0.01 <= b <= 1.01):
             raise ValueError(f"FrameState.blink: expected 0..1, got {self.blink!r}")
         object.__setattr__(self, "blink", min(max(b, 0.0), 1.0))
+        try:
+            yaw, pitch = (float(g) for g in self.gaze)
+        except (TypeError, ValueError):
+            raise ValueError(f"FrameState.gaze: expected (yaw, pitch) in radians, got {self.gaze!r}") from None
+        if not (abs(yaw) <= 0.6 and abs(pitch) <= 0.6):
+            raise ValueError(f"FrameState.gaze: (yaw, pitch) must be within 0.6 rad, got {self.gaze!r}")
+        object.__setattr__(self, "gaze", (yaw, pitch))
 
     def key(self) -> tuple[float, ...]:
-        return (*self.mouth.to_array().tolist(), self.blink)
+        return (*self.mouth.to_array().tolist(), self.blink, *self.gaze)
+
+    def gaze_rotation(self) -> F64:
+        """3x3 rotation of the eyeballs: yaw (towards +x) about y, then pitch (up) about x."""
+        yaw, pitch = self.gaze
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+        rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+        return ry @ rx
 
 
 @dataclass
@@ -386,7 +408,7 @@ class Person:
         rho, sigma, lam_lo = self._mouth_fields(u, v, sheet)
         lam_up = _softpos(-rho)
         # fade the jaw's pull towards the neck and behind the jaw angle
-        sigma = sigma * smoothstep((lat - math.radians(-70.0)) / math.radians(14.0))
+        sigma = sigma * smoothstep((lat - math.radians(-74.0)) / math.radians(26.0))
         sigma = sigma * smoothstep((L + 62.0 - np.abs(u)) / 30.0)
         ce = smoothstep(ms.closure / 0.85)
         w_cl = bump(v / 20.0) * smoothstep((L + 14.0 - np.abs(u)) / 10.0)
@@ -394,11 +416,15 @@ class Person:
         ca, sa = np.cos(alpha), np.sin(alpha)
         d = P - self.hinge
         rot = np.stack([d[:, 0], d[:, 1] * ca - d[:, 2] * sa, d[:, 1] * sa + d[:, 2] * ca], -1) + self.hinge
+        glide = np.degrees(alpha)
+        rot[:, 1] -= self.GLIDE[0] * glide
+        rot[:, 2] += self.GLIDE[1] * glide
         X = P + sigma[:, None] * (rot - P)
         # lip fields
         wv = bump(v / 20.0)
         corner = 6.0 * ms.spread - 13.0 * ms.rounding
-        phi = (u / L) * bump(u / (L + 22.0)) / float(bump(np.array(L / (L + 22.0))))
+        # linear between the corners (slope corner/L, never folding), a C1 Gaussian tail beyond
+        phi = (u / L) * np.exp(-((np.maximum(np.abs(u) - L, 0.0) / 20.0) ** 2))
         X[:, 0] += corner * phi * wv
         w_lips = bump(u / (L + 10.0)) * bump(v / 17.0)
         forward = 8.0 * ms.protrusion + 3.0 * ms.rounding - 1.5 * ms.spread - 1.5 * ms.press
@@ -455,28 +481,32 @@ class Person:
                 "upper": {"A": 21.0, "C": 20.0, "z0": float(front[2]) - 20.0, "edge": y_st - 1.2, "height": 16.0},
                 "lower": {"A": 19.8, "C": 19.0, "z0": float(front[2]) - 1.6 - 19.0, "edge": y_st + 0.6, "height": 16.0},
                 "tongue": {
-                    "centre": np.array([0.0, y_st - 10.0, float(front[2]) - 24.0]),
+                    "centre": np.array([0.0, y_st - 8.0, float(front[2]) - 23.0]),
                     "radii": np.array([21.0, 8.5, 22.0]),
                 },
                 "cavity": {"radius": float(np.linalg.norm(front)) - 36.0},
                 "box": (
                     lon_m - (self.Lc + 14.0) / self.mouth_kx,
                     lon_m + (self.Lc + 14.0) / self.mouth_kx,
-                    lat_m - 24.0 / self.mouth_ky,
+                    lat_m - 36.0 / self.mouth_ky,
                     lat_m + 16.0 / self.mouth_ky,
                 ),
                 "mouth_z": float(lm.stomion[2]),
             }
         return self._mouth_geometry
 
+    #: Condylar glide (mm per degree of jaw rotation): down, forwards.
+    GLIDE = (0.15, 0.4)
+
     def jaw_rotation(self, ms: MouthState) -> F64:
-        """4x4 rigid motion of the mandible (lower teeth, tongue) for a mouth state."""
+        """4x4 rigid motion of the mandible (lower teeth, tongue): rotation about the hinge
+        axis plus the condyle's glide forwards and down."""
         a = math.radians(ms.jaw)
         ca, sa = math.cos(a), math.sin(a)
         R = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
         T = np.eye(4)
         T[:3, :3] = R
-        T[:3, 3] = self.hinge - R @ self.hinge
+        T[:3, 3] = self.hinge - R @ self.hinge + np.array([0.0, -self.GLIDE[0] * ms.jaw, self.GLIDE[1] * ms.jaw])
         return T
 
     def tongue_motion(self, ms: MouthState) -> F64:
@@ -501,7 +531,8 @@ class Person:
             az = a - 10.0 * side
             c = self.eye_centres[side]
             ce = np.cos(b)
-            return c + self.eye_radius * np.stack([ce * np.sin(az), np.sin(b), ce * np.cos(az)], -1)
+            unit = np.stack([ce * np.sin(az), np.sin(b), ce * np.cos(az)], -1) @ state.gaze_rotation().T
+            return c + self.eye_radius * unit
         if layer in (UPPER_TEETH, LOWER_TEETH):
             t = g["upper" if layer == UPPER_TEETH else "lower"]
             pts = np.stack([t["A"] * np.sin(a), t["edge"] + b, t["z0"] + t["C"] * np.cos(a)], -1)

@@ -64,7 +64,7 @@ class TruthMaps:
 
 
 class _RayCache:
-    """Per (person, ellipsoid, shape): the rays, the neutral skin hits and warm starts."""
+    """Per (person, ellipsoid, shape): the rays, the neutral skin hits, the static albedo."""
 
     def __init__(self, person: Person, ellipsoid: Ellipsoid, shape: tuple[int, int]) -> None:
         self.shape = shape
@@ -98,7 +98,8 @@ class _RayCache:
             eye_px |= (np.abs(ue) < 30.0) & (np.abs(ve) < 26.0)
         self.eye_px = np.nonzero(eye_px)[0]
         self.eye_t, self.eye_m = _eyeball_hits(person, self.c, rays[self.eye_px])
-        self.warm: dict[int, tuple[F64, F64]] = {}
+        self.static_tex: NDArray[np.float32] | None = None
+        self.changed = np.zeros(0, np.intp)
 
 
 def _ref_angles(person: Person, pts: F64) -> tuple[F64, F64]:
@@ -114,29 +115,34 @@ def _neutral_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64, NDArray[np.
         lon, lat, dist = person.shape.angles(P)
         return dist - person.r0(lon, lat)
 
-    t = np.full(len(d), 150.0)
-    # a coarse march inwards finds the outermost crossing robustly
-    prev = f(t, d)
+    # a march inwards from just outside a first guess finds the outermost crossing
+    lon0, lat0, _ = person.shape.angles(d)
+    guess = person.r0(lon0, lat0) - d @ c
     found = np.zeros(len(d), dtype=bool)
     lo = np.zeros(len(d))
-    hi = np.full(len(d), 150.0)
-    for tt in np.arange(300.0, 20.0, -6.0):
-        cur = f(np.full(len(d), tt), d)
-        if tt == 300.0:
-            prev = cur
-            hi[:] = tt
-            continue
-        hit = (~found) & (prev > 0) & (cur <= 0)
-        lo[hit] = tt
-        hi[hit] = tt + 6.0
-        found |= hit
-        prev = np.where(found, prev, cur)
-        if found.all():
+    hi = np.zeros(len(d))
+    for offsets in (np.arange(30.0, -45.0, -3.0), None):
+        todo = np.nonzero(~found)[0]
+        if todo.size == 0:
             break
+        steps = offsets if offsets is not None else np.arange(300.0, 10.0, -4.0)
+        base = guess[todo] if offsets is not None else np.zeros(todo.size)
+        prev = f(base + steps[0], d[todo])
+        got = np.zeros(todo.size, dtype=bool)
+        for a_, b_ in zip(steps[:-1], steps[1:]):
+            cur = f(base + b_, d[todo])
+            hit = (~got) & (prev > 0) & (cur <= 0)
+            lo[todo[hit]] = base[hit] + b_
+            hi[todo[hit]] = base[hit] + a_
+            got |= hit
+            prev = cur
+            if got.all():
+                break
+        found[todo] = got
     # bisection then secant polish inside [lo, hi]
     a, b = lo.copy(), hi.copy()
     fa, fb = f(a, d), f(b, d)
-    for _ in range(30):
+    for _ in range(16):
         m = 0.5 * (a + b)
         fm = f(m, d)
         left = fm > 0  # outside: root is below m
@@ -152,46 +158,62 @@ def _neutral_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64, NDArray[np.
 
 
 def _solve_skin(
-    person: Person, state: FrameState, c: F64, d: F64, e1: F64, e2: F64, m0: F64, sheet: int, iters: int = 12
+    person: Person, state: FrameState, c: F64, d: F64, e1: F64, e2: F64, m0: F64, sheet: int, iters: int = 14
 ) -> tuple[F64, F64, NDArray[np.bool_]]:
-    """Newton solve of ``X(m)`` on the rays (c, d): returns (t, material, converged)."""
+    """Newton solve of ``X(m)`` on the rays (c, d): returns (t, material, converged).
+
+    Each step evaluates the warp once; the Jacobian (finite differences) is refreshed on the
+    first two steps and every third one after (a chord method in between).
+    """
     m = m0.copy()
     n = len(m)
-    done = np.zeros(n, dtype=bool)
     h = 1e-6
+    J = np.zeros((n, 4))
+    X_last = np.zeros((n, 3))
+    prev_res = np.full(n, np.inf)
     todo = np.arange(n)
+
+    def residual(idx: NDArray[np.intp], lon: F64, lat: F64) -> tuple[F64, F64, F64]:
+        X = person.skin_points(lon, lat, sheet, state)
+        rel = X - c
+        return (rel * e1[idx]).sum(1), (rel * e2[idx]).sum(1), X
+
     for it in range(iters):
         if todo.size == 0:
             break
         mm = m[todo]
-        k = len(todo)
-        lon = np.concatenate([mm[:, 0], mm[:, 0] + h, mm[:, 0]])
-        lat = np.concatenate([mm[:, 1], mm[:, 1], mm[:, 1] + h])
-        X = person.skin_points(lon, lat, np.full(3 * k, sheet), state)
-        rel = X - c
-        E1 = np.tile(e1[todo], (3, 1))
-        E2 = np.tile(e2[todo], (3, 1))
-        r1 = (rel * E1).sum(1).reshape(3, k)
-        r2 = (rel * E2).sum(1).reshape(3, k)
-        R1, R2 = r1[0], r2[0]
-        conv = np.hypot(R1, R2) < 2e-5
-        J11, J12 = (r1[1] - R1) / h, (r1[2] - R1) / h
-        J21, J22 = (r2[1] - R2) / h, (r2[2] - R2) / h
+        R1, R2, X = residual(todo, mm[:, 0], mm[:, 1])
+        X_last[todo] = X
+        res = np.hypot(R1, R2)
+        conv = res < 1e-4
+        # rays with no solution on this sheet (between parted lips) stall: stop them early
+        hopeless = (res > 2.0) if it >= 5 else np.zeros(len(res), dtype=bool)
+        if it >= 4:
+            hopeless |= res > 0.9 * prev_res[todo]
+        prev_res[todo] = res
+        keep = ~conv & ~hopeless
+        todo, mm, R1, R2 = todo[keep], mm[keep], R1[keep], R2[keep]
+        if todo.size == 0:
+            break
+        if it < 2 or it % 3 == 0:
+            lon = np.concatenate([mm[:, 0] + h, mm[:, 0]])
+            lat = np.concatenate([mm[:, 1], mm[:, 1] + h])
+            idx2 = np.concatenate([todo, todo])
+            a1, a2, _ = residual(idx2, lon, lat)
+            k = len(todo)
+            J[todo] = np.stack([(a1[:k] - R1) / h, (a1[k:] - R1) / h, (a2[:k] - R2) / h, (a2[k:] - R2) / h], -1)
+        J11, J12, J21, J22 = J[todo].T
         det = J11 * J22 - J12 * J21
         det = np.where(np.abs(det) < 1e-9, 1e-9, det)
         dl = -(J22 * R1 - J12 * R2) / det
         db = -(-J21 * R1 + J11 * R2) / det
-        step = np.hypot(dl, db)
-        scale = np.minimum(1.0, 0.05 / np.maximum(step, 1e-15))
-        mm[:, 0] += np.where(conv, 0.0, dl * scale)
-        mm[:, 1] += np.where(conv, 0.0, db * scale)
+        scale = np.minimum(1.0, 0.08 / np.maximum(np.hypot(dl, db), 1e-15))
+        mm[:, 0] += dl * scale
+        mm[:, 1] += db * scale
         m[todo] = mm
-        done[todo[conv]] = True
-        # rays with no solution on this sheet (between parted lips) stop early
-        hopeless = np.hypot(R1, R2) > (2.0 if it >= 4 else 1e9)
-        todo = todo[~conv & ~hopeless]
-    X = person.skin_points(m[:, 0], m[:, 1], np.full(n, sheet), state)
-    rel = X - c
+    if todo.size:
+        X_last[todo] = person.skin_points(m[todo, 0], m[todo, 1], sheet, state)
+    rel = X_last - c
     t = (rel * d).sum(1)
     miss = np.hypot((rel * e1).sum(1), (rel * e2).sum(1))
     ok = (miss < 1e-3) & (t > 0)
@@ -211,8 +233,9 @@ def _onto_sheet(person: Person, m: F64, sheet: int) -> F64:
     return m
 
 
-def _eyeball_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64]:
+def _eyeball_hits(person: Person, c: F64, d: F64, gaze: F64 | None = None) -> tuple[F64, F64]:
     """Outer hit with either eyeball: (t (NaN if none), material (side*10 + az, el))."""
+    G = np.eye(3) if gaze is None else gaze
     t_best = np.full(len(d), np.nan)
     mat = np.full((len(d), 2), np.nan)
     R = person.eye_radius
@@ -223,7 +246,7 @@ def _eyeball_hits(person: Person, c: F64, d: F64) -> tuple[F64, F64]:
         t = b + np.sqrt(np.maximum(disc, 0.0))
         hit = disc > 0
         better = hit & ~(t_best >= t)
-        q = (c + t[:, None] * d - centre) / R
+        q = ((c + t[:, None] * d - centre) / R) @ G
         az = np.arctan2(q[:, 0], q[:, 2])
         el = np.arcsin(np.clip(q[:, 1], -1, 1))
         t_best = np.where(better, t, t_best)
@@ -351,7 +374,6 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
         c, d, e1, e2 = rc.c, rc.d[act], rc.e1[act], rc.e2[act]
         cand = []
         for s in (0, 1):
-            warm = rc.warm.get(s)
             if s == 0:
                 idx = np.arange(len(act))
             else:
@@ -363,11 +385,8 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
                     ue, ve, Le = person._cut_coords(m_up[:, 0], m_up[:, 1], which)
                     near |= (np.abs(ue) < Le + 6.0) & (np.abs(ve) < 16.0)
                 idx = np.nonzero(near | ~ok_up)[0]
-            m0 = rc.m_n[act][idx]
-            if warm is not None:
-                wm, wok = warm
-                m0 = np.where(wok[idx, None], wm[idx], m0)
-            m0 = _onto_sheet(person, m0, s)
+            # start from the neutral hit: the result is a function of the state alone
+            m0 = _onto_sheet(person, rc.m_n[act][idx], s)
             t, m, ok = _solve_skin(person, state, c, d[idx], e1[idx], e2[idx], m0, s)
             ok &= person.sheet_valid(m[:, 0], m[:, 1], np.full(len(m), s))
             full_t = np.full(len(act), np.nan)
@@ -375,7 +394,6 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
             full_ok = np.zeros(len(act), dtype=bool)
             full_t[idx], full_m[idx], full_ok[idx] = t, m, ok
             full_m[~np.isfinite(full_m[:, 0])] = rc.m_n[act][~np.isfinite(full_m[:, 0])]
-            rc.warm[s] = (full_m.copy(), full_ok.copy())
             cand.append((full_t, full_m, full_ok))
         bt = np.full(len(act), np.nan)
         bm = np.full((len(act), 2), np.nan)
@@ -392,11 +410,13 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
     # eyeballs (fixed gaze)
     ep = rc.eye_px
     if ep.size:
-        t = rc.eye_t
+        t, eye_m = rc.eye_t, rc.eye_m
+        if state.gaze != (0.0, 0.0):
+            t, eye_m = _eyeball_hits(person, rc.c, rc.d[ep], state.gaze_rotation())
         better = np.isfinite(t) & ~(best_t[ep] >= t)
         sel = ep[better]
         best_t[sel] = t[better]
-        mat[sel] = rc.eye_m[better]
+        mat[sel] = eye_m[better]
         layer[sel] = EYEBALL
     mp = rc.mouth_px
     if mp.size:
@@ -406,15 +426,25 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
             best_t[sel] = t[better]
             mat[sel] = m[better]
             layer[sel] = lay
-    # albedo
-    uv = np.zeros((n, 2))
-    skin = layer == SKIN
-    uv[skin] = person.skin_uv(mat[skin, 0], mat[skin, 1])
-    for lay in (EYEBALL, UPPER_TEETH, LOWER_TEETH, TONGUE, CAVITY):
-        sel = layer == lay
+    # albedo: the pixels that never change keep the neutral skin's, sampled once
+    static_tex = rc.static_tex
+    if static_tex is None:
+        # threads may share the cache: publish `changed` before the albedo that signals it
+        rc.changed = np.unique(np.concatenate([rc.active, rc.eye_px, rc.mouth_px]))
+        static_tex = sample(person.texture, person.skin_uv(rc.m_n[:, 0], rc.m_n[:, 1]))
+        rc.static_tex = static_tex
+    tex = static_tex.copy()
+    ch = rc.changed
+    lay_c, mat_c = layer[ch], mat[ch]
+    uv = np.zeros((len(ch), 2))
+    for lay in (SKIN, EYEBALL, UPPER_TEETH, LOWER_TEETH, TONGUE, CAVITY):
+        sel = lay_c == lay
         if sel.any():
-            uv[sel] = person.layer_uv(lay, mat[sel, 0], mat[sel, 1])
-    tex = sample(person.texture, uv)
+            if lay == SKIN:
+                uv[sel] = person.skin_uv(mat_c[sel, 0], mat_c[sel, 1])
+            else:
+                uv[sel] = person.layer_uv(lay, mat_c[sel, 0], mat_c[sel, 1])
+    tex[ch] = sample(person.texture, uv)
     none = layer == NO_LAYER
     tex[none] = 0.0
     mat[none] = np.nan
