@@ -75,4 +75,8 @@ __all__ += [
     "upper_face_mask",
 ]
 # --- build (issue 4) ---
+from .build import build_video, project_texture  # noqa: E402
+from .capture import Camera, RawCapture  # noqa: E402
+
+__all__ += ["Camera", "RawCapture", "build_video", "project_texture"]
 # --- synthesis (issue 8) ---
