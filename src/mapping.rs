@@ -28,6 +28,26 @@ const BAND_ROWS: usize = 4;
 /// edge on: their footprint is degenerate and they are skipped.
 const EDGE_ON: f64 = 1e-12;
 
+/// min and max without the NaN handling of `f64::min`/`max` (inputs here are finite or
+/// infinite, never NaN), which costs several instructions each in the footprint loop.
+#[inline]
+fn lesser(a: f64, b: f64) -> f64 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
+#[inline]
+fn greater(a: f64, b: f64) -> f64 {
+    if b > a {
+        b
+    } else {
+        a
+    }
+}
+
 #[inline]
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -74,16 +94,63 @@ impl RayTable {
 #[derive(Clone, Copy, Default)]
 struct Projected {
     s: [f64; 3],
+    /// |s|^2.
+    norm2: f64,
     col: f64,
     row: f64,
     lon: f64,
+    /// On the v2 axis: no longitude of its own.
+    at_pole: bool,
+}
+
+/// Bound on the error of [`atan2`] in radians; footprints are widened by it.
+const ATAN_ERROR: f64 = 1e-7;
+
+/// atan2 to within [`ATAN_ERROR`] (about 2e-8 rad): octant reduction, then the Taylor
+/// series of atan on |z| <= tan(pi/8) to z^15. A third of libm's cost; footprints only
+/// need to be conservative, the exact ray test decides every pixel.
+#[inline]
+fn atan2(y: f64, x: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    let (ax, ay) = (x.abs(), y.abs());
+    let (lo, hi) = if ay > ax { (ax, ay) } else { (ay, ax) };
+    if hi == 0.0 {
+        return 0.0;
+    }
+    let z = lo / hi;
+    let (z, base) = if z > 0.414_213_562_373_095_1 { ((z - 1.0) / (z + 1.0), FRAC_PI_4) } else { (z, 0.0) };
+    let z2 = z * z;
+    let mut p = -1.0 / 15.0;
+    for c in [1.0 / 13.0, -1.0 / 11.0, 1.0 / 9.0, -1.0 / 7.0, 1.0 / 5.0, -1.0 / 3.0, 1.0] {
+        p = p * z2 + c;
+    }
+    let mut a = base + z * p;
+    if ay > ax {
+        a = FRAC_PI_2 - a;
+    }
+    if x < 0.0 {
+        a = PI - a;
+    }
+    if y < 0.0 {
+        -a
+    } else {
+        a
+    }
 }
 
 fn project(e: &Ellipsoid, g: &Grid, p: [f64; 3]) -> Projected {
     let s = e.to_scaled_local(p);
-    let lon = s[0].atan2(s[2]);
-    let lat = s[1].atan2((s[0] * s[0] + s[2] * s[2]).sqrt());
-    Projected { s, col: g.col(lon), row: g.row(lat), lon }
+    let across = s[0] * s[0] + s[2] * s[2];
+    let lon = atan2(s[0], s[2]);
+    let lat = atan2(s[1], across.sqrt());
+    Projected {
+        s,
+        norm2: across + s[1] * s[1],
+        col: g.col(lon),
+        row: g.row(lat),
+        lon,
+        at_pole: across <= 1e-24 * s[1] * s[1],
+    }
 }
 
 /// A triangle's footprint: at most two inclusive pixel boxes `[x0, x1, y0, y1]` (two when
@@ -99,26 +166,26 @@ type Footprint = [Option<[u32; 4]>; 2];
 /// the vertices, widened where an edge's great circle bulges past both of its ends.
 fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
     let (s0, s1, s2) = (v[0].s, v[1].s, v[2].s);
-    let (e0, e1, e2) = (cross(s1, s2), cross(s2, s0), cross(s0, s1));
-    let volume = dot(s0, e0);
-    let normal = [e0[0] + e1[0] + e2[0], e0[1] + e1[1] + e2[1], e0[2] + e1[2] + e2[2]];
-    let scale2 = 3.0 * dot(normal, normal) * (dot(s0, s0) + dot(s1, s1) + dot(s2, s2));
+    let normal = cross([s1[0] - s0[0], s1[1] - s0[1], s1[2] - s0[2]], [s2[0] - s0[0], s2[1] - s0[1], s2[2] - s0[2]]);
+    let volume = dot(s0, normal);
+    let scale2 = 3.0 * dot(normal, normal) * (v[0].norm2 + v[1].norm2 + v[2].norm2);
     if !(volume * volume > EDGE_ON * EDGE_ON * scale2) {
         return [None, None];
     }
-    let mut row_lo = v[0].row.min(v[1].row).min(v[2].row);
-    let mut row_hi = v[0].row.max(v[1].row).max(v[2].row);
-    for (a, b) in [(s0, s1), (s1, s2), (s2, s0)] {
+    let mut row_lo = lesser(lesser(v[0].row, v[1].row), v[2].row);
+    let mut row_hi = greater(greater(v[0].row, v[1].row), v[2].row);
+    for (pa, pb) in [(v[0], v[1]), (v[1], v[2]), (v[2], v[0])] {
+        let (a, b) = (pa.s, pb.s);
         // The tangent's y component at each end, pointing along the arc from a to b.
         let ab = dot(a, b);
-        let start = b[1] * dot(a, a) - ab * a[1];
-        let end = ab * b[1] - dot(b, b) * a[1];
+        let start = b[1] * pa.norm2 - ab * a[1];
+        let end = ab * b[1] - pb.norm2 * a[1];
         if (start > 0.0 && end < 0.0) || (start < 0.0 && end > 0.0) {
             let n = cross(a, b);
-            let top = (n[0] * n[0] + n[2] * n[2]).sqrt().atan2(n[1].abs());
+            let top = atan2((n[0] * n[0] + n[2] * n[2]).sqrt(), n[1].abs());
             let row = g.row(if start > 0.0 { top } else { -top });
-            row_lo = row_lo.min(row);
-            row_hi = row_hi.max(row);
+            row_lo = lesser(row_lo, row);
+            row_hi = greater(row_hi, row);
         }
     }
 
@@ -129,10 +196,12 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
     let (mut lo, mut hi, mut lo2, mut hi2) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     let (mut lon_lo, mut lon_hi, mut lon_lo2, mut lon_hi2) = (lo, hi, lo, hi);
     for p in v {
-        if p.s[0] * p.s[0] + p.s[2] * p.s[2] > 1e-24 * p.s[1] * p.s[1] {
+        if !p.at_pole {
             let (lon2, col2) = if p.lon < 0.0 { (p.lon + 2.0 * pi, p.col + turn) } else { (p.lon, p.col) };
-            (lon_lo, lon_hi, lo, hi) = (lon_lo.min(p.lon), lon_hi.max(p.lon), lo.min(p.col), hi.max(p.col));
-            (lon_lo2, lon_hi2, lo2, hi2) = (lon_lo2.min(lon2), lon_hi2.max(lon2), lo2.min(col2), hi2.max(col2));
+            (lon_lo, lon_hi) = (lesser(lon_lo, p.lon), greater(lon_hi, p.lon));
+            (lo, hi) = (lesser(lo, p.col), greater(hi, p.col));
+            (lon_lo2, lon_hi2) = (lesser(lon_lo2, lon2), greater(lon_hi2, lon2));
+            (lo2, hi2) = (lesser(lo2, col2), greater(hi2, col2));
         }
     }
     let mut ranges: [Option<(f64, f64)>; 2] = [None, None];
@@ -144,6 +213,7 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
     } else {
         // It contains a pole: every longitude, and latitude up to that pole.
         ranges[0] = Some((f64::NEG_INFINITY, f64::INFINITY));
+        let (e0, e1, e2) = (cross(s1, s2), cross(s2, s0), cross(s0, s1));
         let inside = |u: [f64; 3]| {
             let b = [dot(u, e0), dot(u, e1), dot(u, e2)];
             b.iter().all(|&x| x >= 0.0) || b.iter().all(|&x| x <= 0.0)
@@ -155,7 +225,10 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
             row_hi = f64::INFINITY;
         }
     }
-    let margin = 1e-7;
+    // Covers the approximate angles and rounding.
+    let e = &g.extent;
+    let px_per_rad = (g.width as f64 / (e.lon_max - e.lon_min)).max(g.height as f64 / (e.lat_max - e.lat_min));
+    let margin = 1e-7 + 2.0 * ATAN_ERROR * px_per_rad;
     let (y0, y1) = pixel_span(row_lo - margin, row_hi + margin, g.height);
     ranges.map(|r| {
         let (c0, c1) = r?;
@@ -169,8 +242,8 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
 #[inline]
 fn pixel_span(lo: f64, hi: f64, n: usize) -> (i64, i64) {
     let top = n as f64;
-    let lo = lo.clamp(-1.0, top);
-    let hi = hi.clamp(-1.0, top);
+    let lo = lesser(greater(lo, -1.0), top);
+    let hi = lesser(greater(hi, -1.0), top);
     // For v in [-1, n]: floor(v) = trunc(v + 1) - 1 and ceil(v) = n - floor(n - v).
     let first = (n as i64 - ((top - lo + 1.0) as i64 - 1)).max(0);
     let last = ((hi + 1.0) as i64 - 1).min(n as i64 - 1);
@@ -256,7 +329,8 @@ pub fn mesh_displacement_into(
         *out = project(e, g, [p[0], p[1], p[2]]);
     });
 
-    let tri = |f: usize| -> [usize; 3] { [faces[[f, 0]] as usize, faces[[f, 1]] as usize, faces[[f, 2]] as usize] };
+    let tris: Vec<[u32; 3]> = faces.outer_iter().map(|f| [f[0] as u32, f[1] as u32, f[2] as u32]).collect();
+    let tri = |f: usize| -> [usize; 3] { tris[f].map(|i| i as usize) };
     let mut boxes: Vec<Footprint> = vec![[None, None]; faces.nrows()];
     boxes.par_iter_mut().enumerate().for_each(|(f, out)| {
         let [a, b, c] = tri(f);
@@ -312,15 +386,18 @@ pub fn mesh_displacement_into(
                     let volume = dot(s0, e0);
                     let ya = (y0 as usize).max(y_first);
                     let yb = (y1 as usize).min(y_first + rows - 1);
-                    for y in ya..=yb {
+                    let (x0, x1) = (x0 as usize, x1 as usize + 1);
+                    let (sin_lon, cos_lon) = (&rays.sin_lon[x0..x1], &rays.cos_lon[x0..x1]);
+                    for y in ya..yb + 1 {
                         let (sp, cp) = (rays.sin_lat[y], rays.cos_lat[y]);
                         let row = (y - y_first) * width;
                         // b_i = u . e_i with u = (cp sin_lon, sp, cp cos_lon).
                         let (a0, a1, a2) = (cp * e0[0], cp * e1[0], cp * e2[0]);
                         let (c0, c1, c2) = (cp * e0[2], cp * e1[2], cp * e2[2]);
                         let (k0, k1, k2) = (sp * e0[1], sp * e1[1], sp * e2[1]);
-                        for x in x0 as usize..=x1 as usize {
-                            let (sl, cl) = (rays.sin_lon[x], rays.cos_lon[x]);
+                        let best_row = &mut best[row + x0..row + x1];
+                        let conf_row = &mut conf[row + x0..row + x1];
+                        for (((&sl, &cl), best), conf) in sin_lon.iter().zip(cos_lon).zip(best_row.iter_mut()).zip(conf_row.iter_mut()) {
                             let b0 = a0 * sl + c0 * cl + k0;
                             let b1 = a1 * sl + c1 * cl + k1;
                             let b2 = a2 * sl + c2 * cl + k2;
@@ -333,9 +410,9 @@ pub fn mesh_displacement_into(
                                 continue;
                             }
                             let t = volume / sum;
-                            if t > 0.0 && t > best[row + x] {
-                                best[row + x] = t;
-                                conf[row + x] = match &confidence {
+                            if t > 0.0 && t > *best {
+                                *best = t;
+                                *conf = match &confidence {
                                     Some(c) => {
                                         let v = (b0 * c[idx[0]] as f64 + b1 * c[idx[1]] as f64 + b2 * c[idx[2]] as f64) / sum;
                                         v.clamp(0.0, 1.0) as f32
@@ -346,16 +423,16 @@ pub fn mesh_displacement_into(
                         }
                     }
                 }
-                for r in 0..rows {
+                for (r, (mut d_row, mut w_row)) in d_band.outer_iter_mut().zip(w_band.outer_iter_mut()).enumerate() {
                     let y = y_first + r;
-                    for x in 0..width {
-                        let t = best[r * width + x];
+                    let (best_row, conf_row) = (&best[r * width..(r + 1) * width], &conf[r * width..(r + 1) * width]);
+                    for (x, ((d, w), (&t, &c))) in d_row.iter_mut().zip(w_row.iter_mut()).zip(best_row.iter().zip(conf_row)).enumerate() {
                         if t > 0.0 {
-                            d_band[[r, x]] = (t * rays.stretch(rays.scaled(x, y))) as f32;
-                            w_band[[r, x]] = conf[r * width + x];
+                            *d = (t * rays.stretch(rays.scaled(x, y))) as f32;
+                            *w = c;
                         } else {
-                            d_band[[r, x]] = f32::NAN;
-                            w_band[[r, x]] = 0.0;
+                            *d = f32::NAN;
+                            *w = 0.0;
                         }
                     }
                 }
@@ -689,6 +766,20 @@ mod tests {
     }
 
     #[test]
+    fn fast_atan2_is_within_its_bound() {
+        let mut worst: f64 = 0.0;
+        for i in 0..200_001 {
+            let a = -3.2 + 6.4 * i as f64 / 200_000.0;
+            for r in [1e-3, 1.0, 250.0] {
+                let (y, x) = (r * a.sin(), r * a.cos());
+                worst = worst.max((atan2(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(atan2(0.0, 0.0) == 0.0 && atan2(0.0, -1.0) == std::f64::consts::PI);
+        assert!(worst < ATAN_ERROR / 2.0, "{worst}");
+    }
+
+    #[test]
     fn pixel_span_matches_ceil_and_floor() {
         for &(lo, hi) in &[(-3.0, 2.5), (0.0, 0.0), (0.2, 0.8), (1.0, 4.0), (3.5, 20.0), (-0.5, -0.1), (f64::NEG_INFINITY, f64::INFINITY)] {
             let expected = (lo.ceil().max(0.0) as i64, hi.floor().min(9.0) as i64);
@@ -737,5 +828,45 @@ mod tests {
             worst = worst.max((*dv as f64 - 95.0).abs());
         }
         assert!(worst < 0.02, "worst error {worst} mm");
+    }
+}
+
+#[cfg(test)]
+mod profile {
+    use super::*;
+    use crate::ellipsoid::Extent;
+
+    /// A face-sized 100k-triangle grid mesh mapped once: run under a profiler with
+    /// `cargo test --release profile -- --ignored`.
+    #[test]
+    #[ignore]
+    fn face_grid_once() {
+        let n = 224;
+        let mut v = Array2::<f64>::zeros((n * n, 3));
+        for i in 0..n {
+            for j in 0..n {
+                let lon = (-80.0 + 160.0 * j as f64 / (n - 1) as f64).to_radians();
+                let lat = (60.0 - 120.0 * i as f64 / (n - 1) as f64).to_radians();
+                let r = 95.0 + 5.0 * (3.0 * lon).sin() * (2.0 * lat).cos();
+                let u = [lat.cos() * lon.sin(), lat.sin(), lat.cos() * lon.cos()];
+                for k in 0..3 {
+                    v[[i * n + j, k]] = r * u[k];
+                }
+            }
+        }
+        let mut f = Vec::new();
+        for i in 0..n - 1 {
+            for j in 0..n - 1 {
+                let (a, b, c, d) = (i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1);
+                f.extend([a, c, b, b, c, d].map(|x| x as i64));
+            }
+        }
+        let f = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
+        let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let e = Ellipsoid::new([0.0; 3], id, [75.0, 100.0, 95.0]).unwrap();
+        let g = Grid::new(Extent::new(-100f64.to_radians(), 100f64.to_radians(), -75f64.to_radians(), 70f64.to_radians()).unwrap(), 512, 512).unwrap();
+        let t = std::time::Instant::now();
+        let (d, _) = mesh_displacement(&e, &g, v.view(), f.view(), None).unwrap();
+        eprintln!("{:?}, {} hits", t.elapsed(), d.iter().filter(|x| x.is_finite()).count());
     }
 }
