@@ -1,0 +1,233 @@
+"""The interim demo: a built-in analytic head through the displacement-map representation.
+
+An ellipsoid with head-sized Gaussian bumps (nose, brows, cheeks, chin, lips) and a
+procedural skin texture is made into a triangle mesh, mapped at 512x512 with
+:func:`~facesynth.displacement_map`, written as a short 3D video (a few frames of an
+opening jaw, with PNG previews), and rebuilt as meshes (PLY and textured OBJ) whose
+accuracy is checked against the source mesh by trimesh's closest-point query. The virtual
+capture rig replaces this head once it lands.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _atomic
+from .ellipsoid import Ellipsoid
+from .mapping import displacement_map
+from .mesh import map_to_mesh
+
+__all__ = ["DemoResult", "analytic_head", "head_texture", "run_demo"]
+
+#: Radii of the head's ellipsoid (mm): ear to ear, chin to crown, back to front.
+HEAD_RADII = (76.0, 102.0, 96.0)
+
+
+def _angles(w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Longitude (towards the face's left) and latitude of unit directions, in degrees."""
+    lon = np.degrees(np.arctan2(w[..., 0], w[..., 2]))
+    lat = np.degrees(np.arcsin(np.clip(w[..., 1], -1.0, 1.0)))
+    return lon, lat
+
+
+def _blob(lon: NDArray[np.float64], lat: NDArray[np.float64], at: tuple[float, float], width: tuple[float, float]) -> NDArray[np.float64]:
+    """An anisotropic Gaussian over (lon, lat), peak 1 at ``at``, widths in degrees."""
+    return np.exp(-0.5 * (((lon - at[0]) / width[0]) ** 2 + ((lat - at[1]) / width[1]) ** 2))
+
+
+def _features(jaw: float) -> list[tuple[tuple[float, float], tuple[float, float], float]]:
+    """(centre (lon, lat) deg, widths deg, height mm) of each feature; ``jaw`` in [0, 1]
+    swings the chin and lower lip down and opens the mouth."""
+    drop = 6.0 * jaw
+    return [
+        ((0.0, -4.0), (6.0, 10.0), 19.0),  # nose
+        ((0.0, -12.0), (4.0, 3.0), 4.0),  # nose tip
+        ((17.0, 17.0), (11.0, 3.0), 4.0),  # brows
+        ((-17.0, 17.0), (11.0, 3.0), 4.0),
+        ((18.0, 8.0), (8.0, 4.5), -5.0),  # eye sockets
+        ((-18.0, 8.0), (8.0, 4.5), -5.0),
+        ((28.0, -10.0), (13.0, 11.0), 6.0),  # cheeks
+        ((-28.0, -10.0), (13.0, 11.0), 6.0),
+        ((0.0, -21.0), (14.0, 3.2), 5.0),  # upper lip
+        ((0.0, -27.0 - drop), (13.0, 3.2), 4.5),  # lower lip
+        ((0.0, -24.0 - 0.5 * drop), (11.0, 1.0 + 2.0 * jaw), -8.0 * jaw),  # mouth opening
+        ((0.0, -42.0 - drop), (14.0, 9.0), 8.0),  # chin
+    ]
+
+
+def analytic_head(directions: NDArray[np.float64], *, jaw: float = 0.0) -> NDArray[np.float64]:
+    """Distance (mm) from the head's centre to its surface along unit ``directions`` (N, 3).
+
+    Examples
+    --------
+    >>> float(analytic_head(np.array([[1.0, 0.0, 0.0]]))[0]) > 70
+    True
+    """
+    w = np.asarray(directions, dtype=np.float64)
+    r = 1.0 / np.sqrt(np.sum((w / np.asarray(HEAD_RADII)) ** 2, axis=-1))
+    lon, lat = _angles(w)
+    for at, width, height in _features(jaw):
+        r = r + height * _blob(lon, lat, at, width)
+    return r
+
+
+def head_texture(directions: NDArray[np.float64], *, jaw: float = 0.0, seed: int = 0) -> NDArray[np.float32]:
+    """Linear-RGB skin colour (..., 3) for unit directions (..., 3): tone variation, pores,
+    freckles, reddish lips and cheeks, darker brows, a dark mouth when it opens."""
+    w = np.asarray(directions, dtype=np.float64)
+    shape = w.shape[:-1]
+    lon, lat = _angles(w)
+    rng = np.random.default_rng(seed)
+    # Smooth tone variation from a few random waves, then fine pores and sparse freckles.
+    tone = np.zeros(shape)
+    for _ in range(8):
+        k = rng.normal(size=3) * 6.0
+        tone += np.sin(w @ k + rng.uniform(0, 2 * np.pi))
+    colour = np.array([0.56, 0.34, 0.25]) * (1.0 + 0.04 * tone[..., None])
+    colour *= (1.0 - 0.06 * np.clip(rng.normal(size=shape), -2, 2))[..., None]
+    colour[rng.uniform(size=shape) > 0.997] *= 0.7
+    drop = 6.0 * jaw
+
+    def mix(amount: NDArray[np.float64], tint: tuple[float, float, float]) -> None:
+        nonlocal colour
+        a = np.clip(amount, 0.0, 1.0)[..., None]
+        colour = colour * (1 - a) + a * np.asarray(tint)
+
+    mix(0.3 * (_blob(lon, lat, (28, -10), (12, 9)) + _blob(lon, lat, (-28, -10), (12, 9))), (0.62, 0.27, 0.24))
+    lips = _blob(lon, lat, (0, -21), (12, 2.2)) + _blob(lon, lat, (0, -27 - drop), (11, 2.2))
+    mix(1.6 * lips, (0.42, 0.12, 0.11))
+    brows = _blob(lon, lat, (17, 18), (10, 1.8)) + _blob(lon, lat, (-17, 18), (10, 1.8))
+    mix(1.5 * brows, (0.09, 0.06, 0.04))
+    eyes = _blob(lon, lat, (18, 9), (5, 1.6)) + _blob(lon, lat, (-18, 9), (5, 1.6))
+    mix(1.4 * eyes, (0.7, 0.7, 0.68))
+    irises = _blob(lon, lat, (18, 9), (1.5, 1.5)) + _blob(lon, lat, (-18, 9), (1.5, 1.5))
+    mix(1.5 * irises, (0.08, 0.05, 0.03))
+    mix(2.0 * jaw * _blob(lon, lat, (0, -24 - 0.5 * drop), (10, 0.5 + 1.8 * jaw)), (0.03, 0.01, 0.01))
+    return np.clip(colour, 0.0, 1.0).astype(np.float32)
+
+
+def head_mesh(*, jaw: float = 0.0, subdivisions: int = 6) -> Any:
+    """The analytic head as a trimesh icosphere (subdivisions 6: 81920 triangles)."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    w = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
+    return trimesh.Trimesh(w * analytic_head(w, jaw=jaw)[:, None], sphere.faces, process=False)
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What :func:`run_demo` wrote and measured."""
+
+    video: Path
+    meshes: list[Path]
+    previews: list[Path]
+    frames: int
+    shape: tuple[int, int]
+    #: Reconstructed vertices of frame 0 vs the source mesh (trimesh closest point), mm.
+    max_error_mm: float
+    rms_error_mm: float
+    checked_vertices: int
+    seconds: float
+
+
+def run_demo(
+    out: str | Path,
+    *,
+    frames: int = 5,
+    shape: tuple[int, int] = (512, 512),
+    overwrite: bool = False,
+    progress: bool = False,
+) -> DemoResult:
+    """Runs the demo into folder ``out``: ``video/`` (a 3D video), ``previews/`` (PNG) and
+    ``meshes/`` (PLY, textured OBJ).
+
+    Parameters
+    ----------
+    out : str or Path
+        Output folder (created; its parent must exist).
+    frames : int, optional
+        Frames of the jaw opening and closing.
+    shape : tuple of 2 ints, optional
+        (H, W) of the maps.
+    overwrite : bool, optional
+        Replace an earlier demo's 3D video in ``out``.
+    progress : bool, optional
+        Show a progress bar.
+
+    Returns
+    -------
+    DemoResult
+    """
+    import trimesh
+
+    from .video import Video3D
+
+    start = time.perf_counter()
+    if frames < 1:
+        raise ValueError(f"frames: expected at least 1, got {frames}")
+    out = Path(out)
+    out.mkdir(exist_ok=True)
+    ellipsoid = Ellipsoid([0.0, 0.0, 0.0], np.eye(3), HEAD_RADII)
+    video = Video3D.create(out / "video", ellipsoid=ellipsoid, shape=shape, fps=25.0, overwrite=overwrite)
+    rays = ellipsoid.rays(shape).astype(np.float64)
+    jaws = [0.5 - 0.5 * math.cos(2 * math.pi * i / frames) for i in range(frames)]
+
+    iterator: Any = enumerate(jaws)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, total=frames, desc="demo frames", unit="frame")
+    source0 = None
+    for i, jaw in iterator:
+        source = head_mesh(jaw=jaw)
+        if i == 0:
+            source0 = source
+        D, W = displacement_map(source, ellipsoid=ellipsoid, shape=shape)
+        T = head_texture(rays, jaw=jaw)
+        T[~np.isfinite(D)] = np.nan
+        video.write_frame(i, D, W, T)
+    video.add_provenance("demo", {"model": "analytic head", "frames": frames, "shape": list(shape)})
+    previews = video.write_previews(out / "previews")
+
+    # Frame 0 back to a mesh, checked against its source.
+    assert source0 is not None
+    mesh = video.mesh(0)
+    step = max(1, len(mesh.vertices) // 20000)
+    _, dist, _ = trimesh.proximity.closest_point(source0, mesh.vertices[::step])
+    meshes_dir = out / "meshes"
+    meshes_dir.mkdir(exist_ok=True)
+    written = []
+    ply = meshes_dir / "frame000000.ply"
+    _atomic.write_bytes(ply, mesh.export(file_type="ply"))
+    written.append(ply)
+    source_ply = meshes_dir / "source000000.ply"
+    _atomic.write_bytes(source_ply, source0.export(file_type="ply"))
+    written.append(source_ply)
+    obj_text, files = trimesh.exchange.obj.export_obj(
+        mesh, include_texture=True, return_texture=True, mtl_name="frame000000.mtl"
+    )
+    for name, data in files.items():
+        _atomic.write_bytes(meshes_dir / name, data)
+        written.append(meshes_dir / name)
+    obj = meshes_dir / "frame000000.obj"
+    _atomic.write_text(obj, obj_text)
+    written.append(obj)
+    return DemoResult(
+        video=out / "video",
+        meshes=written,
+        previews=previews,
+        frames=frames,
+        shape=shape,
+        max_error_mm=float(dist.max()),
+        rms_error_mm=float(np.sqrt(np.mean(dist**2))),
+        checked_vertices=len(dist),
+        seconds=time.perf_counter() - start,
+    )
