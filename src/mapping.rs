@@ -169,7 +169,8 @@ fn footprint(g: &Grid, v: [&Projected; 3]) -> Footprint {
     let normal = cross([s1[0] - s0[0], s1[1] - s0[1], s1[2] - s0[2]], [s2[0] - s0[0], s2[1] - s0[1], s2[2] - s0[2]]);
     let volume = dot(s0, normal);
     let scale2 = 3.0 * dot(normal, normal) * (v[0].norm2 + v[1].norm2 + v[2].norm2);
-    if !(volume * volume > EDGE_ON * EDGE_ON * scale2) {
+    // Also refuses NaN.
+    if volume * volume <= EDGE_ON * EDGE_ON * scale2 || volume.is_nan() {
         return [None, None];
     }
     let mut row_lo = lesser(lesser(v[0].row, v[1].row), v[2].row);

@@ -143,7 +143,7 @@ pub fn map_to_mesh(
             return Err(Error::invalid("confidence", format!("expected the shape of displacement {:?}, got {:?}", (h, w), c.dim())));
         }
     }
-    if !(options.max_jump > 0.0) {
+    if options.max_jump.is_nan() || options.max_jump <= 0.0 {
         return Err(Error::invalid("max_jump", format!("must be a positive number of mm, got {}", options.max_jump)));
     }
     if !options.min_confidence.is_finite() {
@@ -251,13 +251,13 @@ pub fn map_to_mesh(
         .enumerate()
         .for_each(|(y, ((((vs, ns), uvs), ps), irow))| {
             let mut i = 0;
-            for x in 0..w {
+            for (x, slot) in irow.iter_mut().enumerate() {
                 let k = y * w + x;
                 if !used[k] {
-                    irow[x] = -1;
+                    *slot = -1;
                     continue;
                 }
-                irow[x] = (vertex_start[y] + i) as i64;
+                *slot = (vertex_start[y] + i) as i64;
                 vs[3 * i..3 * i + 3].copy_from_slice(&position[k]);
                 ns[3 * i..3 * i + 3].copy_from_slice(&normal[k]);
                 uvs[2 * i] = (x as f64 + 0.5) / w as f64;

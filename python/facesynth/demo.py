@@ -175,7 +175,7 @@ def run_demo(
         raise ValueError(f"frames: expected at least 1, got {frames}")
     out = Path(out)
     out.mkdir(exist_ok=True)
-    ellipsoid = Ellipsoid([0.0, 0.0, 0.0], np.eye(3), HEAD_RADII)
+    ellipsoid = Ellipsoid(np.zeros(3), np.eye(3), np.array(HEAD_RADII))
     video = Video3D.create(out / "video", ellipsoid=ellipsoid, shape=shape, fps=25.0, overwrite=overwrite)
     rays = ellipsoid.rays(shape).astype(np.float64)
     jaws = [0.5 - 0.5 * math.cos(2 * math.pi * i / frames) for i in range(frames)]

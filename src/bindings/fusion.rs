@@ -7,6 +7,8 @@ use pyo3::prelude::*;
 use super::arrays;
 use crate::fusion::{fuse, Combine};
 
+type Maps<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>);
+
 /// Confidence-weighted fusion of K displacement maps (paper equation 1).
 ///
 /// Parameters
@@ -28,7 +30,7 @@ fn fuse_maps<'py>(
     displacements: &Bound<'py, PyAny>,
     confidences: &Bound<'py, PyAny>,
     combine: &str,
-) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>)> {
+) -> PyResult<Maps<'py>> {
     let combine = match combine {
         "max" => Combine::Max,
         "sum" => Combine::Sum,
