@@ -49,9 +49,18 @@ from .warp import backward_warp, forward_warp  # noqa: E402
 __all__ += ["backward_warp", "forward_warp", "hybrid_flow", "matching_quality"]
 # --- speech (issue 7) ---
 from .audio import load_audio, read_wav, write_wav  # noqa: E402
-from .segment import AlignmentError, AlignmentWarning, Segments, align_speech  # noqa: E402
+from .segment import AlignmentError, AlignmentWarning, Segments, align_speech, segment_video  # noqa: E402
 
-__all__ += ["AlignmentError", "AlignmentWarning", "Segments", "align_speech", "load_audio", "read_wav", "write_wav"]
+__all__ += [
+    "AlignmentError",
+    "AlignmentWarning",
+    "Segments",
+    "align_speech",
+    "load_audio",
+    "read_wav",
+    "segment_video",
+    "write_wav",
+]
 # --- temporal processing (issue 5) ---
 from .filter import fill_holes, filter_video, smooth  # noqa: E402
 from .register import (  # noqa: E402

@@ -950,3 +950,69 @@ def boundary_errors(
             continue
         errors.append(float(predicted[i]["start"]) - float(reference[j]["start"]))
     return np.array(errors, dtype=np.float64)
+
+
+def segment_video(
+    video: Any,
+    *,
+    transcript: str | None = None,
+    use_transcript: bool = True,
+    audio: str | os.PathLike[str] | None = None,
+    on_mismatch: str = "raise",
+    split_diphthongs: bool = False,
+) -> Segments:
+    """Aligns a 3D video's own audio and marks the frame range of each viseme (§4.1).
+
+    Writes ``segments.json`` into the video (phones, words, visemes with times, and the frame
+    range of each viseme) with a provenance entry, atomically.
+
+    Parameters
+    ----------
+    video : Video3D
+        The 3D video; its ``meta.json`` names the audio and the transcript.
+    transcript : str, optional, keyword-only
+        What is said, overriding the video's own transcript.
+    use_transcript : bool, keyword-only
+        False to recognise phones without any transcript (less accurate).
+    audio : path, optional, keyword-only
+        A WAV file to use instead of the video's audio.
+    on_mismatch : {"raise", "warn"}, keyword-only
+        What to do when the transcript does not fit the audio.
+    split_diphthongs : bool, keyword-only
+        Two visemes for ay, ey, oy, aw, ow.
+
+    Returns
+    -------
+    Segments
+
+    Raises
+    ------
+    ValueError
+        If the video has no audio, or the audio has no speech (:class:`AlignmentError`).
+    FileNotFoundError
+        If the audio file is missing.
+
+    Examples
+    --------
+    >>> from facesynth import Video3D                      # doctest: +SKIP
+    >>> segments = segment_video(Video3D.load("video"))    # doctest: +SKIP
+    """
+    if audio is not None:
+        audio_path = Path(audio)
+    else:
+        name = video.meta.get("audio")
+        if not name:
+            raise ValueError(f"{video.path}: the 3D video has no audio (meta.json lists none); pass audio=")
+        audio_path = video.path / name
+    if not audio_path.is_file():
+        raise FileNotFoundError(f"{audio_path}: no audio file")
+    text = None if not use_transcript else (transcript or video.transcript)
+    settings = {"transcript": text is not None, "split_diphthongs": split_diphthongs, "warn": on_mismatch == "warn"}
+    seg = align_speech(audio_path, text, on_mismatch=on_mismatch, split_diphthongs=split_diphthongs)
+    times = video.times
+    data = seg.to_dict()
+    data.update({"fps": video.fps, "frames": seg.frame_ranges(video.fps, times=times if len(times) else None), "audio": audio_path.name})
+    with video.batch():
+        video.set_segments(data)
+        video.add_provenance("segment", settings, inputs=[audio_path.name], method=seg.method, info=seg.info)
+    return seg

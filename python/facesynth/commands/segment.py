@@ -30,31 +30,19 @@ def add_parser(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..segment import align_speech
+    from ..segment import segment_video
     from ..video import Video3D
 
     video = Video3D.load(args.video)
-    if args.audio is not None:
-        audio: Path = args.audio
-    else:
-        name = video.meta.get("audio")
-        if not name:
-            raise ValueError(f"{args.video}: the 3D video has no audio (meta.json lists none); pass --audio")
-        audio = video.path / name
-    if not audio.is_file():
-        raise FileNotFoundError(f"{audio}: no audio file")
-    transcript = None if args.no_transcript else (args.transcript or video.transcript)
-    settings = {"transcript": transcript is not None, "split_diphthongs": args.split_diphthongs, "warn": args.warn}
-    seg = align_speech(
-        audio, transcript, on_mismatch="warn" if args.warn else "raise", split_diphthongs=args.split_diphthongs
+    seg = segment_video(
+        video,
+        transcript=args.transcript,
+        use_transcript=not args.no_transcript,
+        audio=args.audio,
+        on_mismatch="warn" if args.warn else "raise",
+        split_diphthongs=args.split_diphthongs,
     )
-    times = video.times
-    ranges = seg.frame_ranges(video.fps, times=times if len(times) else None)
-    data = seg.to_dict()
-    data.update({"fps": video.fps, "frames": ranges, "audio": audio.name})
-    with video.batch():
-        video.set_segments(data)
-        video.add_provenance("segment", settings, inputs=[audio.name], method=seg.method, info=seg.info)
+    audio = Path(args.audio) if args.audio is not None else video.path / str(video.meta.get("audio"))
     if args.rhubarb:
         seg.to_rhubarb_json(video.path / "mouth_cues.json", sound_file=audio.name)
         seg.to_rhubarb_tsv(video.path / "mouth_cues.tsv")
