@@ -76,3 +76,8 @@ __all__ += [
 ]
 # --- build (issue 4) ---
 # --- synthesis (issue 8) ---
+# --- rendering and export (issue 8) ---
+from .export import animate_mesh, export_meshes, export_vertices_npy  # noqa: E402
+from .render import render_frame, render_video  # noqa: E402
+
+__all__ += ["animate_mesh", "export_meshes", "export_vertices_npy", "render_frame", "render_video"]
