@@ -114,7 +114,8 @@ def export_meshes(
                 vertex_colors=_srgb_colours(mesh, video.texture(i)),
                 process=False,
             )
-            _atomic.write_bytes(path, plain.export(file_type="ply", encoding="binary"))
+            data = plain.export(file_type="ply", encoding="binary")
+            _atomic.write_bytes(path, data if isinstance(data, bytes) else str(data).encode())
         else:
             text, textures = trimesh.exchange.obj.export_obj(
                 mesh, include_normals=True, include_texture=True, return_texture=True, mtl_name=f"{stem}.mtl"

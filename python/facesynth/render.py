@@ -184,14 +184,14 @@ def _frame_mesh(ellipsoid: Ellipsoid, d: NDArray[Any], w: NDArray[Any] | None, t
     if c is not None and c.shape != d.shape:
         raise ValueError(f"confidence: expected shape {d.shape}, got {c.shape}")
     vertices, faces, normals, uv, _ = _core.map_to_mesh_arrays(ellipsoid.packed(), ellipsoid.extent_radians, d, c)
-    uv = np.ascontiguousarray(uv, dtype=np.float32)
-    uv[:, 1] = 1.0 - uv[:, 1]  # trimesh's v grows upwards, the rasteriser's downwards
+    uv32 = np.ascontiguousarray(uv, dtype=np.float32)
+    uv32[:, 1] = 1.0 - uv32[:, 1]  # trimesh's v grows upwards, the rasteriser's downwards
     tex = np.where(np.isfinite(tex), tex, 0.0).astype(np.float32)
     return _FrameMesh(
         np.ascontiguousarray(vertices, dtype=np.float64),
         np.ascontiguousarray(faces, dtype=np.int32),
         np.ascontiguousarray(normals, dtype=np.float32),
-        uv,
+        uv32,
         tex,
     )
 
@@ -227,7 +227,7 @@ def _draw(
         texture=mesh.texture,
         barycentric=False,
     )
-    albedo: NDArray[np.float32] = out["texture"]
+    albedo = np.asarray(out["texture"], dtype=np.float32)
     if not relight:
         return albedo
     n = out["attributes"]
