@@ -171,3 +171,14 @@ def test_cli(video: facesynth.Video3D, tmp_path, capsys) -> None:  # type: ignor
     assert probe(out)["video"]["width"] == 96
     assert main(["render", os.fspath(video.path), os.fspath(out), "--views", "side", "--quiet"]) == 2
     assert "unknown view 'side'" in capsys.readouterr().err
+
+
+def test_failure_leaves_no_mp4(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    broken = make_video(tmp_path / "broken", frames=3, shape=(32, 32))
+    broken.frame_path(2).write_bytes(b"not an exr")
+    out = tmp_path / "out.mp4"
+    out.write_bytes(b"previous")
+    with pytest.raises(ValueError):
+        render_video(broken, out, views=["front"], size=(32, 48))
+    assert out.read_bytes() == b"previous"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
