@@ -19,14 +19,17 @@ from pathlib import Path
 import numpy as np
 
 
-def best(fn, repeat: int = 5) -> float:  # type: ignore[no-untyped-def]
+def best(fn, repeat: int = 5) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Best wall time and best process CPU time (all threads): on a shared machine the CPU
+    time is the steadier figure."""
     fn()
-    times = []
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return min(walls), min(cpus)
 
 
 def main() -> None:
@@ -103,21 +106,22 @@ def main() -> None:
         with video.batch():
             for i in range(10):
                 video.write_frame(i, d, w, tex)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         R.render_video(video, Path(tmp) / "v.mp4", size=size)
-        t_video = (time.perf_counter() - t0) / 10
+        t_video = ((time.perf_counter() - t0) / 10, (time.process_time() - c0) / 10)
 
     print(f"512x512 map ({len(mesh.vertices)} vertices, {len(mesh.faces)} triangles) -> 640x480, relit, "
           f"{args.threads} threads; pixels agreeing within 0.02: {agree:.4f}")
-    print(f"{'path':48s} {'ms/frame':>9s} {'fps':>8s} {'ratio':>7s}")
+    print(f"{'path':48s} {'wall ms':>9s} {'fps':>7s} {'CPU ms':>9s} {'CPU ratio':>9s}")
     rows = [
         ("facesynth: map->mesh + rasterise + Lambert", t_ours),
         ("facesynth: rasterise + Lambert (mesh reused)", t_draw),
         ("Open3D RaycastingScene + numpy shading", t_o3d),
         ("render_video per frame (3 views + H.264)", t_video),
     ]
-    for name, t in rows:
-        print(f"{name:48s} {t * 1e3:9.2f} {1 / t:8.1f} {t / t_ours:7.2f}")
+    for name, (wall, cpu) in rows:
+        print(f"{name:48s} {wall * 1e3:9.1f} {1 / wall:7.1f} {cpu * 1e3:9.1f} {cpu / t_ours[1]:9.2f}")
+    print("(render_video's CPU time leaves out ffmpeg, a separate process)")
 
 
 if __name__ == "__main__":
