@@ -1,1 +1,370 @@
-//! (to be written)
+//! Synthesis of intermediate frames from a viseme library (paper §4.2, equations 7-9).
+//!
+//! Every output frame is a weighted set of visemes: weights `w_i` (summing to 1) over the
+//! library's visemes V_i = {maps_i, F_i0}. The paper blends two visemes V_j, V_k with
+//! alpha = W(t), the weight of V_k (equation 6, computed by the caller); this kernel is the
+//! general form, which with two weights is exactly equations 7-9:
+//!
+//! - the frame's field to the neutral viseme, F^t = sum_i w_i F_i (two visemes:
+//!   F^t = F_j - alpha (F_j - F_k));
+//! - each viseme is moved onto the frame by F_i - F^t (two visemes: V_j by
+//!   alpha (F_j - F_k), equation 7 with its indices swapped to match the convention here,
+//!   and V_k by (1 - alpha) (F_k - F_j), equation 8);
+//! - the moved maps are blended with the weights (equation 9 with alpha the weight of V_k).
+//!
+//! So a frame whose only weight is V_j is V_j exactly.
+//!
+//! Moving uses backward warping with the field evaluated at the output pixel: the sample
+//! of V_i at output pixel y is taken at y - (F_i - F^t)(y) by bilinear interpolation (the
+//! NaN rule of [`crate::warp`], replicated border). This is the usual first-order inverse of
+//! the paper's forward warp, exact for fields that are constant (or vary slowly) over the
+//! displacement, and it is what makes about a millisecond a frame possible; the paper's
+//! forward warp (splatting with [`crate::warp::forward_warp`]) is [`Warp::Forward`].
+//!
+//! Maps are (N, H, W, C) float32, channel 0 the displacement D; NaN means "no data" in any
+//! channel. The blend renormalises over the visemes that have data at a pixel (NaN where
+//! none has).
+
+use ndarray::{s, Array3, Array4, ArrayView2, ArrayView4, ArrayViewMut4, Axis};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::warp;
+
+/// How visemes are moved onto the frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Warp {
+    /// Backward warping with the field at the output pixel (fast; the default).
+    Backward,
+    /// The paper's forward warp: splatting, gaps up to `max_gap` pixels filled.
+    Forward { max_gap: usize },
+    /// No warping: a plain cross-dissolve of the maps (the baseline without flow).
+    None,
+}
+
+/// Least bilinear weight of neighbours with data for a sample to be defined.
+pub const MIN_WEIGHT: f32 = 0.5;
+
+fn check(maps: &ArrayView4<f32>, flows: &ArrayView4<f32>, weights: &ArrayView2<f32>) -> Result<()> {
+    let (n, h, w, c) = maps.dim();
+    if n == 0 || h == 0 || w == 0 || c == 0 {
+        return Err(Error::invalid("maps", format!("must not be empty, got shape {:?}", maps.dim())));
+    }
+    if flows.dim() != (n, h, w, 2) {
+        return Err(Error::invalid("flows", format!("expected shape {:?}, got {:?}", (n, h, w, 2), flows.dim())));
+    }
+    if weights.dim().1 != n {
+        return Err(Error::invalid("weights", format!("expected shape (T, {n}), got {:?}", weights.dim())));
+    }
+    for (f, row) in weights.outer_iter().enumerate() {
+        let mut sum = 0f64;
+        for &v in row.iter() {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::invalid("weights", format!("frame {f}: weights must be finite and >= 0, got {v}")));
+            }
+            sum += v as f64;
+        }
+        if (sum - 1.0).abs() > 1e-4 {
+            return Err(Error::invalid("weights", format!("frame {f}: weights must sum to 1, got {sum}")));
+        }
+    }
+    Ok(())
+}
+
+/// The nonzero weights of one frame, in viseme order.
+fn active(row: ndarray::ArrayView1<f32>) -> Vec<(usize, f32)> {
+    row.iter().enumerate().filter(|(_, &w)| w > 0.0).map(|(i, &w)| (i, w)).collect()
+}
+
+/// Bilinear sample of `src` (H, W, C, standard layout) at (sx, sy), replicated border, NaN
+/// neighbours left out and the weights renormalised (NaN below [`MIN_WEIGHT`]).
+#[inline]
+fn sample(src: &[f32], h: usize, w: usize, c: usize, sx: f32, sy: f32, out: &mut [f32]) {
+    let sx = sx.clamp(0.0, (w - 1) as f32);
+    let sy = sy.clamp(0.0, (h - 1) as f32);
+    let x0 = (sx.floor() as usize).min(w.saturating_sub(2));
+    let y0 = (sy.floor() as usize).min(h.saturating_sub(2));
+    let ax = sx - x0 as f32;
+    let ay = sy - y0 as f32;
+    let x1 = (x0 + 1).min(w - 1);
+    let y1 = (y0 + 1).min(h - 1);
+    let taps = [
+        (y0 * w + x0, (1.0 - ax) * (1.0 - ay)),
+        (y0 * w + x1, ax * (1.0 - ay)),
+        (y1 * w + x0, (1.0 - ax) * ay),
+        (y1 * w + x1, ax * ay),
+    ];
+    for k in 0..c {
+        let mut acc = 0f32;
+        let mut wsum = 0f32;
+        for &(i, wt) in &taps {
+            if wt > 0.0 {
+                let v = src[i * c + k];
+                if !v.is_nan() {
+                    acc += wt * v;
+                    wsum += wt;
+                }
+            }
+        }
+        out[k] = if wsum >= 1.0 - 1e-6 {
+            acc
+        } else if wsum >= MIN_WEIGHT {
+            acc / wsum
+        } else {
+            f32::NAN
+        };
+    }
+}
+
+/// Synthesises T frames into `out` (T, H, W, C) and `out_flow` (T, H, W, 2, F^t), frame f
+/// from the weights `weights[f]` (T, N) over the N visemes of `maps` (N, H, W, C) and
+/// `flows` (N, H, W, 2, F_i0 in OpenCV's convention). Rows of all frames are made in
+/// parallel; each output value depends only on its inputs, so the result does not depend on
+/// the number of threads.
+pub fn synthesize_into(
+    maps: ArrayView4<f32>,
+    flows: ArrayView4<f32>,
+    weights: ArrayView2<f32>,
+    warp_mode: Warp,
+    mut out: ArrayViewMut4<f32>,
+    mut out_flow: ArrayViewMut4<f32>,
+) -> Result<()> {
+    check(&maps, &flows, &weights)?;
+    let (_, h, w, c) = maps.dim();
+    let t = weights.dim().0;
+    if out.dim() != (t, h, w, c) {
+        return Err(Error::invalid("out", format!("expected shape {:?}, got {:?}", (t, h, w, c), out.dim())));
+    }
+    if out_flow.dim() != (t, h, w, 2) {
+        return Err(Error::invalid("out_flow", format!("expected shape {:?}, got {:?}", (t, h, w, 2), out_flow.dim())));
+    }
+    if t == 0 {
+        return Ok(());
+    }
+    let maps = maps.as_standard_layout();
+    let flows = flows.as_standard_layout();
+    let src = maps.as_slice().expect("standard layout");
+    let fl = flows.as_slice().expect("standard layout");
+    let plane = h * w;
+    let frames: Vec<Vec<(usize, f32)>> = weights.outer_iter().map(active).collect();
+
+    if let Warp::Forward { max_gap } = warp_mode {
+        return forward_frames(&maps.view(), &flows.view(), &frames, max_gap, out, out_flow);
+    }
+
+    let dst = out.as_slice_mut().ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
+    let dflow = out_flow.as_slice_mut().ok_or_else(|| Error::invalid("out_flow", "must be C-contiguous"))?;
+    let warping = warp_mode == Warp::Backward;
+    dst.par_chunks_mut(w * c)
+        .zip(dflow.par_chunks_mut(w * 2))
+        .enumerate()
+        .for_each(|(r, (row, frow))| {
+            let (f, y) = (r / h, r % h);
+            let act = &frames[f];
+            let mut acc = vec![0f32; c];
+            let mut wsum = vec![0f32; c];
+            let mut v = vec![0f32; c];
+            for x in 0..w {
+                let p = y * w + x;
+                let (mut ftx, mut fty) = (0f32, 0f32);
+                for &(i, wt) in act {
+                    ftx += wt * fl[(i * plane + p) * 2];
+                    fty += wt * fl[(i * plane + p) * 2 + 1];
+                }
+                frow[x * 2] = ftx;
+                frow[x * 2 + 1] = fty;
+                acc.fill(0.0);
+                wsum.fill(0.0);
+                for &(i, wt) in act {
+                    let img = &src[i * plane * c..(i + 1) * plane * c];
+                    if warping {
+                        let dx = fl[(i * plane + p) * 2] - ftx;
+                        let dy = fl[(i * plane + p) * 2 + 1] - fty;
+                        if dx == 0.0 && dy == 0.0 {
+                            v.copy_from_slice(&img[p * c..(p + 1) * c]);
+                        } else if dx.is_finite() && dy.is_finite() {
+                            sample(img, h, w, c, x as f32 - dx, y as f32 - dy, &mut v);
+                        } else {
+                            v.fill(f32::NAN);
+                        }
+                    } else {
+                        v.copy_from_slice(&img[p * c..(p + 1) * c]);
+                    }
+                    for k in 0..c {
+                        if !v[k].is_nan() {
+                            acc[k] += wt * v[k];
+                            wsum[k] += wt;
+                        }
+                    }
+                }
+                let d = &mut row[x * c..(x + 1) * c];
+                for k in 0..c {
+                    d[k] = if wsum[k] >= 1.0 - 1e-6 {
+                        acc[k]
+                    } else if wsum[k] > 0.0 {
+                        acc[k] / wsum[k]
+                    } else {
+                        f32::NAN
+                    };
+                }
+            }
+        });
+    Ok(())
+}
+
+/// The paper's forward warp: each viseme is splatted by F_i - F^t (at its own pixels).
+fn forward_frames(
+    maps: &ArrayView4<f32>,
+    flows: &ArrayView4<f32>,
+    frames: &[Vec<(usize, f32)>],
+    max_gap: usize,
+    mut out: ArrayViewMut4<f32>,
+    mut out_flow: ArrayViewMut4<f32>,
+) -> Result<()> {
+    let (_, h, w, c) = maps.dim();
+    let results: Vec<Result<(Array3<f32>, Array3<f32>)>> = frames
+        .par_iter()
+        .map(|act| {
+            let mut ft = Array3::<f32>::zeros((h, w, 2));
+            for &(i, wt) in act {
+                ft.scaled_add(wt, &flows.index_axis(Axis(0), i));
+            }
+            let mut acc = Array3::<f32>::zeros((h, w, c));
+            let mut wsum = Array3::<f32>::zeros((h, w, c));
+            for &(i, wt) in act {
+                let shift = &flows.index_axis(Axis(0), i) - &ft;
+                let moved = if shift.iter().all(|&v| v == 0.0) {
+                    maps.index_axis(Axis(0), i).to_owned()
+                } else {
+                    warp::forward_warp(maps.index_axis(Axis(0), i), shift.view(), MIN_WEIGHT, max_gap, f32::NAN)?
+                };
+                ndarray::Zip::from(&mut acc).and(&mut wsum).and(&moved).for_each(|a, s, &v| {
+                    if !v.is_nan() {
+                        *a += wt * v;
+                        *s += wt;
+                    }
+                });
+            }
+            ndarray::Zip::from(&mut acc).and(&wsum).for_each(|a, &s| {
+                *a = if s >= 1.0 - 1e-6 {
+                    *a
+                } else if s > 0.0 {
+                    *a / s
+                } else {
+                    f32::NAN
+                };
+            });
+            Ok((acc, ft))
+        })
+        .collect();
+    for (f, r) in results.into_iter().enumerate() {
+        let (m, ft) = r?;
+        out.slice_mut(s![f, .., .., ..]).assign(&m);
+        out_flow.slice_mut(s![f, .., .., ..]).assign(&ft);
+    }
+    Ok(())
+}
+
+/// [`synthesize_into`] into new arrays: (frames (T, H, W, C), fields F^t (T, H, W, 2)).
+pub fn synthesize(
+    maps: ArrayView4<f32>,
+    flows: ArrayView4<f32>,
+    weights: ArrayView2<f32>,
+    warp_mode: Warp,
+) -> Result<(Array4<f32>, Array4<f32>)> {
+    check(&maps, &flows, &weights)?;
+    let (_, h, w, c) = maps.dim();
+    let t = weights.dim().0;
+    let mut out = Array4::<f32>::zeros((t, h, w, c));
+    let mut out_flow = Array4::<f32>::zeros((t, h, w, 2));
+    synthesize_into(maps, flows, weights, warp_mode, out.view_mut(), out_flow.view_mut())?;
+    Ok((out, out_flow))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array2;
+
+    /// A smooth textured image translated by (sx, sy): I(x - s).
+    fn image(h: usize, w: usize, sx: f32, sy: f32) -> Array3<f32> {
+        Array3::from_shape_fn((h, w, 2), |(y, x, k)| {
+            let (u, v) = (x as f32 - sx, y as f32 - sy);
+            if k == 0 {
+                (0.31 * u).sin() + (0.23 * v).cos()
+            } else {
+                0.5 + 0.4 * (0.17 * u + 0.11 * v).sin()
+            }
+        })
+    }
+
+    fn library(shifts: &[(f32, f32)], h: usize, w: usize) -> (Array4<f32>, Array4<f32>) {
+        let n = shifts.len();
+        let mut maps = Array4::<f32>::zeros((n, h, w, 2));
+        let mut flows = Array4::<f32>::zeros((n, h, w, 2));
+        for (i, &(sx, sy)) in shifts.iter().enumerate() {
+            maps.index_axis_mut(Axis(0), i).assign(&image(h, w, sx, sy));
+            flows.slice_mut(s![i, .., .., 0]).fill(-sx);
+            flows.slice_mut(s![i, .., .., 1]).fill(-sy);
+        }
+        (maps, flows)
+    }
+
+    #[test]
+    fn one_hot_weight_gives_the_viseme_exactly() {
+        let (maps, flows) = library(&[(0.0, 0.0), (2.5, -1.0), (-3.0, 2.0)], 20, 24);
+        let mut wts = Array2::<f32>::zeros((2, 3));
+        wts[[0, 1]] = 1.0;
+        wts[[1, 2]] = 1.0;
+        for mode in [Warp::Backward, Warp::Forward { max_gap: 2 }, Warp::None] {
+            let (out, ft) = synthesize(maps.view(), flows.view(), wts.view(), mode).unwrap();
+            assert_eq!(out.index_axis(Axis(0), 0), maps.index_axis(Axis(0), 1));
+            assert_eq!(out.index_axis(Axis(0), 1), maps.index_axis(Axis(0), 2));
+            assert_eq!(ft.index_axis(Axis(0), 0), flows.index_axis(Axis(0), 1));
+        }
+    }
+
+    #[test]
+    fn blend_of_translations_is_the_interpolated_translation() {
+        let (h, w) = (40, 48);
+        let (maps, flows) = library(&[(0.0, 0.0), (3.0, -2.0), (-1.0, 4.0)], h, w);
+        let a = 0.3f32;
+        let wts = Array2::from_shape_vec((1, 3), vec![0.0, 1.0 - a, a]).unwrap();
+        let (out, _) = synthesize(maps.view(), flows.view(), wts.view(), Warp::Backward).unwrap();
+        let expect = image(h, w, (1.0 - a) * 3.0 - a, (1.0 - a) * -2.0 + a * 4.0);
+        let mut worst = 0f32;
+        for y in 6..h - 6 {
+            for x in 6..w - 6 {
+                for k in 0..2 {
+                    worst = worst.max((out[[0, y, x, k]] - expect[[y, x, k]]).abs());
+                }
+            }
+        }
+        // Bilinear interpolation of a smooth image at sub-pixel offsets.
+        assert!(worst < 0.02, "worst {worst}");
+    }
+
+    #[test]
+    fn nan_is_left_out_of_the_blend() {
+        let (mut maps, flows) = library(&[(0.0, 0.0), (0.0, 0.0)], 8, 8);
+        maps[[0, 3, 3, 0]] = f32::NAN;
+        let wts = Array2::from_shape_vec((1, 2), vec![0.5, 0.5]).unwrap();
+        let (out, _) = synthesize(maps.view(), flows.view(), wts.view(), Warp::None).unwrap();
+        assert_eq!(out[[0, 3, 3, 0]], maps[[1, 3, 3, 0]]);
+        assert!(out[[0, 3, 3, 1]].is_finite());
+    }
+
+    #[test]
+    fn bad_input_is_refused() {
+        let (maps, flows) = library(&[(0.0, 0.0), (1.0, 0.0)], 8, 8);
+        let bad = Array2::from_shape_vec((1, 2), vec![0.5, 0.6]).unwrap();
+        assert!(synthesize(maps.view(), flows.view(), bad.view(), Warp::Backward).is_err());
+        let neg = Array2::from_shape_vec((1, 2), vec![1.5, -0.5]).unwrap();
+        assert!(synthesize(maps.view(), flows.view(), neg.view(), Warp::Backward).is_err());
+        let wrong = Array2::from_shape_vec((1, 3), vec![1.0, 0.0, 0.0]).unwrap();
+        assert!(synthesize(maps.view(), flows.view(), wrong.view(), Warp::Backward).is_err());
+        let f3 = Array4::<f32>::zeros((2, 8, 7, 2));
+        let ok = Array2::from_shape_vec((1, 2), vec![1.0, 0.0]).unwrap();
+        assert!(synthesize(maps.view(), f3.view(), ok.view(), Warp::Backward).is_err());
+    }
+}
