@@ -76,3 +76,7 @@ __all__ += [
 ]
 # --- build (issue 4) ---
 # --- synthesis (issue 8) ---
+from .library import VisemeLibrary  # noqa: E402
+from .synthesis import blend_weight, frame_weights, synthesize, synthesize_maps, viseme_timeline  # noqa: E402
+
+__all__ += ["VisemeLibrary", "blend_weight", "frame_weights", "synthesize", "synthesize_maps", "viseme_timeline"]

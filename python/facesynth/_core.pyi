@@ -156,3 +156,13 @@ def forward_warp(
 ) -> NDArray[np.float32]: ...
 # --- texture ---
 # --- synth ---
+def synthesize_frames(
+    maps: NDArray[np.float32],
+    flows: NDArray[np.float32],
+    weights: NDArray[np.float32],
+    *,
+    warp: str = "backward",
+    max_gap: int = 2,
+    out: NDArray[np.float32] | None = None,
+    out_flow: NDArray[np.float32] | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...

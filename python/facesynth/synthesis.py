@@ -1,0 +1,424 @@
+"""Synthesis of a new 3D video from speech (paper §4.2, equations 6-9).
+
+The audio is aligned (:func:`facesynth.align_speech`) to viseme segments
+``[t_i^s, t_i^e]``, with centres ``t_i = (t_i^s + t_i^e) / 2``. The output is sampled at
+``fps`` over ``[0, t_{N-1}^e]``: ``round(fps * t_{N-1}^e)`` frames at ``n / fps``.
+
+**Convention.** The paper's indices disagree between equation 6 (W(t_j) = 0, W(t_k^s) =
+0.5, W(t_k) = 1) and equation 9 (D^t = W D~_j + (1 - W) D~_k would show V_k at t_j). Here
+``alpha = W(t)`` of equation 6 is the weight of V_k, and for t in [t_j, t_k]:
+
+- V_j is moved onto the frame by ``alpha (F_j - F_k)`` and V_k by
+  ``(1 - alpha) (F_k - F_j)`` (equations 7-8, with F_i = F_i0);
+- ``D^t = (1 - alpha) D~_j + alpha D~_k``, the same for T (and the confidence W), and
+  ``F^t = F_j - alpha (F_j - F_k)`` (equation 9),
+
+so the frame is exactly V_j at t_j and exactly V_k at t_k. Moving uses backward warping with
+the field at the output pixel by default (``warp="backward"``; the paper's forward splatting
+is ``warp="forward"``, much slower); see :mod:`facesynth._core` ``synthesize_frames``.
+
+Before the first centre and after the last one the first/last viseme is held
+(``lead="hold"``, default). ``lead="neutral"`` (beyond the paper) adds a neutral segment of
+``lead_time`` seconds before the first and after the last viseme when they are not silence,
+so the face starts from and returns to V_0 by equation 6.
+
+Methods (``method=``):
+
+- ``"paper"``: equations 6-9.
+- ``"dominance"`` (beyond the paper): coarticulation over more than two visemes with
+  Cohen-Massaro dominance functions ``exp(-theta_i |t - t_i|)``, ``theta_i = ln 2 /
+  (d_i / 2 + 0.04 s)`` (the dominance halves 40 ms beyond the segment's edge), normalised;
+  the four largest weights are kept (renormalised), and the visemes are moved and blended
+  by the same general rule (F^t = sum w_i F_i, V_i moved by F_i - F^t).
+- ``"nearest"`` (baseline): the viseme whose half of the interval the frame lies in
+  (alpha < 0.5: V_j, else V_k), no blending.
+- ``"crossfade"`` (baseline): the weights of ``"paper"``, blended without flow.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _core
+from .library import VisemeLibrary
+from .visemes import NUM_VISEMES
+
+__all__ = ["Timeline", "blend_weight", "frame_weights", "synthesize", "synthesize_maps", "viseme_timeline"]
+
+METHODS = ("paper", "dominance", "nearest", "crossfade")
+#: Largest number of visemes blended in a frame by the dominance model.
+DOMINANCE_KEEP = 4
+
+
+def blend_weight(t: ArrayLike, t_j: float, t_k_start: float, t_k: float) -> NDArray[np.float64]:
+    """Equation 6: the piecewise-linear weight W(t) of V_k for t in [t_j, t_k].
+
+    Parameters
+    ----------
+    t : array_like
+        Times in seconds (clipped to [t_j, t_k]).
+    t_j, t_k_start, t_k : float
+        The centre of viseme j, the start of viseme k and the centre of viseme k,
+        ``t_j < t_k_start < t_k``.
+
+    Returns
+    -------
+    ndarray, float64, the shape of ``t``
+        W(t_j) = 0, W(t_k^s) = 0.5, W(t_k) = 1, continuous and nondecreasing.
+
+    Raises
+    ------
+    ValueError
+        If the times are not finite and strictly increasing.
+
+    Examples
+    --------
+    >>> blend_weight([0.1, 0.2, 0.25, 0.4], 0.1, 0.2, 0.4).tolist()
+    [0.0, 0.5, 0.625, 1.0]
+    """
+    tj, ts, tk = float(t_j), float(t_k_start), float(t_k)
+    if not (math.isfinite(tj) and math.isfinite(ts) and math.isfinite(tk) and tj < ts < tk):
+        raise ValueError(f"t_j < t_k_start < t_k expected, got {tj!r}, {ts!r}, {tk!r}")
+    x = np.clip(np.asarray(t, dtype=np.float64), tj, tk)
+    first = (x - tj) / (2.0 * (ts - tj))
+    second = 0.5 + (x - ts) / (2.0 * (tk - ts))
+    return np.clip(np.where(x <= ts, first, second), 0.0, 1.0)
+
+
+class Timeline(NamedTuple):
+    """The viseme timing of an utterance, sampled at the output frame rate.
+
+    Attributes
+    ----------
+    times : ndarray, float64, shape (T,)
+        Frame times n / fps.
+    visemes : ndarray, int, shape (N,)
+        Viseme of each segment (after any neutral lead-in/out).
+    starts, ends, centres : ndarray, float64, shape (N,)
+        t_i^s, t_i^e, t_i.
+    j, k : ndarray, int, shape (T,)
+        Per frame, the segments whose centres bracket it (j == k when held).
+    alpha : ndarray, float64, shape (T,)
+        W(t), the weight of segment k (equation 6).
+    """
+
+    times: NDArray[np.float64]
+    visemes: NDArray[np.int64]
+    starts: NDArray[np.float64]
+    ends: NDArray[np.float64]
+    centres: NDArray[np.float64]
+    j: NDArray[np.int64]
+    k: NDArray[np.int64]
+    alpha: NDArray[np.float64]
+
+
+def viseme_timeline(
+    segments: Any, *, fps: float = 25.0, lead: str = "hold", lead_time: float = 0.1
+) -> Timeline:
+    """Viseme segments -> output frames with their bracketing visemes and W(t).
+
+    Parameters
+    ----------
+    segments : Segments, dict or list of dict
+        Viseme segments (``{"viseme", "start", "end"}``), contiguous, in time order.
+    fps : float, optional
+        Output frame rate.
+    lead : {"hold", "neutral"}, optional
+        Before the first and after the last centre: hold the first/last viseme, or add a
+        neutral segment of ``lead_time`` s where the speech does not start/end in silence.
+    lead_time : float, optional
+        Seconds of the neutral lead-in/out segments.
+
+    Returns
+    -------
+    Timeline
+
+    Raises
+    ------
+    ValueError
+        If there are no segments, a segment is empty or out of order, or an option is bad.
+
+    Examples
+    --------
+    >>> tl = viseme_timeline([{"viseme": 0, "start": 0.0, "end": 0.2},
+    ...                       {"viseme": 1, "start": 0.2, "end": 0.4}], fps=10)
+    >>> tl.alpha.round(3).tolist()
+    [0.0, 0.0, 0.25, 0.75, 1.0]
+    """
+    items = _viseme_items(segments)
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps: expected a positive frame rate, got {fps!r}")
+    if lead not in ("hold", "neutral"):
+        raise ValueError(f'lead: expected "hold" or "neutral", got {lead!r}')
+    vis = [int(v) for v, _, _ in items]
+    st = [float(s) for _, s, _ in items]
+    en = [float(e) for _, _, e in items]
+    t_end = en[-1]
+    if lead == "neutral":
+        if not (math.isfinite(lead_time) and lead_time > 0):
+            raise ValueError(f"lead_time: expected a positive number of seconds, got {lead_time!r}")
+        if vis[0] != 0:
+            vis.insert(0, 0)
+            st.insert(0, st[0] - lead_time)
+            en.insert(0, st[1])
+        if vis[-1] != 0:
+            vis.append(0)
+            st.append(en[-1])
+            en.append(en[-1] + lead_time)
+    starts, ends = np.array(st), np.array(en)
+    centres = 0.5 * (starts + ends)
+    n = max(1, int(math.floor(fps * t_end + 0.5)))
+    times = np.arange(n, dtype=np.float64) / fps
+    i = np.searchsorted(centres, times, side="right") - 1
+    j = np.clip(i, 0, len(centres) - 1)
+    k = np.clip(i + 1, 0, len(centres) - 1)
+    held = (i < 0) | (i + 1 >= len(centres))
+    k = np.where(held, j, k)
+    alpha = np.zeros(n)
+    for f in np.flatnonzero(~held):
+        alpha[f] = float(blend_weight(times[f], centres[j[f]], starts[k[f]], centres[k[f]]))
+    # A frame within rounding of a centre is that viseme exactly.
+    alpha[alpha < 1e-9] = 0.0
+    alpha[alpha > 1 - 1e-9] = 1.0
+    return Timeline(times, np.array(vis, dtype=np.int64), starts, ends, centres, j.astype(np.int64),
+                    k.astype(np.int64), alpha)  # fmt: skip
+
+
+def frame_weights(timeline: Timeline, method: str = "paper") -> NDArray[np.float32]:
+    """Per-frame weights over the 17 visemes for a synthesis method.
+
+    Parameters
+    ----------
+    timeline : Timeline
+        From :func:`viseme_timeline`.
+    method : {"paper", "dominance", "nearest", "crossfade"}, optional
+
+    Returns
+    -------
+    ndarray, float32, shape (T, 17)
+        Non-negative, each row summing to 1.
+
+    Examples
+    --------
+    >>> tl = viseme_timeline([{"viseme": 0, "start": 0.0, "end": 0.2},
+    ...                       {"viseme": 1, "start": 0.2, "end": 0.4}], fps=10)
+    >>> frame_weights(tl)[2, :2].tolist()
+    [0.75, 0.25]
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    T = len(timeline.times)
+    w = np.zeros((T, NUM_VISEMES), np.float64)
+    rows = np.arange(T)
+    vj, vk = timeline.visemes[timeline.j], timeline.visemes[timeline.k]
+    if method in ("paper", "crossfade"):
+        np.add.at(w, (rows, vj), 1.0 - timeline.alpha)
+        np.add.at(w, (rows, vk), timeline.alpha)
+    elif method == "nearest":
+        w[rows, np.where(timeline.alpha < 0.5, vj, vk)] = 1.0
+    else:
+        dur = timeline.ends - timeline.starts
+        theta = math.log(2.0) / (0.5 * dur + 0.04)
+        dom = np.exp(-theta[None, :] * np.abs(timeline.times[:, None] - timeline.centres[None, :]))
+        for f in range(T):
+            top = np.argsort(-dom[f], kind="stable")[:DOMINANCE_KEEP]
+            np.add.at(w[f], timeline.visemes[top], dom[f, top] / dom[f, top].sum())
+    w /= w.sum(axis=1, keepdims=True)
+    return w.astype(np.float32)
+
+
+def synthesize_maps(
+    library: VisemeLibrary,
+    weights: ArrayLike,
+    *,
+    warp: str = "backward",
+    max_gap: int = 2,
+) -> dict[str, NDArray[np.float32]]:
+    """Frames from per-frame viseme weights (equations 7-9), in memory.
+
+    Parameters
+    ----------
+    library : VisemeLibrary
+    weights : array_like, shape (T, 17)
+        From :func:`frame_weights` (rows non-negative, summing to 1).
+    warp : {"backward", "forward", "none"}, optional
+        How visemes are moved onto the frame ("none": cross-dissolve).
+    max_gap : int, optional
+        Gap filling of the forward warp, in pixels.
+
+    Returns
+    -------
+    dict
+        ``"D"`` (T, H, W), ``"W"`` (T, H, W), ``"T"`` (T, H, W, 3), ``"F"`` (T, H, W, 2): the
+        displacement, confidence, texture and field to the neutral viseme of each frame.
+    """
+    if not isinstance(library, VisemeLibrary):
+        raise ValueError(f"library: expected a VisemeLibrary, got {type(library).__name__}")
+    wts = np.ascontiguousarray(weights, dtype=np.float32)
+    if wts.ndim != 2 or wts.shape[1] != NUM_VISEMES:
+        raise ValueError(f"weights: expected shape (T, {NUM_VISEMES}), got {wts.shape}")
+    maps, flows = library.packed()
+    frames, fields = _core.synthesize_frames(maps, flows, wts, warp=warp, max_gap=max_gap)
+    D = frames[..., 0]
+    W = np.where(np.isnan(D), np.float32(0), np.nan_to_num(frames[..., 1], nan=0.0))
+    return {"D": np.ascontiguousarray(D), "W": np.ascontiguousarray(np.clip(W, 0, 1)),
+            "T": np.ascontiguousarray(frames[..., 2:5]), "F": fields}  # fmt: skip
+
+
+def synthesize(
+    library: VisemeLibrary | str | os.PathLike[str],
+    audio: str | os.PathLike[str] | ArrayLike,
+    *,
+    transcript: str | None = None,
+    rate: float | None = None,
+    segments: Any = None,
+    fps: float = 25.0,
+    method: str = "paper",
+    warp: str | None = None,
+    lead: str = "hold",
+    lead_time: float = 0.1,
+    out: str | os.PathLike[str] | None = None,
+    overwrite: bool = False,
+    chunk: int = 16,
+    progress: bool = False,
+) -> Any:
+    """A new 3D video of the library's person saying ``audio`` (paper §4.2).
+
+    Parameters
+    ----------
+    library : VisemeLibrary or path
+        The viseme library (or its folder).
+    audio : str, path-like or array_like
+        A WAV file, or samples (N,) / (N, C) with ``rate``.
+    transcript : str, optional
+        What is said (forced alignment); without it phones are recognised (less accurate).
+    rate : float, optional
+        Sample rate of an array ``audio``.
+    segments : Segments or dict, optional
+        Use these viseme segments instead of aligning the audio.
+    fps : float, optional
+        Output frame rate (paper: 25).
+    method : {"paper", "dominance", "nearest", "crossfade"}, optional
+        See the module notes.
+    warp : {"backward", "forward"}, optional
+        For "paper" and "dominance"; default backward. "nearest"/"crossfade" never warp.
+    lead, lead_time : optional
+        Before the first and after the last viseme centre (see :func:`viseme_timeline`).
+    out : str or os.PathLike, optional
+        The new 3D video folder; default a new temporary folder.
+    overwrite : bool, optional
+        Replace an existing 3D video at ``out``.
+    chunk : int, optional
+        Frames synthesised per kernel call (memory: about 28 bytes per pixel per frame).
+    progress : bool, optional
+        Show a progress bar.
+
+    Returns
+    -------
+    Video3D
+        With the frames, their times, the audio, the transcript, segments.json and
+        provenance (the method, the convention, the source library).
+
+    Raises
+    ------
+    ValueError
+        On bad options, or if the alignment finds no speech.
+    """
+    from .segment import Segments, align_speech
+    from .video import Video3D
+
+    if not isinstance(library, VisemeLibrary):
+        library = VisemeLibrary.load(library)
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if warp is None:
+        warp = "backward"
+    if warp not in ("backward", "forward"):
+        raise ValueError(f'warp: expected "backward" or "forward", got {warp!r}')
+    if not (isinstance(chunk, int) and chunk > 0):
+        raise ValueError(f"chunk: expected a positive int, got {chunk!r}")
+    mode = "none" if method in ("nearest", "crossfade") else warp
+    samples, sr = _audio(audio, rate)
+    if segments is None:
+        segments = align_speech(samples, transcript, rate=sr)
+    elif not isinstance(segments, Segments):
+        segments = Segments.from_dict(segments) if isinstance(segments, Mapping) else Segments(
+            phones=[], visemes=[dict(v) for v in segments])  # fmt: skip
+    timeline = viseme_timeline(segments, fps=fps, lead=lead, lead_time=lead_time)
+    weights = frame_weights(timeline, method)
+    if out is None:
+        out = Path(tempfile.mkdtemp(prefix="facesynth-synth-")) / "video"
+    h, w = library.shape
+    video = Video3D.create(out, ellipsoid=library.ellipsoid, shape=(h, w), fps=fps,
+                           transcript=transcript or getattr(segments, "transcript", None), overwrite=overwrite)  # fmt: skip
+    starts = range(0, len(weights), chunk)
+    bar: Any = starts
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(starts, desc="synth", unit="chunk", total=len(starts))
+    with video.batch():
+        for s in bar:
+            maps = synthesize_maps(library, weights[s : s + chunk], warp=mode)
+            for n in range(maps["D"].shape[0]):
+                f = s + n
+                video.write_frame(f, maps["D"][n], maps["W"][n], maps["T"][n], time=float(timeline.times[f]))
+        video.set_audio(samples, int(sr))
+        video.set_segments(segments.to_dict())
+        video.add_provenance(
+            "synth",
+            {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
+             "convention": "alpha = W(t) (eq. 6) weighs V_k; D^t = (1-alpha) D~_j + alpha D~_k; "
+                           "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j)"},
+            inputs={"library": library.provenance[0].get("inputs") if library.provenance else None,
+                    "audio": str(audio) if isinstance(audio, (str, os.PathLike)) else "array"},
+            frames=len(weights), visemes=len(timeline.visemes),
+        )  # fmt: skip
+    return video
+
+
+def _viseme_items(segments: Any) -> list[tuple[int, float, float]]:
+    vis: Sequence[Any]
+    if hasattr(segments, "visemes"):
+        vis = segments.visemes
+    elif isinstance(segments, Mapping):
+        vis = segments.get("visemes") or []
+    else:
+        vis = list(segments) if segments is not None else []
+    if not vis:
+        raise ValueError("segments: no visemes (empty segments); nothing to synthesise")
+    out = []
+    prev_end = -math.inf
+    for n, v in enumerate(vis):
+        try:
+            i, s, e = int(v["viseme"]), float(v["start"]), float(v["end"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"segments: viseme {n} is not a {{'viseme', 'start', 'end'}} dict: {v!r}") from None
+        if not (0 <= i < NUM_VISEMES):
+            raise ValueError(f"segments: viseme {n} has index {i}, expected 0..{NUM_VISEMES - 1}")
+        if not (math.isfinite(s) and math.isfinite(e) and e > s):
+            raise ValueError(f"segments: viseme {n} is empty or not finite ([{s}, {e}])")
+        if s < prev_end - 1e-9:
+            raise ValueError(f"segments: viseme {n} starts at {s} before the previous one ends ({prev_end})")
+        prev_end = e
+        out.append((i, s, e))
+    return out
+
+
+def _audio(audio: Any, rate: float | None) -> tuple[NDArray[np.float32], float]:
+    if isinstance(audio, (str, os.PathLike)):
+        from .audio import read_wav
+
+        samples, sr = read_wav(audio)
+        return np.asarray(samples, np.float32), float(sr)
+    if rate is None:
+        raise ValueError("rate: required when audio is an array of samples")
+    return np.asarray(audio, np.float32), float(rate)
