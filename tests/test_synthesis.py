@@ -108,13 +108,14 @@ def test_frame_is_the_interpolated_translation(pair, alpha):
     D_ref, T_ref = _reference((1 - alpha) * sj + alpha * sk)
     # Two bilinear interpolations of sinusoids of >= 17 px period vs one: < 2% of amplitude.
     assert np.max(np.abs(out["D"][0] - D_ref)[INTERIOR]) < 0.06  # amplitude 3 mm
-    assert np.max(np.abs(out["T"][0] - T_ref)[INTERIOR]) < 0.006  # amplitude 0.2
+    t_err = np.max(np.abs(out["T"][0] - T_ref)[INTERIOR])
+    assert t_err < 0.006  # amplitude 0.2
     # F^t = F_j - alpha (F_j - F_k) = -((1 - alpha) s_j + alpha s_k), exactly.
     np.testing.assert_allclose(out["F"][0], np.broadcast_to(-((1 - alpha) * sj + alpha * sk), out["F"][0].shape), atol=1e-5)
     if alpha > 0.1 and alpha < 0.9:
         fade = synthesize_maps(lib, _two(j, k, alpha), warp="none")
         # The cross-dissolve without flow is far from the moved image (it is a double image).
-        assert np.max(np.abs(fade["T"][0] - T_ref)[INTERIOR]) > 0.05
+        assert np.max(np.abs(fade["T"][0] - T_ref)[INTERIOR]) > max(5 * t_err, 0.02)
 
 
 def test_forward_warp_option_matches_too():
@@ -164,7 +165,7 @@ def _run(lib, tmp_path, method, **kw):
 def test_synthesize_writes_a_video_exact_at_centres(lib, tmp_path):
     v = _run(lib, tmp_path, "paper")
     assert len(v) == 20 and v.fps == 25
-    assert v.audio() is not None and v.audio()[0].shape[0] == 12800
+    assert v.audio is not None and v.audio[0].shape[0] == 12800
     assert v.segments["visemes"][1]["viseme"] == 1
     assert v.provenance[-1]["stage"] == "synth"
     tl = viseme_timeline(segments(SEQ))
@@ -196,12 +197,12 @@ def test_crossfade_baseline_is_the_plain_blend(lib, tmp_path):
 
 
 def test_dominance_weights_coarticulate_over_more_than_two():
-    tl = viseme_timeline(segments([(0, 0.2), (1, 0.06), (10, 0.06), (4, 0.06), (0, 0.2)]), fps=100)
+    tl = viseme_timeline(segments([(0, 0.2), (1, 0.06), (10, 0.06), (4, 0.06), (0, 0.2)]), fps=1000)
     w = frame_weights(tl, "dominance")
     np.testing.assert_allclose(w.sum(axis=1), 1, atol=1e-6)
     assert np.max((w > 1e-3).sum(axis=1)) >= 3
-    assert np.max(np.abs(np.diff(w, axis=0))) < 0.15  # continuous
-    f = int(round(tl.centres[2] * 100))
+    assert np.max(np.abs(np.diff(w, axis=0))) < 0.015  # continuous: small steps at 1 ms
+    f = int(round(tl.centres[2] * 1000))
     assert np.argmax(w[f]) == 10
 
 

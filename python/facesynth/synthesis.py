@@ -28,7 +28,8 @@ Methods (``method=``):
 - ``"dominance"`` (beyond the paper): coarticulation over more than two visemes with
   Cohen-Massaro dominance functions ``exp(-theta_i |t - t_i|)``, ``theta_i = ln 2 /
   (d_i / 2 + 0.04 s)`` (the dominance halves 40 ms beyond the segment's edge), normalised;
-  the four largest weights are kept (renormalised), and the visemes are moved and blended
+  the four largest are kept, less the fifth largest (so the weights stay continuous), and
+  renormalised; the visemes are moved and blended
   by the same general rule (F^t = sum w_i F_i, V_i moved by F_i - F^t).
 - ``"nearest"`` (baseline): the viseme whose half of the interval the frame lies in
   (alpha < 0.5: V_j, else V_k), no blending.
@@ -229,8 +230,14 @@ def frame_weights(timeline: Timeline, method: str = "paper") -> NDArray[np.float
         theta = math.log(2.0) / (0.5 * dur + 0.04)
         dom = np.exp(-theta[None, :] * np.abs(timeline.times[:, None] - timeline.centres[None, :]))
         for f in range(T):
-            top = np.argsort(-dom[f], kind="stable")[:DOMINANCE_KEEP]
-            np.add.at(w[f], timeline.visemes[top], dom[f, top] / dom[f, top].sum())
+            order = np.argsort(-dom[f], kind="stable")
+            top = order[:DOMINANCE_KEEP]
+            # Subtracting the first dominance left out keeps the weights continuous in t.
+            floor = dom[f, order[DOMINANCE_KEEP]] if len(order) > DOMINANCE_KEEP else 0.0
+            kept = dom[f, top] - floor
+            if kept.sum() <= 0:
+                kept = np.ones(len(top))
+            np.add.at(w[f], timeline.visemes[top], kept / kept.sum())
     w /= w.sum(axis=1, keepdims=True)
     return w.astype(np.float32)
 
