@@ -50,6 +50,9 @@ fn check(maps: &ArrayView4<f32>, flows: &ArrayView4<f32>, weights: &ArrayView2<f
     if n == 0 || h == 0 || w == 0 || c == 0 {
         return Err(Error::invalid("maps", format!("must not be empty, got shape {:?}", maps.dim())));
     }
+    if c > MAX_CHANNELS {
+        return Err(Error::invalid("maps", format!("at most {MAX_CHANNELS} channels, got {c}")));
+    }
     if flows.dim() != (n, h, w, 2) {
         return Err(Error::invalid("flows", format!("expected shape {:?}, got {:?}", (n, h, w, 2), flows.dim())));
     }
@@ -78,28 +81,37 @@ fn active(row: ndarray::ArrayView1<f32>) -> Vec<(usize, f32)> {
 
 /// Bilinear sample of `src` (H, W, C, standard layout) at (sx, sy), replicated border, NaN
 /// neighbours left out and the weights renormalised (NaN below [`MIN_WEIGHT`]).
-#[inline]
-fn sample(src: &[f32], h: usize, w: usize, c: usize, sx: f32, sy: f32, out: &mut [f32]) {
+#[inline(always)]
+fn sample<const C: usize>(src: &[f32], h: usize, w: usize, sx: f32, sy: f32, out: &mut [f32; C]) {
     let sx = sx.clamp(0.0, (w - 1) as f32);
     let sy = sy.clamp(0.0, (h - 1) as f32);
-    let x0 = (sx.floor() as usize).min(w.saturating_sub(2));
-    let y0 = (sy.floor() as usize).min(h.saturating_sub(2));
+    let x0 = (sx as usize).min(w.saturating_sub(2));
+    let y0 = (sy as usize).min(h.saturating_sub(2));
     let ax = sx - x0 as f32;
     let ay = sy - y0 as f32;
     let x1 = (x0 + 1).min(w - 1);
     let y1 = (y0 + 1).min(h - 1);
-    let taps = [
-        (y0 * w + x0, (1.0 - ax) * (1.0 - ay)),
-        (y0 * w + x1, ax * (1.0 - ay)),
-        (y1 * w + x0, (1.0 - ax) * ay),
-        (y1 * w + x1, ax * ay),
-    ];
-    for k in 0..c {
+    let i00 = (y0 * w + x0) * C;
+    let i01 = (y0 * w + x1) * C;
+    let i10 = (y1 * w + x0) * C;
+    let i11 = (y1 * w + x1) * C;
+    let (w00, w01, w10, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+    let mut clean = true;
+    for k in 0..C {
+        let v = w00 * src[i00 + k] + w01 * src[i01 + k] + w10 * src[i10 + k] + w11 * src[i11 + k];
+        clean &= !v.is_nan();
+        out[k] = v;
+    }
+    if clean {
+        return;
+    }
+    let taps = [(i00, w00), (i01, w01), (i10, w10), (i11, w11)];
+    for k in 0..C {
         let mut acc = 0f32;
         let mut wsum = 0f32;
         for &(i, wt) in &taps {
             if wt > 0.0 {
-                let v = src[i * c + k];
+                let v = src[i + k];
                 if !v.is_nan() {
                     acc += wt * v;
                     wsum += wt;
@@ -115,6 +127,69 @@ fn sample(src: &[f32], h: usize, w: usize, c: usize, sx: f32, sy: f32, out: &mut
         };
     }
 }
+
+/// One output row of frame `act` (backward warp or none) for `C` channels.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn row_kernel<const C: usize>(
+    src: &[f32],
+    fl: &[f32],
+    h: usize,
+    w: usize,
+    y: usize,
+    act: &[(usize, f32)],
+    warping: bool,
+    row: &mut [f32],
+    frow: &mut [f32],
+) {
+    let plane = h * w;
+    let mut acc = [0f32; C];
+    let mut wsum = [0f32; C];
+    let mut v = [0f32; C];
+    for x in 0..w {
+        let p = y * w + x;
+        let (mut ftx, mut fty) = (0f32, 0f32);
+        for &(i, wt) in act {
+            ftx += wt * fl[(i * plane + p) * 2];
+            fty += wt * fl[(i * plane + p) * 2 + 1];
+        }
+        frow[x * 2] = ftx;
+        frow[x * 2 + 1] = fty;
+        acc.fill(0.0);
+        wsum.fill(0.0);
+        for &(i, wt) in act {
+            let img = &src[i * plane * C..(i + 1) * plane * C];
+            let dx = fl[(i * plane + p) * 2] - ftx;
+            let dy = fl[(i * plane + p) * 2 + 1] - fty;
+            if !warping || (dx == 0.0 && dy == 0.0) {
+                v.copy_from_slice(&img[p * C..(p + 1) * C]);
+            } else if dx.is_finite() && dy.is_finite() {
+                sample::<C>(img, h, w, x as f32 - dx, y as f32 - dy, &mut v);
+            } else {
+                v.fill(f32::NAN);
+            }
+            for k in 0..C {
+                if !v[k].is_nan() {
+                    acc[k] += wt * v[k];
+                    wsum[k] += wt;
+                }
+            }
+        }
+        let d = &mut row[x * C..(x + 1) * C];
+        for k in 0..C {
+            d[k] = if wsum[k] >= 1.0 - 1e-6 {
+                acc[k]
+            } else if wsum[k] > 0.0 {
+                acc[k] / wsum[k]
+            } else {
+                f32::NAN
+            };
+        }
+    }
+}
+
+/// Largest number of channels of the maps.
+pub const MAX_CHANNELS: usize = 8;
 
 /// Synthesises T frames into `out` (T, H, W, C) and `out_flow` (T, H, W, 2, F^t), frame f
 /// from the weights `weights[f]` (T, N) over the N visemes of `maps` (N, H, W, C) and
@@ -145,7 +220,6 @@ pub fn synthesize_into(
     let flows = flows.as_standard_layout();
     let src = maps.as_slice().expect("standard layout");
     let fl = flows.as_slice().expect("standard layout");
-    let plane = h * w;
     let frames: Vec<Vec<(usize, f32)>> = weights.outer_iter().map(active).collect();
 
     if let Warp::Forward { max_gap } = warp_mode {
@@ -161,53 +235,15 @@ pub fn synthesize_into(
         .for_each(|(r, (row, frow))| {
             let (f, y) = (r / h, r % h);
             let act = &frames[f];
-            let mut acc = vec![0f32; c];
-            let mut wsum = vec![0f32; c];
-            let mut v = vec![0f32; c];
-            for x in 0..w {
-                let p = y * w + x;
-                let (mut ftx, mut fty) = (0f32, 0f32);
-                for &(i, wt) in act {
-                    ftx += wt * fl[(i * plane + p) * 2];
-                    fty += wt * fl[(i * plane + p) * 2 + 1];
-                }
-                frow[x * 2] = ftx;
-                frow[x * 2 + 1] = fty;
-                acc.fill(0.0);
-                wsum.fill(0.0);
-                for &(i, wt) in act {
-                    let img = &src[i * plane * c..(i + 1) * plane * c];
-                    if warping {
-                        let dx = fl[(i * plane + p) * 2] - ftx;
-                        let dy = fl[(i * plane + p) * 2 + 1] - fty;
-                        if dx == 0.0 && dy == 0.0 {
-                            v.copy_from_slice(&img[p * c..(p + 1) * c]);
-                        } else if dx.is_finite() && dy.is_finite() {
-                            sample(img, h, w, c, x as f32 - dx, y as f32 - dy, &mut v);
-                        } else {
-                            v.fill(f32::NAN);
-                        }
-                    } else {
-                        v.copy_from_slice(&img[p * c..(p + 1) * c]);
+            macro_rules! go {
+                ($($n:literal),*) => {
+                    match c {
+                        $($n => row_kernel::<$n>(src, fl, h, w, y, act, warping, row, frow),)*
+                        _ => unreachable!("channels checked"),
                     }
-                    for k in 0..c {
-                        if !v[k].is_nan() {
-                            acc[k] += wt * v[k];
-                            wsum[k] += wt;
-                        }
-                    }
-                }
-                let d = &mut row[x * c..(x + 1) * c];
-                for k in 0..c {
-                    d[k] = if wsum[k] >= 1.0 - 1e-6 {
-                        acc[k]
-                    } else if wsum[k] > 0.0 {
-                        acc[k] / wsum[k]
-                    } else {
-                        f32::NAN
-                    };
-                }
+                };
             }
+            go!(1, 2, 3, 4, 5, 6, 7, 8);
         });
     Ok(())
 }
