@@ -534,6 +534,6 @@ def _articulation(D: NDArray[np.float32], D0: NDArray[np.float32], mask: NDArray
 def _progress(items: list[Any], show: bool, what: str) -> Any:
     if not show:
         return items
-    from tqdm import tqdm
+    from tqdm import tqdm  # type: ignore[import-untyped]
 
     return tqdm(items, desc=what, unit="viseme")

@@ -369,7 +369,7 @@ def synthesize(
     starts = range(0, len(weights), chunk)
     bar: Any = starts
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # type: ignore[import-untyped]
 
         bar = tqdm(starts, desc="synth", unit="chunk", total=len(starts))
     with video.batch():
