@@ -108,7 +108,7 @@ class Timeline(NamedTuple):
     j, k : ndarray, int, shape (T,)
         Per frame, the segments whose centres bracket it (j == k when held).
     alpha : ndarray, float64, shape (T,)
-        W(t), the weight of segment k (equation 6).
+        W(t), the weight of segment k (equation 6); 0 for held frames (j == k).
     """
 
     times: NDArray[np.float64]
@@ -150,9 +150,11 @@ def viseme_timeline(
     Examples
     --------
     >>> tl = viseme_timeline([{"viseme": 0, "start": 0.0, "end": 0.2},
-    ...                       {"viseme": 1, "start": 0.2, "end": 0.4}], fps=10)
+    ...                       {"viseme": 1, "start": 0.2, "end": 0.4}], fps=20)
     >>> tl.alpha.round(3).tolist()
-    [0.0, 0.0, 0.25, 0.75, 1.0]
+    [0.0, 0.0, 0.0, 0.25, 0.5, 0.75, 1.0, 0.0]
+    >>> int(tl.j[7]), int(tl.k[7])      # after the last centre: held (j == k)
+    (1, 1)
     """
     items = _viseme_items(segments)
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
@@ -210,8 +212,8 @@ def frame_weights(timeline: Timeline, method: str = "paper") -> NDArray[np.float
     Examples
     --------
     >>> tl = viseme_timeline([{"viseme": 0, "start": 0.0, "end": 0.2},
-    ...                       {"viseme": 1, "start": 0.2, "end": 0.4}], fps=10)
-    >>> frame_weights(tl)[2, :2].tolist()
+    ...                       {"viseme": 1, "start": 0.2, "end": 0.4}], fps=20)
+    >>> frame_weights(tl)[3, :2].tolist()
     [0.75, 0.25]
     """
     if method not in METHODS:
