@@ -281,3 +281,28 @@ def test_out_buffers_are_written():
     assert a is out and b is of
     ref, _ = _core.synthesize_frames(maps, flows, w)
     assert np.array_equal(out, ref)
+
+
+# --- the command line, with the rig's speech -------------------------------------------------
+def test_cli_synth_with_rig_speech(tmp_path, capsys):
+    rig = pytest.importorskip("facesynth.rig")
+    from facesynth.audio import write_wav
+    from facesynth.cli import main
+
+    utt = rig.speak("hello mama")
+    wav = tmp_path / "hello.wav"
+    write_wav(wav, utt.samples, utt.rate)
+    folder = library().save(tmp_path / "library")
+    out = tmp_path / "out"
+    assert main(["synth", str(folder), str(wav), str(out), "--text", "hello mama", "--no-progress"]) == 0
+    assert "frames" in capsys.readouterr().out
+    v = facesynth.Video3D.load(out)
+    duration = len(utt.samples) / utt.rate
+    assert abs(len(v) - 25 * v.segments["visemes"][-1]["end"]) <= 1
+    assert abs(len(v) / 25 - duration) < 0.1
+    # The aligned visemes (with the m of "mama") drive the frames, as equations 6-9 say.
+    assert 1 in [s["viseme"] for s in v.segments["visemes"]]
+    expect = synthesize_maps(library(), frame_weights(viseme_timeline(v.segments), "paper"))
+    for f in range(0, len(v), 5):
+        assert np.array_equal(v.texture(f), expect["T"][f], equal_nan=True), f
+    assert main(["synth", str(folder), str(tmp_path / "none.wav"), str(tmp_path / "o2")]) == 2
