@@ -89,6 +89,10 @@ from .capture import Camera, RawCapture  # noqa: E402
 
 __all__ += ["Camera", "RawCapture", "build_video", "project_texture"]
 # --- synthesis (issue 8) ---
+from .library import VisemeLibrary  # noqa: E402
+from .synthesis import blend_weight, frame_weights, synthesize, synthesize_maps, viseme_timeline  # noqa: E402
+
+__all__ += ["VisemeLibrary", "blend_weight", "frame_weights", "synthesize", "synthesize_maps", "viseme_timeline"]
 # --- rendering and export (issue 8) ---
 from .export import animate_mesh, export_meshes, export_vertices_npy  # noqa: E402
 from .render import render_frame, render_video  # noqa: E402

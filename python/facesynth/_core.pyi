@@ -186,3 +186,13 @@ def texture_project(
 def camera_project(camera: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]: ...
 def distance_to_edge(mask: NDArray[np.bool_]) -> NDArray[np.float32]: ...
 # --- synth ---
+def synthesize_frames(
+    maps: NDArray[np.float32],
+    flows: NDArray[np.float32],
+    weights: NDArray[np.float32],
+    *,
+    warp: str = "backward",
+    max_gap: int = 2,
+    out: NDArray[np.float32] | None = None,
+    out_flow: NDArray[np.float32] | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
