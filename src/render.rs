@@ -419,7 +419,7 @@ fn setup_triangle(
     }
     let q: [[f64; 2]; 3] = [vp[0].q, vp[1].q, vp[2].q];
     if options.cull_backfaces {
-        let p: Vec<[f64; 3]> = vp.iter().map(|v| [v.q[0] * v.z, v.q[1] * v.z, v.z]).collect();
+        let p: [[f64; 3]; 3] = vp.map(|v| [v.q[0] * v.z, v.q[1] * v.z, v.z]);
         let e1 = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
         let e2 = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
         let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
@@ -432,6 +432,34 @@ fn setup_triangle(
     let (ny0, ny1) = (min2(min2(q[0][1], q[1][1]), q[2][1]), max2(max2(q[0][1], q[1][1]), q[2][1]));
     if nx1 < fov[0] || nx0 > fov[1] || ny1 < fov[2] || ny0 > fov[3] {
         return None;
+    }
+    // Most triangles of a dense mesh are a pixel or two across and cover no pixel centre:
+    // their pixel box (exact when no boundary sampling is needed, see below) rejects them
+    // before any edge is set up.
+    let (w, h) = (camera.width as f64, camera.height as f64);
+    let within_trust = q.iter().all(|v| v[0] * v[0] + v[1] * v[1] < trust_radius * trust_radius);
+    let pad = if camera.has_distortion() { 0.02 } else { 1e-3 };
+    if within_trust {
+        let pv = [vp[0].pix, vp[1].pix, vp[2].pix];
+        let u0 = min2(min2(pv[0].0, pv[1].0), pv[2].0);
+        let u1 = max2(max2(pv[0].0, pv[1].0), pv[2].0);
+        let v0 = min2(min2(pv[0].1, pv[1].1), pv[2].1);
+        let v1 = max2(max2(pv[0].1, pv[1].1), pv[2].1);
+        let sampled = camera.has_distortion() && max2(u1 - u0, v1 - v0) > 4.0;
+        if !sampled {
+            if !(u0.is_finite() && u1.is_finite() && v0.is_finite() && v1.is_finite()) {
+                return None;
+            }
+            let (u0, u1, v0, v1) = (u0 - pad, u1 + pad, v0 - pad, v1 + pad);
+            if u1 < 0.0 || v1 < 0.0 || u0 > w - 1.0 || v0 > h - 1.0 {
+                return None;
+            }
+            if ceil_fast(max2(u0, 0.0)) > floor_fast(min2(u1, w - 1.0))
+                || ceil_fast(max2(v0, 0.0)) > floor_fast(min2(v1, h - 1.0))
+            {
+                return None;
+            }
+        }
     }
     let mut edges = [[0.0; 3]; 3];
     let mut owns = [false; 3];
@@ -458,8 +486,6 @@ fn setup_triangle(
     let area = area.abs();
 
     // Pixel box: the distorted boundary, sampled finely on long edges, padded by a pixel.
-    let (w, h) = (camera.width as f64, camera.height as f64);
-    let within_trust = q.iter().all(|v| v[0] * v[0] + v[1] * v[1] < trust_radius * trust_radius);
     let (mut u0, mut u1, mut v0, mut v1);
     if within_trust {
         let pv = [vp[0].pix, vp[1].pix, vp[2].pix];
@@ -486,7 +512,6 @@ fn setup_triangle(
         }
         // Between boundary samples at most 4 px apart a distorted edge leaves its chord by
         // well under 0.01 px for any lens of the rig's kind; the rays are float32 (1e-4 px).
-        let pad = if camera.has_distortion() { 0.02 } else { 1e-3 };
         u0 -= pad;
         v0 -= pad;
         u1 += pad;
@@ -575,18 +600,23 @@ fn prepare(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, o
     let (fov, trust_radius) = (table.fov, table.trust_radius);
     // Set up every triangle in place (an indexed pass: no intermediate lists to copy),
     // then keep those left to draw, in index order.
-    let mut all: Vec<Option<Setup>> = vec![None; faces.nrows()];
-    all.par_chunks_mut(4096).enumerate().for_each(|(ci, out)| {
-        let rows = faces.slice(ndarray::s![ci * 4096..ci * 4096 + out.len(), ..]);
-        for (k, (o, f)) in out.iter_mut().zip(rows.outer_iter()).enumerate() {
-            let tri = [f[0] as usize, f[1] as usize, f[2] as usize];
-            *o = setup_triangle(tri, &verts, camera, options, trust_radius, fov).map(|mut s| {
-                s.id = (ci * 4096 + k) as u32;
-                s
-            });
-        }
-    });
-    let setups: Vec<Setup> = all.into_iter().flatten().collect();
+    let m = faces.nrows();
+    let chunks: Vec<Vec<Setup>> = (0..m.div_ceil(4096))
+        .into_par_iter()
+        .map(|ci| {
+            let rows = faces.slice(ndarray::s![ci * 4096..(ci * 4096 + 4096).min(m), ..]);
+            let mut out = Vec::new();
+            for (k, f) in rows.outer_iter().enumerate() {
+                let tri = [f[0] as usize, f[1] as usize, f[2] as usize];
+                if let Some(mut s) = setup_triangle(tri, &verts, camera, options, trust_radius, fov) {
+                    s.id = (ci * 4096 + k) as u32;
+                    out.push(s);
+                }
+            }
+            out
+        })
+        .collect();
+    let setups: Vec<Setup> = chunks.concat();
     Prepared { setups }
 }
 
@@ -752,6 +782,78 @@ pub fn interpolate(
                 row[[c, k]] = b[0] * values[[f[0] as usize, k]]
                     + b[1] * values[[f[1] as usize, k]]
                     + b[2] * values[[f[2] as usize, k]];
+            }
+        }
+    });
+    Ok(out)
+}
+
+/// The texture seen at every drawn pixel, (H, W, C) float32 (NaN for background): the same
+/// numbers as [`barycentrics`], then [`interpolate`] of `uv` (N, 2), then [`sample_texture`],
+/// in one pass without the intermediate images.
+pub fn texture_image(
+    vertices: ArrayView2<f64>,
+    faces: ArrayView2<i32>,
+    camera: &Camera,
+    raster: &Raster,
+    uv: ArrayView2<f32>,
+    texture: ArrayView3<f32>,
+) -> Result<Array3<f32>> {
+    check_mesh(vertices, faces)?;
+    let (h, w) = (camera.height, camera.width);
+    if raster.triangle.dim() != (h, w) {
+        return Err(Error::invalid("raster", "its size differs from the camera's"));
+    }
+    if uv.ncols() != 2 {
+        return Err(Error::invalid("uv", "expected (N, 2)"));
+    }
+    let n = uv.nrows() as i64;
+    if let Some(bad) = faces.iter().find(|&&f| (f as i64) >= n) {
+        return Err(Error::invalid("uv", format!("has {n} rows but faces index vertex {bad}")));
+    }
+    let (th, tw, ch) = texture.dim();
+    if th == 0 || tw == 0 || ch == 0 {
+        return Err(Error::invalid("texture", "must not be empty"));
+    }
+    let tex = texture.as_standard_layout();
+    let tex = tex.as_slice().expect("standard layout");
+    let table = ray_table(camera);
+    let cam_pts: Vec<[f64; 3]> = vertices
+        .axis_iter(Axis(0))
+        .into_par_iter()
+        .map(|v| camera.to_camera([v[0], v[1], v[2]]))
+        .collect();
+    let uvs: Vec<[f32; 2]> = uv.outer_iter().map(|r| [r[0], r[1]]).collect();
+    let mut out = Array3::<f32>::from_elem((h, w, ch), f32::NAN);
+    let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
+    out_slice.par_chunks_mut(w * ch).enumerate().for_each(|(r, row)| {
+        for (c, px) in row.chunks_exact_mut(ch).enumerate() {
+            let id = raster.triangle[[r, c]];
+            if id < 0 {
+                continue;
+            }
+            let f = faces.row(id as usize);
+            let (f0, f1, f2) = (f[0] as usize, f[1] as usize, f[2] as usize);
+            let p = [cam_pts[f0], cam_pts[f1], cam_pts[f2]];
+            let ray = table.rays[r * w + c];
+            let b = ray_barycentrics(&p, ray[0] as f64, ray[1] as f64);
+            let b = [b[0] as f32, b[1] as f32, b[2] as f32];
+            let u = b[0] * uvs[f0][0] + b[1] * uvs[f1][0] + b[2] * uvs[f2][0];
+            let v = b[0] * uvs[f0][1] + b[1] * uvs[f1][1] + b[2] * uvs[f2][1];
+            if !(u.is_finite() && v.is_finite()) {
+                continue;
+            }
+            let x = (u * tw as f32 - 0.5).clamp(0.0, (tw - 1) as f32);
+            let y = (v * th as f32 - 0.5).clamp(0.0, (th - 1) as f32);
+            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
+            let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+            let (t00, t01) = ((y0 * tw + x0) * ch, (y0 * tw + x1) * ch);
+            let (t10, t11) = ((y1 * tw + x0) * ch, (y1 * tw + x1) * ch);
+            for (k, o) in px.iter_mut().enumerate() {
+                let top = tex[t00 + k] * (1.0 - fx) + tex[t01 + k] * fx;
+                let bottom = tex[t10 + k] * (1.0 - fx) + tex[t11 + k] * fx;
+                *o = top * (1.0 - fy) + bottom * fy;
             }
         }
     });

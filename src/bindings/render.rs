@@ -143,8 +143,12 @@ fn render<'py>(
     let options = Options { near, cull_backfaces };
     let (raster, bary, attr_img, tex_img) = super::run(py, move || {
         let raster = kernel::rasterize(v, f, &cam, &options)?;
-        if !barycentric && attr.is_none() && uv.is_none() {
-            return Ok((raster, None, None, None));
+        if !barycentric && attr.is_none() {
+            let tex_img = match (uv, tex) {
+                (Some(u), Some(tx)) => Some(kernel::texture_image(v, f, &cam, &raster, u, tx)?),
+                _ => None,
+            };
+            return Ok((raster, None, None, tex_img));
         }
         let bary = kernel::barycentrics(v, f, &cam, &raster)?;
         let attr_img = match attr {
