@@ -231,3 +231,152 @@ def run_demo(
         checked_vertices=len(dist),
         seconds=time.perf_counter() - start,
     )
+
+
+@dataclass
+class PipelineDemoResult:
+    """What :func:`run_pipeline_demo` wrote and measured."""
+
+    capture: Path
+    video: Path
+    mp4: Path
+    meshes: list[Path]
+    frames: int
+    shape: tuple[int, int]
+    rotation_error_deg: float
+    translation_error_mm: float
+    registration_rms_mm: float
+    shape_median_mm: float
+    shape_p95_mm: float
+    boundaries_within_40ms: float
+    seconds: dict[str, float]
+
+
+DEMO_TEXT = "Hello, this is a face in three dimensions."
+
+
+def run_pipeline_demo(
+    out: str | os.PathLike[str],
+    *,
+    text: str = DEMO_TEXT,
+    seed: int = 0,
+    shape: tuple[int, int] = (512, 512),
+    overwrite: bool = False,
+    progress: bool = True,
+) -> PipelineDemoResult:
+    """The pipeline on the virtual rig: simulate, build, register, filter, segment, render.
+
+    A person of the virtual rig (``seed``) says ``text``; the raw capture (three stereo
+    units and colour cameras) is built into a 3D video (§2.2), registered by displacement-map
+    ICP and filtered (§3.1-3.2), segmented into visemes from its audio (§4.1), rendered from
+    three views into an MP4 with the audio, and a few frames are written as textured meshes.
+    Each stage is measured against the rig's truth.
+
+    Parameters
+    ----------
+    out : path
+        Output folder: ``capture/`` (raw capture with ``truth/``), ``video/`` (3D video),
+        ``demo.mp4``, ``meshes/``.
+    text : str, keyword-only
+        What the person says.
+    seed : int, keyword-only
+        The person.
+    shape : tuple of 2 ints, keyword-only
+        Map size (H, W).
+    overwrite : bool, keyword-only
+        Replace the results of an earlier demo in ``out``.
+    progress : bool, keyword-only
+        Progress bars.
+
+    Returns
+    -------
+    PipelineDemoResult
+
+    Raises
+    ------
+    FileExistsError
+        If ``out`` holds an earlier demo and ``overwrite`` is False.
+
+    Examples
+    --------
+    >>> result = run_pipeline_demo("out", text="Hello.")  # doctest: +SKIP
+    """
+    import json
+
+    import trimesh
+
+    from .build import build_video
+    from .filter import filter_video
+    from .register import register_video
+    from .render import render_video
+    from .rig.simulate import CaptureTruth, simulate
+    from .segment import boundary_errors, segment_video
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    capture, video_dir, mp4 = root / "capture", root / "video", root / "demo.mp4"
+    if not overwrite and (capture.exists() or video_dir.exists()):
+        raise FileExistsError(f"{root}: holds an earlier demo; pass overwrite=True (--overwrite)")
+    seconds: dict[str, float] = {}
+
+    def timed(stage: str, fn: Any) -> Any:
+        start = time.perf_counter()
+        value = fn()
+        seconds[stage] = time.perf_counter() - start
+        return value
+
+    timed("simulate", lambda: simulate(capture, seed=seed, text=text, map_shape=shape, progress=progress, overwrite=True))
+    video = timed("build", lambda: build_video(capture, video_dir, shape=shape, progress=progress, overwrite=True))
+    results = timed("register", lambda: register_video(video, progress=progress))
+    timed("filter", lambda: filter_video(video, progress=progress))
+    segments = timed("segment", lambda: segment_video(video, on_mismatch="warn"))
+    timed("render", lambda: render_video(video, mp4, progress=progress))
+
+    # Registration against the true poses: relative motion from frame 0, both ways expressed.
+    true_poses = np.load(capture / "truth" / "poses.npy")
+    rot, trans = [], []
+    for i in range(len(video)):
+        # x_ref = P_i x_rig(i) for every frame, so frame i registered to frame 0 is P_0^-1 P_i.
+        truth_rel = np.linalg.inv(true_poses[0]) @ true_poses[i]
+        delta = np.linalg.inv(truth_rel) @ video.pose(i)
+        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        rot.append(angle)
+        trans.append(float(np.linalg.norm(delta[:3, 3])))
+    rms = float(np.median([r.rms for r in results]))
+
+    # Shape of the middle frame against the rig's true surface of that frame (trimesh proximity).
+    truth = CaptureTruth(capture)
+    mid = len(video) // 2
+    rig_mesh = truth.mesh(mid)
+    true_mesh = trimesh.Trimesh(rig_mesh.vertices, rig_mesh.faces, process=False)
+    built = video.mesh(mid, posed=True)
+    sample = built.vertices[:: max(1, len(built.vertices) // 20000)]
+    _, dist, _ = trimesh.proximity.closest_point(true_mesh, sample)
+
+    # Phone boundaries against eSpeak's timeline.
+    phones = json.loads((capture / "truth" / "phones.json").read_text())["phones"]
+    errors = np.abs(np.asarray(boundary_errors(segments.phones, phones), dtype=np.float64))
+
+    meshes_dir = root / "meshes"
+    meshes_dir.mkdir(exist_ok=True)
+    meshes = []
+    for i in sorted({0, mid, len(video) - 1}):
+        path = meshes_dir / f"frame{i:04d}.ply"
+        video.mesh(i).export(path)
+        meshes.append(path)
+
+    return PipelineDemoResult(
+        capture=capture,
+        video=video_dir,
+        mp4=mp4,
+        meshes=meshes,
+        frames=len(video),
+        shape=video.shape,
+        rotation_error_deg=float(np.median(rot)),
+        translation_error_mm=float(np.median(trans)),
+        registration_rms_mm=rms,
+        shape_median_mm=float(np.median(dist)),
+        shape_p95_mm=float(np.percentile(dist, 95)),
+        boundaries_within_40ms=float(np.mean(errors <= 0.040)) if errors.size else float("nan"),
+        seconds=seconds,
+    )

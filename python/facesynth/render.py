@@ -427,6 +427,7 @@ def render_video(
             macro_block_size=1,
             audio_path=None if audio_path is None else str(audio_path),
             audio_codec=None if audio_path is None else "aac",
+            ffmpeg_log_level="error",
         )
         writer.send(None)
         try:
