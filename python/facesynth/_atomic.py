@@ -22,6 +22,7 @@ import contextlib
 import itertools
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
@@ -41,6 +42,23 @@ def temp_path_for(path: str | os.PathLike[str]) -> Path:
     """
     target = Path(path)
     return target.with_name(f".{target.stem}.tmp-{os.getpid()}-{next(_counter)}{target.suffix}")
+
+
+def replace_folder(staging: str | os.PathLike[str], target: str | os.PathLike[str], *, replace: bool) -> None:
+    """Moves the fully written folder ``staging`` to ``target``.
+
+    With ``replace``, the folder at ``target`` is first renamed aside and removed only once the
+    new one is in place, so a crash leaves one of the two whole, never a mix. Without it,
+    ``target`` must be absent or an empty folder.
+    """
+    staging, target = Path(staging), Path(target)
+    if replace:
+        trash = temp_path_for(target)
+        os.rename(target, trash)
+        os.rename(staging, target)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.rename(staging, target)
 
 
 def _fsync_file(path: Path) -> None:

@@ -425,13 +425,7 @@ class VisemeLibrary:
                 _core.write_exr(staging / "visemes" / f"{i:02d}.exr",
                                 [(n, np.ascontiguousarray(a, np.float32)) for n, a in channels], compression="zip")  # fmt: skip
             (staging / "library.json").write_text(text, encoding="utf-8")
-            if existing:
-                trash = _atomic.temp_path_for(target)
-                os.rename(target, trash)
-                os.rename(staging, target)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.rename(staging, target)
+            _atomic.replace_folder(staging, target, replace=existing)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise

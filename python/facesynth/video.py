@@ -222,13 +222,7 @@ class Video3D:
         try:
             (staging / "frames").mkdir()
             _atomic.write_json(staging / "meta.json", meta)
-            if existing:
-                trash = _atomic.temp_path_for(target)
-                os.rename(target, trash)
-                os.rename(staging, target)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.rename(staging, target)
+            _atomic.replace_folder(staging, target, replace=existing)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise

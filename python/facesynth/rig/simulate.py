@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import _atomic
 from .capture import PAL_SIZE, Rig, SceneMesh, affine, colour_image, measure_unit, write_json_atomic
 from .ply import write_ply
 
@@ -288,13 +289,7 @@ def simulate(
                     time=float(perf.times[i]),
                     pose=rig_to_reference[i],
                 )
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".old"))
-            os.rename(out, trash / "old")
-            os.rename(staging, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(staging, out)
+        _atomic.replace_folder(staging, out, replace=out.exists())
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
