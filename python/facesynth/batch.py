@@ -736,26 +736,9 @@ def _run_stage(job: StageJob, record: dict[str, Any], threads: int) -> str:
         else:
             from .segment import segment_video
 
-            _fresh_speech_decoders()
             segment_video(video, **options)
         entry(video, time.perf_counter() - t0)
     return "ran"
-
-
-def _fresh_speech_decoders() -> None:
-    """New PocketSphinx decoders for the next alignment.
-
-    The segment stage keeps its decoders for the life of the process, and their state runs
-    on from one recording to the next (measured: the same WAV aligned again after another
-    gave fit scores -6.41, -5.96, -5.86), so an alignment would depend on which people a
-    worker had aligned before. Fresh decoders make it the same in every worker; rebuilding
-    them costs about half a second.
-    """
-    from . import segment
-
-    if hasattr(segment, "_Decoders") and hasattr(segment, "_decoders"):
-        with segment._decoders.lock:
-            segment._decoders = segment._Decoders()
 
 
 # ----------------------------------------------------------------------------------------
