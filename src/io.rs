@@ -229,9 +229,19 @@ fn exr_text(name: &str) -> Result<Text> {
 /// NaN kept NaN, beyond ±65504 become ±inf). The file lists channels in alphabetical order,
 /// as the format requires; the order given here does not matter.
 pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions) -> Result<Vec<u8>> {
-    let ExrOptions { compression, half, zip_level } = options;
+    encode_exr_mixed(channels, &vec![options.half; channels.len()], options)
+}
+
+/// Like [`encode_exr`] with the sample type chosen per channel: channel `i` is stored as
+/// float16 when `half[i]`, else float32 (`options.half` is not used). The format allows
+/// mixed sample types in one part; OpenEXR, OpenCV and [`decode_exr`] read them.
+pub fn encode_exr_mixed(channels: &[(&str, ArrayView2<'_, f32>)], half: &[bool], options: ExrOptions) -> Result<Vec<u8>> {
+    let ExrOptions { compression, zip_level, .. } = options;
     if !(1..=9).contains(&zip_level) {
         return Err(Error::invalid("zip_level", format!("expected 1 to 9, got {zip_level}")));
+    }
+    if half.len() != channels.len() {
+        return Err(Error::invalid("half", format!("expected {} flags (one per channel), got {}", channels.len(), half.len())));
     }
     let first = channels.first().ok_or_else(|| Error::invalid("channels", "need at least one channel"))?;
     let (h, w) = first.1.dim();
@@ -242,14 +252,14 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
         return Err(Error::invalid("channels", format!("image of shape ({h}, {w}) is too large for EXR")));
     }
     let mut named = Vec::with_capacity(channels.len());
-    for (name, view) in channels {
+    for ((name, view), &is_half) in channels.iter().zip(half) {
         if view.dim() != (h, w) {
             return Err(Error::invalid(
                 "channels",
                 format!("channel {name:?} has shape {:?}, expected ({h}, {w}) like {:?}", view.dim(), first.0),
             ));
         }
-        named.push((exr_text(name)?, view.view()));
+        named.push((exr_text(name)?, view.view(), is_half));
     }
     named.sort_by(|a, b| a.0.bytes().cmp(b.0.bytes()));
     for pair in named.windows(2) {
@@ -258,10 +268,11 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
         }
     }
 
-    let sample_type = if half { SampleType::F16 } else { SampleType::F32 };
     let descriptions = named
         .iter()
-        .map(|(name, _)| ChannelDescription::new(name.clone(), sample_type, false))
+        .map(|(name, _, is_half)| {
+            ChannelDescription::new(name.clone(), if *is_half { SampleType::F16 } else { SampleType::F32 }, false)
+        })
         .collect();
     let header = Header::new(Text::from(""), Vec2(w, h), descriptions)
         .with_attributes(LayerAttributes::default())
@@ -269,7 +280,8 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
 
     let lines_per_block = header.compression.scan_lines_per_block();
     let block_starts: Vec<usize> = (0..h).step_by(lines_per_block).collect();
-    let bytes_per_sample = if half { 2 } else { 4 };
+    // Bytes of one pixel row over all channels (each channel's line is w samples).
+    let row_bytes: usize = named.iter().map(|(_, _, is_half)| w * if *is_half { 2 } else { 4 }).sum();
 
     let chunks: Vec<Result<Chunk>> = block_starts
         .par_iter()
@@ -281,12 +293,13 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
             let zip = matches!(compression, ExrCompression::Zip | ExrCompression::Zips);
             let raw = compression == ExrCompression::None;
             let little = zip || raw || cfg!(target_endian = "little");
-            let mut data = vec![0u8; rows * w * named.len() * bytes_per_sample];
-            let mut lines = data.chunks_exact_mut(w * bytes_per_sample);
+            let mut data = vec![0u8; rows * row_bytes];
+            let mut rest = data.as_mut_slice();
             for y in y0..y0 + rows {
-                for (_, view) in &named {
-                    let line = lines.next().expect("one line per row and channel");
-                    encode_samples(view.row(y), half, little, line);
+                for (_, view, is_half) in &named {
+                    let (line, tail) = rest.split_at_mut(w * if *is_half { 2 } else { 4 });
+                    encode_samples(view.row(y), *is_half, little, line);
+                    rest = tail;
                 }
             }
             let compressed = if zip {
@@ -707,6 +720,24 @@ mod tests {
         }
         assert!(back[0].1[[2, 3]].is_nan());
         assert!(back[0].1[[4, 4]].is_infinite());
+    }
+
+    #[test]
+    fn mixed_sample_types_round_trip_per_channel() {
+        let mut d = plane(19, 13, 4);
+        d[[3, 2]] = f32::NAN;
+        let r = plane(19, 13, 5).mapv(|v| v / 200.0 + 0.5);
+        for compression in [ExrCompression::None, ExrCompression::Zip, ExrCompression::Piz, ExrCompression::Rle] {
+            let bytes = encode_exr_mixed(&[("R", r.view()), ("D", d.view())], &[true, false], ExrOptions::new(compression, false)).unwrap();
+            let info = decode_exr_info(Path::new("x.exr"), &bytes).unwrap();
+            assert_eq!(info.channels, vec![("D".to_string(), "float"), ("R".to_string(), "half")]);
+            let back = decode_exr(Path::new("x.exr"), &bytes).unwrap();
+            assert!(back[0].1.iter().zip(d.iter()).all(|(a, b)| a.to_bits() == b.to_bits()), "{compression:?}");
+            for (a, b) in back[1].1.iter().zip(r.iter()) {
+                assert_eq!(a.to_bits(), f16::from_f32(*b).to_f32().to_bits(), "{compression:?}");
+            }
+        }
+        assert!(encode_exr_mixed(&[("D", d.view())], &[true, false], ExrOptions::default()).is_err());
     }
 
     #[test]

@@ -106,6 +106,35 @@ def test_exr_half_matches_numpy_float16(tmp_path):
     assert np.isnan(back[0, 0]) and np.isposinf(back[1, 1])
 
 
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_exr_half_per_channel_keeps_the_others_float32(tmp_path, compression):
+    rng = np.random.default_rng(31)
+    planes = _planes(rng, (23, 17), ["D", "W", "R", "G", "B"])
+    planes["D"][2:5, 3:6] = np.nan
+    planes["R"][0, 0] = np.nan
+    write_exr(tmp_path / "m.exr", planes, compression=compression, half=("W", "R", "G", "B"))
+    assert exr_info(tmp_path / "m.exr")["channels"] == {"B": "half", "D": "float", "G": "half", "R": "half", "W": "half"}
+    back = read_exr(tmp_path / "m.exr")
+    np.testing.assert_array_equal(_bits(back["D"]), _bits(planes["D"]))
+    for name in "WRGB":
+        np.testing.assert_array_equal(back[name], planes[name].astype(np.float16).astype(np.float32))
+    ref = OpenEXR.File(str(tmp_path / "m.exr"), separate_channels=True).channels()
+    assert ref["D"].pixels.dtype == np.float32 and ref["R"].pixels.dtype == np.float16
+    np.testing.assert_array_equal(ref["D"].pixels.view(np.uint32), planes["D"].view(np.uint32))
+    np.testing.assert_array_equal(ref["G"].pixels, planes["G"].astype(np.float16))
+
+
+def test_exr_half_names_are_checked(tmp_path):
+    planes = {"D": np.zeros((3, 3), np.float32)}
+    with pytest.raises(ValueError, match='no channel named "R"'):
+        write_exr(tmp_path / "x.exr", planes, half=["R"])
+    with pytest.raises(TypeError, match="half"):
+        write_exr(tmp_path / "x.exr", planes, half="D")
+    write_exr(tmp_path / "x.exr", planes, half=[])
+    assert exr_info(tmp_path / "x.exr")["channels"] == {"D": "float"}
+    assert _leftovers(tmp_path, {"x.exr"}) == []
+
+
 def test_exr_overwrite_replaces_file(tmp_path):
     path = tmp_path / "f.exr"
     write_exr(path, {"A": np.zeros((4, 4), np.float32)})
@@ -154,6 +183,17 @@ def test_opencv_reads_our_half_files(tmp_path):
     write_exr(tmp_path / "h.exr", planes, half=True)
     img = cv2.imread(str(tmp_path / "h.exr"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(img[..., 2], planes["R"].astype(np.float16).astype(np.float32))
+
+
+@opencv_exr
+def test_opencv_reads_frames_with_half_texture_and_float_d(tmp_path):
+    rng = np.random.default_rng(32)
+    planes = _planes(rng, (14, 19), ["D", "W", "R", "G", "B"])
+    write_exr(tmp_path / "m.exr", planes, half=("W", "R", "G", "B"))
+    img = cv2.imread(str(tmp_path / "m.exr"), cv2.IMREAD_UNCHANGED)
+    assert img is not None and img.dtype == np.float32 and img.shape == (14, 19, 3)
+    for k, name in enumerate("BGR"):
+        np.testing.assert_array_equal(img[..., k], planes[name].astype(np.float16).astype(np.float32))
 
 
 @opencv_exr

@@ -162,8 +162,11 @@ def _run(lib, tmp_path, method, **kw):
     return synthesize(lib, audio, rate=16000, segments=segments(SEQ), method=method, out=tmp_path / method, **kw)
 
 
-def test_synthesize_writes_a_video_exact_at_centres(lib, tmp_path):
-    v = _run(lib, tmp_path, "paper")
+@pytest.mark.parametrize("half", [True, False])
+def test_synthesize_writes_a_video_exact_at_centres(lib, tmp_path, half):
+    timings = {}
+    v = _run(lib, tmp_path, "paper", half=half, timings=timings)
+    assert set(timings) == {"align", "synthesis", "write", "total"} and timings["total"] >= timings["synthesis"] > 0
     assert len(v) == 20 and v.fps == 25
     assert v.audio is not None and v.audio[0].shape[0] == 12800
     assert v.segments["visemes"][1]["viseme"] == 1
@@ -173,7 +176,8 @@ def test_synthesize_writes_a_video_exact_at_centres(lib, tmp_path):
         f = int(round(c * 25))
         D, W, T = v.frame(f)[:3]
         assert np.array_equal(D, lib.displacement[vis]), f
-        assert np.array_equal(T, lib.texture[vis]), f
+        # float16 texture (the default) is the library's rounded to nearest.
+        assert np.array_equal(T, lib.texture[vis].astype(np.float16).astype(np.float32) if half else lib.texture[vis]), f
     again = facesynth.Video3D.load(v.path)
     assert len(again) == 20 and again.time(5) == pytest.approx(0.2)
 
@@ -187,7 +191,7 @@ def test_nearest_baseline_is_one_viseme_per_frame(lib, tmp_path):
 
 
 def test_crossfade_baseline_is_the_plain_blend(lib, tmp_path):
-    v = _run(lib, tmp_path, "crossfade")
+    v = _run(lib, tmp_path, "crossfade", half=False)
     tl = viseme_timeline(segments(SEQ))
     for f in range(len(v)):
         a = tl.alpha[f]
@@ -304,7 +308,12 @@ def test_cli_synth_with_rig_speech(tmp_path, capsys):
     assert 1 in [s["viseme"] for s in v.segments["visemes"]]
     expect = synthesize_maps(library(), frame_weights(viseme_timeline(v.segments), "paper"))
     for f in range(0, len(v), 5):
-        assert np.array_equal(v.texture(f), expect["T"][f], equal_nan=True), f
+        # The CLI stores the texture as float16 (rounded to nearest), D as float32.
+        assert np.array_equal(v.texture(f), expect["T"][f].astype(np.float16).astype(np.float32), equal_nan=True), f
+        assert np.array_equal(v.displacement(f), expect["D"][f], equal_nan=True), f
+    assert main(["synth", str(folder), str(wav), str(tmp_path / "f32"), "--text", "hello mama", "--no-progress", "--float32"]) == 0
+    v32 = facesynth.Video3D.load(tmp_path / "f32")
+    assert np.array_equal(v32.texture(5), expect["T"][5], equal_nan=True)
     assert main(["synth", str(folder), str(tmp_path / "none.wav"), str(tmp_path / "o2")]) == 2
 
 

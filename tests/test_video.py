@@ -410,3 +410,77 @@ def test_a_failing_exr_write_leaves_no_partial_file(tmp_path, ellipsoid, monkeyp
     assert (v.path / "meta.json").read_bytes() == before
     assert _files(v.path) == ["frames", "frames/000000.exr", "meta.json"]
     assert len(v) == 1
+
+
+# --------------------------------------------------------------------------------------
+# Parallel writes
+
+
+@pytest.mark.parametrize("half", [False, True])
+def test_frame_writer_writes_what_write_frame_writes(tmp_path, ellipsoid, half):
+    serial = Video3D.create(tmp_path / "s", ellipsoid=ellipsoid, shape=SHAPE)
+    for i in range(6):
+        serial.write_frame(i, *_maps(i), time=0.1 * i, half=half)
+    par = Video3D.create(tmp_path / "p", ellipsoid=ellipsoid, shape=SHAPE)
+    with par.frame_writer(workers=3, half=half) as out:
+        futures = [out.write(i, *_maps(i), time=0.1 * i) for i in range(6)]
+        assert len(par) == 6  # listed at once, committed at the end
+    assert all(f.done() for f in futures)
+    par = Video3D.load(par.path)
+    assert len(par) == 6 and np.allclose(par.times, 0.1 * np.arange(6))
+    for i in range(6):
+        assert (par.frame_path(i).read_bytes() == serial.frame_path(i).read_bytes()), i
+        d, w, t = _maps(i)
+        np.testing.assert_array_equal(par.displacement(i), d)  # D is always float32
+        if half:
+            np.testing.assert_array_equal(par.texture(i), t.astype(np.float16).astype(np.float32))
+            np.testing.assert_array_equal(par.confidence(i), w.astype(np.float16).astype(np.float32))
+            assert exr_types(par.frame_path(i)) == {"B": "half", "D": "float", "G": "half", "R": "half", "W": "half"}
+        else:
+            np.testing.assert_array_equal(par.texture(i), t)
+    if half and cv2.haveImageReader(str(par.frame_path(0))):
+        bgr = cv2.imread(str(par.frame_path(0)), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(bgr[..., ::-1], _maps(0)[2].astype(np.float16).astype(np.float32))
+    assert not [p for p in _files(par.path) if ".tmp-" in p]
+
+
+def exr_types(path):
+    return facesynth.exr_info(path)["channels"]
+
+
+def test_frame_writer_commits_nothing_when_a_write_fails(tmp_path, ellipsoid, monkeypatch):
+    v = _video(tmp_path, ellipsoid, frames=2)
+    before = (v.path / "meta.json").read_bytes()
+    real = facesynth.video._core.write_exr
+    calls = []
+
+    def flaky(path, channels, **kwargs):
+        calls.append(path)
+        if len(calls) == 3:
+            with open(path, "wb") as f:
+                f.write(b"\x76\x2f\x31\x01 half")
+            raise OSError(28, "No space left on device")
+        real(path, channels, **kwargs)
+
+    monkeypatch.setattr(facesynth.video._core, "write_exr", flaky)
+    with pytest.raises(OSError, match="No space"):
+        with v.frame_writer(workers=2) as out:
+            for i in range(2, 7):
+                out.write(i, *_maps(i))
+    assert (v.path / "meta.json").read_bytes() == before
+    assert len(v) == 2 and len(Video3D.load(v.path)) == 2
+    assert _files(v.path) == ["frames", "frames/000000.exr", "frames/000001.exr", "meta.json"]
+
+
+def test_frame_writer_checks_frames_at_once(tmp_path, ellipsoid):
+    v = Video3D.create(tmp_path / "v", ellipsoid=ellipsoid, shape=SHAPE)
+    with pytest.raises(ValueError, match="confidence"):
+        with v.frame_writer() as out:
+            out.write(0, *_maps(0))
+            d, w, t = _maps(1)
+            out.write(1, d, w + 2, t)
+    assert len(v) == 0 and len(Video3D.load(v.path)) == 0
+    assert not [p for p in _files(v.path) if ".tmp-" in p]
+    with pytest.raises(ValueError, match="workers"):
+        with v.frame_writer(workers=0):
+            pass

@@ -68,7 +68,7 @@ def write_exr(
     channels: _Mapping[str, NDArray[np.float32]] | _Sequence[tuple[str, NDArray[np.float32]]],
     *,
     compression: str = "zip",
-    half: bool = False,
+    half: bool | _Sequence[str] | None = None,
     zip_level: int = 1,
 ) -> None: ...
 def read_exr(path: str | _os.PathLike[str]) -> dict[str, NDArray[np.float32]]: ...

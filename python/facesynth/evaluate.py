@@ -21,7 +21,14 @@ in the person's reference frame, on the truth ellipsoid's grid):
 - ``psnr``: mouth-region PSNR of the texture (linear RGB, peak 1), dB, after a per-channel
   gain and offset fitted on a ring about the mouth (camera colour versus albedo).
 - ``sharpness``: mean squared Laplacian of the luminance in the mouth, synthesised over true
-  (1 is as sharp as the truth; blur lowers it, ghosting and noise raise it).
+  (1 is as sharp as the truth). It is dominated by the rig's pixel-scale skin detail, so it
+  measures resampling more than ghosting: on the rig's mouth a bilinear shift of the truth by
+  (0.5, 0.5) px scores 0.17 and by (0.25, 0.25) px 0.34, while a 50/50 double image 3 px
+  apart scores 0.51. Any method that warps (eqs. 7-8) pays for its sub-pixel bilinear samples
+  here, whether or not it ghosts.
+- ``sharpness_log``: the same ratio on the Laplacian of a Gaussian (sigma
+  :data:`LOG_SIGMA` = 1.5 px), the scale of the lips' edges and lines rather than of pixel
+  noise: the (0.5, 0.5) px shift scores 0.80, the 3 px double image 0.27, a 2 px one 0.46.
 
 The lip region is the truth grid's pixels whose neutral surface lies on the lips (within
 the mouth's width plus 3 mm of the stomion, 10 mm above to 14 mm below it); the mouth
@@ -68,7 +75,9 @@ __all__ = [
     "truth_library",
 ]
 
-METRICS = ("lve", "lve_squared", "lve_centred", "lip_mean", "psnr", "sharpness")
+METRICS = ("lve", "lve_squared", "lve_centred", "lip_mean", "psnr", "sharpness", "sharpness_log")
+#: Scale (px) of the Laplacian of Gaussian of ``sharpness_log``.
+LOG_SIGMA = 1.5
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
@@ -149,6 +158,7 @@ class MethodScore:
     lip_mean: float
     psnr: float
     sharpness: float
+    sharpness_log: float
     frames: int
     #: Frame shift of the truth that minimises the lip error (same grid only; else None).
     best_shift: int | None
@@ -172,11 +182,11 @@ class HeldoutReport:
     def table(self) -> str:
         """A markdown table: one row per method."""
         head = ("method", "LVE mm", "LVE² mm²", "LVE centred mm", "lip mean mm", "mouth PSNR dB",
-                "sharpness", "best shift")  # fmt: skip
+                "sharpness", "sharpness LoG", "best shift")  # fmt: skip
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for s in self.scores.values():
             lines.append(f"| {s.method} | {s.lve:.2f} | {s.lve_squared:.1f} | {s.lve_centred:.2f} | "
-                         f"{s.lip_mean:.2f} | {s.psnr:.2f} | {s.sharpness:.3f} | "
+                         f"{s.lip_mean:.2f} | {s.psnr:.2f} | {s.sharpness:.3f} | {s.sharpness_log:.3f} | "
                          f"{'n/a' if s.best_shift is None else format(s.best_shift, '+d')} |")  # fmt: skip
         return "\n".join(lines)
 
@@ -265,13 +275,18 @@ def _colour_fit(synth: NDArray[np.float32], truth: NDArray[np.float32], mask: ND
     return gain, offset
 
 
-def _laplacian_energy(T: NDArray[np.float32], mask: NDArray[np.bool_]) -> float:
+def _laplacian_energy(T: NDArray[np.float32], mask: NDArray[np.bool_], sigma: float = 0.0) -> float:
+    """Mean squared Laplacian of the luminance over ``mask`` (of a Gaussian of ``sigma`` px
+    first when ``sigma > 0``), away from missing data by the filter's reach."""
     import cv2
 
     total, count = 0.0, 0
+    reach = 1 + (int(math.ceil(2 * sigma)) if sigma > 0 else 0)
     for t in T:
         lum = np.nan_to_num(t @ _LUMA, nan=0.0).astype(np.float32)
-        valid = _erode(np.isfinite(t).all(axis=-1) & mask, 1)
+        valid = _erode(np.isfinite(t).all(axis=-1) & mask, reach)
+        if sigma > 0:
+            lum = cv2.GaussianBlur(lum, (0, 0), sigma)
         lap = cv2.Laplacian(lum, cv2.CV_32F, ksize=1)
         total += float(np.sum(lap[valid].astype(np.float64) ** 2))
         count += int(valid.sum())
@@ -410,6 +425,7 @@ def score_frames(
     mse = float(np.nanmean(err.astype(np.float64) ** 2))
     psnr = 10 * math.log10(1.0 / max(mse, 1e-12))
     sharp = _laplacian_energy(Ts, mouth) / max(_laplacian_energy(Tt, mouth), 1e-20)
+    sharp_log = _laplacian_energy(Ts, mouth, LOG_SIGMA) / max(_laplacian_energy(Tt, mouth, LOG_SIGMA), 1e-20)
 
     # Timing check: the lip error at small frame shifts (along-ray error: cheap).
     best: int | None = None
@@ -430,6 +446,7 @@ def score_frames(
         lip_mean=float(np.mean(lip_mean)),
         psnr=psnr,
         sharpness=float(sharp),
+        sharpness_log=float(sharp_log),
         frames=int(frames.size),
         best_shift=best,
         per_frame={"lve": lve_a, "lve_centred": np.array(lve_c), "lip_mean": np.array(lip_mean),

@@ -53,6 +53,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -294,24 +295,40 @@ def synthesize_maps(
         ``"D"`` (T, H, W), ``"W"`` (T, H, W), ``"T"`` (T, H, W, 3), ``"F"`` (T, H, W, 2): the
         displacement, confidence, texture and field to the neutral viseme of each frame.
     """
+    n = len(np.asarray(weights)) if buffers is not None else 0
+    if buffers is not None and (len(buffers) != 2 or any(len(b) < n for b in buffers)):
+        raise ValueError(f"buffers: expected two arrays of at least {n} frames")
+    frames, fields = _frames(library, weights, warp=warp, max_gap=max_gap, edge=edge, occlusion=occlusion,
+                             out=None if buffers is None else (buffers[0][:n], buffers[1][:n]))  # fmt: skip
+    return {"D": np.ascontiguousarray(frames[..., 0]), "W": np.ascontiguousarray(frames[..., 1]),
+            "T": np.ascontiguousarray(frames[..., 2:5]), "F": fields}  # fmt: skip
+
+
+def _frames(
+    library: VisemeLibrary,
+    weights: ArrayLike,
+    *,
+    warp: str,
+    max_gap: int,
+    edge: float | None,
+    occlusion: float | None,
+    out: tuple[NDArray[np.float32], NDArray[np.float32]] | None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The kernel's (T, H, W, 5) frames and (T, H, W, 2) fields, the confidence made 0 where
+    there is no data and clipped to [0, 1] in place."""
     if not isinstance(library, VisemeLibrary):
         raise ValueError(f"library: expected a VisemeLibrary, got {type(library).__name__}")
     wts = np.ascontiguousarray(weights, dtype=np.float32)
     if wts.ndim != 2 or wts.shape[1] != NUM_VISEMES:
         raise ValueError(f"weights: expected shape (T, {NUM_VISEMES}), got {wts.shape}")
     maps, flows = library.packed()
-    out = None
-    if buffers is not None:
-        n = len(wts)
-        if len(buffers) != 2 or any(len(b) < n for b in buffers):
-            raise ValueError(f"buffers: expected two arrays of at least {n} frames")
-        out = {"out": buffers[0][:n], "out_flow": buffers[1][:n]}
+    kw = {} if out is None else {"out": out[0], "out_flow": out[1]}
     frames, fields = _core.synthesize_frames(maps, flows, wts, warp=warp, max_gap=max_gap, edge=edge,
-                                             occlusion=occlusion, **(out or {}))  # fmt: skip
-    D = frames[..., 0]
-    W = np.where(np.isnan(D), np.float32(0), np.nan_to_num(frames[..., 1], nan=0.0))
-    return {"D": np.ascontiguousarray(D), "W": np.ascontiguousarray(np.clip(W, 0, 1)),
-            "T": np.ascontiguousarray(frames[..., 2:5]), "F": fields}  # fmt: skip
+                                             occlusion=occlusion, **kw)  # fmt: skip
+    W = frames[..., 1]
+    W[np.isnan(W) | np.isnan(frames[..., 0])] = 0.0
+    np.clip(W, 0.0, 1.0, out=W)
+    return frames, fields
 
 
 def synthesize(
@@ -330,8 +347,11 @@ def synthesize(
     occlusion: float | None = None,
     out: str | os.PathLike[str] | None = None,
     overwrite: bool = False,
-    chunk: int = 16,
+    chunk: int = 8,
+    half: bool = True,
+    workers: int = 2,
     progress: bool = False,
+    timings: dict[str, float] | None = None,
 ) -> Any:
     """A new 3D video of the library's person saying ``audio`` (paper §4.2).
 
@@ -362,9 +382,19 @@ def synthesize(
     overwrite : bool, optional
         Replace an existing 3D video at ``out``.
     chunk : int, optional
-        Frames synthesised per kernel call (memory: about 28 bytes per pixel per frame).
+        Frames synthesised per kernel call (memory: two chunks of about 28 bytes per pixel
+        per frame).
+    half : bool, optional
+        Store the confidence and texture as float16 (D stays float32; see
+        :meth:`Video3D.write_frame`): about 4 times smaller frames, written faster.
+    workers : int, optional
+        Threads writing frames while the next ones are made (:meth:`Video3D.frame_writer`).
     progress : bool, optional
         Show a progress bar.
+    timings : dict, optional
+        Filled with the wall seconds of each stage: ``"align"``, ``"synthesis"`` (the
+        kernel calls), ``"write"`` (waiting for the writers, and the audio and meta.json),
+        ``"total"``.
 
     Returns
     -------
@@ -391,6 +421,8 @@ def synthesize(
     if not (isinstance(chunk, int) and chunk > 0):
         raise ValueError(f"chunk: expected a positive int, got {chunk!r}")
     mode = "none" if method in ("nearest", "crossfade") else warp
+    clock = {"align": 0.0, "synthesis": 0.0, "write": 0.0}
+    started = time.perf_counter()
     samples, sr = _audio(audio, rate)
     if segments is None:
         segments = align_speech(samples, transcript, rate=sr)
@@ -399,6 +431,7 @@ def synthesize(
             phones=[], visemes=[dict(v) for v in segments])  # fmt: skip
     timeline = viseme_timeline(segments, fps=fps, lead=lead, lead_time=lead_time)
     weights = frame_weights(timeline, method)
+    clock["align"] = time.perf_counter() - started
     if out is None:
         out = Path(tempfile.mkdtemp(prefix="facesynth-synth-")) / "video"
     h, w = library.shape
@@ -411,27 +444,43 @@ def synthesize(
 
         bar = tqdm(starts, desc="synth", unit="chunk", total=len(starts))
     packed = library.packed()[0]
-    buffers = (np.empty((min(chunk, len(weights)),) + packed.shape[1:], np.float32),
-               np.empty((min(chunk, len(weights)), h, w, 2), np.float32))  # fmt: skip
-    with video.batch():
-        for s in bar:
-            maps = synthesize_maps(library, weights[s : s + chunk], warp=mode, edge=edge, occlusion=occlusion,
-                                   buffers=buffers)  # fmt: skip
-            for n in range(maps["D"].shape[0]):
-                f = s + n
-                video.write_frame(f, maps["D"][n], maps["W"][n], maps["T"][n], time=float(timeline.times[f]))
+    size = min(chunk, len(weights))
+    # Two sets of buffers: the writers read one while the kernel fills the other.
+    buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
+               for _ in range(2)]  # fmt: skip
+    pending: list[list[Any]] = [[], []]
+    with video.frame_writer(workers=workers, half=half) as writer:
+        for c, s in enumerate(bar):
+            b = c % 2
+            t0 = time.perf_counter()
+            for fut in pending[b]:
+                fut.result()
+            t1 = time.perf_counter()
+            n = min(chunk, len(weights) - s)
+            frames, _ = _frames(library, weights[s : s + n], warp=mode, max_gap=2, edge=edge, occlusion=occlusion,
+                                out=(buffers[b][0][:n], buffers[b][1][:n]))  # fmt: skip
+            t2 = time.perf_counter()
+            pending[b] = [writer.write(s + m, frames[m, ..., 0], frames[m, ..., 1], frames[m, ..., 2:5],
+                                       time=float(timeline.times[s + m])) for m in range(n)]  # fmt: skip
+            clock["write"] += t1 - t0
+            clock["synthesis"] += t2 - t1
+        t0 = time.perf_counter()
         video.set_audio(samples, int(sr))
         video.set_segments(segments.to_dict())
         video.add_provenance(
             "synth",
             {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
-             "edge_mm": edge, "occlusion_mm": occlusion,
+             "edge_mm": edge, "occlusion_mm": occlusion, "half": half,
              "convention": "alpha = W(t) (eq. 6) weighs V_k; D^t = (1-alpha) D~_j + alpha D~_k; "
                            "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j)"},
             inputs={"library": library.provenance[0].get("inputs") if library.provenance else None,
                     "audio": str(audio) if isinstance(audio, (str, os.PathLike)) else "array"},
             frames=len(weights), visemes=len(timeline.visemes),
         )  # fmt: skip
+    clock["write"] += time.perf_counter() - t0
+    clock["total"] = time.perf_counter() - started
+    if timings is not None:
+        timings.update(clock)
     return video
 
 

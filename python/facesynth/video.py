@@ -56,6 +56,8 @@ SCHEMA = "facesynth.video3d"
 #: The meta.json schema version this facesynth writes and the newest it reads.
 VERSION = 1
 FRAME_CHANNELS = ("D", "W", "R", "G", "B")
+#: The channels stored as float16 when a frame is written with ``half=True``.
+HALF_CHANNELS = ("W", "R", "G", "B")
 
 
 class Frame(NamedTuple):
@@ -730,6 +732,7 @@ class Video3D:
         *,
         time: float | None = None,
         pose: ArrayLike | None = None,
+        half: bool = False,
     ) -> None:
         """Writes frame ``i`` (a new frame at the end, or a replacement).
 
@@ -749,6 +752,10 @@ class Video3D:
         pose : array_like, shape (4, 4), optional
             Rigid rig-to-reference transform; default identity for a new frame, the stored
             pose for a replaced one.
+        half : bool, optional
+            Store the confidence and texture (W, R, G, B) as float16, rounded to nearest (at
+            most 2.5e-4 off in [0, 1]), D stays float32; the file is about a quarter of the
+            size and quicker to write, and reads back as float32 like any other.
 
         Raises
         ------
@@ -762,6 +769,64 @@ class Video3D:
         renamed into place together with the updated meta.json: after an exception the
         folder and this object are as before.
         """
+        entry, channels = self._frame_entry(i, displacement, confidence, texture, time, pose)
+        with self._transaction() as staged:
+            target = self._path / entry["file"]
+            target.parent.mkdir(parents=True, exist_ok=True)
+            _core.write_exr(staged.path_for(target), channels, compression="zip", half=HALF_CHANNELS if half else None)
+            self._set_entry(entry)
+
+    @contextlib.contextmanager
+    def frame_writer(self, *, workers: int = 2, half: bool = False) -> Iterator[FrameWriter]:
+        """Writes many frames in parallel: encoding and disk writes run in ``workers``
+        threads (without the GIL) while the caller goes on, e.g. making the next frames.
+
+        The block is one :meth:`batch`: nothing is committed before it ends, and if it raises
+        (or any frame's write fails) nothing is. Frames written through it can be read back
+        once the block has ended.
+
+        Parameters
+        ----------
+        workers : int, optional
+            Frames written at the same time.
+        half : bool, optional
+            As :meth:`write_frame`.
+
+        Yields
+        ------
+        FrameWriter
+            ``write(i, displacement, confidence, texture, *, time=None, pose=None)`` checks
+            the frame like :meth:`write_frame` and returns a ``concurrent.futures.Future``;
+            the arrays must not change until it is done.
+
+        Examples
+        --------
+        >>> import numpy as np, tempfile
+        >>> e = Ellipsoid([0, 0, 0], np.eye(3), [75, 115, 95])
+        >>> v = Video3D.create(tempfile.mkdtemp() + "/v", ellipsoid=e, shape=(2, 3))
+        >>> with v.frame_writer() as out:
+        ...     for i in range(4):
+        ...         _ = out.write(i, np.ones((2, 3)), np.ones((2, 3)), np.zeros((2, 3, 3)))
+        >>> len(Video3D.load(v.path))
+        4
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        if not (isinstance(workers, int) and workers > 0):
+            raise ValueError(f"workers: expected a positive int, got {workers!r}")
+        with self.batch(), ThreadPoolExecutor(max_workers=workers, thread_name_prefix="facesynth-exr") as pool:
+            writer = FrameWriter(self, pool, half)
+            try:
+                yield writer
+            finally:
+                errors = [f.exception() for f in writer._futures]
+            failed = next((e for e in errors if e is not None), None)
+            if failed is not None:
+                raise failed
+
+    def _frame_entry(self, i: int, displacement: Any, confidence: Any, texture: Any, time: float | None,
+                     pose: ArrayLike | None) -> tuple[dict[str, Any], list[tuple[str, NDArray[np.float32]]]]:  # fmt: skip
+        """Checks a frame for :meth:`write_frame`: its meta.json entry and its channels."""
         n = len(self)
         if not isinstance(i, (int, np.integer)) or isinstance(i, bool) or not 0 <= int(i) <= n:
             raise ValueError(f"i: expected a frame index in 0..{n} (append at {n}), got {i!r}")
@@ -790,18 +855,17 @@ class Video3D:
         else:
             T = _pose("pose", pose)
         entry = {"index": i, "file": old["file"] if old else _frame_file(i), "time": when, "pose": T.tolist()}
+        channels = [("D", d), ("W", c), ("R", t[..., 0]), ("G", t[..., 1]), ("B", t[..., 2])]
+        return entry, channels
 
-        with self._transaction() as staged:
-            target = self._path / entry["file"]
-            target.parent.mkdir(parents=True, exist_ok=True)
-            channels = [("D", d), ("W", c), ("R", t[..., 0]), ("G", t[..., 1]), ("B", t[..., 2])]
-            _core.write_exr(staged.path_for(target), channels, compression="zip")
-            if old:
-                self._meta["frames"][i] = entry
-            else:
-                self._meta["frames"].append(entry)
-            if self._cache is not None and self._cache[0] == i:
-                self._cache = None
+    def _set_entry(self, entry: dict[str, Any]) -> None:
+        i = int(entry["index"])
+        if i < len(self._meta["frames"]):
+            self._meta["frames"][i] = entry
+        else:
+            self._meta["frames"].append(entry)
+        if self._cache is not None and self._cache[0] == i:
+            self._cache = None
 
     def set_pose(self, i: int, pose: ArrayLike) -> None:
         """Sets frame ``i``'s 4x4 rig-to-reference pose (written to meta.json).
@@ -1040,3 +1104,37 @@ def _grey(d: NDArray[np.float32], depth_range: tuple[float, float] | None) -> ND
 def _srgb8(linear: NDArray[np.float32]) -> NDArray[np.uint8]:
     # IEC 61966-2-1 encoding, clipped to [0, 1], NaN as 0 (the Rust kernel of the mesh module)
     return _core.texture_to_srgb8(np.ascontiguousarray(linear, dtype=np.float32))
+
+
+class FrameWriter:
+    """Parallel frame writes of :meth:`Video3D.frame_writer` (not made directly)."""
+
+    def __init__(self, video: Video3D, pool: Any, half: bool) -> None:
+        self._video = video
+        self._pool = pool
+        self._half = half
+        self._futures: list[Any] = []
+
+    def write(self, i: int, displacement: NDArray[np.floating[Any]], confidence: NDArray[np.floating[Any]],
+              texture: NDArray[np.floating[Any]], *, time: float | None = None, pose: ArrayLike | None = None) -> Any:  # fmt: skip
+        """Checks frame ``i`` and starts writing it; see :meth:`Video3D.write_frame`.
+
+        Returns
+        -------
+        concurrent.futures.Future
+            Done when the file is written (its exception, if any, is raised at the end of the
+            block as well).
+        """
+        video = self._video
+        staged = video._staged
+        if staged is None:
+            raise RuntimeError("FrameWriter.write: the frame_writer block has ended")
+        entry, channels = video._frame_entry(i, displacement, confidence, texture, time, pose)
+        target = video._path / entry["file"]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        path = staged.path_for(target)
+        half = HALF_CHANNELS if self._half else None
+        future = self._pool.submit(_core.write_exr, path, channels, compression="zip", half=half)
+        self._futures.append(future)
+        video._set_entry(entry)
+        return future

@@ -26,8 +26,10 @@ use crate::io::{self as kernel, ExrCompression, ExrOptions, PngPixels};
 ///     Names are non-empty Latin-1 text, unique. NaN and inf are stored as they are.
 /// compression : {'zip', 'piz', 'zips', 'rle', 'none'}, optional
 ///     Lossless block compression (default 'zip', 16-line deflate as OpenCV writes).
-/// half : bool, optional
-///     Store float16 samples (rounded to nearest; beyond +-65504 become inf).
+/// half : bool or sequence of str, optional
+///     Store float16 samples (rounded to nearest; beyond +-65504 become inf): True for
+///     every channel, or the names of the channels to store so (the others stay float32;
+///     one file may mix the two, as OpenEXR allows).
 /// zip_level : int, optional
 ///     Deflate level of 'zip' and 'zips', 1 (fastest, the default) to 9 (smallest).
 ///     Every level reads back the same. OpenEXR's own default is 4, which on noisy
@@ -42,16 +44,16 @@ use crate::io::{self as kernel, ExrCompression, ExrOptions, PngPixels};
 /// OSError
 ///     If the file cannot be written.
 #[pyfunction]
-#[pyo3(signature = (path, channels, *, compression="zip", half=false, zip_level=1))]
+#[pyo3(signature = (path, channels, *, compression="zip", half=None, zip_level=1))]
 fn write_exr(
     py: Python<'_>,
     path: PathBuf,
     channels: &Bound<'_, PyAny>,
     compression: &str,
-    half: bool,
+    half: Option<&Bound<'_, PyAny>>,
     zip_level: u8,
 ) -> PyResult<()> {
-    let options = ExrOptions { compression: ExrCompression::parse(compression)?, half, zip_level };
+    let options = ExrOptions { compression: ExrCompression::parse(compression)?, half: false, zip_level };
     let pairs: Vec<Bound<'_, PyAny>> = if let Ok(mapping) = channels.cast::<PyMapping>() {
         mapping.items()?.iter().collect()
     } else if channels.is_instance_of::<PyString>() {
@@ -71,9 +73,33 @@ fn write_exr(
         let readonly = arrays::array::<f32, numpy::Ix2>(&array, &label, "(H, W)")?;
         owned.push((name, readonly));
     }
+    let flags = half_flags(half, &owned.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>())?;
     let views: Vec<(&str, numpy::ndarray::ArrayView2<'_, f32>)> =
         owned.iter().map(|(n, a)| (n.as_str(), a.as_array())).collect();
-    super::run(py, move || kernel::write_exr(&path, &views, options))
+    // Encoding runs in the pool; the file is written and synced outside it (still without
+    // the GIL), so a worker never waits on the disk while other kernels could use it.
+    let bytes = super::run(py, move || kernel::encode_exr_mixed(&views, &flags, options))?;
+    py.detach(move || kernel::write_atomic(&path, &bytes)).map_err(PyErr::from)
+}
+
+/// `half` of `write_exr` as one flag per channel: None/False none, True all, or names.
+fn half_flags(half: Option<&Bound<'_, PyAny>>, names: &[&str]) -> PyResult<Vec<bool>> {
+    let Some(half) = half else { return Ok(vec![false; names.len()]) };
+    if let Ok(all) = half.extract::<bool>() {
+        return Ok(vec![all; names.len()]);
+    }
+    let bad = || PyTypeError::new_err("half: expected a bool or a sequence of channel names");
+    if half.is_instance_of::<PyString>() {
+        return Err(bad());
+    }
+    let mut wanted: Vec<String> = Vec::new();
+    for item in half.try_iter().map_err(|_| bad())? {
+        wanted.push(item?.extract::<String>().map_err(|_| bad())?);
+    }
+    if let Some(unknown) = wanted.iter().find(|w| !names.contains(&w.as_str())) {
+        return Err(PyValueError::new_err(format!("half: no channel named {unknown:?} (channels: {names:?})")));
+    }
+    Ok(names.iter().map(|n| wanted.iter().any(|w| w == n)).collect())
 }
 
 /// Reads every channel of an OpenEXR file as float32.

@@ -31,6 +31,8 @@ def add_parser(subparsers: Any) -> None:
                    help="before/after the first/last viseme: hold it, or blend from/to neutral")  # fmt: skip
     p.add_argument("--occlusion", type=float, metavar="MM",
                    help="do not blend visemes whose displacements differ by more than MM (beyond the paper; e.g. 5)")  # fmt: skip
+    p.add_argument("--float32", action="store_true",
+                   help="store the confidence and texture as float32 (default float16, D is always float32)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="replace an existing 3D video at OUT")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     lib = VisemeLibrary.load(args.library)
     video = synthesize(lib, args.audio, transcript=args.text, fps=args.fps, method=args.method, warp=args.warp,
-                       lead=args.lead, occlusion=args.occlusion, out=args.out, overwrite=args.overwrite, progress=not args.no_progress)  # fmt: skip
+                       lead=args.lead, occlusion=args.occlusion, half=not args.float32, out=args.out, overwrite=args.overwrite, progress=not args.no_progress)  # fmt: skip
     seconds = time.perf_counter() - start
     duration = len(video) / video.fps
     print(f"synth: {len(video)} frames ({duration:.2f} s of speech, {args.method}) in {seconds:.1f} s -> {video.path}")
