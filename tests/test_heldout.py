@@ -65,7 +65,7 @@ def test_the_truth_scores_perfectly_against_itself(rig):
     T = np.stack([truth.texture(i) for i in range(len(truth))])
     s = score_frames(D, T, truth.times, ellipsoid=truth.ellipsoid, truth=test, colour=False)
     assert s.lve == 0 and s.lip_mean == 0 and s.best_shift == 0
-    assert s.psnr > 100 and abs(s.sharpness - 1) < 1e-9
+    assert s.psnr > 100 and abs(s.sharpness - 1) < 1e-9 and abs(s.sharpness_log - 1) < 1e-9
 
 
 def test_a_moved_surface_scores_its_offset(rig):
@@ -103,13 +103,116 @@ def test_blending_is_smoother_than_nearest(report):
     assert report["crossfade"].psnr > report["nearest"].psnr
 
 
-def test_plain_paper_is_about_the_crossfade(report):
-    """Equation 9's plain blend keeps a narrowed mouth gap where the rig has already closed the
-    lips (and a half-open one where it opened them), so with the edge rule it scores about
-    the cross-dissolve: within 10 % in the largest lip error and in sharpness. Without the
-    edge rule it is clearly worse (flying surfaces between the lips and the teeth)."""
+@pytest.mark.xfail(strict=True, reason=(
+    "not met on this rig (measured, see facesynth.synthesis notes): the largest lip error of both "
+    "blends is set by eq. 9 averaging the lips' depth with the mouth's inside (no flow aligns what "
+    "the other viseme hides), and eq. 6's linear W(t) follows the rig's fast transitions no better "
+    "than a step; the pixel-scale sharpness also charges the warps' sub-pixel resampling"))
+def test_paper_beats_crossfade_in_lip_error_and_sharpness(report):
+    """The issue's claim, as stated: the paper's method (eqs. 6-9, default options) beats the
+    cross-dissolve in the largest lip error and in sharpness, by more than noise (5 %)."""
     paper, fade = report["paper"], report["crossfade"]
-    assert abs(paper.lve - fade.lve) < 0.1 * fade.lve
-    assert abs(paper.sharpness - fade.sharpness) < 0.1 * fade.sharpness
-    raw = report["paper, no edge rule"]
+    assert paper.lve < 0.95 * fade.lve
+    assert paper.sharpness > 1.05 * fade.sharpness
+
+
+def test_without_the_edge_rule_the_paper_is_worse(report):
+    # Flying surfaces between the lips and the teeth where a bilinear sample spans the step.
+    raw, paper = report["paper, no edge rule"], report["paper"]
     assert raw.lve > paper.lve and raw.sharpness < paper.sharpness
+
+
+def _interpolated_truth_scores(test, lib, pairs, alphas):
+    """Eqs. 7-9 and the cross-dissolve against a truth that IS the interpolation: the rig at
+    (1 - a) s_j + a s_k between the states of library frames j and k. Returns per method the
+    mean lip error (mm), the largest (mm) and the Laplacian-of-Gaussian energy ratio."""
+    from facesynth.evaluate import LOG_SIGMA, _dilate, _laplacian_energy, _lip_distances
+    from facesynth.rig.articulation import MouthState
+    from facesynth.rig.person import FrameState
+    from facesynth.rig.simulate import CaptureTruth
+    from facesynth.synthesis import synthesize_maps
+
+    ct = CaptureTruth(test)
+    e, shape = ct.video.ellipsoid, ct.video.shape
+    reg = mouth_regions(test)
+    wide = _dilate(reg.mouth, 4)
+    rays = e.rays(shape).astype(np.float64)
+    out = {m: {"mean": [], "max": [], "log": []} for m in ("paper", "crossfade")}
+    truth_log = []
+    for j, k in pairs:
+        sj, sk = (ct.states[int(lib.sources[v]["frame"])] for v in (j, k))
+        for a in alphas:
+            mouth = MouthState.from_array((1 - a) * sj.mouth.to_array() + a * sk.mouth.to_array())
+            tm = ct.person.truth(FrameState(mouth, sj.blink, sj.gaze), e, shape)
+            Q = e.centre + tm.displacement[..., None].astype(np.float64) * rays
+            q_ok = np.isfinite(Q).all(-1) & wide
+            truth_log.append(_laplacian_energy(tm.texture[None], reg.mouth, LOG_SIGMA))
+            w = np.zeros((1, 17), np.float32)
+            w[0, j], w[0, k] = 1 - a, a
+            for m, warp in (("paper", "backward"), ("crossfade", "none")):
+                maps = synthesize_maps(lib, w, warp=warp)
+                S = e.centre + maps["D"][0][..., None].astype(np.float64) * rays
+                s_ok = np.isfinite(S).all(-1) & wide
+                d = _lip_distances(S[s_ok], reg.lip[s_ok], Q[q_ok], reg.lip[q_ok], centred=False)
+                out[m]["mean"].append(np.nanmean(d))
+                out[m]["max"].append(np.nanmax(d))
+                out[m]["log"].append(_laplacian_energy(maps["T"][:1], reg.mouth, LOG_SIGMA))
+    return {m: {"mean": float(np.mean(v["mean"])), "max": float(np.mean(v["max"])),
+                "log": float(np.sum(v["log"]) / np.sum(truth_log))} for m, v in out.items()}  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def self_library(rig):
+    """The held-out capture's own viseme frames with the rig's true flow: what is left to
+    get wrong is the interpolation itself."""
+    return truth_library(rig[1], flows="true")
+
+
+PAIRS = [(1, 10), (10, 0), (1, 13), (3, 11), (8, 12), (16, 8), (7, 0), (5, 11)]
+
+
+def test_with_the_true_flow_eqs_7_to_9_put_the_lips_where_they_are(rig, self_library):
+    """Where the truth follows the interpolation and the flow is right, the paper's warps beat
+    the cross-dissolve on the lips' surface (mean lip error) and on the sharpness of their
+    features; the same with the flows negated (a sign error in eqs. 7-8) loses to it. The
+    largest lip error is no better than the cross-dissolve's even so: it sits where one
+    viseme shows the lips and the other the inside of the mouth (nothing to align)."""
+    test = rig[1]
+    good = _interpolated_truth_scores(test, self_library, PAIRS, (0.25, 0.5, 0.75))
+    print("\ninterpolated truth, true flow:", good)
+    assert good["paper"]["mean"] < 0.85 * good["crossfade"]["mean"]
+    assert good["paper"]["log"] > good["crossfade"]["log"]
+    assert good["paper"]["max"] > 0.8 * good["crossfade"]["max"]
+    lib = self_library
+    wrong = facesynth.VisemeLibrary(lib.displacement, lib.confidence, lib.texture, -lib.flow,
+                                    ellipsoid=lib.ellipsoid, sources=lib.sources)  # fmt: skip
+    bad = _interpolated_truth_scores(test, wrong, PAIRS, (0.25, 0.5, 0.75))
+    print("flows negated:", bad)
+    assert bad["paper"]["mean"] > good["crossfade"]["mean"]
+
+
+def test_pixel_sharpness_charges_resampling_and_the_log_sharpness_ghosts(rig):
+    """Calibration of the two sharpness ratios on the held-out truth: a sub-pixel bilinear
+    shift (no ghost, no lost feature) scores low on ``sharpness`` but near 1 on
+    ``sharpness_log``; a 50/50 double image 3 px apart scores lower than the shift on
+    ``sharpness_log``, higher than it on ``sharpness``."""
+    import cv2
+
+    _, test, _ = rig
+    truth = facesynth.Video3D.load(test / "truth")
+    frames = list(range(0, len(truth), 6))
+    D = np.stack([truth.displacement(i) for i in frames])
+    T = np.stack([truth.texture(i) for i in frames])
+    h, w = T.shape[1:3]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    shifted = np.stack([cv2.remap(t, gx + 0.5, gy + 0.5, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for t in T])
+    ghost = 0.5 * T + 0.5 * np.roll(T, 3, axis=1)
+
+    def score(tex):
+        return score_frames(D, tex, truth.times[frames], ellipsoid=truth.ellipsoid, truth=test, colour=False)
+
+    s, g = score(shifted), score(ghost)
+    print(f"\nshift (0.5, 0.5) px: sharpness {s.sharpness:.3f}, LoG {s.sharpness_log:.3f}; "
+          f"ghost 3 px: {g.sharpness:.3f}, LoG {g.sharpness_log:.3f}")
+    assert s.sharpness < 0.4 and s.sharpness_log > 0.7
+    assert g.sharpness > s.sharpness and g.sharpness_log < 0.5 * s.sharpness_log
