@@ -10,7 +10,12 @@ in the person's reference frame, on the truth ellipsoid's grid):
   (both ways: true lip points to the synthesised surface and synthesised lip points to the
   true surface; the larger of the two maxima counts). With true and synthesised maps on the
   same rays this is a point-to-point distance whose sampling error is below half the grid
-  spacing (about 1 mm at 128 x 128).
+  spacing (about 1 mm at 128 x 128). The region is a set of rays, not of lip vertices: where
+  the mouth is open it sees the teeth and the cavity, and the synthesised-to-true half counts
+  any surface made up between the lips, which a vertex error over true lip vertices would
+  not see. On the rig's held-out sentence (library from the truth, 128 x 128) that half sets
+  the largest error of the blends in 55 of 71 frames; the true-to-synthesised half alone
+  gives 6.1 mm (paper), 6.0 mm (cross-dissolve) and 3.8 mm (nearest viseme).
 - ``lve_squared`` (CodeTalker, FaceDiffuser): the same with squared distances, mm².
 - ``lve_centred``: each frame's synthesised surface is first translated by the mean offset
   of its lip points to the true surface (a translation-only ICP of the lips), so an offset

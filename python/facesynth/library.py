@@ -15,11 +15,14 @@ segmented 3D video:
 - **F_i0** = :func:`facesynth.hybrid_flow` (D_i, T_i, D_0, T_0) (F_00 = 0): pixel x of V_i
   corresponds to x + F_i0(x) in V_0, with the options :data:`LIBRARY_FLOW` (the paper's
   settings, stated here so a change of the flow's defaults does not change libraries) updated
-  by ``flow_options``. On the rig's held-out sentences neither the refined flow
-  (``refine=True, fraction=0.5``: a blurrier mouth, sharpness 0.65 against 0.83) nor even the
-  rig's true flow lowers the synthesis's largest lip error against the paper's flow (11.7
-  and 11.5 mm against 11.5 mm, :mod:`facesynth.evaluate`): that error comes from the depth
-  discontinuities at the lips and the timing of equation 6, not from the flow.
+  by ``flow_options``. On the rig's held-out sentence (:mod:`facesynth.evaluate`, library
+  from the truth at 128 x 128) the rig's true flow instead of this one lowers the synthesis's
+  mean lip error (1.32 against 1.45 mm) and sharpens the lips' features (``sharpness_log``
+  0.87 against 0.80), but not its largest lip error (11.5 mm either way): that comes from
+  equation 9 averaging the lips with the mouth's inside and from the timing of equation 6
+  (see :mod:`facesynth.synthesis`). The refined flow (``refine=True, fraction=0.5``) gives a
+  blurrier mouth. ``choice="strongest"`` scores worse than the middle frame there (largest
+  lip error 11.7 against 11.5 mm, mean 1.79 against 1.45 mm).
 
 A viseme the video never shows is filled by the **fallback**: the first present viseme in
 :data:`FALLBACK` (visemes of similar mouth shape, by place of articulation and lip

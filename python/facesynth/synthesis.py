@@ -22,12 +22,33 @@ mouth's inside (teeth, tongue, cavity, 20-50 mm deeper). A bilinear sample acros
 makes up a surface that is not there, so by default a sample whose taps span more than
 ``edge = 5`` mm takes the nearest tap (all channels alike). Beyond the paper, ``occlusion=``
 (mm) also stops equation 9 from averaging two visemes that show different surfaces at a pixel
-(one the lip, the other the inside): the most weighted one is taken there. On a held-out
-sentence of the virtual rig (:mod:`facesynth.evaluate`, library from the truth of the paper's
-sentence, 128 x 128) the edge rule takes the paper's largest lip error from 13.3 to 11.5 mm and
-its mouth sharpness from 0.66 to 0.83 of the truth's, about the cross-dissolve's (11.5 mm,
-0.84); ``occlusion=5`` then gives 6.5 mm and 1.06, near the nearest viseme's (6.2 mm, 1.10),
-at 0.8 dB of mouth PSNR (27.0 against 27.8 dB).
+(one the lip, the other the inside): the most weighted one is taken there.
+
+**How it compares** (:mod:`facesynth.evaluate`; the rig's person, a library from the true maps
+of the paper's sentence at 128 x 128, the held-out "The birch canoe slid on the smooth
+planks."). The paper's method does *not* beat the cross-dissolve in the largest lip error
+(11.5 mm both) and only ties it in sharpness; the nearest viseme (6.2 mm) and ``occlusion=5``
+(6.5 mm) do better. Measured causes:
+
+- *Eq. 9 averages surfaces that do not correspond.* Where one viseme shows the lips and the
+  other the inside of the mouth (the teeth are hidden behind closed lips: no flow can align
+  them), the blend puts a surface a fraction ``alpha`` of the way to the inside, 10-20 mm from
+  anything true; the cross-dissolve does the same. These synthesised points far from the true
+  surface set the largest lip error in 55 of 71 frames. Even against a truth that *is* the
+  interpolation (the rig at ``(1 - alpha) s_j + alpha s_k``) and with the rig's true flow,
+  the largest lip error is 12.0 mm against the cross-dissolve's 12.8 mm, while the mean lip
+  error drops from 1.46 to 1.08 mm: the warps do put the lips where they are.
+- *Eq. 6 does not follow the rig's timing.* The rig's coarticulation holds each target and
+  moves fast between them: over the transition frames the truth's position between V_j and
+  V_k is below 0.1 or above 0.9 in 38 of 65 frames, and W(t) is on average 0.23 from it, no
+  closer than the nearest viseme's step (0.22). With that position as the weight (an oracle)
+  every blend's largest error falls to about 6.8 mm, still tied with the cross-dissolve.
+- *The flow.* With the rig's true flow instead of the hybrid flow the mean lip error falls
+  from 1.45 to 1.32 mm (cross-dissolve 1.47) and the feature sharpness ``sharpness_log`` rises
+  from 0.80 to 0.87 (cross-dissolve 0.78); the largest error stays 11.5 mm.
+- *The pixel-scale sharpness charges resampling:* a sub-pixel bilinear shift of the truth
+  scores 0.17 on it, a 50/50 double image 0.51, so the warps pay for their sub-pixel samples
+  whether or not they ghost (see :mod:`facesynth.evaluate`).
 
 Before the first centre and after the last one the first/last viseme is held
 (``lead="hold"``, default). ``lead="neutral"`` (beyond the paper) adds a neutral segment of
