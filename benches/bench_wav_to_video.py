@@ -12,9 +12,10 @@ temporary directory); ``--library`` takes any saved library instead.
 
 Printed: per stage the wall seconds (with ``--threads``), the whole path's process CPU
 seconds, and audio seconds / wall seconds (> 1 is faster than real time), for the default
-(writers in parallel with the synthesis, W and texture as float16) and for the path as it was
-(one frame written after another on the main thread, every channel float32) in the same run;
-then the CPU milliseconds per frame of each stage on one thread.
+(writers in parallel with the synthesis, W and texture as float16, RLE), two of its options,
+and the path as it was (one frame written after another on the main thread, every channel
+float32, ZIP) in the same run; then the CPU milliseconds per frame of each stage on one
+thread.
 """
 
 from __future__ import annotations
@@ -125,12 +126,15 @@ def one_thread_stages(lib: VisemeLibrary, wav: Path, text: str, tmp: Path) -> di
         frames, _ = _frames(lib, weights[:n], warp="backward", max_gap=2, edge=5.0, occlusion=None, out=None)
         synth = time.process_time() - c
         out = {"align (whole utterance) / frame": align / len(weights), "synthesis": synth / n}
-        for label, half in (("EXR write, float32 (zip)", None), ("EXR write, W R G B float16 (zip)", ("W", "R", "G", "B"))):
+        half16 = ("W", "R", "G", "B")
+        for label, half, comp in (("EXR write, float32, ZIP (before)", None, "zip"),
+                                  ("EXR write, W R G B float16, ZIP", half16, "zip"),
+                                  ("EXR write, W R G B float16, RLE (default)", half16, "rle")):  # fmt: skip
             c = time.process_time()
             for m in range(n):
                 f = frames[m]
                 ch = [("D", f[..., 0]), ("W", f[..., 1]), ("R", f[..., 2]), ("G", f[..., 3]), ("B", f[..., 4])]
-                _core.write_exr(tmp / f"bench-{m}.exr", ch, compression="zip", half=half)
+                _core.write_exr(tmp / f"bench-{m}.exr", ch, compression=comp, half=half)
             out[label] = (time.process_time() - c) / n
         return out
     finally:
@@ -161,8 +165,9 @@ def main() -> None:
         run_path(lib, wav, text, tmp / "warm")  # warm-up: decoder models, page cache
         rows = []
         for label, fn in (
-            ("facesynth.synthesize (parallel writers, float16 W/texture)", lambda: run_path(lib, wav, text, tmp / "new")),
-            ("synthesize, parallel writers, float32", lambda: run_path(lib, wav, text, tmp / "f32", half=False)),
+            ("facesynth.synthesize (parallel writers, float16 W/texture, RLE)", lambda: run_path(lib, wav, text, tmp / "new")),
+            ("synthesize, parallel writers, float16, ZIP", lambda: run_path(lib, wav, text, tmp / "zip", compression="zip")),
+            ("synthesize, parallel writers, float32, ZIP", lambda: run_path(lib, wav, text, tmp / "f32", half=False, compression="zip")),
             ("as before: serial writes, float32", lambda: old_path(lib, wav, text, tmp / "old")),
         ):
             rows.append((label, min((fn() for _ in range(args.repeat)), key=lambda t: t["total"])))

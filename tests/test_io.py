@@ -186,10 +186,11 @@ def test_opencv_reads_our_half_files(tmp_path):
 
 
 @opencv_exr
-def test_opencv_reads_frames_with_half_texture_and_float_d(tmp_path):
+@pytest.mark.parametrize("compression", ["zip", "rle"])
+def test_opencv_reads_frames_with_half_texture_and_float_d(tmp_path, compression):
     rng = np.random.default_rng(32)
     planes = _planes(rng, (14, 19), ["D", "W", "R", "G", "B"])
-    write_exr(tmp_path / "m.exr", planes, half=("W", "R", "G", "B"))
+    write_exr(tmp_path / "m.exr", planes, half=("W", "R", "G", "B"), compression=compression)
     img = cv2.imread(str(tmp_path / "m.exr"), cv2.IMREAD_UNCHANGED)
     assert img is not None and img.dtype == np.float32 and img.shape == (14, 19, 3)
     for k, name in enumerate("BGR"):

@@ -416,13 +416,13 @@ def test_a_failing_exr_write_leaves_no_partial_file(tmp_path, ellipsoid, monkeyp
 # Parallel writes
 
 
-@pytest.mark.parametrize("half", [False, True])
-def test_frame_writer_writes_what_write_frame_writes(tmp_path, ellipsoid, half):
+@pytest.mark.parametrize("half, compression", [(False, "zip"), (True, "zip"), (True, "rle")])
+def test_frame_writer_writes_what_write_frame_writes(tmp_path, ellipsoid, half, compression):
     serial = Video3D.create(tmp_path / "s", ellipsoid=ellipsoid, shape=SHAPE)
     for i in range(6):
-        serial.write_frame(i, *_maps(i), time=0.1 * i, half=half)
+        serial.write_frame(i, *_maps(i), time=0.1 * i, half=half, compression=compression)
     par = Video3D.create(tmp_path / "p", ellipsoid=ellipsoid, shape=SHAPE)
-    with par.frame_writer(workers=3, half=half) as out:
+    with par.frame_writer(workers=3, half=half, compression=compression) as out:
         futures = [out.write(i, *_maps(i), time=0.1 * i) for i in range(6)]
         assert len(par) == 6  # listed at once, committed at the end
     assert all(f.done() for f in futures)
@@ -438,6 +438,7 @@ def test_frame_writer_writes_what_write_frame_writes(tmp_path, ellipsoid, half):
             assert exr_types(par.frame_path(i)) == {"B": "half", "D": "float", "G": "half", "R": "half", "W": "half"}
         else:
             np.testing.assert_array_equal(par.texture(i), t)
+        assert facesynth.exr_info(par.frame_path(i))["compression"] == compression
     if half and cv2.haveImageReader(str(par.frame_path(0))):
         bgr = cv2.imread(str(par.frame_path(0)), cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(bgr[..., ::-1], _maps(0)[2].astype(np.float16).astype(np.float32))

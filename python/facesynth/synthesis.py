@@ -370,6 +370,7 @@ def synthesize(
     overwrite: bool = False,
     chunk: int = 8,
     half: bool = True,
+    compression: str = "rle",
     workers: int = 2,
     progress: bool = False,
     timings: dict[str, float] | None = None,
@@ -407,7 +408,10 @@ def synthesize(
         per frame).
     half : bool, optional
         Store the confidence and texture as float16 (D stays float32; see
-        :meth:`Video3D.write_frame`): about 4 times smaller frames, written faster.
+        :meth:`Video3D.write_frame`): frames half the size, written in half the time.
+    compression : str, optional
+        The frames' EXR compression (:meth:`Video3D.write_frame`); "rle" (default) takes
+        about 0.4 of the CPU time of "zip" for files about 12 % larger.
     workers : int, optional
         Threads writing frames while the next ones are made (:meth:`Video3D.frame_writer`).
     progress : bool, optional
@@ -470,7 +474,7 @@ def synthesize(
     buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
                for _ in range(2)]  # fmt: skip
     pending: list[list[Any]] = [[], []]
-    with video.frame_writer(workers=workers, half=half) as writer:
+    with video.frame_writer(workers=workers, half=half, compression=compression) as writer:
         for c, s in enumerate(bar):
             b = c % 2
             t0 = time.perf_counter()
@@ -491,7 +495,7 @@ def synthesize(
         video.add_provenance(
             "synth",
             {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
-             "edge_mm": edge, "occlusion_mm": occlusion, "half": half,
+             "edge_mm": edge, "occlusion_mm": occlusion, "half": half, "compression": compression,
              "convention": "alpha = W(t) (eq. 6) weighs V_k; D^t = (1-alpha) D~_j + alpha D~_k; "
                            "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j)"},
             inputs={"library": library.provenance[0].get("inputs") if library.provenance else None,

@@ -733,6 +733,7 @@ class Video3D:
         time: float | None = None,
         pose: ArrayLike | None = None,
         half: bool = False,
+        compression: str = "zip",
     ) -> None:
         """Writes frame ``i`` (a new frame at the end, or a replacement).
 
@@ -773,11 +774,11 @@ class Video3D:
         with self._transaction() as staged:
             target = self._path / entry["file"]
             target.parent.mkdir(parents=True, exist_ok=True)
-            _core.write_exr(staged.path_for(target), channels, compression="zip", half=HALF_CHANNELS if half else None)
+            _core.write_exr(staged.path_for(target), channels, compression=compression, half=HALF_CHANNELS if half else None)
             self._set_entry(entry)
 
     @contextlib.contextmanager
-    def frame_writer(self, *, workers: int = 2, half: bool = False) -> Iterator[FrameWriter]:
+    def frame_writer(self, *, workers: int = 2, half: bool = False, compression: str = "zip") -> Iterator[FrameWriter]:
         """Writes many frames in parallel: encoding and disk writes run in ``workers``
         threads (without the GIL) while the caller goes on, e.g. making the next frames.
 
@@ -789,15 +790,16 @@ class Video3D:
         ----------
         workers : int, optional
             Frames written at the same time.
-        half : bool, optional
+        half, compression : optional
             As :meth:`write_frame`.
 
         Yields
         ------
         FrameWriter
             ``write(i, displacement, confidence, texture, *, time=None, pose=None)`` checks
-            the frame like :meth:`write_frame` and returns a ``concurrent.futures.Future``;
-            the arrays must not change until it is done.
+            the index, dtypes and shapes at once and the values (as :meth:`write_frame`) in
+            the writer thread, and returns a ``concurrent.futures.Future``; the arrays must
+            not change until it is done. A bad value fails the block: nothing is committed.
 
         Examples
         --------
@@ -815,7 +817,7 @@ class Video3D:
         if not (isinstance(workers, int) and workers > 0):
             raise ValueError(f"workers: expected a positive int, got {workers!r}")
         with self.batch(), ThreadPoolExecutor(max_workers=workers, thread_name_prefix="facesynth-exr") as pool:
-            writer = FrameWriter(self, pool, half)
+            writer = FrameWriter(self, pool, half, compression)
             try:
                 yield writer
             finally:
@@ -825,8 +827,9 @@ class Video3D:
                 raise failed
 
     def _frame_entry(self, i: int, displacement: Any, confidence: Any, texture: Any, time: float | None,
-                     pose: ArrayLike | None) -> tuple[dict[str, Any], list[tuple[str, NDArray[np.float32]]]]:  # fmt: skip
-        """Checks a frame for :meth:`write_frame`: its meta.json entry and its channels."""
+                     pose: ArrayLike | None, check: bool = True) -> tuple[dict[str, Any], list[tuple[str, NDArray[np.float32]]]]:  # fmt: skip
+        """Checks a frame for :meth:`write_frame`: its meta.json entry and its channels (the
+        values too unless ``check`` is False: then :func:`_check_values` is the caller's)."""
         n = len(self)
         if not isinstance(i, (int, np.integer)) or isinstance(i, bool) or not 0 <= int(i) <= n:
             raise ValueError(f"i: expected a frame index in 0..{n} (append at {n}), got {i!r}")
@@ -835,14 +838,8 @@ class Video3D:
         d = _float_array("displacement", displacement, (h, w), "(H, W)")
         c = _float_array("confidence", confidence, (h, w), "(H, W)")
         t = _float_array("texture", texture, (h, w, 3), "(H, W, 3)")
-        if np.isinf(d).any():
-            raise ValueError("displacement: must not contain inf (use NaN for no data)")
-        if not np.isfinite(c).all():
-            raise ValueError("confidence: must be finite (0 where there is no data)")
-        if c.min() < 0 or c.max() > 1:
-            raise ValueError(f"confidence: must be in [0, 1], got [{c.min():g}, {c.max():g}]")
-        if np.isinf(t).any():
-            raise ValueError("texture: must not contain inf")
+        if check:
+            _check_values(d, c, [t])
         old = self._meta["frames"][i] if i < n else None
         if time is None:
             when = float(old["time"]) if old else i / self.fps
@@ -1109,15 +1106,16 @@ def _srgb8(linear: NDArray[np.float32]) -> NDArray[np.uint8]:
 class FrameWriter:
     """Parallel frame writes of :meth:`Video3D.frame_writer` (not made directly)."""
 
-    def __init__(self, video: Video3D, pool: Any, half: bool) -> None:
+    def __init__(self, video: Video3D, pool: Any, half: bool, compression: str) -> None:
         self._video = video
         self._pool = pool
         self._half = half
+        self._compression = compression
         self._futures: list[Any] = []
 
     def write(self, i: int, displacement: NDArray[np.floating[Any]], confidence: NDArray[np.floating[Any]],
               texture: NDArray[np.floating[Any]], *, time: float | None = None, pose: ArrayLike | None = None) -> Any:  # fmt: skip
-        """Checks frame ``i`` and starts writing it; see :meth:`Video3D.write_frame`.
+        """Starts writing frame ``i``; see :meth:`Video3D.frame_writer`.
 
         Returns
         -------
@@ -1129,12 +1127,31 @@ class FrameWriter:
         staged = video._staged
         if staged is None:
             raise RuntimeError("FrameWriter.write: the frame_writer block has ended")
-        entry, channels = video._frame_entry(i, displacement, confidence, texture, time, pose)
+        entry, channels = video._frame_entry(i, displacement, confidence, texture, time, pose, check=False)
         target = video._path / entry["file"]
         target.parent.mkdir(parents=True, exist_ok=True)
         path = staged.path_for(target)
         half = HALF_CHANNELS if self._half else None
-        future = self._pool.submit(_core.write_exr, path, channels, compression="zip", half=half)
+        future = self._pool.submit(_checked_write, path, channels, half, self._compression)
         self._futures.append(future)
         video._set_entry(entry)
         return future
+
+
+def _check_values(d: NDArray[np.float32], c: NDArray[np.float32], texture: Sequence[NDArray[np.float32]]) -> None:
+    """The value rules of :meth:`Video3D.write_frame` (``texture``: the (H, W, 3) array, or its planes)."""
+    if np.isinf(d).any():
+        raise ValueError("displacement: must not contain inf (use NaN for no data)")
+    if not np.isfinite(c).all():
+        raise ValueError("confidence: must be finite (0 where there is no data)")
+    if c.min() < 0 or c.max() > 1:
+        raise ValueError(f"confidence: must be in [0, 1], got [{c.min():g}, {c.max():g}]")
+    if any(np.isinf(p).any() for p in texture):
+        raise ValueError("texture: must not contain inf")
+
+
+def _checked_write(path: Path, channels: list[tuple[str, NDArray[np.float32]]], half: Sequence[str] | None,
+                   compression: str) -> None:  # fmt: skip
+    """A writer thread's job: the value checks (numpy releases the GIL), then the file."""
+    _check_values(channels[0][1], channels[1][1], [p for _, p in channels[2:]])
+    _core.write_exr(path, channels, compression=compression, half=half)
