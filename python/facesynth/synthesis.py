@@ -22,12 +22,33 @@ mouth's inside (teeth, tongue, cavity, 20-50 mm deeper). A bilinear sample acros
 makes up a surface that is not there, so by default a sample whose taps span more than
 ``edge = 5`` mm takes the nearest tap (all channels alike). Beyond the paper, ``occlusion=``
 (mm) also stops equation 9 from averaging two visemes that show different surfaces at a pixel
-(one the lip, the other the inside): the most weighted one is taken there. On a held-out
-sentence of the virtual rig (:mod:`facesynth.evaluate`, library from the truth of the paper's
-sentence, 128 x 128) the edge rule takes the paper's largest lip error from 13.3 to 11.5 mm and
-its mouth sharpness from 0.66 to 0.83 of the truth's, about the cross-dissolve's (11.5 mm,
-0.84); ``occlusion=5`` then gives 6.5 mm and 1.06, near the nearest viseme's (6.2 mm, 1.10),
-at 0.8 dB of mouth PSNR (27.0 against 27.8 dB).
+(one the lip, the other the inside): the most weighted one is taken there.
+
+**How it compares** (:mod:`facesynth.evaluate`; the rig's person, a library from the true maps
+of the paper's sentence at 128 x 128, the held-out "The birch canoe slid on the smooth
+planks."). The paper's method does *not* beat the cross-dissolve in the largest lip error
+(11.5 mm both) and only ties it in sharpness; the nearest viseme (6.2 mm) and ``occlusion=5``
+(6.5 mm) do better. Measured causes:
+
+- *Eq. 9 averages surfaces that do not correspond.* Where one viseme shows the lips and the
+  other the inside of the mouth (the teeth are hidden behind closed lips: no flow can align
+  them), the blend puts a surface a fraction ``alpha`` of the way to the inside, 10-20 mm from
+  anything true; the cross-dissolve does the same. These synthesised points far from the true
+  surface set the largest lip error in 55 of 71 frames. Even against a truth that *is* the
+  interpolation (the rig at ``(1 - alpha) s_j + alpha s_k``) and with the rig's true flow,
+  the largest lip error is 12.0 mm against the cross-dissolve's 12.8 mm, while the mean lip
+  error drops from 1.46 to 1.08 mm: the warps do put the lips where they are.
+- *Eq. 6 does not follow the rig's timing.* The rig's coarticulation holds each target and
+  moves fast between them: over the transition frames the truth's position between V_j and
+  V_k is below 0.1 or above 0.9 in 38 of 65 frames, and W(t) is on average 0.23 from it, no
+  closer than the nearest viseme's step (0.22). With that position as the weight (an oracle)
+  every blend's largest error falls to about 6.8 mm, still tied with the cross-dissolve.
+- *The flow.* With the rig's true flow instead of the hybrid flow the mean lip error falls
+  from 1.45 to 1.32 mm (cross-dissolve 1.47) and the feature sharpness ``sharpness_log`` rises
+  from 0.80 to 0.87 (cross-dissolve 0.78); the largest error stays 11.5 mm.
+- *The pixel-scale sharpness charges resampling:* a sub-pixel bilinear shift of the truth
+  scores 0.17 on it, a 50/50 double image 0.51, so the warps pay for their sub-pixel samples
+  whether or not they ghost (see :mod:`facesynth.evaluate`).
 
 Before the first centre and after the last one the first/last viseme is held
 (``lead="hold"``, default). ``lead="neutral"`` (beyond the paper) adds a neutral segment of
@@ -53,6 +74,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -294,24 +316,40 @@ def synthesize_maps(
         ``"D"`` (T, H, W), ``"W"`` (T, H, W), ``"T"`` (T, H, W, 3), ``"F"`` (T, H, W, 2): the
         displacement, confidence, texture and field to the neutral viseme of each frame.
     """
+    n = len(np.asarray(weights)) if buffers is not None else 0
+    if buffers is not None and (len(buffers) != 2 or any(len(b) < n for b in buffers)):
+        raise ValueError(f"buffers: expected two arrays of at least {n} frames")
+    frames, fields = _frames(library, weights, warp=warp, max_gap=max_gap, edge=edge, occlusion=occlusion,
+                             out=None if buffers is None else (buffers[0][:n], buffers[1][:n]))  # fmt: skip
+    return {"D": np.ascontiguousarray(frames[..., 0]), "W": np.ascontiguousarray(frames[..., 1]),
+            "T": np.ascontiguousarray(frames[..., 2:5]), "F": fields}  # fmt: skip
+
+
+def _frames(
+    library: VisemeLibrary,
+    weights: ArrayLike,
+    *,
+    warp: str,
+    max_gap: int,
+    edge: float | None,
+    occlusion: float | None,
+    out: tuple[NDArray[np.float32], NDArray[np.float32]] | None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The kernel's (T, H, W, 5) frames and (T, H, W, 2) fields, the confidence made 0 where
+    there is no data and clipped to [0, 1] in place."""
     if not isinstance(library, VisemeLibrary):
         raise ValueError(f"library: expected a VisemeLibrary, got {type(library).__name__}")
     wts = np.ascontiguousarray(weights, dtype=np.float32)
     if wts.ndim != 2 or wts.shape[1] != NUM_VISEMES:
         raise ValueError(f"weights: expected shape (T, {NUM_VISEMES}), got {wts.shape}")
     maps, flows = library.packed()
-    out = None
-    if buffers is not None:
-        n = len(wts)
-        if len(buffers) != 2 or any(len(b) < n for b in buffers):
-            raise ValueError(f"buffers: expected two arrays of at least {n} frames")
-        out = {"out": buffers[0][:n], "out_flow": buffers[1][:n]}
+    kw = {} if out is None else {"out": out[0], "out_flow": out[1]}
     frames, fields = _core.synthesize_frames(maps, flows, wts, warp=warp, max_gap=max_gap, edge=edge,
-                                             occlusion=occlusion, **(out or {}))  # fmt: skip
-    D = frames[..., 0]
-    W = np.where(np.isnan(D), np.float32(0), np.nan_to_num(frames[..., 1], nan=0.0))
-    return {"D": np.ascontiguousarray(D), "W": np.ascontiguousarray(np.clip(W, 0, 1)),
-            "T": np.ascontiguousarray(frames[..., 2:5]), "F": fields}  # fmt: skip
+                                             occlusion=occlusion, **kw)  # fmt: skip
+    W = frames[..., 1]
+    W[np.isnan(W) | np.isnan(frames[..., 0])] = 0.0
+    np.clip(W, 0.0, 1.0, out=W)
+    return frames, fields
 
 
 def synthesize(
@@ -330,8 +368,12 @@ def synthesize(
     occlusion: float | None = None,
     out: str | os.PathLike[str] | None = None,
     overwrite: bool = False,
-    chunk: int = 16,
+    chunk: int = 8,
+    half: bool = True,
+    compression: str = "rle",
+    workers: int = 2,
     progress: bool = False,
+    timings: dict[str, float] | None = None,
 ) -> Any:
     """A new 3D video of the library's person saying ``audio`` (paper §4.2).
 
@@ -362,9 +404,22 @@ def synthesize(
     overwrite : bool, optional
         Replace an existing 3D video at ``out``.
     chunk : int, optional
-        Frames synthesised per kernel call (memory: about 28 bytes per pixel per frame).
+        Frames synthesised per kernel call (memory: two chunks of about 28 bytes per pixel
+        per frame).
+    half : bool, optional
+        Store the confidence and texture as float16 (D stays float32; see
+        :meth:`Video3D.write_frame`): frames half the size, written in half the time.
+    compression : str, optional
+        The frames' EXR compression (:meth:`Video3D.write_frame`); "rle" (default) takes
+        about 0.4 of the CPU time of "zip" for files about 12 % larger.
+    workers : int, optional
+        Threads writing frames while the next ones are made (:meth:`Video3D.frame_writer`).
     progress : bool, optional
         Show a progress bar.
+    timings : dict, optional
+        Filled with the wall seconds of each stage: ``"align"``, ``"synthesis"`` (the
+        kernel calls), ``"write"`` (waiting for the writers, and the audio and meta.json),
+        ``"total"``.
 
     Returns
     -------
@@ -391,6 +446,8 @@ def synthesize(
     if not (isinstance(chunk, int) and chunk > 0):
         raise ValueError(f"chunk: expected a positive int, got {chunk!r}")
     mode = "none" if method in ("nearest", "crossfade") else warp
+    clock = {"align": 0.0, "synthesis": 0.0, "write": 0.0}
+    started = time.perf_counter()
     samples, sr = _audio(audio, rate)
     if segments is None:
         segments = align_speech(samples, transcript, rate=sr)
@@ -399,6 +456,7 @@ def synthesize(
             phones=[], visemes=[dict(v) for v in segments])  # fmt: skip
     timeline = viseme_timeline(segments, fps=fps, lead=lead, lead_time=lead_time)
     weights = frame_weights(timeline, method)
+    clock["align"] = time.perf_counter() - started
     if out is None:
         out = Path(tempfile.mkdtemp(prefix="facesynth-synth-")) / "video"
     h, w = library.shape
@@ -411,27 +469,43 @@ def synthesize(
 
         bar = tqdm(starts, desc="synth", unit="chunk", total=len(starts))
     packed = library.packed()[0]
-    buffers = (np.empty((min(chunk, len(weights)),) + packed.shape[1:], np.float32),
-               np.empty((min(chunk, len(weights)), h, w, 2), np.float32))  # fmt: skip
-    with video.batch():
-        for s in bar:
-            maps = synthesize_maps(library, weights[s : s + chunk], warp=mode, edge=edge, occlusion=occlusion,
-                                   buffers=buffers)  # fmt: skip
-            for n in range(maps["D"].shape[0]):
-                f = s + n
-                video.write_frame(f, maps["D"][n], maps["W"][n], maps["T"][n], time=float(timeline.times[f]))
+    size = min(chunk, len(weights))
+    # Two sets of buffers: the writers read one while the kernel fills the other.
+    buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
+               for _ in range(2)]  # fmt: skip
+    pending: list[list[Any]] = [[], []]
+    with video.frame_writer(workers=workers, half=half, compression=compression) as writer:
+        for c, s in enumerate(bar):
+            b = c % 2
+            t0 = time.perf_counter()
+            for fut in pending[b]:
+                fut.result()
+            t1 = time.perf_counter()
+            n = min(chunk, len(weights) - s)
+            frames, _ = _frames(library, weights[s : s + n], warp=mode, max_gap=2, edge=edge, occlusion=occlusion,
+                                out=(buffers[b][0][:n], buffers[b][1][:n]))  # fmt: skip
+            t2 = time.perf_counter()
+            pending[b] = [writer.write(s + m, frames[m, ..., 0], frames[m, ..., 1], frames[m, ..., 2:5],
+                                       time=float(timeline.times[s + m])) for m in range(n)]  # fmt: skip
+            clock["write"] += t1 - t0
+            clock["synthesis"] += t2 - t1
+        t0 = time.perf_counter()
         video.set_audio(samples, int(sr))
         video.set_segments(segments.to_dict())
         video.add_provenance(
             "synth",
             {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
-             "edge_mm": edge, "occlusion_mm": occlusion,
+             "edge_mm": edge, "occlusion_mm": occlusion, "half": half, "compression": compression,
              "convention": "alpha = W(t) (eq. 6) weighs V_k; D^t = (1-alpha) D~_j + alpha D~_k; "
                            "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j)"},
             inputs={"library": library.provenance[0].get("inputs") if library.provenance else None,
                     "audio": str(audio) if isinstance(audio, (str, os.PathLike)) else "array"},
             frames=len(weights), visemes=len(timeline.visemes),
         )  # fmt: skip
+    clock["write"] += time.perf_counter() - t0
+    clock["total"] = time.perf_counter() - started
+    if timings is not None:
+        timings.update(clock)
     return video
 
 
