@@ -109,20 +109,29 @@ def bench_icp(table, quick):
 
 
 def bench_smooth(table, quick):
+    """The issue's size, (50, 512, 512), always (once with --quick, after a small warm-up
+    size); and the memory floor: copying the same bytes (the stack read once, the output
+    written once) into a fresh array, as the smoothing must at least do."""
+    sizes = [((10, 256, 256), 3), ((50, 512, 512), 1)] if quick else [((50, 512, 512), 5)]
+    for shape, repeat in sizes:
+        _smooth_rows(table, shape, repeat)
+
+
+def _smooth_rows(table, shape, repeat):
     import cv2
     from scipy import ndimage
 
-    shape = (10, 256, 256) if quick else (50, 512, 512)
     rng = np.random.default_rng(1)
     stack = (100 + rng.normal(0, 0.5, shape)).astype(np.float32)
     holed = stack.copy()
     holed[rng.random(shape) < 0.05] = np.nan
     sigma = (1.0, 1.5, 1.5)
     task = f"smooth {shape} float32, sigma {sigma}"
-    repeat = 3 if quick else 5
+    facesynth.smooth(holed[:2], sigma=sigma)  # first-call costs (pool, pages) out of the timing
     t_nan, _ = timed(lambda: facesynth.smooth(holed, sigma=sigma), repeat)
     t_clean, _ = timed(lambda: facesynth.smooth(stack, sigma=sigma), repeat)
-    t_scipy, _ = timed(lambda: ndimage.gaussian_filter(stack, sigma, truncate=4.0), 2)
+    t_scipy, _ = timed(lambda: ndimage.gaussian_filter(stack, sigma, truncate=4.0), min(repeat, 2))
+    t_copy, _ = timed(lambda: stack.copy(), max(repeat, 3))
 
     def kernel(s):
         r = int(4.0 * s + 0.5)
@@ -139,13 +148,17 @@ def bench_smooth(table, quick):
         flat = out.reshape(shape[0], -1)
         return cv2.sepFilter2D(flat, -1, np.ones(1, np.float32), kt, borderType=cv2.BORDER_REFLECT).reshape(shape)
 
-    t_cv, _ = timed(opencv, 3)
+    t_cv, _ = timed(opencv, max(repeat, 2))
     row(
         table,
         task,
         "facesynth.smooth, NaN-aware (5% NaN)",
         t_nan,
-        [("scipy.ndimage.gaussian_filter (no NaN)", t_scipy), ("OpenCV sepFilter2D + temporal pass (no NaN)", t_cv)],
+        [
+            ("scipy.ndimage.gaussian_filter (no NaN)", t_scipy),
+            ("OpenCV sepFilter2D + temporal pass (no NaN)", t_cv),
+            ("memory floor: copy of the stack (same bytes)", t_copy),
+        ],
     )
     row(table, task, "facesynth.smooth, input without NaN", t_clean, [("scipy.ndimage.gaussian_filter", t_scipy), ("OpenCV separable", t_cv)])
 

@@ -21,6 +21,9 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 
+mod lanes;
+mod strips;
+
 /// How a 1-D pass extends its line past the ends (the names and meaning of scipy.ndimage).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Border {
@@ -79,379 +82,6 @@ pub fn gaussian_kernel(sigma: f64, truncate: f64) -> Vec<f32> {
     raw.iter().map(|v| (v / sum) as f32).collect()
 }
 
-/// Rows of a slab: the unit of work of [`smooth`]. Chosen from the shape only, so results
-/// never depend on the thread count; small enough that a slab's T frames stay in cache.
-fn slab_rows(t_len: usize, h: usize, w: usize) -> usize {
-    let per_row = t_len * w * 2 * std::mem::size_of::<f32>();
-    ((3 << 19) / per_row.max(1)).clamp(8, 64).min(h)
-}
-
-/// Longest half-kernel (radius + 1) summed in registers; longer ones take the plain loop.
-const MAX_TAPS: usize = 33;
-
-/// `out = k[0] x[c] + sum_j k[j] (x[c - j] + x[c + j])` over lines given as slices of equal
-/// length: `taps(j)` returns the pair of lines at offset -j and +j (the centre for j = 0).
-/// With AVX2, blocks of 32 outputs are summed over every tap in registers and stored once;
-/// each output sees the same operations in the same order on every path (no FMA), so the
-/// results are bitwise the same.
-#[inline(always)]
-fn symmetric_sum<'a>(k: &[f32], out: &mut [f32], taps: impl Fn(usize) -> (&'a [f32], &'a [f32])) {
-    let n = out.len();
-    let (centre, _) = taps(0);
-    let centre = &centre[..n];
-    #[cfg(target_arch = "x86_64")]
-    if k.len() <= MAX_TAPS && std::is_x86_feature_detected!("avx2") {
-        let empty: &[f32] = &[];
-        let mut pairs = [(empty, empty); MAX_TAPS];
-        for (j, p) in pairs.iter_mut().enumerate().take(k.len()).skip(1) {
-            let (a, b) = taps(j);
-            *p = (&a[..n], &b[..n]);
-        }
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512F is present; every line holds at least n values (sliced above).
-            unsafe { symmetric_sum_avx512(k, centre, &pairs[1..k.len()], out) };
-        } else {
-            // SAFETY: AVX2 is present; every line holds at least n values (sliced above).
-            unsafe { symmetric_sum_avx2(k, centre, &pairs[1..k.len()], out) };
-        }
-        return;
-    }
-    let k0 = k[0];
-    for (o, &c) in out.iter_mut().zip(centre) {
-        *o = k0 * c;
-    }
-    for (j, &kj) in k.iter().enumerate().skip(1) {
-        let (a, b) = taps(j);
-        for ((o, &a), &b) in out.iter_mut().zip(&a[..n]).zip(&b[..n]) {
-            *o += kj * (a + b);
-        }
-    }
-}
-
-/// [`symmetric_sum_avx2`] with 16 lanes: 64 outputs per block, then the AVX2 path for the rest.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2")]
-unsafe fn symmetric_sum_avx512(k: &[f32], centre: &[f32], pairs: &[(&[f32], &[f32])], out: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let n = out.len();
-    let k0 = _mm512_set1_ps(k[0]);
-    let mut i = 0;
-    while i + 64 <= n {
-        let c = centre.as_ptr().add(i);
-        let mut a0 = _mm512_mul_ps(k0, _mm512_loadu_ps(c));
-        let mut a1 = _mm512_mul_ps(k0, _mm512_loadu_ps(c.add(16)));
-        let mut a2 = _mm512_mul_ps(k0, _mm512_loadu_ps(c.add(32)));
-        let mut a3 = _mm512_mul_ps(k0, _mm512_loadu_ps(c.add(48)));
-        for (&(a, b), &kj) in pairs.iter().zip(&k[1..]) {
-            let kv = _mm512_set1_ps(kj);
-            let (pa, pb) = (a.as_ptr().add(i), b.as_ptr().add(i));
-            let s0 = _mm512_add_ps(_mm512_loadu_ps(pa), _mm512_loadu_ps(pb));
-            let s1 = _mm512_add_ps(_mm512_loadu_ps(pa.add(16)), _mm512_loadu_ps(pb.add(16)));
-            let s2 = _mm512_add_ps(_mm512_loadu_ps(pa.add(32)), _mm512_loadu_ps(pb.add(32)));
-            let s3 = _mm512_add_ps(_mm512_loadu_ps(pa.add(48)), _mm512_loadu_ps(pb.add(48)));
-            a0 = _mm512_add_ps(a0, _mm512_mul_ps(kv, s0));
-            a1 = _mm512_add_ps(a1, _mm512_mul_ps(kv, s1));
-            a2 = _mm512_add_ps(a2, _mm512_mul_ps(kv, s2));
-            a3 = _mm512_add_ps(a3, _mm512_mul_ps(kv, s3));
-        }
-        let o = out.as_mut_ptr().add(i);
-        _mm512_storeu_ps(o, a0);
-        _mm512_storeu_ps(o.add(16), a1);
-        _mm512_storeu_ps(o.add(32), a2);
-        _mm512_storeu_ps(o.add(48), a3);
-        i += 64;
-    }
-    if i < n {
-        let tail: [(&[f32], &[f32]); MAX_TAPS] = std::array::from_fn(|j| match pairs.get(j) {
-            Some(&(a, b)) => (&a[i..n], &b[i..n]),
-            None => (&[][..], &[][..]),
-        });
-        symmetric_sum_avx2(k, &centre[i..n], &tail[..pairs.len()], &mut out[i..n]);
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn symmetric_sum_avx2(k: &[f32], centre: &[f32], pairs: &[(&[f32], &[f32])], out: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let n = out.len();
-    let k0 = _mm256_set1_ps(k[0]);
-    let mut i = 0;
-    while i + 32 <= n {
-        let c = centre.as_ptr().add(i);
-        let mut a0 = _mm256_mul_ps(k0, _mm256_loadu_ps(c));
-        let mut a1 = _mm256_mul_ps(k0, _mm256_loadu_ps(c.add(8)));
-        let mut a2 = _mm256_mul_ps(k0, _mm256_loadu_ps(c.add(16)));
-        let mut a3 = _mm256_mul_ps(k0, _mm256_loadu_ps(c.add(24)));
-        for (&(a, b), &kj) in pairs.iter().zip(&k[1..]) {
-            let kv = _mm256_set1_ps(kj);
-            let (pa, pb) = (a.as_ptr().add(i), b.as_ptr().add(i));
-            let s0 = _mm256_add_ps(_mm256_loadu_ps(pa), _mm256_loadu_ps(pb));
-            let s1 = _mm256_add_ps(_mm256_loadu_ps(pa.add(8)), _mm256_loadu_ps(pb.add(8)));
-            let s2 = _mm256_add_ps(_mm256_loadu_ps(pa.add(16)), _mm256_loadu_ps(pb.add(16)));
-            let s3 = _mm256_add_ps(_mm256_loadu_ps(pa.add(24)), _mm256_loadu_ps(pb.add(24)));
-            a0 = _mm256_add_ps(a0, _mm256_mul_ps(kv, s0));
-            a1 = _mm256_add_ps(a1, _mm256_mul_ps(kv, s1));
-            a2 = _mm256_add_ps(a2, _mm256_mul_ps(kv, s2));
-            a3 = _mm256_add_ps(a3, _mm256_mul_ps(kv, s3));
-        }
-        let o = out.as_mut_ptr().add(i);
-        _mm256_storeu_ps(o, a0);
-        _mm256_storeu_ps(o.add(8), a1);
-        _mm256_storeu_ps(o.add(16), a2);
-        _mm256_storeu_ps(o.add(24), a3);
-        i += 32;
-    }
-    while i + 8 <= n {
-        let mut a0 = _mm256_mul_ps(k0, _mm256_loadu_ps(centre.as_ptr().add(i)));
-        for (&(a, b), &kj) in pairs.iter().zip(&k[1..]) {
-            let s0 = _mm256_add_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)));
-            a0 = _mm256_add_ps(a0, _mm256_mul_ps(_mm256_set1_ps(kj), s0));
-        }
-        _mm256_storeu_ps(out.as_mut_ptr().add(i), a0);
-        i += 8;
-    }
-    while i < n {
-        let mut acc = k[0] * centre[i];
-        for (&(a, b), &kj) in pairs.iter().zip(&k[1..]) {
-            acc += kj * (a[i] + b[i]);
-        }
-        out[i] = acc;
-        i += 1;
-    }
-}
-
-/// Everything of one slab of output rows, for every frame.
-struct SlabScratch {
-    /// Input rows of the slab and its halo, as value and weight channels.
-    rows_num: Vec<f32>,
-    rows_den: Vec<f32>,
-    /// One padded line for the x pass.
-    pad: Vec<f32>,
-    line: Vec<f32>,
-    /// The spatially smoothed slab of every frame (T x S x W), values and weights.
-    num: Vec<f32>,
-    den: Vec<f32>,
-    /// Frames whose slab (with halo) has every sample valid and weight 1: their weight
-    /// channel is exactly 1 and is not computed.
-    clean: Vec<bool>,
-    acc_num: Vec<f32>,
-    acc_den: Vec<f32>,
-}
-
-impl SlabScratch {
-    fn new() -> Self {
-        SlabScratch {
-            rows_num: Vec::new(),
-            rows_den: Vec::new(),
-            pad: Vec::new(),
-            line: Vec::new(),
-            num: Vec::new(),
-            den: Vec::new(),
-            clean: Vec::new(),
-            acc_num: Vec::new(),
-            acc_den: Vec::new(),
-        }
-    }
-}
-
-/// The data, the separable kernels (t, y, x) and the border mode of one [`smooth`] call.
-struct SmoothJob<'a> {
-    stack: ArrayView3<'a, f32>,
-    weights: Option<ArrayView3<'a, f32>>,
-    kt: Vec<f32>,
-    ky: Vec<f32>,
-    kx: Vec<f32>,
-    border: Border,
-    offset: f32,
-    min_weight: f32,
-}
-
-/// x pass of one line (row of `w` values in `src`) into `dst`.
-#[inline(always)]
-fn x_pass(src: &[f32], k: &[f32], border: Border, pad: &mut Vec<f32>, dst: &mut [f32]) {
-    let n = src.len();
-    let r = k.len() / 2;
-    if r == 0 {
-        dst.copy_from_slice(src);
-        return;
-    }
-    pad.clear();
-    pad.extend((0..r).map(|i| src[border.index(i as isize - r as isize, n)]));
-    pad.extend_from_slice(src);
-    pad.extend((n..n + r).map(|i| src[border.index(i as isize, n)]));
-    let kh = &k[r..];
-    let pad = &pad[..];
-    symmetric_sum(kh, dst, |j| (&pad[r - j..r - j + n], &pad[r + j..r + j + n]));
-}
-
-impl SmoothJob<'_> {
-    /// Smooths the output rows `y0..y0 + s` of every frame into `out` (T, s, W).
-    #[inline(always)]
-    fn slab(&self, y0: usize, mut out: ArrayViewMut3<f32>, sc: &mut SlabScratch) {
-        let (t_len, h, w) = self.stack.dim();
-        let s = out.dim().1;
-        let ry = self.ky.len() / 2;
-        let rt = self.kt.len() / 2;
-        let halo = s + 2 * ry;
-        let cell = s * w;
-        sc.rows_num.resize(halo * w, 0.0);
-        sc.rows_den.resize(halo * w, 0.0);
-        sc.line.resize(w, 0.0);
-        sc.num.resize(t_len * cell, 0.0);
-        sc.den.resize(t_len * cell, 0.0);
-        sc.clean.clear();
-        let kyh = &self.ky[ry..];
-        let offset = self.offset;
-        for t in 0..t_len {
-            // Value and weight channels of the slab's rows and their halo.
-            let frame = self.stack.index_axis(Axis(0), t);
-            let wframe = self.weights.as_ref().map(|wt| wt.index_axis(Axis(0), t));
-            let mut clean = wframe.is_none();
-            for k in 0..halo {
-                let sy = self.border.index(y0 as isize + k as isize - ry as isize, h);
-                let num = &mut sc.rows_num[k * w..(k + 1) * w];
-                let den = &mut sc.rows_den[k * w..(k + 1) * w];
-                let row = frame.row(sy);
-                let mut bad = false;
-                match row.as_slice() {
-                    Some(src) => {
-                        for ((n, d), &v) in num.iter_mut().zip(den.iter_mut()).zip(src) {
-                            let ok = v.is_finite();
-                            bad |= !ok;
-                            *n = if ok { v - offset } else { 0.0 };
-                            *d = if ok { 1.0 } else { 0.0 };
-                        }
-                    }
-                    None => {
-                        for ((n, d), &v) in num.iter_mut().zip(den.iter_mut()).zip(row.iter()) {
-                            let ok = v.is_finite();
-                            bad |= !ok;
-                            *n = if ok { v - offset } else { 0.0 };
-                            *d = if ok { 1.0 } else { 0.0 };
-                        }
-                    }
-                }
-                clean &= !bad;
-                if let Some(wf) = &wframe {
-                    for ((n, d), &c) in num.iter_mut().zip(den.iter_mut()).zip(wf.row(sy).iter()) {
-                        *n *= c;
-                        *d *= c;
-                    }
-                }
-            }
-            sc.clean.push(clean);
-            // y pass (across columns), then the x pass of each output row.
-            for (ch, rows) in [(0, &sc.rows_num), (1, &sc.rows_den)] {
-                if ch == 1 && clean {
-                    continue;
-                }
-                let dst_all = if ch == 0 { &mut sc.num } else { &mut sc.den };
-                let dst_frame = &mut dst_all[t * cell..(t + 1) * cell];
-                for (y, dst) in dst_frame.chunks_exact_mut(w).enumerate() {
-                    let c = y + ry;
-                    let rows = &rows[..];
-                    symmetric_sum(kyh, &mut sc.line, |j| (&rows[(c - j) * w..(c - j + 1) * w], &rows[(c + j) * w..(c + j + 1) * w]));
-                    x_pass(&sc.line, &self.kx, self.border, &mut sc.pad, dst);
-                }
-            }
-        }
-        // Temporal pass across the slab's pixels, division, output.
-        sc.acc_num.resize(cell, 0.0);
-        sc.acc_den.resize(cell, 0.0);
-        let kth = &self.kt[rt..];
-        let min_w = self.min_weight;
-        for t in 0..t_len {
-            let src = |j: isize| self.border.index(t as isize + j, t_len);
-            let num = &sc.num[..];
-            symmetric_sum(kth, &mut sc.acc_num, |j| {
-                let (a, b) = (src(-(j as isize)), src(j as isize));
-                (&num[a * cell..(a + 1) * cell], &num[b * cell..(b + 1) * cell])
-            });
-            let all_clean = (0..=rt).all(|j| sc.clean[src(-(j as isize))] && sc.clean[src(j as isize)]);
-            let mut out_t = out.index_axis_mut(Axis(0), t);
-            if all_clean {
-                for (row_out, row_acc) in out_t.outer_iter_mut().zip(sc.acc_num.chunks_exact(w)) {
-                    write_row(row_out, row_acc, |v, _| v + offset, &[]);
-                }
-                continue;
-            }
-            // Weights: computed slabs, or exactly 1 for clean frames.
-            let (den, clean) = (&sc.den[..], &sc.clean[..]);
-            let acc = &mut sc.acc_den;
-            let at = |s: usize, i: usize| if clean[s] { 1.0 } else { den[s * cell + i] };
-            {
-                let c = src(0);
-                if clean[c] {
-                    acc.fill(kth[0]);
-                } else {
-                    for (o, &v) in acc.iter_mut().zip(&den[c * cell..(c + 1) * cell]) {
-                        *o = kth[0] * v;
-                    }
-                }
-            }
-            for (j, &kj) in kth.iter().enumerate().skip(1) {
-                let (a, b) = (src(-(j as isize)), src(j as isize));
-                match (clean[a], clean[b]) {
-                    (true, true) => acc.iter_mut().for_each(|o| *o += kj * 2.0),
-                    (false, false) => {
-                        for ((o, &x), &y) in acc.iter_mut().zip(&den[a * cell..(a + 1) * cell]).zip(&den[b * cell..(b + 1) * cell]) {
-                            *o += kj * (x + y);
-                        }
-                    }
-                    _ => {
-                        for (i, o) in acc.iter_mut().enumerate() {
-                            *o += kj * (at(a, i) + at(b, i));
-                        }
-                    }
-                }
-            }
-            for ((row_out, row_acc), row_den) in out_t.outer_iter_mut().zip(sc.acc_num.chunks_exact(w)).zip(sc.acc_den.chunks_exact(w)) {
-                write_row(row_out, row_acc, |v, d| if d >= min_w && d > 0.0 { v / d + offset } else { f32::NAN }, row_den);
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn write_row(mut out: ndarray::ArrayViewMut1<f32>, acc: &[f32], f: impl Fn(f32, f32) -> f32, den: &[f32]) {
-    match out.as_slice_mut() {
-        Some(o) => {
-            if den.len() >= acc.len() {
-                for ((o, &v), &d) in o.iter_mut().zip(acc).zip(den) {
-                    *o = f(v, d);
-                }
-            } else {
-                for (o, &v) in o.iter_mut().zip(acc) {
-                    *o = f(v, 1.0);
-                }
-            }
-        }
-        None => {
-            for (i, o) in out.iter_mut().enumerate() {
-                *o = f(acc[i], den.get(i).copied().unwrap_or(1.0));
-            }
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn slab_avx2(job: &SmoothJob, y0: usize, out: ArrayViewMut3<f32>, sc: &mut SlabScratch) {
-    job.slab(y0, out, sc)
-}
-
-fn run_slab(job: &SmoothJob, avx2: bool, y0: usize, out: ArrayViewMut3<f32>, sc: &mut SlabScratch) {
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: only called when the CPU was detected to have AVX2. Element-wise the same
-        // operations run in the same order (no FMA), so results equal the plain build's.
-        unsafe { slab_avx2(job, y0, out, sc) };
-        return;
-    }
-    let _ = avx2;
-    job.slab(y0, out, sc)
-}
 
 /// A value near the data, taken out before the passes and put back after, so that the f32
 /// arithmetic works on the variation rather than on the ~100 mm of the distances: the median
@@ -479,14 +109,27 @@ fn data_offset(stack: &ArrayView3<f32>, weights: &Option<ArrayView3<f32>>) -> Op
     Some(*m)
 }
 
+const INF_MESSAGE: &str = "must not contain inf (NaN marks no data)";
+const WEIGHTS_MESSAGE: &str = "must be finite and >= 0";
+
 /// NaN-aware separable Gaussian smoothing of a (T, H, W) stack into `out`.
 ///
 /// `weights` (T, H, W), if given, are per-sample confidences >= 0; NaN samples always have
-/// weight 0. Works slab by slab of rows: for each frame the slab's rows (and halo) become
-/// value and weight channels, are smoothed down the columns, then along the rows; then the
-/// temporal pass runs over the slab's pixels and the values are divided by the weights.
-/// Each slab is one task, so memory is read once and written once.
+/// weight 0; an infinite sample is an error (NaN marks no data). Works strip by strip of
+/// output rows over all frames, keeping each strip's spatially smoothed frames in a ring in
+/// cache until the temporal pass has used them (see `strips`), so the input is read about
+/// once and the output written once. Results are the same for any thread count.
 pub fn smooth(
+    stack: ArrayView3<f32>,
+    weights: Option<ArrayView3<f32>>,
+    params: &SmoothParams,
+    out: ArrayViewMut3<f32>,
+) -> Result<()> {
+    smooth_on(strips::Backend::detect(), stack, weights, params, out)
+}
+
+fn smooth_on(
+    backend: strips::Backend,
     stack: ArrayView3<f32>,
     weights: Option<ArrayView3<f32>>,
     params: &SmoothParams,
@@ -515,30 +158,43 @@ pub fn smooth(
         if wt.dim() != dim {
             return Err(Error::invalid("weights", format!("expected the shape of stack {dim:?}, got {:?}", wt.dim())));
         }
-        if wt.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
-            return Err(Error::invalid("weights", "must be finite and >= 0"));
-        }
     }
-    let offset = data_offset(&stack, &weights)
-        .ok_or_else(|| Error::invalid("stack", "has no finite value with weight > 0 (all NaN)"))?;
-    let job = SmoothJob {
-        stack,
-        weights,
-        kt: gaussian_kernel(params.sigma[0], params.truncate),
-        ky: gaussian_kernel(params.sigma[1], params.truncate),
+    let Some(offset) = data_offset(&stack, &weights) else {
+        if weights.as_ref().is_some_and(|wt| wt.iter().any(|v| !(v.is_finite() && *v >= 0.0))) {
+            return Err(Error::invalid("weights", WEIGHTS_MESSAGE));
+        }
+        if stack.iter().any(|v| v.is_infinite()) {
+            return Err(Error::invalid("stack", INF_MESSAGE));
+        }
+        return Err(Error::invalid("stack", "has no finite value with weight > 0 (all NaN)"));
+    };
+    let stack = stack.as_standard_layout();
+    let weights = weights.as_ref().map(|wt| wt.as_standard_layout());
+    let (kt, ky) = (gaussian_kernel(params.sigma[0], params.truncate), gaussian_kernel(params.sigma[1], params.truncate));
+    let rows = strips::strip_rows(dim, kt.len() / 2, ky.len() / 2);
+    let job = strips::Job {
+        stack: stack.as_slice().expect("standard layout"),
+        weights: weights.as_ref().map(|wt| wt.as_slice().expect("standard layout")),
+        dim,
+        kt,
+        ky,
         kx: gaussian_kernel(params.sigma[2], params.truncate),
         border: params.border,
         offset,
         min_weight: params.min_weight as f32,
     };
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
-    let s = slab_rows(t_len, h, w);
-    out.axis_chunks_iter_mut(Axis(1), s).into_par_iter().enumerate().for_each_init(SlabScratch::new, |sc, (i, chunk)| {
-        run_slab(&job, avx2, i * s, chunk, sc)
-    });
+    let seen = out
+        .axis_chunks_iter_mut(Axis(1), rows)
+        .into_par_iter()
+        .enumerate()
+        .map_init(strips::Scratch::default, |sc, (i, chunk)| strips::strip(&job, backend, i * rows, chunk, sc))
+        .reduce(strips::Seen::default, |a, b| a | b);
+    if seen.inf {
+        return Err(Error::invalid("stack", INF_MESSAGE));
+    }
+    if seen.bad_weight {
+        return Err(Error::invalid("weights", WEIGHTS_MESSAGE));
+    }
     Ok(())
 }
 
@@ -800,19 +456,42 @@ mod tests {
     }
 
     #[test]
-    fn symmetric_sums_match_the_plain_loop_bitwise() {
-        // Whatever SIMD path this CPU takes (AVX-512, AVX2, none), including the tails.
-        for (w, r) in [(517usize, 6usize), (64, 4), (7, 2), (3, 0)] {
-            let rows: Vec<f32> = (0..(2 * r + 1) * w).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.3).collect();
-            let k: Vec<f32> = (0..=r).map(|j| (-((j * j) as f32) / 4.5).exp()).collect();
-            let mut out = vec![0.0f32; w];
-            symmetric_sum(&k, &mut out, |j| (&rows[(r - j) * w..(r - j + 1) * w], &rows[(r + j) * w..(r + j + 1) * w]));
-            for (i, &o) in out.iter().enumerate() {
-                let mut acc = k[0] * rows[r * w + i];
-                for j in 1..=r {
-                    acc += k[j] * (rows[(r - j) * w + i] + rows[(r + j) * w + i]);
+    fn every_backend_gives_bitwise_the_same() {
+        // Odd widths (vector tails), NaN, weights, every border mode, clean and holed strips.
+        let (t, h, w) = (6, 37, 45);
+        let stack = Array3::<f32>::from_shape_fn((t, h, w), |(k, y, x)| {
+            let i = (k * h + y) * w + x;
+            if x > 20 && i % 13 == 0 {
+                f32::NAN
+            } else {
+                100.0 + ((i * 7919) % 1000) as f32 * 1e-3
+            }
+        });
+        let weights = Array3::<f32>::from_shape_fn((t, h, w), |(k, y, x)| ((k + 2 * y + 3 * x) % 5) as f32 * 0.25);
+        let mut backends = vec![strips::Backend::Scalar];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                backends.push(strips::Backend::Avx2);
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                backends.push(strips::Backend::Avx512);
+            }
+        }
+        for border in [Border::Reflect, Border::Mirror, Border::Nearest, Border::Wrap] {
+            let p = SmoothParams { sigma: [1.0, 1.5, 2.0], truncate: 4.0, border, min_weight: 0.3 };
+            for wt in [None, Some(weights.view())] {
+                let mut outs = Vec::new();
+                for &b in &backends {
+                    let mut out = Array3::<f32>::zeros((t, h, w));
+                    smooth_on(b, stack.view(), wt, &p, out.view_mut()).unwrap();
+                    outs.push(out);
                 }
-                assert_eq!(o.to_bits(), acc.to_bits(), "w {w} r {r} i {i}");
+                for (b, o) in backends.iter().zip(&outs) {
+                    let same = o.iter().zip(&outs[0]).all(|(a, c)| a.to_bits() == c.to_bits());
+                    assert!(same, "{b:?} differs from the scalar loop ({border:?}, weights {})", wt.is_some());
+                }
+                assert!(outs[0].iter().any(|v| v.is_finite()));
             }
         }
     }

@@ -30,6 +30,21 @@ def test_equals_scipy_without_nan(mode, sigma):
     assert np.abs(ours - same_dtype).max() <= 2e-5  # scipy's own float32 passes round thrice
 
 
+@pytest.mark.parametrize("mode", ["reflect", "wrap"])
+def test_equals_scipy_over_many_strips_and_frames(mode):
+    # Large enough for several row strips and a temporal ring shorter than the stack, with
+    # a width that is no multiple of the vector length; strided input as well.
+    rng = np.random.default_rng(5)
+    s = (100 + rng.normal(0, 0.5, (13, 150, 301))).astype(np.float32)
+    sigma = (1.0, 1.5, 1.5)
+    exact = ndimage.gaussian_filter(s.astype(np.float64), sigma, mode=mode, truncate=4.0)
+    assert np.abs(facesynth.smooth(s, sigma=sigma, mode=mode) - exact).max() <= 1e-5
+    wide = np.zeros((13, 150, 602), np.float32)
+    wide[:, :, ::2] = s
+    strided = facesynth.smooth(wide[:, :, ::2], sigma=sigma, mode=mode)
+    assert np.abs(strided - exact).max() <= 1e-5
+
+
 def test_single_map_and_window_equal_scipy():
     s = _stack(np.random.default_rng(1))
     ours = facesynth.smooth(s[3], sigma=(0.0, 1.2, 1.2))
@@ -126,6 +141,16 @@ def test_bad_input():
         facesynth.smooth(s, sigma=1.0, mode="constant")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="inf"):
         facesynth.smooth(np.full_like(s, np.inf), sigma=1.0)
+    one_inf = s.copy()
+    one_inf[1, 3, 5] = -np.inf
+    with pytest.raises(ValueError, match="inf"):
+        facesynth.smooth(one_inf, sigma=1.0)
+    negative = np.ones_like(s)
+    negative[0, 7, 7] = -0.5
+    with pytest.raises(ValueError, match="weights"):
+        facesynth.smooth(s, sigma=1.0, weights=negative)
+    with pytest.raises(ValueError, match="weights"):
+        facesynth.smooth(s, sigma=1.0, weights=np.full_like(s, np.nan))
 
 
 def test_bitwise_identical_for_any_thread_count():

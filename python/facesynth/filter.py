@@ -109,9 +109,7 @@ def smooth(
         arr = arr[None]
     if arr.ndim != 3:
         raise ValueError(f"stack: expected shape (T, H, W) or (H, W), got {np.shape(stack)}")
-    arr = np.asarray(arr, dtype=np.float32)
-    if np.isinf(arr).any():
-        raise ValueError("stack: must not contain inf (NaN marks no data)")
+    arr = np.asarray(arr, dtype=np.float32)  # inf is refused by the kernel, in the same pass
     sig, trunc = _sigma(sigma, window)
     if single:
         sig = (0.0, sig[1], sig[2])

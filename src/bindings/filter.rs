@@ -1,7 +1,7 @@
 //! Bindings for `crate::filter`.
 
 use numpy::ndarray::Array3;
-use numpy::{IntoPyArray, PyArray3, PyUntypedArrayMethods};
+use numpy::{IntoPyArray, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -69,12 +69,17 @@ fn smooth_stack<'py>(
     let params = SmoothParams { sigma: [sigma.0, sigma.1, sigma.2], truncate, border: border(mode)?, min_weight };
     let sv = s.as_array();
     let wv = w.as_ref().map(|a| a.as_array());
-    let out = super::run(py, move || {
-        let mut out = Array3::<f32>::zeros(sv.dim());
-        crate::filter::smooth(sv, wv, &params, out.view_mut())?;
-        Ok(out)
-    })?;
-    Ok(out.into_pyarray(py))
+    // numpy's own allocation: it asks the kernel for huge pages on large arrays, which makes
+    // the first writes into a (50, 512, 512) output several milliseconds cheaper.
+    // SAFETY: every element is written by the kernel before the array is returned; on an
+    // error the array is dropped unread.
+    let out = unsafe { PyArray3::<f32>::new(py, sv.dim(), false) };
+    {
+        let mut guard = out.try_readwrite().map_err(|e| PyValueError::new_err(format!("out: {e}")))?;
+        let ov = guard.as_array_mut();
+        super::run(py, move || crate::filter::smooth(sv, wv, &params, ov))?;
+    }
+    Ok(out)
 }
 
 /// Moving-least-squares hole filling of an (H, W, C) image (missing: any channel non-finite).

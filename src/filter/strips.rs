@@ -1,0 +1,497 @@
+//! The work of [`super::smooth`], one strip of output rows at a time, for every frame.
+//!
+//! Per strip, each source frame's rows (with the y halo) become value and weight channels,
+//! are convolved down the columns and along the rows into one slot of a ring of
+//! `min(2 rt + 1, T)` spatially smoothed frames; as soon as the ring holds the frames an
+//! output frame needs, the temporal pass sums them, divides and writes the output rows. So
+//! the input is read about once, the output written once, and all else stays in the core's
+//! cache (the strip height is chosen for that). The weight channel is not convolved for
+//! frames whose strip has no NaN and no weights (it is 1 there), and an output frame whose
+//! every source frame is like that skips the division.
+
+use ndarray::{ArrayViewMut3, Axis};
+
+#[cfg(target_arch = "x86_64")]
+use super::lanes::{Avx2, Avx512};
+use super::lanes::{Lanes, Scalar};
+use super::Border;
+
+/// Row length of every internal buffer: a multiple of every backend's lane count.
+fn stride(w: usize) -> usize {
+    w.div_ceil(16) * 16
+}
+
+/// One [`super::smooth`] call: its input (standard layout), kernels and options.
+pub(super) struct Job<'a> {
+    pub stack: &'a [f32],
+    pub weights: Option<&'a [f32]>,
+    /// (T, H, W).
+    pub dim: (usize, usize, usize),
+    /// Full kernels (length 2 r + 1) for t, y and x.
+    pub kt: Vec<f32>,
+    pub ky: Vec<f32>,
+    pub kx: Vec<f32>,
+    pub border: Border,
+    pub offset: f32,
+    pub min_weight: f32,
+}
+
+/// Rows per strip: the ring and the converted rows of a strip fill about 1 MiB, and
+/// strips are of even height. Chosen from the shape and kernel only, so that results never
+/// depend on the thread count.
+pub(super) fn strip_rows(dim: (usize, usize, usize), rt: usize, ry: usize) -> usize {
+    let (t_len, h, w) = dim;
+    let per_row = ((2 * rt + 1).min(t_len) + 1) * stride(w) * 2 * std::mem::size_of::<f32>();
+    let s = ((1 << 20) / per_row).max(2 * ry).clamp(4, 64).min(h);
+    h.div_ceil(h.div_ceil(s))
+}
+
+/// What the strips saw in their input that makes the call fail.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct Seen {
+    pub inf: bool,
+    pub bad_weight: bool,
+}
+
+impl std::ops::BitOr for Seen {
+    type Output = Seen;
+    fn bitor(self, o: Seen) -> Seen {
+        Seen { inf: self.inf | o.inf, bad_weight: self.bad_weight | o.bad_weight }
+    }
+}
+
+/// The buffers of one worker, reused across its strips.
+#[derive(Default)]
+pub(super) struct Scratch {
+    /// Value and weight channels of a frame's strip rows and halo, (rows + 2 ry) x stride.
+    conv_num: Vec<f32>,
+    conv_den: Vec<f32>,
+    /// One row after the y pass, with rx of border on either side, for the x pass.
+    line_num: Vec<f32>,
+    line_den: Vec<f32>,
+    /// The ring: slots of rows x stride, and which frame each holds.
+    slot_num: Vec<f32>,
+    slot_den: Vec<f32>,
+    slot_frame: Vec<Option<usize>>,
+    /// The slot's strip had no NaN and no weights: its weight channel was not computed.
+    slot_clean: Vec<bool>,
+    /// ... and has since been filled with 1.
+    slot_ones: Vec<bool>,
+    offs_y: Vec<usize>,
+    offs_x: Vec<usize>,
+    offs_t: Vec<usize>,
+    frames_t: Vec<usize>,
+    /// The temporal pass of one row.
+    row_num: Vec<f32>,
+    row_den: Vec<f32>,
+    /// An output row, when the output's rows are not contiguous.
+    row_out: Vec<f32>,
+}
+
+/// Which [`Lanes`] backend this CPU runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Backend {
+    Scalar,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Backend {
+    pub(super) fn detect() -> Backend {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                return Backend::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return Backend::Avx2;
+            }
+        }
+        Backend::Scalar
+    }
+}
+
+/// Smooths output rows `y0 .. y0 + out.dim().1` of every frame into `out` (T, rows, W).
+pub(super) fn strip(job: &Job, backend: Backend, y0: usize, out: ArrayViewMut3<f32>, sc: &mut Scratch) -> Seen {
+    match backend {
+        // SAFETY: the backend was detected on this CPU.
+        #[cfg(target_arch = "x86_64")]
+        Backend::Avx512 => unsafe { strip_avx512(job, y0, out, sc) },
+        #[cfg(target_arch = "x86_64")]
+        Backend::Avx2 => unsafe { strip_avx2(job, y0, out, sc) },
+        Backend::Scalar => strip_with::<Scalar>(job, y0, out, sc),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn strip_avx512(job: &Job, y0: usize, out: ArrayViewMut3<f32>, sc: &mut Scratch) -> Seen {
+    strip_with::<Avx512>(job, y0, out, sc)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn strip_avx2(job: &Job, y0: usize, out: ArrayViewMut3<f32>, sc: &mut Scratch) -> Seen {
+    strip_with::<Avx2>(job, y0, out, sc)
+}
+
+/// For `O` consecutive outputs and `C` channels: `dst[ch][o * dst_stride + c] = sum_j
+/// k[j - o] src[ch][offs[j] + c]` (`k` taken as 0 outside its length), taps in order, for
+/// `c < n` (a multiple of the lane count), with `offs.len() = k.len() + O - 1`. Every pass of
+/// the kernel is this, with lines at different offsets. Several outputs share each load (the
+/// y pass makes 4 rows at once, the t pass 2 frames; the padding zeros add exactly nothing to
+/// finite data), the weights move along registers from tap to tap, and many accumulators
+/// keep both FMA units busy: loads, not arithmetic, are what limits these loops.
+#[inline(always)]
+fn weighted_sums<B: Lanes, const C: usize, const O: usize>(
+    k: &[f32],
+    src: [&[f32]; C],
+    offs: &[usize],
+    n: usize,
+    dst: [&mut [f32]; C],
+    dst_stride: usize,
+) {
+    let lanes = B::N;
+    let per = (B::ACC / (C * O)).max(1);
+    assert!(C * O <= 16 && offs.len() == k.len() + O - 1 && n % lanes == 0);
+    assert!(dst.iter().all(|d| (O - 1) * dst_stride + n <= d.len()));
+    assert!(src.iter().all(|s| offs.iter().all(|&o| o + n <= s.len())));
+    let sp = src.map(|s| s.as_ptr());
+    let dp = dst.map(|d| d.as_mut_ptr());
+    let mut c = 0;
+    // SAFETY: every load is at src[ch][offs[j] + c + i] with c + i < n (asserted in bounds)
+    // and every store at dst[ch][o * dst_stride + c + i], c + i < n (asserted); the
+    // backend's features were checked by the caller.
+    unsafe {
+        while c + per * lanes <= n {
+            match per {
+                16 => sums_block::<B, C, O, 16>(k, sp, offs, c, dp, dst_stride),
+                8 => sums_block::<B, C, O, 8>(k, sp, offs, c, dp, dst_stride),
+                4 => sums_block::<B, C, O, 4>(k, sp, offs, c, dp, dst_stride),
+                2 => sums_block::<B, C, O, 2>(k, sp, offs, c, dp, dst_stride),
+                _ => sums_block::<B, C, O, 1>(k, sp, offs, c, dp, dst_stride),
+            }
+            c += per * lanes;
+        }
+        while c < n {
+            sums_block::<B, C, O, 1>(k, sp, offs, c, dp, dst_stride);
+            c += lanes;
+        }
+    }
+}
+
+/// One block of [`weighted_sums`]: `PER` vectors from column `c` on, per output and channel.
+///
+/// # Safety
+/// As in [`weighted_sums`], which checks the bounds.
+#[inline(always)]
+unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>(
+    k: &[f32],
+    sp: [*const f32; C],
+    offs: &[usize],
+    c: usize,
+    dp: [*mut f32; C],
+    dst_stride: usize,
+) {
+    let lanes = B::N;
+    let mut a = [B::splat(0.0); 16];
+    // weight[o] = k[j - o] at tap j.
+    let mut weight = [B::splat(0.0); O];
+    for (j, &off) in offs.iter().enumerate() {
+        for o in (1..O).rev() {
+            weight[o] = weight[o - 1];
+        }
+        weight[0] = B::splat(k.get(j).copied().unwrap_or(0.0));
+        for ch in 0..C {
+            let p = sp[ch].wrapping_add(off + c);
+            for i in 0..PER {
+                let x = B::load(p.wrapping_add(i * lanes));
+                for o in 0..O {
+                    let slot = (o * C + ch) * PER + i;
+                    a[slot] = B::fma(weight[o], x, a[slot]);
+                }
+            }
+        }
+    }
+    for o in 0..O {
+        for ch in 0..C {
+            for i in 0..PER {
+                B::store(dp[ch].wrapping_add(o * dst_stride + c + i * lanes), a[(o * C + ch) * PER + i]);
+            }
+        }
+    }
+}
+
+/// Masks of what a row conversion saw: every sample ordered (not NaN), any inf, every weight
+/// >= 0, any infinite weight.
+struct RowSeen<B: Lanes> {
+    ordered: B::M,
+    inf: B::M,
+    weight_ok: B::M,
+    weight_inf: B::M,
+}
+
+/// A full vector at `p`, or its first `part` lanes.
+///
+/// # Safety
+/// `p` valid for that many values; the backend's features present.
+#[inline(always)]
+unsafe fn load_upto<B: Lanes>(p: *const f32, part: Option<usize>) -> B::V {
+    match part {
+        Some(n) => B::load_part(p, n),
+        None => B::load(p),
+    }
+}
+
+/// Value and weight channels of one input row (`w` samples, weights alike) into `num` and
+/// `den` (`stride` long; lanes past `w` get finite filler).
+#[inline(always)]
+fn convert_row<B: Lanes>(src: &[f32], weights: Option<&[f32]>, offset: f32, num: &mut [f32], den: &mut [f32], seen: &mut RowSeen<B>) {
+    let w = src.len();
+    let lanes = B::N;
+    assert!(num.len() >= w.div_ceil(lanes) * lanes && den.len() == num.len());
+    assert!(weights.is_none_or(|x| x.len() == w));
+    let (np, dp) = (num.as_mut_ptr(), den.as_mut_ptr());
+    // SAFETY: loads within src/weights (full vectors while c + lanes <= w, then the first
+    // w - c lanes), stores within num/den (asserted long enough); features checked by the caller.
+    unsafe {
+        let off = B::splat(offset);
+        let (zero, one) = (B::splat(0.0), B::splat(1.0));
+        // In registers while the row is converted.
+        let (mut ordered, mut inf, mut weight_ok, mut weight_inf) = (seen.ordered, seen.inf, seen.weight_ok, seen.weight_inf);
+        let mut c = 0;
+        while c < w {
+            let part = (w - c < lanes).then_some(w - c);
+            let v = load_upto::<B>(src.as_ptr().wrapping_add(c), part);
+            let ord = B::ordered(v);
+            ordered = B::and(ordered, ord);
+            inf = B::or(inf, B::infinite(v));
+            let x = B::sub(v, off);
+            let (n, d) = match weights {
+                Some(wt) => {
+                    let wv = load_upto::<B>(wt.as_ptr().wrapping_add(c), part);
+                    weight_ok = B::and(weight_ok, B::ge(wv, zero));
+                    weight_inf = B::or(weight_inf, B::infinite(wv));
+                    (B::keep(ord, B::mul(x, wv)), B::keep(ord, wv))
+                }
+                None => (B::keep(ord, x), B::keep(ord, one)),
+            };
+            B::store(np.wrapping_add(c), n);
+            B::store(dp.wrapping_add(c), d);
+            c += lanes;
+        }
+        *seen = RowSeen { ordered, inf, weight_ok, weight_inf };
+    }
+}
+
+/// The output row `out` (`w` long) from the temporal sums `num` and `den` (None: every
+/// weight was 1) of one row (both at least `w + N` long). The output is written with
+/// streaming stores from its first vector-aligned sample on: it is not read again here, and
+/// this saves reading its lines into the cache first.
+#[inline(always)]
+fn finish_row<B: Lanes>(num: &[f32], den: Option<&[f32]>, offset: f32, min_weight: f32, out: &mut [f32]) {
+    let w = out.len();
+    let lanes = B::N;
+    assert!(num.len() >= w + lanes && den.is_none_or(|d| d.len() == num.len()));
+    let op = out.as_mut_ptr();
+    let align = 4 * lanes;
+    let head = ((align - op as usize % align) % align / 4).min(w);
+    // SAFETY: loads within num/den at c + i < w + lanes (asserted long enough); stores within
+    // out: the first `head` lanes, full vectors while c + lanes <= w (aligned: c - head is a
+    // multiple of lanes), then the first w - c lanes; features checked by the caller.
+    unsafe {
+        let (np, dp) = (num.as_ptr(), den.map(|d| d.as_ptr()));
+        let (off, min_w) = (B::splat(offset), B::splat(min_weight));
+        if head > 0 {
+            B::store_part(op, output::<B>(np, dp, 0, off, min_w), head);
+        }
+        let mut c = head;
+        while c + lanes <= w {
+            B::stream(op.wrapping_add(c), output::<B>(np, dp, c, off, min_w));
+            c += lanes;
+        }
+        if c < w {
+            B::store_part(op.wrapping_add(c), output::<B>(np, dp, c, off, min_w), w - c);
+        }
+    }
+}
+
+/// The output vector at column `c` of a row's temporal sums.
+///
+/// # Safety
+/// `num` (and `den`) valid for a vector at `c`; the backend's features present.
+#[inline(always)]
+unsafe fn output<B: Lanes>(num: *const f32, den: Option<*const f32>, c: usize, off: B::V, min_w: B::V) -> B::V {
+    let n = B::load(num.wrapping_add(c));
+    match den {
+        None => B::add(n, off),
+        Some(d) => {
+            let d = B::load(d.wrapping_add(c));
+            B::select(B::ge(d, min_w), B::add(B::div(n, d), off), B::splat(f32::NAN))
+        }
+    }
+}
+
+/// Fills `line[..r]` and `line[r + w .. 2 r + w]` from `line[r .. r + w]` by the border rule.
+#[inline(always)]
+fn extend_line(line: &mut [f32], r: usize, w: usize, border: Border) {
+    for i in 0..r {
+        line[i] = line[r + border.index(i as isize - r as isize, w)];
+        line[r + w + i] = line[r + border.index((w + i) as isize, w)];
+    }
+}
+
+/// Output rows the y pass makes at once.
+const Y_BLOCK: usize = 4;
+
+#[inline(always)]
+fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &mut Scratch) -> Seen {
+    let (t_len, h, w) = job.dim;
+    let rows = out.dim().1;
+    let st = stride(w);
+    let (rt, ry, rx) = (job.kt.len() / 2, job.ky.len() / 2, job.kx.len() / 2);
+    let halo = rows + 2 * ry;
+    let slot_len = rows * st;
+    // Output frames t and t + 1 are made together, from 2 rt + 2 source frames.
+    let n_slots = (2 * rt + 2).min(t_len);
+    let line_len = st + 2 * rx;
+    let row_len = st + 16;
+    sc.conv_num.resize(halo * st, 0.0);
+    sc.conv_den.resize(halo * st, 0.0);
+    sc.line_num.resize(Y_BLOCK * line_len, 0.0);
+    sc.line_den.resize(Y_BLOCK * line_len, 0.0);
+    sc.slot_num.resize(n_slots * slot_len, 0.0);
+    sc.slot_den.resize(n_slots * slot_len, 0.0);
+    sc.slot_frame.clear();
+    sc.slot_frame.resize(n_slots, None);
+    sc.slot_clean.resize(n_slots, false);
+    sc.slot_ones.resize(n_slots, false);
+    sc.row_num.resize(2 * row_len, 0.0);
+    sc.row_den.resize(2 * row_len, 0.0);
+    let (ky, kt) = (&job.ky[..], &job.kt[..]);
+    sc.offs_y.clear();
+    sc.offs_y.extend((0..job.ky.len() + Y_BLOCK - 1).map(|j| j * st));
+    sc.offs_x.clear();
+    sc.offs_x.extend(0..job.kx.len());
+    // SAFETY of the mask constructors: features checked by the caller.
+    let mut seen = unsafe { RowSeen::<B> { ordered: B::yes(), inf: B::no(), weight_ok: B::yes(), weight_inf: B::no() } };
+
+    let mut t = 0;
+    while t < t_len {
+        let pair = t + 1 < t_len;
+        sc.frames_t.clear();
+        sc.frames_t.extend((0..job.kt.len() + pair as usize).map(|j| job.border.index(t as isize + j as isize - rt as isize, t_len)));
+        // Spatial passes of the frames the ring lacks, into slots no longer needed.
+        for j in 0..sc.frames_t.len() {
+            let f = sc.frames_t[j];
+            if sc.slot_frame.contains(&Some(f)) {
+                continue;
+            }
+            let k = (0..n_slots)
+                .find(|&k| sc.slot_frame[k].is_none_or(|g| !sc.frames_t.contains(&g)))
+                .expect("the ring has a slot per distinct frame of the window");
+            sc.slot_frame[k] = Some(f);
+            // SAFETY: features checked by the caller.
+            unsafe {
+                seen.ordered = B::yes();
+            }
+            for i in 0..halo {
+                let sy = job.border.index(y0 as isize + i as isize - ry as isize, h);
+                let at = (f * h + sy) * w;
+                convert_row::<B>(
+                    &job.stack[at..at + w],
+                    job.weights.map(|wt| &wt[at..at + w]),
+                    job.offset,
+                    &mut sc.conv_num[i * st..(i + 1) * st],
+                    &mut sc.conv_den[i * st..(i + 1) * st],
+                    &mut seen,
+                );
+            }
+            // SAFETY: features checked by the caller.
+            let clean = job.weights.is_none() && unsafe { B::all(seen.ordered) };
+            sc.slot_clean[k] = clean;
+            sc.slot_ones[k] = false;
+            let mut r = 0;
+            while r < rows {
+                let block = if r + Y_BLOCK <= rows { Y_BLOCK } else { 1 };
+                let (num, den) = (&sc.conv_num[r * st..], &sc.conv_den[r * st..]);
+                let (ln, ld) = (&mut sc.line_num[rx..], &mut sc.line_den[rx..]);
+                match (block, clean) {
+                    (Y_BLOCK, true) => weighted_sums::<B, 1, Y_BLOCK>(ky, [num], &sc.offs_y, st, [ln], line_len),
+                    (Y_BLOCK, false) => weighted_sums::<B, 2, Y_BLOCK>(ky, [num, den], &sc.offs_y, st, [ln, ld], line_len),
+                    (_, true) => weighted_sums::<B, 1, 1>(ky, [num], &sc.offs_y[..ky.len()], st, [ln], line_len),
+                    (_, false) => weighted_sums::<B, 2, 1>(ky, [num, den], &sc.offs_y[..ky.len()], st, [ln, ld], line_len),
+                }
+                for b in 0..block {
+                    let at = k * slot_len + (r + b) * st;
+                    let line = b * line_len..(b + 1) * line_len;
+                    extend_line(&mut sc.line_num[line.clone()], rx, w, job.border);
+                    if clean {
+                        weighted_sums::<B, 1, 1>(&job.kx, [&sc.line_num[line]], &sc.offs_x, st, [&mut sc.slot_num[at..at + st]], 0);
+                    } else {
+                        extend_line(&mut sc.line_den[line.clone()], rx, w, job.border);
+                        weighted_sums::<B, 2, 1>(
+                            &job.kx,
+                            [&sc.line_num[line.clone()], &sc.line_den[line]],
+                            &sc.offs_x,
+                            st,
+                            [&mut sc.slot_num[at..at + st], &mut sc.slot_den[at..at + st]],
+                            0,
+                        );
+                    }
+                }
+                r += block;
+            }
+        }
+        // Temporal pass and output of frames t (and t + 1).
+        sc.offs_t.clear();
+        for j in 0..sc.frames_t.len() {
+            let f = sc.frames_t[j];
+            let k = sc.slot_frame.iter().position(|&g| g == Some(f)).expect("frame in the ring");
+            sc.offs_t.push(k * slot_len);
+        }
+        let all_clean = sc.offs_t.iter().all(|&o| sc.slot_clean[o / slot_len]);
+        if !all_clean {
+            for j in 0..sc.offs_t.len() {
+                let k = sc.offs_t[j] / slot_len;
+                if sc.slot_clean[k] && !sc.slot_ones[k] {
+                    sc.slot_den[k * slot_len..(k + 1) * slot_len].fill(1.0);
+                    sc.slot_ones[k] = true;
+                }
+            }
+        }
+        for r in 0..rows {
+            let (num, den) = (&sc.slot_num[r * st..], &sc.slot_den[r * st..]);
+            let (rn, rd) = (&mut sc.row_num[..], &mut sc.row_den[..]);
+            match (pair, all_clean) {
+                (true, true) => weighted_sums::<B, 1, 2>(kt, [num], &sc.offs_t, st, [rn], row_len),
+                (true, false) => weighted_sums::<B, 2, 2>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
+                (false, true) => weighted_sums::<B, 1, 1>(kt, [num], &sc.offs_t, st, [rn], row_len),
+                (false, false) => weighted_sums::<B, 2, 1>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
+            }
+            for p in 0..1 + pair as usize {
+                let at = p * row_len..(p + 1) * row_len;
+                let den = (!all_clean).then_some(&sc.row_den[at.clone()]);
+                let num = &sc.row_num[at];
+                let mut frame = out.index_axis_mut(Axis(0), t + p);
+                let mut row = frame.row_mut(r);
+                match row.as_slice_mut() {
+                    Some(o) => finish_row::<B>(num, den, job.offset, job.min_weight, o),
+                    None => {
+                        sc.row_out.resize(w, 0.0);
+                        finish_row::<B>(num, den, job.offset, job.min_weight, &mut sc.row_out);
+                        row.iter_mut().zip(&sc.row_out).for_each(|(o, &v)| *o = v);
+                    }
+                }
+            }
+        }
+        t += 1 + pair as usize;
+    }
+    // SAFETY: features checked by the caller.
+    unsafe {
+        B::fence();
+        Seen { inf: B::any(seen.inf), bad_weight: !B::all(seen.weight_ok) || B::any(seen.weight_inf) }
+    }
+}
