@@ -91,7 +91,8 @@ def smooth(
     Raises
     ------
     ValueError
-        If the stack is empty, all NaN, not 2-D/3-D, or an option is invalid.
+        If the stack is empty, all NaN, contains inf, not 2-D/3-D, if a weight is negative
+        or not finite, or an option is invalid.
 
     Examples
     --------

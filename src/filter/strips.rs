@@ -155,7 +155,7 @@ fn weighted_sums<B: Lanes, const C: usize, const O: usize>(
 ) {
     let lanes = B::N;
     let per = (B::ACC / (C * O)).max(1);
-    assert!(C * O <= 16 && offs.len() == k.len() + O - 1 && n % lanes == 0);
+    assert!(C * O <= 16 && offs.len() == k.len() + O - 1 && n.is_multiple_of(lanes));
     assert!(dst.iter().all(|d| (O - 1) * dst_stride + n <= d.len()));
     assert!(src.iter().all(|s| offs.iter().all(|&o| o + n <= s.len())));
     let sp = src.map(|s| s.as_ptr());
