@@ -59,12 +59,18 @@ def row(table, task, ours_name, ours_t, rivals):
 
 
 def bench_icp(table, quick):
+    # The size is 100k points: a (432, 544) map gives about 111k in the default mask;
+    # --quick adds a small row before it.
+    for shape in ([(200, 256)] if quick else []) + [(432, 544)]:
+        bench_icp_at(table, shape)
+
+
+def bench_icp_at(table, shape):
     import cv2
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     e = tt.ellipsoid()
-    shape = (200, 256) if quick else (400, 512)
     rng = np.random.default_rng(0)
     D0 = tt.noisy(tt.cast(np.eye(4), shape), rng, sigma=0.3)
     M = tt.pose(2.0, [0.2, 1.0, 0.1], [1.0, -1.0, 1.5])
@@ -94,6 +100,9 @@ def bench_icp(table, quick):
     _, d_n = cv2.ppf_match_3d.computeNormalsPC3d(d32, 12, False, (0.0, 0.0, 0.0))
     cv_icp = cv2.ppf_match_3d_ICP(iters, 0.0, 2.5, 1)
     t_cv, _ = timed(lambda: cv_icp.registerModelToScene(s_n, d_n), 1)
+    truth = np.linalg.inv(M)
+    print(f"ICP accuracy at {n_points} points, {iters} iterations: facesynth point_to_plane "
+          f"{tt.rotation_error_deg(r.transform, truth):.4f} deg {tt.translation_error(r.transform, truth):.4f} mm", file=sys.stderr)
     row(
         table,
         task,

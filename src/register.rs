@@ -10,9 +10,16 @@
 //!
 //! The update is solved in closed form: Horn's quaternion method (equivalent to Kabsch's
 //! SVD, and never a reflection) for point-to-point, the linearised 6x6 normal equations for
-//! point-to-plane (normals from the reference map's gradients). Sums are formed per chunk of
-//! [`CHUNK`] points and the chunks combined in order, so results are bitwise identical for
-//! any number of threads.
+//! point-to-plane (normals from the reference map's gradients, lightly smoothed).
+//!
+//! Speed: the reference is packed once per call into one table of (D, normal) cells, the
+//! moving points into structure-of-arrays; each iteration is one lookup pass and one
+//! accumulation pass over blocks of [`LANES`] points, written as fixed-width lane loops that
+//! the compiler vectorises (AVX-512 or AVX2 chosen at run time; no fused multiply-adds, so
+//! every path gives the same bits). The two angles of a point come from a polynomial
+//! arctangent accurate to 3e-12 rad (1e-9 of a pixel at 512 columns). Sums are formed per
+//! lane and per chunk of [`CHUNK`] points and combined in a fixed order, so results are
+//! bitwise identical for any number of threads.
 
 // Small fixed-size matrix code reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]
@@ -25,6 +32,10 @@ use crate::error::{require_finite, Error, Result};
 
 /// Points per chunk of every reduction. Fixed, so sums never depend on the thread count.
 const CHUNK: usize = 4096;
+
+/// Points per block of the lane loops (a multiple of every SIMD width used; CHUNK is a
+/// multiple of it).
+const LANES: usize = 8;
 
 /// The least robust scale (mm) of the Huber and Tukey weights.
 const SCALE_FLOOR_MM: f64 = 0.05;
@@ -60,6 +71,9 @@ pub struct IcpParams {
     pub loss: Loss,
     /// Pairs farther apart than this (mm) are ignored.
     pub max_distance: f64,
+    /// Standard deviation (pixels) of the NaN-aware Gaussian that smooths the reference
+    /// before its normals are taken; 0 takes them from the map as it is.
+    pub normal_sigma: f64,
 }
 
 impl Default for IcpParams {
@@ -71,9 +85,13 @@ impl Default for IcpParams {
             trim: 1.0,
             loss: Loss::Huber(3.0),
             max_distance: 10.0,
+            normal_sigma: DEFAULT_NORMAL_SIGMA,
         }
     }
 }
+
+/// The default of [`IcpParams::normal_sigma`].
+pub const DEFAULT_NORMAL_SIGMA: f64 = 0.7;
 
 /// What [`icp`] found.
 #[derive(Clone, Copy, Debug)]
@@ -180,33 +198,69 @@ fn bilinear(map: &ArrayView2<f32>, col: f64, row: f64, min_weight: f64) -> Optio
     }
 }
 
+/// The sine and cosine of every column's longitude and every row's latitude: a pixel's ray
+/// is then a few multiplications, the same numbers as [`Ellipsoid::direction`] gives.
+struct Trig {
+    sin_lon: Vec<f64>,
+    cos_lon: Vec<f64>,
+    sin_lat: Vec<f64>,
+    cos_lat: Vec<f64>,
+}
+
+impl Trig {
+    fn new(grid: &Grid) -> Self {
+        let (sin_lon, cos_lon) = (0..grid.width).map(|x| grid.lon(x as f64).sin_cos()).unzip();
+        let (sin_lat, cos_lat) = (0..grid.height).map(|y| grid.lat(y as f64).sin_cos()).unzip();
+        Trig { sin_lon, cos_lon, sin_lat, cos_lat }
+    }
+
+    /// The unit ray of pixel (x, y), as [`Ellipsoid::direction`] computes it.
+    #[inline]
+    fn direction(&self, e: &Ellipsoid, x: usize, y: usize) -> [f64; 3] {
+        let (sl, cl, sp, cp) = (self.sin_lon[x], self.cos_lon[x], self.sin_lat[y], self.cos_lat[y]);
+        let local = [e.radii[0] * cp * sl, e.radii[1] * sp, e.radii[2] * cp * cl];
+        let mut w = [0.0; 3];
+        for (k, wk) in w.iter_mut().enumerate() {
+            *wk = local[0] * e.axes[0][k] + local[1] * e.axes[1][k] + local[2] * e.axes[2][k];
+        }
+        let n = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        [w[0] / n, w[1] / n, w[2] / n]
+    }
+}
+
 /// Outward unit normals of the surface `c + D v` of a map, from central differences of the
 /// surface points over the grid (one-sided at holes and edges), NaN where a direction has no
 /// neighbour with data.
 pub fn map_normals(map: &ArrayView2<f32>, e: &Ellipsoid, grid: &Grid) -> Array3<f32> {
     let (h, w) = map.dim();
+    let flat: Vec<f32> = map.iter().copied().collect();
+    let normals = normals_of(&flat, w, e, &Trig::new(grid));
+    Array3::from_shape_fn((h, w, 3), |(y, x, k)| normals[y * w + x][k])
+}
+
+/// [`map_normals`] of a row-major map `w` pixels wide.
+fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, trig: &Trig) -> Vec<[f32; 3]> {
+    let h = map.len() / w;
     // Surface points once per pixel (NaN where there is no data).
-    let mut pts = Array3::<f64>::from_elem((h, w, 3), f64::NAN);
-    pts.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
-        let lat = grid.lat(y as f64);
-        for x in 0..w {
-            let d = map[[y, x]];
+    let mut pts = vec![[f64::NAN; 3]; h * w];
+    pts.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for (x, p) in row.iter_mut().enumerate() {
+            let d = map[y * w + x];
             if d.is_finite() {
-                let v = e.direction(grid.lon(x as f64), lat);
-                for k in 0..3 {
-                    row[[x, k]] = e.centre[k] + d as f64 * v[k];
-                }
+                let v = trig.direction(e, x, y);
+                *p = [e.centre[0] + d as f64 * v[0], e.centre[1] + d as f64 * v[1], e.centre[2] + d as f64 * v[2]];
             }
         }
     });
-    let point = |y: usize, x: usize| -> Option<[f64; 3]> {
-        let p = [pts[[y, x, 0]], pts[[y, x, 1]], pts[[y, x, 2]]];
+    let point = |i: usize| -> Option<[f64; 3]> {
+        let p = pts[i];
         p[0].is_finite().then_some(p)
     };
-    let mut out = Array3::<f32>::from_elem((h, w, 3), f32::NAN);
-    out.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
-        for x in 0..w {
-            let Some(p) = point(y, x) else { continue };
+    let mut out = vec![[f32::NAN; 3]; h * w];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for (x, o) in row.iter_mut().enumerate() {
+            let i = y * w + x;
+            let Some(p) = point(i) else { continue };
             let diff = |a: Option<[f64; 3]>, b: Option<[f64; 3]>| -> Option<[f64; 3]> {
                 match (a, b) {
                     (Some(a), Some(b)) => Some([a[0] - b[0], a[1] - b[1], a[2] - b[2]]),
@@ -215,10 +269,10 @@ pub fn map_normals(map: &ArrayView2<f32>, e: &Ellipsoid, grid: &Grid) -> Array3<
                     (None, None) => None,
                 }
             };
-            let right = if x + 1 < w { point(y, x + 1) } else { None };
-            let left = if x > 0 { point(y, x - 1) } else { None };
-            let down = if y + 1 < h { point(y + 1, x) } else { None };
-            let up = if y > 0 { point(y - 1, x) } else { None };
+            let right = if x + 1 < w { point(i + 1) } else { None };
+            let left = if x > 0 { point(i - 1) } else { None };
+            let down = if y + 1 < h { point(i + w) } else { None };
+            let up = if y > 0 { point(i - w) } else { None };
             let (Some(dx), Some(dy)) = (diff(right, left), diff(down, up)) else { continue };
             // Columns run towards +x (the face's left), rows downwards: dx x dy points into
             // the head, so the outward normal is dy x dx.
@@ -227,207 +281,464 @@ pub fn map_normals(map: &ArrayView2<f32>, e: &Ellipsoid, grid: &Grid) -> Array3<
             if len > 0.0 && len.is_finite() {
                 let v = [p[0] - e.centre[0], p[1] - e.centre[1], p[2] - e.centre[2]];
                 let s = if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 { -1.0 } else { 1.0 };
-                for k in 0..3 {
-                    row[[x, k]] = (s * n[k] / len) as f32;
-                }
+                *o = [(s * n[0] / len) as f32, (s * n[1] / len) as f32, (s * n[2] / len) as f32];
             }
         }
     });
     out
 }
 
-/// A NaN-aware 3x3 binomial average ([1 2 1] x [1 2 1] over the neighbours with data); NaN
-/// stays NaN.
-fn binomial3(map: &ArrayView2<f32>) -> ndarray::Array2<f32> {
-    let (h, w) = map.dim();
-    let mut out = ndarray::Array2::<f32>::from_elem((h, w), f32::NAN);
-    out.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
+/// A NaN-aware separable Gaussian of standard deviation `sigma` pixels over a row-major map
+/// `w` pixels wide (normalised convolution over the neighbours with data, truncated at
+/// 3 sigma); NaN stays NaN.
+fn smooth_nan(map: &[f32], w: usize, sigma: f64) -> Vec<f32> {
+    let h = map.len() / w;
+    if sigma <= 0.0 {
+        return map.to_vec();
+    }
+    let r = (3.0 * sigma).ceil() as usize;
+    let k: Vec<f64> = (0..=2 * r).map(|i| (-0.5 * ((i as f64 - r as f64) / sigma).powi(2)).exp()).collect();
+    // Horizontal pass: weighted sums and weights of the values with data.
+    let mut num = vec![0.0f64; h * w];
+    let mut den = vec![0.0f64; h * w];
+    num.par_chunks_mut(w).zip(den.par_chunks_mut(w)).enumerate().for_each(|(y, (nr, dr))| {
+        let src = &map[y * w..(y + 1) * w];
         for x in 0..w {
-            if !map[[y, x]].is_finite() {
-                continue;
-            }
-            let (mut sum, mut weight) = (0.0f64, 0.0f64);
-            for dy in -1i64..=1 {
-                for dx in -1i64..=1 {
-                    let (yy, xx) = (y as i64 + dy, x as i64 + dx);
-                    if yy < 0 || xx < 0 || yy >= h as i64 || xx >= w as i64 {
-                        continue;
-                    }
-                    let v = map[[yy as usize, xx as usize]];
-                    if v.is_finite() {
-                        let k = ((2 - dy.abs()) * (2 - dx.abs())) as f64;
-                        sum += k * v as f64;
-                        weight += k;
-                    }
+            let lo = x.saturating_sub(r);
+            let hi = (x + r).min(w - 1);
+            let (mut s, mut sw) = (0.0, 0.0);
+            for (xx, &v) in src.iter().enumerate().take(hi + 1).skip(lo) {
+                if v.is_finite() {
+                    let kj = k[xx + r - x];
+                    s += kj * v as f64;
+                    sw += kj;
                 }
             }
-            row[x] = (sum / weight) as f32;
+            nr[x] = s;
+            dr[x] = sw;
+        }
+    });
+    let mut out = vec![f32::NAN; h * w];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let lo = y.saturating_sub(r);
+        let hi = (y + r).min(h - 1);
+        let mut s = vec![0.0f64; w];
+        let mut sw = vec![0.0f64; w];
+        for yy in lo..=hi {
+            let kj = k[yy + r - y];
+            let (nr, dr) = (&num[yy * w..(yy + 1) * w], &den[yy * w..(yy + 1) * w]);
+            for x in 0..w {
+                s[x] += kj * nr[x];
+                sw[x] += kj * dr[x];
+            }
+        }
+        for x in 0..w {
+            if map[y * w + x].is_finite() {
+                row[x] = (s[x] / sw[x]) as f32;
+            }
         }
     });
     out
 }
 
-/// A correspondence: the moved point, its match on the reference surface, the reference
-/// normal there (point-to-plane only) and the residual the method minimises.
-#[derive(Clone, Copy)]
-struct Pair {
-    q: [f64; 3],
-    y: [f64; 3],
-    n: [f64; 3],
-    residual: f64,
+/// atan(a) = a P(a^2) on [0, 1] to within 3e-12 rad: a least-squares (Lawson) near-minimax fit.
+const ATAN_POLY: [f64; 15] = [
+    0.9999999999162759,
+    -0.33333332147395356,
+    0.19999950054472598,
+    -0.14284730660148914,
+    0.11100120072363105,
+    -0.09013510388497932,
+    0.07326285829536046,
+    -0.054562964463769396,
+    0.030086940275926413,
+    -0.0027325372666825486,
+    -0.01689505603073,
+    0.020623740647930464,
+    -0.01272860353158949,
+    0.004281983369202987,
+    -0.0006231671253037354,
+];
+
+/// `y.atan2(x)` to within 3e-12 rad, branch-free (selects), so that a lane loop of it
+/// vectorises. `atan2(0, 0)` is 0.
+#[inline(always)]
+fn atan2_poly(y: f64, x: f64) -> f64 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let swap = ay > ax;
+    let (num, den) = if swap { (ax, ay) } else { (ay, ax) };
+    let a = if den > 0.0 { num / den } else { 0.0 };
+    let z = a * a;
+    let mut p = ATAN_POLY[14];
+    for &c in ATAN_POLY[..14].iter().rev() {
+        p = p * z + c;
+    }
+    let mut r = a * p;
+    r = if swap { std::f64::consts::FRAC_PI_2 - r } else { r };
+    r = if x < 0.0 { std::f64::consts::PI - r } else { r };
+    if y < 0.0 {
+        -r
+    } else {
+        r
+    }
 }
 
+/// What a lookup found for one moving point: the reference's unit normal and the signed
+/// distance `along` of the moved point from the reference surface along it (the residual);
+/// `[0, 0, 0, NaN]` where the point found no correspondence.
+type Found = [f32; 4];
+const NOT_FOUND: Found = [0.0, 0.0, 0.0, f32::NAN];
+
+/// Everything an iteration reads: the reference table, its grid and the moving points.
 struct Problem<'a> {
-    /// The reference map and its normals, row-major and contiguous for fast lookups.
-    reference: Vec<f32>,
-    normals: Vec<[f32; 3]>,
+    /// Per reference pixel (D, nx, ny, nz); D is NaN where the pixel has no data or no normal.
+    cells: Vec<[f32; 4]>,
     width: usize,
     height: usize,
-    method: Method,
     e: &'a Ellipsoid,
-    grid: &'a Grid,
-    points: Vec<[f64; 3]>,
+    lon_min: f64,
+    lat_max: f64,
+    /// Columns and rows per radian.
+    per_lon: f64,
+    per_lat: f64,
+    /// Moving points, structure of arrays, padded to a multiple of LANES; `weight` is 0 in
+    /// the padding.
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    weight: Vec<f64>,
+    /// Real points (before padding).
+    n: usize,
+    method: Method,
 }
 
-impl Problem<'_> {
-    /// Bilinear D (all four neighbours must have data) and normal at a map position.
-    #[inline]
-    fn lookup(&self, col: f64, row: f64) -> Option<(f64, [f64; 3])> {
-        let (w, h) = (self.width, self.height);
-        if !(col >= 0.0 && row >= 0.0 && col <= (w - 1) as f64 && row <= (h - 1) as f64) {
-            return None;
-        }
-        let x0 = (col as usize).min(w - 2);
-        let y0 = (row as usize).min(h - 2);
-        let fx = col - x0 as f64;
-        let fy = row - y0 as f64;
-        let i = y0 * w + x0;
-        let idx = [i, i + 1, i + w, i + w + 1];
-        let k = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-        let mut d = 0.0;
-        let mut n = [0.0; 3];
-        for (&j, &kj) in idx.iter().zip(&k) {
-            let v = self.reference[j];
-            let m = self.normals[j];
-            if !(v.is_finite() && m[0].is_finite()) {
-                return None;
-            }
-            d += kj * v as f64;
-            for c in 0..3 {
-                n[c] += kj * m[c] as f64;
-            }
-        }
-        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-        (len > 1e-9).then(|| (d, [n[0] / len, n[1] / len, n[2] / len]))
-    }
+/// A transform as the lane loops use it: `d = R p + o` is the moved point relative to the
+/// ellipsoid's centre, `u = M p + mo` the same point in the ellipsoid's scaled frame.
+struct Pose {
+    r: [[f64; 3]; 3],
+    o: [f64; 3],
+    m: [[f64; 3]; 3],
+    mo: [f64; 3],
+}
 
-    fn pair(&self, t: &Transform, p: [f64; 3]) -> Option<Pair> {
-        let q = apply(t, p);
-        let (lon, lat, r) = self.e.angles(q);
-        if r <= 0.0 {
-            return None;
+impl Pose {
+    fn new(t: &Transform, e: &Ellipsoid) -> Self {
+        let mut r = [[0.0; 3]; 3];
+        let mut o = [0.0; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] = t[i][j];
+            }
+            o[i] = t[i][3] - e.centre[i];
         }
-        let (col, row) = (self.grid.col(lon), self.grid.row(lat));
-        let (d, n) = self.lookup(col, row)?;
-        let c = self.e.centre;
-        let v = [(q[0] - c[0]) / r, (q[1] - c[1]) / r, (q[2] - c[2]) / r];
-        let y = [c[0] + d * v[0], c[1] + d * v[1], c[2] + d * v[2]];
-        let along = (q[0] - y[0]) * n[0] + (q[1] - y[1]) * n[1] + (q[2] - y[2]) * n[2];
-        let y = match self.method {
-            // The foot of q on the reference's tangent plane at the ray's hit: the
-            // lookup's estimate of q's closest surface point.
-            Method::PointToPoint => [q[0] - along * n[0], q[1] - along * n[1], q[2] - along * n[2]],
-            Method::PointToPlane => y,
+        let mut m = [[0.0; 3]; 3];
+        let mut mo = [0.0; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = (0..3).map(|k| e.axes[i][k] * r[k][j]).sum::<f64>() / e.radii[i];
+            }
+            mo[i] = (0..3).map(|k| e.axes[i][k] * o[k]).sum::<f64>() / e.radii[i];
+        }
+        Pose { r, o, m, mo }
+    }
+}
+
+/// Robust weighting of one iteration: pairs with residual above `cut` get 0, the rest the
+/// loss's weight at `residual / scale` (Huber: `k` finite, `tukey` false; L2: `k` infinite).
+#[derive(Clone, Copy)]
+struct Weigher {
+    cut: f64,
+    scale: f64,
+    k: f64,
+    tukey: bool,
+}
+
+impl Weigher {
+    fn new(loss: Loss, cut: f64, scale: f64) -> Self {
+        let (k, tukey) = match loss {
+            Loss::L2 => (f64::INFINITY, false),
+            Loss::Huber(k) => (k, false),
+            Loss::Tukey(k) => (k, true),
         };
-        Some(Pair { q, y, n, residual: along.abs() })
+        Weigher { cut, scale, k, tukey }
     }
 
-    /// Every point's pair under `t`, in point order, into `out` (reused across iterations).
-    fn pairs_into(&self, t: &Transform, out: &mut Vec<Option<Pair>>) {
-        out.resize(self.points.len(), None);
-        out.par_chunks_mut(CHUNK).zip(self.points.par_chunks(CHUNK)).for_each(|(o, p)| {
-            for (slot, &pt) in o.iter_mut().zip(p) {
-                *slot = self.pair(t, pt);
-            }
-        });
+    #[inline(always)]
+    fn weight(&self, r: f64) -> f64 {
+        let u = r / self.scale;
+        let huber = if u <= self.k { 1.0 } else { self.k / u };
+        let s = 1.0 - (u / self.k) * (u / self.k);
+        let tukey = if u < self.k { s * s } else { 0.0 };
+        let w = if self.tukey { tukey } else { huber };
+        // NaN residuals (no correspondence) fail the comparison.
+        if r <= self.cut {
+            w
+        } else {
+            0.0
+        }
     }
 }
 
-/// Per-pair weights (0 for rejected pairs) into `w`: distance gate, trimming, then the loss.
-/// Returns (kept, found). `scratch` is reused across iterations.
-fn weights(pairs: &[Option<Pair>], params: &IcpParams, scratch: &mut Vec<f64>, w: &mut Vec<f64>) -> (usize, usize) {
-    scratch.clear();
-    scratch.extend(pairs.iter().filter_map(|p| p.map(|p| p.residual)).filter(|&r| r <= params.max_distance));
-    let found = scratch.len();
-    w.clear();
-    if found == 0 {
-        w.resize(pairs.len(), 0.0);
-        return (0, 0);
-    }
-    let keep = ((params.trim * found as f64).ceil() as usize).clamp(1, found);
-    let cut = if keep == found {
-        params.max_distance
-    } else {
-        let (_, kth, _) = scratch.select_nth_unstable_by(keep - 1, |a, b| a.total_cmp(b));
-        kth.min(params.max_distance)
-    };
-    let scale = {
-        // The kept residuals are the `keep` smallest: after the selection above they are
-        // the first `keep` entries (or all of them).
-        let kept = &mut scratch[..keep];
-        let mid = kept.len() / 2;
-        let (_, med, _) = kept.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-        // Floored so that on near-perfect data the loss stays quadratic (and fast).
-        (1.4826 * *med).max(SCALE_FLOOR_MM)
-    };
-    let mut kept = 0;
-    w.extend(pairs.iter().map(|p| match p {
-        Some(p) if p.residual <= cut => {
-            kept += 1;
-            let u = p.residual / scale;
-            match params.loss {
-                Loss::L2 => 1.0,
-                Loss::Huber(k) => {
-                    if u <= k {
-                        1.0
-                    } else {
-                        k / u
-                    }
-                }
-                Loss::Tukey(k) => {
-                    if u < k {
-                        let s = 1.0 - (u / k) * (u / k);
-                        s * s
-                    } else {
-                        0.0
-                    }
+/// Sums of the point-to-plane normal equations: 21 upper-triangle entries of A^T W A, 6 of
+/// A^T W b, the weight sum and the kept count.
+const PLANE_SUMS: usize = 29;
+/// Sums of Horn's method: weight, 3 of w q, 3 of w y, 9 of w q y^T, and the kept count.
+const HORN_SUMS: usize = 17;
+
+/// The lookups of the points `start..start + out.len()` under `pose`.
+#[inline(always)]
+fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+    let (w, h) = (p.width, p.height);
+    let (wmax, hmax) = ((w - 1) as f64, (h - 1) as f64);
+    let (r, o, m, mo) = (&pose.r, &pose.o, &pose.m, &pose.mo);
+    for (b, block) in out.chunks_exact_mut(LANES).enumerate() {
+        let block: &mut [Found; LANES] = block.try_into().expect("chunks_exact");
+        let base = start + b * LANES;
+        let px: &[f64; LANES] = p.x[base..base + LANES].try_into().expect("LANES");
+        let py: &[f64; LANES] = p.y[base..base + LANES].try_into().expect("LANES");
+        let pz: &[f64; LANES] = p.z[base..base + LANES].try_into().expect("LANES");
+        let mut d = [[0.0f64; LANES]; 3];
+        let mut dist = [0.0f64; LANES];
+        let mut col = [0.0f64; LANES];
+        let mut row = [0.0f64; LANES];
+        let mut inside = [false; LANES];
+        for l in 0..LANES {
+            let (x, y, z) = (px[l], py[l], pz[l]);
+            let d0 = r[0][0] * x + r[0][1] * y + r[0][2] * z + o[0];
+            let d1 = r[1][0] * x + r[1][1] * y + r[1][2] * z + o[1];
+            let d2 = r[2][0] * x + r[2][1] * y + r[2][2] * z + o[2];
+            let u0 = m[0][0] * x + m[0][1] * y + m[0][2] * z + mo[0];
+            let u1 = m[1][0] * x + m[1][1] * y + m[1][2] * z + mo[1];
+            let u2 = m[2][0] * x + m[2][1] * y + m[2][2] * z + mo[2];
+            let lon = atan2_poly(u0, u2);
+            let lat = atan2_poly(u1, (u0 * u0 + u2 * u2).sqrt());
+            let c = (lon - p.lon_min) * p.per_lon - 0.5;
+            let rw = (p.lat_max - lat) * p.per_lat - 0.5;
+            let ok = c >= 0.0 && rw >= 0.0 && c <= wmax && rw <= hmax && base + l < p.n;
+            inside[l] = ok;
+            col[l] = if ok { c } else { 0.0 };
+            row[l] = if ok { rw } else { 0.0 };
+            d[0][l] = d0;
+            d[1][l] = d1;
+            d[2][l] = d2;
+            dist[l] = (d0 * d0 + d1 * d1 + d2 * d2).sqrt();
+        }
+        let mut idx = [0usize; LANES];
+        let mut fx = [0.0f64; LANES];
+        let mut fy = [0.0f64; LANES];
+        for l in 0..LANES {
+            let x0 = (col[l] as i32).min(w as i32 - 2);
+            let y0 = (row[l] as i32).min(h as i32 - 2);
+            fx[l] = col[l] - x0 as f64;
+            fy[l] = row[l] - y0 as f64;
+            idx[l] = y0 as usize * w + x0 as usize;
+        }
+        // The four cells around each position (gathers; positions outside read cell 0).
+        let mut taps = [[[0.0f32; LANES]; 4]; 4];
+        for l in 0..LANES {
+            let i = idx[l];
+            for (t, j) in [i, i + 1, i + w, i + w + 1].into_iter().enumerate() {
+                let cell = p.cells[j];
+                for k in 0..4 {
+                    taps[t][k][l] = cell[k];
                 }
             }
         }
-        _ => 0.0,
-    }));
-    (kept, found)
+        for l in 0..LANES {
+            let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
+            let k = [gx * gy, fx[l] * gy, gx * fy[l], fx[l] * fy[l]];
+            let mut v = [0.0f64; 4];
+            for c in 0..4 {
+                v[c] = k[0] * taps[0][c][l] as f64
+                    + k[1] * taps[1][c][l] as f64
+                    + k[2] * taps[2][c][l] as f64
+                    + k[3] * taps[3][c][l] as f64;
+            }
+            let len = (v[1] * v[1] + v[2] * v[2] + v[3] * v[3]).sqrt();
+            let dn = d[0][l] * v[1] + d[1][l] * v[2] + d[2][l] * v[3];
+            // The ray through the point meets the reference at distance D: the point's
+            // distance from that hit along the normal.
+            let along = (dist[l] - v[0]) * dn / (dist[l] * len);
+            let valid = inside[l] && along.is_finite() && len > 1e-9;
+            block[l] = if valid {
+                [(v[1] / len) as f32, (v[2] / len) as f32, (v[3] / len) as f32, along as f32]
+            } else {
+                NOT_FOUND
+            };
+        }
+    }
 }
 
-/// Sums per chunk, combined in chunk order.
-fn reduce<const N: usize>(
-    pairs: &[Option<Pair>],
-    w: &[f64],
-    term: impl Fn(&Pair, f64, &mut [f64; N]) + Sync,
-) -> [f64; N] {
-    let partial: Vec<[f64; N]> = pairs
-        .par_chunks(CHUNK)
-        .zip(w.par_chunks(CHUNK))
-        .map(|(p, w)| {
-            let mut acc = [0.0; N];
-            for (pair, &wi) in p.iter().zip(w) {
-                if let (Some(pair), true) = (pair, wi > 0.0) {
-                    term(pair, wi, &mut acc);
+/// Point-to-plane sums (see [`PLANE_SUMS`]) over the points `start..start + found.len()`,
+/// linearised about `mc` (relative to the ellipsoid's centre).
+#[inline(always)]
+fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS] {
+    let mut acc = [[0.0f64; LANES]; PLANE_SUMS];
+    let (r, o) = (&pose.r, &pose.o);
+    for (b, block) in found.chunks_exact(LANES).enumerate() {
+        let base = start + b * LANES;
+        let block: &[Found; LANES] = block.try_into().expect("chunks_exact");
+        let px: &[f64; LANES] = p.x[base..base + LANES].try_into().expect("LANES");
+        let py: &[f64; LANES] = p.y[base..base + LANES].try_into().expect("LANES");
+        let pz: &[f64; LANES] = p.z[base..base + LANES].try_into().expect("LANES");
+        let pw: &[f64; LANES] = p.weight[base..base + LANES].try_into().expect("LANES");
+        let mut a = [[0.0f64; LANES]; 6];
+        let mut rhs = [0.0f64; LANES];
+        let mut wl = [0.0f64; LANES];
+        let mut kept = [0.0f64; LANES];
+        for l in 0..LANES {
+            let (x, y, z) = (px[l], py[l], pz[l]);
+            let f = block[l];
+            let along = f[3] as f64;
+            let res = along.abs();
+            let w = wt.weight(res) * pw[l];
+            let n = [f[0] as f64, f[1] as f64, f[2] as f64];
+            let q = [
+                r[0][0] * x + r[0][1] * y + r[0][2] * z + o[0] - mc[0],
+                r[1][0] * x + r[1][1] * y + r[1][2] * z + o[1] - mc[1],
+                r[2][0] * x + r[2][1] * y + r[2][2] * z + o[2] - mc[2],
+            ];
+            a[0][l] = q[1] * n[2] - q[2] * n[1];
+            a[1][l] = q[2] * n[0] - q[0] * n[2];
+            a[2][l] = q[0] * n[1] - q[1] * n[0];
+            a[3][l] = n[0];
+            a[4][l] = n[1];
+            a[5][l] = n[2];
+            rhs[l] = if w > 0.0 { -along } else { 0.0 };
+            wl[l] = w;
+            kept[l] = if res <= wt.cut { 1.0 } else { 0.0 };
+        }
+        let mut k = 0;
+        for i in 0..6 {
+            for j in i..6 {
+                for l in 0..LANES {
+                    acc[k][l] += wl[l] * a[i][l] * a[j][l];
+                }
+                k += 1;
+            }
+            for l in 0..LANES {
+                acc[21 + i][l] += wl[l] * a[i][l] * rhs[l];
+            }
+        }
+        for l in 0..LANES {
+            acc[27][l] += wl[l];
+            acc[28][l] += kept[l];
+        }
+    }
+    lanes_summed(&acc)
+}
+
+/// Horn sums (see [`HORN_SUMS`]) of the pairs (q, its foot on the reference's tangent plane),
+/// both relative to `mc` (relative to the ellipsoid's centre).
+#[inline(always)]
+fn horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS] {
+    let mut acc = [[0.0f64; LANES]; HORN_SUMS];
+    let (r, o) = (&pose.r, &pose.o);
+    for (b, block) in found.chunks_exact(LANES).enumerate() {
+        let base = start + b * LANES;
+        let block: &[Found; LANES] = block.try_into().expect("chunks_exact");
+        let px: &[f64; LANES] = p.x[base..base + LANES].try_into().expect("LANES");
+        let py: &[f64; LANES] = p.y[base..base + LANES].try_into().expect("LANES");
+        let pz: &[f64; LANES] = p.z[base..base + LANES].try_into().expect("LANES");
+        let pw: &[f64; LANES] = p.weight[base..base + LANES].try_into().expect("LANES");
+        let mut q = [[0.0f64; LANES]; 3];
+        let mut y = [[0.0f64; LANES]; 3];
+        let mut wl = [0.0f64; LANES];
+        let mut kept = [0.0f64; LANES];
+        for l in 0..LANES {
+            let (qx, qy, qz) = (px[l], py[l], pz[l]);
+            let f = block[l];
+            let along = f[3] as f64;
+            let res = along.abs();
+            let w = wt.weight(res) * pw[l];
+            let al = if w > 0.0 { along } else { 0.0 };
+            let qq = [
+                r[0][0] * qx + r[0][1] * qy + r[0][2] * qz + o[0] - mc[0],
+                r[1][0] * qx + r[1][1] * qy + r[1][2] * qz + o[1] - mc[1],
+                r[2][0] * qx + r[2][1] * qy + r[2][2] * qz + o[2] - mc[2],
+            ];
+            for c in 0..3 {
+                q[c][l] = qq[c];
+                // The foot of q on the reference's tangent plane: the lookup's estimate of
+                // q's closest surface point.
+                y[c][l] = qq[c] - al * f[c] as f64;
+            }
+            wl[l] = w;
+            kept[l] = if res <= wt.cut { 1.0 } else { 0.0 };
+        }
+        for l in 0..LANES {
+            acc[0][l] += wl[l];
+        }
+        for i in 0..3 {
+            for l in 0..LANES {
+                acc[1 + i][l] += wl[l] * q[i][l];
+                acc[4 + i][l] += wl[l] * y[i][l];
+            }
+            for j in 0..3 {
+                for l in 0..LANES {
+                    acc[7 + 3 * i + j][l] += wl[l] * q[i][l] * y[j][l];
                 }
             }
-            acc
-        })
-        .collect();
+        }
+        for l in 0..LANES {
+            acc[16][l] += kept[l];
+        }
+    }
+    lanes_summed(&acc)
+}
+
+#[inline(always)]
+fn lanes_summed<const N: usize>(acc: &[[f64; LANES]; N]) -> [f64; N] {
+    let mut out = [0.0; N];
+    for (o, lanes) in out.iter_mut().zip(acc) {
+        for &v in lanes {
+            *o += v;
+        }
+    }
+    out
+}
+
+/// Wraps a lane-loop body in copies compiled for AVX-512 and AVX2, chosen at run time. The
+/// arithmetic is the same IEEE operations in the same order on every path (no fused
+/// multiply-adds), so all give the same bits.
+macro_rules! dispatch {
+    ($name:ident => $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+                unsafe fn wide($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn narrow($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512dq")
+                    && std::is_x86_feature_detected!("avx512vl")
+                {
+                    // SAFETY: the features `wide` is compiled for are present.
+                    return unsafe { wide($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: AVX2 is present.
+                    return unsafe { narrow($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatch!(lookup_chunk => lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
+dispatch!(plane_chunk => plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS]);
+dispatch!(horn_chunk => horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS]);
+
+/// Per-chunk sums combined in chunk order.
+fn chunked_sum<const N: usize>(len: usize, f: impl Fn(usize, usize) -> [f64; N] + Sync) -> [f64; N] {
+    let chunks = len.div_ceil(CHUNK);
+    let partial: Vec<[f64; N]> = (0..chunks).into_par_iter().map(|c| f(c * CHUNK, ((c + 1) * CHUNK).min(len))).collect();
     let mut total = [0.0; N];
     for acc in partial {
         for (t, a) in total.iter_mut().zip(acc) {
@@ -437,8 +748,60 @@ fn reduce<const N: usize>(
     total
 }
 
-/// Eigen-decomposition of a symmetric 4x4 matrix by cyclic Jacobi rotations; returns the
-/// eigenvector of the largest eigenvalue.
+impl Problem<'_> {
+    /// Every point's lookup under `t`, into `out` (reused across iterations).
+    fn lookups(&self, t: &Transform, out: &mut Vec<Found>) {
+        let pose = Pose::new(t, self.e);
+        out.resize(self.x.len(), NOT_FOUND);
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| lookup_chunk(self, &pose, c * CHUNK, o));
+    }
+
+    /// The update that minimises the weighted metric over the found pairs under `t`,
+    /// linearised about `m` (world), and the number of kept pairs.
+    fn update(&self, t: &Transform, found: &[Found], wt: Weigher, m: [f64; 3]) -> Result<Transform> {
+        let pose = Pose::new(t, self.e);
+        let c = self.e.centre;
+        let mc = [m[0] - c[0], m[1] - c[1], m[2] - c[2]];
+        match self.method {
+            Method::PointToPlane => {
+                let s = chunked_sum(found.len(), |a, b| plane_chunk(self, &pose, mc, wt, a, &found[a..b]));
+                solve_point_to_plane(&s, m)
+            }
+            Method::PointToPoint => {
+                let s = chunked_sum(found.len(), |a, b| horn_chunk(self, &pose, mc, wt, a, &found[a..b]));
+                solve_point_to_point(&s, m)
+            }
+        }
+    }
+}
+
+/// The cut (residuals above it rejected) and robust scale of an iteration, and the number of
+/// points found within `max_distance`. `scratch` is reused across iterations.
+fn cut_and_scale(found: &[Found], params: &IcpParams, scratch: &mut Vec<u32>) -> (f64, f64, usize) {
+    scratch.clear();
+    // Non-negative floats order as their bit patterns.
+    scratch.extend(found.iter().map(|f| f[3].abs()).filter(|&r| (r as f64) <= params.max_distance).map(f32::to_bits));
+    let count = scratch.len();
+    if count == 0 {
+        return (params.max_distance, SCALE_FLOOR_MM, 0);
+    }
+    let keep = ((params.trim * count as f64).ceil() as usize).clamp(1, count);
+    let cut = if keep == count {
+        params.max_distance
+    } else {
+        let (_, kth, _) = scratch.select_nth_unstable(keep - 1);
+        (f32::from_bits(*kth) as f64).min(params.max_distance)
+    };
+    // The kept residuals are the `keep` smallest: after the selection above they are the
+    // first `keep` entries (or all of them).
+    let kept = &mut scratch[..keep];
+    let mid = kept.len() / 2;
+    let (_, med, _) = kept.select_nth_unstable(mid);
+    // Floored so that on near-perfect data the loss stays quadratic (and fast).
+    let scale = (1.4826 * f32::from_bits(*med) as f64).max(SCALE_FLOOR_MM);
+    (cut, scale, count)
+}
+
 fn largest_eigenvector4(mut a: [[f64; 4]; 4]) -> [f64; 4] {
     let mut v = [[0.0; 4]; 4];
     for (i, row) in v.iter_mut().enumerate() {
@@ -511,29 +874,20 @@ fn rigid(r: [[f64; 3]; 3], t: [f64; 3]) -> Transform {
     ]
 }
 
-/// Weighted least-squares rigid motion taking each `q` to its `y` (Horn 1987).
-fn solve_point_to_point(pairs: &[Option<Pair>], w: &[f64]) -> Result<Transform> {
-    // 0: sum w, 1..4: sum w q, 4..7: sum w y, 7..16: sum w q y^T.
-    let s = reduce::<16>(pairs, w, |p, wi, acc| {
-        acc[0] += wi;
-        for i in 0..3 {
-            acc[1 + i] += wi * p.q[i];
-            acc[4 + i] += wi * p.y[i];
-            for j in 0..3 {
-                acc[7 + 3 * i + j] += wi * p.q[i] * p.y[j];
-            }
-        }
-    });
+
+/// Weighted least-squares rigid motion taking each `q` to its `y` (Horn 1987), from the
+/// sums of [`horn_body`] (relative to the centre `m`, world).
+fn solve_point_to_point(s: &[f64; HORN_SUMS], m: [f64; 3]) -> Result<Transform> {
     let sw = s[0];
     if sw <= 0.0 {
         return Err(Error::Numerical("ICP: no correspondences with positive weight".into()));
     }
     let mq = [s[1] / sw, s[2] / sw, s[3] / sw];
     let my = [s[4] / sw, s[5] / sw, s[6] / sw];
-    let m = |i: usize, j: usize| s[7 + 3 * i + j] / sw - mq[i] * my[j];
-    let (sxx, sxy, sxz) = (m(0, 0), m(0, 1), m(0, 2));
-    let (syx, syy, syz) = (m(1, 0), m(1, 1), m(1, 2));
-    let (szx, szy, szz) = (m(2, 0), m(2, 1), m(2, 2));
+    let c = |i: usize, j: usize| s[7 + 3 * i + j] / sw - mq[i] * my[j];
+    let (sxx, sxy, sxz) = (c(0, 0), c(0, 1), c(0, 2));
+    let (syx, syy, syz) = (c(1, 0), c(1, 1), c(1, 2));
+    let (szx, szy, szz) = (c(2, 0), c(2, 1), c(2, 2));
     let n = [
         [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
         [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
@@ -541,15 +895,16 @@ fn solve_point_to_point(pairs: &[Option<Pair>], w: &[f64]) -> Result<Transform> 
         [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
     ];
     let r = rotation_from_quaternion(largest_eigenvector4(n));
-    let t = [
-        my[0] - (r[0][0] * mq[0] + r[0][1] * mq[1] + r[0][2] * mq[2]),
-        my[1] - (r[1][0] * mq[0] + r[1][1] * mq[1] + r[1][2] * mq[2]),
-        my[2] - (r[2][0] * mq[0] + r[2][1] * mq[1] + r[2][2] * mq[2]),
-    ];
+    // In coordinates about m: y = R q + t'; in the world: R (x - m) + t' + m.
+    let mut t = [0.0; 3];
+    for i in 0..3 {
+        let rq: f64 = (0..3).map(|k| r[i][k] * mq[k]).sum();
+        let rm: f64 = (0..3).map(|k| r[i][k] * m[k]).sum();
+        t[i] = my[i] - rq + m[i] - rm;
+    }
     Ok(rigid(r, t))
 }
 
-/// Solves the 6x6 symmetric positive definite system `a x = b` by Cholesky.
 fn cholesky6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
     let mut l = [[0.0; 6]; 6];
     for i in 0..6 {
@@ -576,34 +931,14 @@ fn cholesky6(a: [[f64; 6]; 6], b: [f64; 6]) -> Option<[f64; 6]> {
     Some(x)
 }
 
-/// Linearised point-to-plane update: minimises sum w (n . (q + w x q + t - y))^2 about the
-/// weighted centroid of the moved points (for conditioning), then applies the exact rotation.
-fn solve_point_to_plane(pairs: &[Option<Pair>], w: &[f64]) -> Result<Transform> {
-    let s = reduce::<4>(pairs, w, |p, wi, acc| {
-        acc[0] += wi;
-        for i in 0..3 {
-            acc[1 + i] += wi * p.q[i];
-        }
-    });
-    if s[0] <= 0.0 {
+
+/// Linearised point-to-plane update from the sums of [`plane_body`]: minimises
+/// sum w (n . (q + w x (q - m) + t - y))^2 about the centre `m` (world), then applies the
+/// exact rotation.
+fn solve_point_to_plane(s: &[f64; PLANE_SUMS], m: [f64; 3]) -> Result<Transform> {
+    if s[27] <= 0.0 {
         return Err(Error::Numerical("ICP: no correspondences with positive weight".into()));
     }
-    let m = [s[1] / s[0], s[2] / s[0], s[3] / s[0]];
-    // 21 upper-triangle entries of A^T W A, then 6 of A^T W b.
-    let s = reduce::<27>(pairs, w, |p, wi, acc| {
-        let q = [p.q[0] - m[0], p.q[1] - m[1], p.q[2] - m[2]];
-        let n = p.n;
-        let a = [q[1] * n[2] - q[2] * n[1], q[2] * n[0] - q[0] * n[2], q[0] * n[1] - q[1] * n[0], n[0], n[1], n[2]];
-        let b = -((p.q[0] - p.y[0]) * n[0] + (p.q[1] - p.y[1]) * n[1] + (p.q[2] - p.y[2]) * n[2]);
-        let mut k = 0;
-        for i in 0..6 {
-            for j in i..6 {
-                acc[k] += wi * a[i] * a[j];
-                k += 1;
-            }
-            acc[21 + i] += wi * a[i] * b;
-        }
-    });
     let mut a = [[0.0; 6]; 6];
     let mut k = 0;
     for i in 0..6 {
@@ -656,11 +991,14 @@ fn check_maps(reference: &ArrayView2<f32>, moving: &ArrayView2<f32>, grid: &Grid
 }
 
 /// Registers `moving` to `reference` (both (H, W) on `grid` of ellipsoid `e`), starting
-/// from `init`. `mask` (H, W) selects the moving pixels that take part.
+/// from `init`. `mask` (H, W) selects the moving pixels that take part; `weights` (H, W),
+/// finite and >= 0, scales each moving pixel's pull (0 leaves it out).
+#[allow(clippy::too_many_arguments)]
 pub fn icp(
     reference: ArrayView2<f32>,
     moving: ArrayView2<f32>,
     mask: Option<ArrayView2<bool>>,
+    weights: Option<ArrayView2<f32>>,
     e: &Ellipsoid,
     grid: &Grid,
     init: &Transform,
@@ -673,6 +1011,14 @@ pub fn icp(
             return Err(Error::invalid("mask", format!("expected shape {:?}, got {:?}", moving.dim(), m.dim())));
         }
     }
+    if let Some(w) = &weights {
+        if w.dim() != moving.dim() {
+            return Err(Error::invalid("weights", format!("expected shape {:?}, got {:?}", moving.dim(), w.dim())));
+        }
+        if let Some(bad) = w.iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
+            return Err(Error::invalid("weights", format!("must be finite and >= 0, found {bad}")));
+        }
+    }
     if !(params.trim > 0.0 && params.trim <= 1.0) {
         return Err(Error::invalid("trim", format!("must be in (0, 1], got {}", params.trim)));
     }
@@ -681,6 +1027,9 @@ pub fn icp(
     }
     if params.max_distance.is_nan() || params.max_distance <= 0.0 {
         return Err(Error::invalid("max_distance", format!("must be > 0, got {}", params.max_distance)));
+    }
+    if !(params.normal_sigma >= 0.0 && params.normal_sigma <= 50.0) {
+        return Err(Error::invalid("normal_sigma", format!("must be in [0, 50] pixels, got {}", params.normal_sigma)));
     }
     match params.loss {
         Loss::Huber(k) | Loss::Tukey(k) if !(k > 0.0 && k.is_finite()) => {
@@ -695,86 +1044,111 @@ pub fn icp(
         return Err(Error::invalid("moving", "has no finite value (all NaN)"));
     }
     let (h, w) = moving.dim();
-    let rows: Vec<Vec<[f64; 3]>> = (0..h)
+    let trig = Trig::new(grid);
+    let rows: Vec<Vec<[f64; 4]>> = (0..h)
         .into_par_iter()
         .map(|y| {
-            let lat = grid.lat(y as f64);
+            let (mov, msk, wts) = (moving.row(y), mask.as_ref().map(|m| m.row(y)), weights.as_ref().map(|m| m.row(y)));
             (0..w)
                 .filter_map(|x| {
-                    let d = moving[[y, x]];
-                    let selected = mask.as_ref().is_none_or(|m| m[[y, x]]);
-                    (selected && d.is_finite()).then(|| {
-                        let v = e.direction(grid.lon(x as f64), lat);
+                    let d = mov[x];
+                    let selected = msk.as_ref().is_none_or(|m| m[x]);
+                    let wt = wts.as_ref().map_or(1.0, |m| m[x] as f64);
+                    (selected && d.is_finite() && wt > 0.0).then(|| {
+                        let v = trig.direction(e, x, y);
                         let d = d as f64;
-                        [e.centre[0] + d * v[0], e.centre[1] + d * v[1], e.centre[2] + d * v[2]]
+                        [e.centre[0] + d * v[0], e.centre[1] + d * v[1], e.centre[2] + d * v[2], wt]
                     })
                 })
                 .collect()
         })
         .collect();
-    let points: Vec<[f64; 3]> = rows.into_iter().flatten().collect();
-    if points.len() < 6 {
-        let msg = match &mask {
-            Some(m) if !m.iter().any(|&b| b) => "selects no pixels".to_string(),
-            Some(_) => format!("selects only {} pixel(s) with data in moving; need at least 6", points.len()),
-            None => format!("moving has only {} pixel(s) with data; need at least 6", points.len()),
+    let n = rows.iter().map(Vec::len).sum::<usize>();
+    if n < 6 {
+        let msg = match (&mask, &weights) {
+            (Some(m), _) if !m.iter().any(|&b| b) => "selects no pixels".to_string(),
+            (Some(_), _) => format!("selects only {n} pixel(s) with data (and weight > 0) in moving; need at least 6"),
+            (None, Some(_)) => format!("leaves only {n} pixel(s) of moving with data and weight > 0; need at least 6"),
+            (None, None) => format!("moving has only {n} pixel(s) with data; need at least 6"),
         };
-        return Err(Error::invalid(if mask.is_some() { "mask" } else { "moving" }, msg));
+        let name = if mask.is_some() {
+            "mask"
+        } else if weights.is_some() {
+            "weights"
+        } else {
+            "moving"
+        };
+        return Err(Error::invalid(name, msg));
     }
+    let padded = n.div_ceil(LANES) * LANES;
+    let (mut xs, mut ys, mut zs, mut ws) =
+        (Vec::with_capacity(padded), Vec::with_capacity(padded), Vec::with_capacity(padded), Vec::with_capacity(padded));
+    for p in rows.iter().flatten() {
+        xs.push(p[0]);
+        ys.push(p[1]);
+        zs.push(p[2]);
+        ws.push(p[3]);
+    }
+    xs.resize(padded, 0.0);
+    ys.resize(padded, 0.0);
+    zs.resize(padded, 0.0);
+    ws.resize(padded, 0.0);
     // Normals from the lightly smoothed reference: differences of single pixels would carry
     // the map's noise, doubled, into every plane.
-    let normals = map_normals(&binomial3(&reference).view(), e, grid);
+    let flat: Vec<f32> = reference.iter().copied().collect();
+    let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, e, &trig);
+    let cells: Vec<[f32; 4]> = flat
+        .par_iter()
+        .zip(normals.par_iter())
+        .map(|(&d, nv)| if d.is_finite() && nv[0].is_finite() { [d, nv[0], nv[1], nv[2]] } else { [f32::NAN; 4] })
+        .collect();
+    let ext = grid.extent;
     let problem = Problem {
-        reference: reference.iter().copied().collect(),
-        normals: normals.outer_iter().flat_map(|row| row.outer_iter().map(|n| [n[0], n[1], n[2]]).collect::<Vec<_>>()).collect(),
+        cells,
         width: w,
         height: h,
-        method: params.method,
         e,
-        grid,
-        points,
+        lon_min: ext.lon_min,
+        lat_max: ext.lat_max,
+        per_lon: w as f64 / (ext.lon_max - ext.lon_min),
+        per_lat: h as f64 / (ext.lat_max - ext.lat_min),
+        x: xs,
+        y: ys,
+        z: zs,
+        weight: ws,
+        n,
+        method: params.method,
     };
 
-    // Centroid and extent of the moving points, for the convergence test.
-    let n = problem.points.len() as f64;
+    // Centroid and extent of the moving points, for the convergence test and as the centre
+    // the updates are linearised about.
     let mut centroid = [0.0; 3];
-    for chunk in problem.points.chunks(CHUNK) {
-        let mut acc = [0.0; 3];
-        for p in chunk {
-            for k in 0..3 {
-                acc[k] += p[k];
-            }
-        }
-        for k in 0..3 {
-            centroid[k] += acc[k];
-        }
+    for (k, coord) in [&problem.x, &problem.y, &problem.z].into_iter().enumerate() {
+        centroid[k] = coord[..n].iter().sum::<f64>() / n as f64;
     }
-    let centroid = [centroid[0] / n, centroid[1] / n, centroid[2] / n];
-    let radius = problem
-        .points
-        .iter()
-        .map(|p| ((p[0] - centroid[0]).powi(2) + (p[1] - centroid[1]).powi(2) + (p[2] - centroid[2]).powi(2)).sqrt())
+    let radius = (0..n)
+        .map(|i| {
+            ((problem.x[i] - centroid[0]).powi(2) + (problem.y[i] - centroid[1]).powi(2) + (problem.z[i] - centroid[2]).powi(2))
+                .sqrt()
+        })
         .fold(0.0, f64::max);
 
     let mut t = *init;
     let mut iterations = 0;
     let mut converged = false;
-    let (mut pairs, mut scratch, mut w) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut found, mut scratch) = (Vec::new(), Vec::new());
     while iterations < params.max_iterations {
-        problem.pairs_into(&t, &mut pairs);
-        let (kept, _) = weights(&pairs, params, &mut scratch, &mut w);
-        if kept < 6 {
+        problem.lookups(&t, &mut found);
+        let (cut, scale, count) = cut_and_scale(&found, params, &mut scratch);
+        if count < 6 {
             return Err(Error::Numerical(format!(
-                "ICP: only {kept} correspondence(s) left at iteration {iterations} (max_distance {} mm); \
+                "ICP: only {count} correspondence(s) left at iteration {iterations} (max_distance {} mm); \
                  the maps may not overlap or init may be too far off",
                 params.max_distance
             )));
         }
         let moved_centroid = apply(&t, centroid);
-        let update = match params.method {
-            Method::PointToPoint => solve_point_to_point(&pairs, &w)?,
-            Method::PointToPlane => solve_point_to_plane(&pairs, &w)?,
-        };
+        let update = problem.update(&t, &found, Weigher::new(params.loss, cut, scale), moved_centroid)?;
         t = compose(&update, &t);
         iterations += 1;
         if motion_bound(&update, moved_centroid, radius) <= params.tolerance {
@@ -783,18 +1157,25 @@ pub fn icp(
         }
     }
     // Final evaluation at the estimate: distances of the kept pairs (to the tangent plane).
-    problem.pairs_into(&t, &mut pairs);
-    let (kept, found) = weights(&pairs, &IcpParams { loss: Loss::L2, ..*params }, &mut scratch, &mut w);
-    let s = reduce::<1>(&pairs, &w, |p, _, acc| acc[0] += p.residual * p.residual);
-    let rms = if kept > 0 { (s[0] / kept as f64).sqrt() } else { f64::NAN };
+    problem.lookups(&t, &mut found);
+    let (cut, _, count) = cut_and_scale(&found, params, &mut scratch);
+    let (mut sum, mut kept) = (0.0, 0usize);
+    for f in &found[..n] {
+        let r = f[3].abs() as f64;
+        if r <= cut {
+            sum += r * r;
+            kept += 1;
+        }
+    }
+    let rms = if kept > 0 { (sum / kept as f64).sqrt() } else { f64::NAN };
     Ok(IcpOutcome {
         transform: t,
         rms,
         iterations,
         converged,
         inliers: kept,
-        fitness: found as f64 / problem.points.len() as f64,
-        points: problem.points.len(),
+        fitness: count as f64 / n as f64,
+        points: n,
     })
 }
 
@@ -977,13 +1358,60 @@ mod tests {
         let r = rotation_from_vector([0.1, -0.2, 0.05]);
         let t = [1.0, 2.0, -3.0];
         let truth = rigid(r, t);
+        let m = [0.5, -0.5, 1.0];
         let pts = [[1.0, 0.0, 0.0], [0.0, 2.0, 0.5], [0.3, -1.0, 2.0], [5.0, 1.0, -1.0], [-2.0, 3.0, 1.0]];
-        let pairs: Vec<Option<Pair>> =
-            pts.iter().map(|&q| Some(Pair { q, y: apply(&truth, q), n: [0.0; 3], residual: 0.0 })).collect();
-        let est = solve_point_to_point(&pairs, &vec![1.0; pairs.len()]).unwrap();
+        // The sums horn_body forms, about m.
+        let mut s = [0.0; HORN_SUMS];
+        for &p in &pts {
+            let y = apply(&truth, p);
+            let (q, y) = ([p[0] - m[0], p[1] - m[1], p[2] - m[2]], [y[0] - m[0], y[1] - m[1], y[2] - m[2]]);
+            s[0] += 1.0;
+            for i in 0..3 {
+                s[1 + i] += q[i];
+                s[4 + i] += y[i];
+                for j in 0..3 {
+                    s[7 + 3 * i + j] += q[i] * y[j];
+                }
+            }
+        }
+        let est = solve_point_to_point(&s, m).unwrap();
         for i in 0..3 {
             for j in 0..4 {
                 assert!((est[i][j] - truth[i][j]).abs() < 1e-10, "{est:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn polynomial_atan2_matches_the_library() {
+        let mut worst: f64 = 0.0;
+        for i in 0..20_001 {
+            let a = -std::f64::consts::PI + i as f64 * (2.0 * std::f64::consts::PI / 20_000.0);
+            for r in [1e-3, 1.0, 250.0] {
+                let (y, x) = (r * a.sin(), r * a.cos());
+                worst = worst.max((atan2_poly(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(worst < 5e-12, "worst {worst}");
+        assert_eq!(atan2_poly(0.0, 0.0), 0.0);
+        assert_eq!(atan2_poly(0.0, 1.0), 0.0);
+        assert!((atan2_poly(1.0, 0.0) - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+        assert!((atan2_poly(0.0, -1.0) - std::f64::consts::PI).abs() < 1e-15);
+    }
+
+    #[test]
+    fn smoothing_keeps_a_plane_and_its_holes() {
+        let mut map = Array2::<f32>::from_shape_fn((20, 30), |(y, x)| 50.0 + 0.5 * x as f32 - 0.25 * y as f32);
+        map[[7, 9]] = f32::NAN;
+        let flat: Vec<f32> = map.iter().copied().collect();
+        let out = Array2::from_shape_vec((20, 30), smooth_nan(&flat, 30, 1.5)).unwrap();
+        assert!(out[[7, 9]].is_nan());
+        // A plane is kept away from the edges (and around the hole: the weights renormalise).
+        for y in 5..15 {
+            for x in 5..25 {
+                if (y, x) != (7, 9) {
+                    assert!((out[[y, x]] - map[[y, x]]).abs() < 0.05, "{y} {x}: {} vs {}", out[[y, x]], map[[y, x]]);
+                }
             }
         }
     }
@@ -998,7 +1426,7 @@ mod tests {
         // Point-to-point slides slowly over this near-sphere; it is tested on a head in Python.
         for method in [Method::PointToPlane] {
             let params = IcpParams { method, max_iterations: 50, tolerance: 1e-7, ..Default::default() };
-            let out = icp(reference.view(), moving.view(), None, &e, &g, &IDENTITY, &params).unwrap();
+            let out = icp(reference.view(), moving.view(), None, None, &e, &g, &IDENTITY, &params).unwrap();
             let t = out.transform;
             for i in 0..3 {
                 for j in 0..4 {
@@ -1030,18 +1458,81 @@ mod tests {
     }
 
     #[test]
+    fn every_simd_path_gives_the_same_bits() {
+        let (e, g) = setup();
+        let reference = surface_map(&e, &g, &IDENTITY);
+        let moving = surface_map(&e, &g, &pose([0.02, -0.03, 0.01], [1.5, -1.0, 2.0]));
+        let params = IcpParams::default();
+        // The problem as icp builds it, through icp's own setup (one iteration).
+        let out = icp(reference.view(), moving.view(), None, None, &e, &g, &IDENTITY, &params).unwrap();
+        let trig = Trig::new(&g);
+        let w = g.width;
+        let flat: Vec<f32> = reference.iter().copied().collect();
+        let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, &e, &trig);
+        let cells = flat.iter().zip(&normals).map(|(&d, n)| [d, n[0], n[1], n[2]]).collect();
+        let (mut x, mut y, mut z) = (Vec::new(), Vec::new(), Vec::new());
+        for yy in 0..g.height {
+            for xx in 0..w {
+                if moving[[yy, xx]].is_finite() {
+                    let v = trig.direction(&e, xx, yy);
+                    let d = moving[[yy, xx]] as f64;
+                    x.push(d * v[0]);
+                    y.push(d * v[1]);
+                    z.push(d * v[2]);
+                }
+            }
+        }
+        let n = x.len() / LANES * LANES;
+        let ext = g.extent;
+        let p = Problem {
+            cells,
+            width: w,
+            height: g.height,
+            e: &e,
+            lon_min: ext.lon_min,
+            lat_max: ext.lat_max,
+            per_lon: w as f64 / (ext.lon_max - ext.lon_min),
+            per_lat: g.height as f64 / (ext.lat_max - ext.lat_min),
+            weight: vec![1.0; n],
+            x: x[..n].to_vec(),
+            y: y[..n].to_vec(),
+            z: z[..n].to_vec(),
+            n,
+            method: Method::PointToPlane,
+        };
+        let pz = Pose::new(&out.transform, &e);
+        let (mut a, mut b) = (vec![NOT_FOUND; n], vec![NOT_FOUND; n]);
+        lookup_chunk(&p, &pz, 0, &mut a);
+        lookup_body(&p, &pz, 0, &mut b);
+        let bits = |v: &[Found]| v.iter().flat_map(|f| f.map(f32::to_bits)).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b));
+        assert!(a.iter().filter(|f| f[3].is_finite()).count() > n / 2);
+        let wt = Weigher::new(Loss::Huber(3.0), 10.0, 0.1);
+        let mc = [1.0, 2.0, 80.0];
+        assert_eq!(plane_chunk(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), plane_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits));
+        assert_eq!(horn_chunk(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), horn_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits));
+    }
+
+    #[test]
     fn refuses_bad_input() {
         let (e, g) = setup();
         let m = surface_map(&e, &g, &IDENTITY);
         let small = Array2::<f32>::zeros((10, 10));
         let p = IcpParams::default();
-        assert!(icp(m.view(), small.view(), None, &e, &g, &IDENTITY, &p).is_err());
+        assert!(icp(m.view(), small.view(), None, None, &e, &g, &IDENTITY, &p).is_err());
         let nan = Array2::<f32>::from_elem(m.dim(), f32::NAN);
-        assert!(icp(m.view(), nan.view(), None, &e, &g, &IDENTITY, &p).is_err());
+        assert!(icp(m.view(), nan.view(), None, None, &e, &g, &IDENTITY, &p).is_err());
         let none = Array2::<bool>::from_elem(m.dim(), false);
-        assert!(icp(m.view(), m.view(), Some(none.view()), &e, &g, &IDENTITY, &p).is_err());
+        assert!(icp(m.view(), m.view(), Some(none.view()), None, &e, &g, &IDENTITY, &p).is_err());
         let mut bad = IDENTITY;
         bad[0][3] = f64::INFINITY;
-        assert!(icp(m.view(), m.view(), None, &e, &g, &bad, &p).is_err());
+        assert!(icp(m.view(), m.view(), None, None, &e, &g, &bad, &p).is_err());
+        let mut w = Array2::<f32>::ones(m.dim());
+        w[[3, 3]] = -1.0;
+        assert!(icp(m.view(), m.view(), None, Some(w.view()), &e, &g, &IDENTITY, &p).is_err());
+        let zero = Array2::<f32>::zeros(m.dim());
+        assert!(icp(m.view(), m.view(), None, Some(zero.view()), &e, &g, &IDENTITY, &p).is_err());
+        let p2 = IcpParams { normal_sigma: f64::NAN, ..p };
+        assert!(icp(m.view(), m.view(), None, None, &e, &g, &IDENTITY, &p2).is_err());
     }
 }

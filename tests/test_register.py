@@ -225,7 +225,8 @@ def test_bitwise_identical_for_any_thread_count(pairs):
         for n in (1, 2):
             facesynth.set_num_threads(n)
             r = facesynth.icp(a, b, ellipsoid=e)
-            r2 = facesynth.icp(a, b, ellipsoid=e, method="point_to_point", loss="tukey")
+            r2 = facesynth.icp(a, b, ellipsoid=e, method="point_to_point", loss="tukey",
+                               weights=np.linspace(0.2, 1.0, a.size, dtype=np.float32).reshape(a.shape))
             D, ch = facesynth.resample_map(b, r.transform, ellipsoid=e, channels=np.dstack([a, b, a]))
             outs.append((r.transform, r.rms, r2.transform, D, ch))
     finally:
@@ -346,13 +347,11 @@ def built_capture(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 5: median rotation error 0.052 deg on main (bound 0.05) since the rig's gaze went on "
-    "by default and its noise streams changed; it was 0.039 deg before. Translation and residual "
-    "bounds hold. Suspect: the moving eyeballs inside the default upper-face mask."))
 def test_registers_maps_built_from_a_capture(built_capture):
     """The issue's bounds on maps BUILT from a rig capture, against the rig's true poses
-    (x_ref = P_i x_rig(i), so frame i registered to frame 0 is P_0^-1 P_i)."""
+    (x_ref = P_i x_rig(i), so frame i registered to frame 0 is P_0^-1 P_i). The default
+    sequence registration weights each pixel by its steadiness over the sequence (the noisy
+    rims at grazing angles pull less); unweighted, this capture gives 0.052 deg."""
     video, P = built_capture
     maps = [video.displacement(i) for i in range(len(video))]
     e = video.ellipsoid
@@ -384,3 +383,61 @@ def test_default_mask_stops_above_the_nose_on_a_built_map(built_capture):
     assert abs(row - r) <= 3 and abs(col - c) <= 3, ((row, col), (r, c))
     mask = facesynth.upper_face_mask(D, e)
     assert not mask[row - 1 :].any() and mask[: row - 4].sum() > 0.2 * np.isfinite(D[: row - 4]).sum()
+
+
+def test_stability_weights_find_the_unsteady_pixels():
+    """Pixels that vary over a registered sequence (here: a blinking patch and a noisy rim,
+    on maps of a head under real motion) get low weight, steady ones high; and weighting
+    by them registers at least as well as not weighting."""
+    e = tt.ellipsoid()
+    shape = (96, 128)
+    rng = np.random.default_rng(3)
+    motions = [np.eye(4)] + [tt.pose(rng.uniform(0.5, 2), rng.normal(size=3), rng.uniform(-1.5, 1.5, 3)) for _ in range(5)]
+    maps = []
+    for M in motions:
+        D = tt.noisy(tt.cast(M, shape), rng, sigma=0.2, holes=0)
+        D[:, :10] += rng.normal(0, 1.5, (shape[0], 10)).astype(np.float32)  # a noisy rim
+        D[25:32, 40:52] += rng.uniform(-3, 3)  # an eyelid that moves
+        maps.append(D)
+    mask = facesynth.upper_face_mask(maps[0], e)
+    plain, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask, weighting=None)
+    w = facesynth.stability_weights(maps, plain, ellipsoid=e)
+    assert w.shape == shape and w.dtype == np.float32 and 0 <= w.min() and w.max() == 1
+    steady = np.isfinite(maps[0]) & mask
+    steady[:, :16] = False
+    steady[20:38, 34:58] = False
+    assert np.median(w[:, 2:8][mask[:, 2:8]]) < 0.2 * np.median(w[steady])
+    assert np.median(w[27:30, 43:49]) < 0.2 * np.median(w[steady])
+    weighted, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask)
+    truth = [np.linalg.inv(M) for M in motions]
+    err = lambda poses: np.median([tt.rotation_error_deg(P, T) for P, T in zip(poses[1:], truth[1:])])  # noqa: E731
+    assert err(weighted) <= err(plain)
+    with pytest.raises(ValueError, match="at least 3"):
+        facesynth.stability_weights(maps[:2], plain[:2], ellipsoid=e)
+    with pytest.raises(ValueError, match="poses"):
+        facesynth.stability_weights(maps, plain[:3], ellipsoid=e)
+    with pytest.raises(ValueError, match="weighting"):
+        facesynth.register_sequence(maps, ellipsoid=e, weighting="temporal")  # type: ignore[arg-type]
+
+
+def test_icp_weights():
+    e = tt.ellipsoid()
+    rng = np.random.default_rng(4)
+    D0 = tt.noisy(tt.cast(np.eye(4), SHAPE), rng, sigma=NOISE)
+    M = tt.pose(2.0, [0.3, 1, 0], [1.0, -0.5, 1.0])
+    D1 = tt.noisy(tt.cast(M, SHAPE), rng, sigma=NOISE)
+    # Garbage in the left third of the moving map: weight 0 there ignores it.
+    D1[:, : SHAPE[1] // 3] += 5.0
+    w = np.ones(SHAPE, np.float32)
+    w[:, : SHAPE[1] // 3] = 0.0
+    r = facesynth.icp(D0, D1, ellipsoid=e, weights=w, loss="l2")
+    assert tt.rotation_error_deg(r.transform, np.linalg.inv(M)) < 0.1
+    assert r.points < int((facesynth.upper_face_mask(D0, e) & np.isfinite(D1)).sum())
+    with pytest.raises(ValueError, match="weights"):
+        facesynth.icp(D0, D1, ellipsoid=e, weights=-w)
+    with pytest.raises(ValueError, match="weights"):
+        facesynth.icp(D0, D1, ellipsoid=e, weights=w[:10])
+    with pytest.raises(ValueError, match="weights"):
+        facesynth.icp(D0, D1, ellipsoid=e, weights=np.where(w > 0, np.nan, 0).astype(np.float32))
+    with pytest.raises(ValueError, match="normal_sigma"):
+        facesynth.icp(D0, D1, ellipsoid=e, normal_sigma=-1.0)

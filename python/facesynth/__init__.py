@@ -70,6 +70,7 @@ from .register import (  # noqa: E402
     register_sequence,
     register_video,
     resample_map,
+    stability_weights,
     upper_face_mask,
 )
 
@@ -83,6 +84,7 @@ __all__ += [
     "register_video",
     "resample_map",
     "smooth",
+    "stability_weights",
     "upper_face_mask",
 ]
 # --- build (issue 4) ---

@@ -129,6 +129,8 @@ def icp_maps(
     loss: str = "huber",
     loss_scale: float = 3.0,
     max_distance: float = 10.0,
+    weights: NDArray[np.float32] | None = None,
+    normal_sigma: float = 0.7,
 ) -> dict[str, _Any]: ...
 def resample_map(
     moving: NDArray[np.float32],

@@ -165,7 +165,8 @@ def upper_face_mask(reference: ArrayLike, ellipsoid: Ellipsoid, *, margin: int =
 
     The nose tip is found by :func:`nose_tip`. The mask keeps the rows at least ``margin``
     rows above it. The lower face (mouth, jaw) moves non-rigidly in speech and is left out,
-    as in the paper; the eyes (blinks) stay in and are down-weighted by the robust loss.
+    as in the paper. The eyes stay in: over a sequence, :func:`stability_weights` lowers the
+    pull of blinking lids (and of noisy rims) from the data.
 
     Parameters
     ----------
@@ -219,6 +220,8 @@ def icp(
     loss: Loss = "huber",
     loss_scale: float = 3.0,
     max_distance: float = 10.0,
+    weights: ArrayLike | None = None,
+    normal_sigma: float = 0.7,
 ) -> IcpResult:
     """Rigidly registers one displacement map to another (ICP by map lookup, §3.1).
 
@@ -255,6 +258,12 @@ def icp(
         Huber/Tukey threshold, in robust standard deviations (1.4826 x median residual).
     max_distance : float, optional
         Correspondences farther apart than this (mm) are ignored.
+    weights : array_like, float32, shape (H, W), optional
+        Per-pixel weights (finite, >= 0) of the moving map's points, multiplying the robust
+        weights; 0 leaves a pixel out. :func:`stability_weights` makes them from a sequence.
+    normal_sigma : float, optional
+        Standard deviation (pixels) of the NaN-aware Gaussian that smooths the reference
+        before its normals are taken (the lookup itself reads the map as it is).
 
     Returns
     -------
@@ -307,6 +316,16 @@ def icp(
             raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
     if not (isinstance(trim, (int, float, np.floating)) and 0 < trim <= 1):
         raise ValueError(f"trim: expected a fraction in (0, 1], got {trim!r}")
+    if not (isinstance(normal_sigma, (int, float, np.floating)) and 0 <= normal_sigma <= 50):
+        raise ValueError(f"normal_sigma: expected a number of pixels in [0, 50], got {normal_sigma!r}")
+    wts = None
+    if weights is not None:
+        wts = np.asarray(weights)
+        if not np.issubdtype(wts.dtype, np.floating) and not np.issubdtype(wts.dtype, np.integer):
+            raise ValueError(f"weights: expected a float32 (H, W) array, got dtype {wts.dtype}")
+        wts = np.ascontiguousarray(wts, dtype=np.float32)
+        if wts.shape != ref.shape:
+            raise ValueError(f"weights: expected shape {ref.shape}, got {wts.shape}")
     out = _core.icp_maps(
         ref,
         mov,
@@ -321,6 +340,8 @@ def icp(
         loss=loss,
         loss_scale=float(loss_scale),
         max_distance=float(max_distance),
+        weights=wts,
+        normal_sigma=float(normal_sigma),
     )
     settings = {
         "method": method,
@@ -330,6 +351,8 @@ def icp(
         "loss": loss,
         "loss_scale": float(loss_scale),
         "max_distance": float(max_distance),
+        "normal_sigma": float(normal_sigma),
+        "weights": "given" if weights is not None else None,
     }
     return IcpResult(
         transform=out["transform"],
@@ -403,12 +426,114 @@ def resample_map(
     return _core.resample_map(mov, e.packed(), e.extent_radians, T, channels=ch, tolerance=float(tolerance))
 
 
+def stability_weights(
+    maps: Sequence[ArrayLike] | NDArray[np.float32],
+    poses: ArrayLike,
+    *,
+    ellipsoid: Ellipsoid,
+    sigma: float = 2.0,
+    floor: float = 0.1,
+) -> NDArray[np.float32]:
+    """Per-pixel ICP weights from how steady each pixel is over a registered sequence.
+
+    Every map is resampled into the reference pose with its pose (:func:`resample_map`),
+    each pixel's deviation from its temporal median is taken, and the weight is the inverse
+    of its mean square over the frames (spatially smoothed by a NaN-aware Gaussian of
+    ``sigma`` pixels, and at least ``floor`` mm), scaled so that the largest weight is 1.
+    Noisy pixels (grazing rims, seams between stereo units) and pixels that do not move
+    rigidly with the head (blinking eyelids, eyes, brows) pull less: this is the
+    inverse-variance weighting of a least-squares fit with unequal noise. No truth is used.
+
+    Parameters
+    ----------
+    maps : sequence of (H, W) float32 arrays, or an array (T, H, W)
+        Displacement maps on one ellipsoid grid; at least 3.
+    poses : array_like, shape (T, 4, 4)
+        ``poses[t]`` takes frame t's points to the reference (:func:`register_sequence`).
+    ellipsoid : Ellipsoid
+    sigma : float, optional
+        Spatial smoothing of the per-pixel mean squares (pixels).
+    floor : float, optional
+        Least RMS deviation (mm) a weight is computed from, so no pixel dominates.
+
+    Returns
+    -------
+    ndarray, float32, shape (H, W)
+        In (0, 1]; 0 where no frame (or only one) has data.
+
+    Raises
+    ------
+    ValueError
+        If there are fewer than 3 maps, or shapes disagree.
+
+    Examples
+    --------
+    >>> import numpy as np, facesynth
+    >>> e = facesynth.Ellipsoid([0, 0, 0], np.eye(3), [80, 100, 90], extent=(-70, 70, -60, 60))
+    >>> rng = np.random.default_rng(0)
+    >>> maps = [np.full((16, 24), 90.0, np.float32) + rng.normal(0, 0.1, (16, 24)).astype(np.float32)
+    ...         for _ in range(5)]
+    >>> for m in maps:
+    ...     m[:, :4] += rng.normal(0, 2.0, (16, 4)).astype(np.float32)   # a noisy rim
+    >>> w = facesynth.stability_weights(maps, np.stack([np.eye(4)] * 5), ellipsoid=e)
+    >>> bool(w[:, :3].max() < 0.05 < 0.5 < np.median(w[:, 8:]))   # the rim pulls far less
+    True
+    """
+    from .filter import smooth
+
+    e = _ellipsoid(ellipsoid)
+    frames = [_map(f"maps[{i}]", m) for i, m in enumerate(maps)]
+    if len(frames) < 3:
+        raise ValueError(f"maps: expected at least 3 maps to tell steady pixels from unsteady ones, got {len(frames)}")
+    shape = frames[0].shape
+    for i, f in enumerate(frames):
+        if f.shape != shape:
+            raise ValueError(f"maps[{i}]: expected shape {shape} (that of maps[0]), got {f.shape}")
+    P = np.asarray(poses, dtype=np.float64)
+    if P.shape != (len(frames), 4, 4):
+        raise ValueError(f"poses: expected shape ({len(frames)}, 4, 4), got {P.shape}")
+    if not (math.isfinite(sigma) and sigma >= 0 and math.isfinite(floor) and floor > 0):
+        raise ValueError(f"sigma, floor: expected sigma >= 0 and floor > 0, got {sigma!r}, {floor!r}")
+    registered = np.stack([m if t == 0 else resample_map(m, P[t], ellipsoid=e)[0] for t, m in enumerate(frames)])
+    count = np.isfinite(registered).sum(axis=0)
+    with np.errstate(invalid="ignore"), __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("ignore", RuntimeWarning)
+        centre = np.nanmedian(registered, axis=0)
+        # Mean square about the median, corrected for the median's own share (n / (n - 1)).
+        ms = np.nanmean((registered - centre) ** 2, axis=0) * count / np.maximum(count - 1, 1)
+    ms = np.where(count >= 2, ms, np.nan).astype(np.float32)
+    if sigma > 0:
+        ms = smooth(ms, sigma=(0.0, sigma, sigma), mode="nearest", min_weight=0.2)
+    w = 1.0 / np.maximum(ms, floor * floor)
+    w = np.where(np.isfinite(w), w, 0.0)
+    top = float(w.max())
+    return (w / top if top > 0 else w).astype(np.float32)
+
+
+def _carried(reference: NDArray[np.float32], pose: NDArray[np.float64], e: Ellipsoid,
+             mask: NDArray[np.bool_], weights: NDArray[np.float32] | None = None) -> list[Any]:
+    """The reference's ``mask`` (and ``weights``) carried into a frame whose points ``pose``
+    takes to the reference: each frame pixel gets the value of the reference point its ray
+    sees (the reference resampled into the frame's pose), False / 0 where it sees none."""
+    planes = [mask.astype(np.float32)] + ([weights] if weights is not None else [])
+    _, ch = resample_map(reference, np.linalg.inv(pose), ellipsoid=e, channels=np.dstack(planes))
+    assert ch is not None
+    ch = np.nan_to_num(ch, nan=0.0)
+    out: list[Any] = [ch[..., 0] > 0.5]
+    if weights is not None:
+        out.append(np.ascontiguousarray(np.clip(ch[..., 1], 0.0, None), dtype=np.float32))
+    if not out[0].any():
+        out[0] = mask
+    return out
+
+
 def register_sequence(
     maps: Sequence[ArrayLike] | NDArray[np.float32],
     *,
     ellipsoid: Ellipsoid,
     mask: ArrayLike | None = None,
     refine: bool = True,
+    weighting: Literal["stability"] | None = "stability",
     progress: Callable[[int], None] | None = None,
     **icp_options: Any,
 ) -> tuple[NDArray[np.float64], list[IcpResult]]:
@@ -417,6 +542,10 @@ def register_sequence(
     Frame t is registered to frame t-1 starting from the previous step's motion, the steps
     are chained, ``T_{0,t} = T_{0,t-1} T_{t-1,t}``, and the chained estimate starts a direct
     registration of frame t to frame 0, so that errors do not add up along the sequence.
+    With ``weighting="stability"`` (default, 3 frames or more), every frame is then
+    registered to frame 0 once more with per-pixel weights from how steady each pixel was
+    over the sequence (:func:`stability_weights`, carried into each frame like the mask):
+    noisy rims, seams and blinking eyelids pull less.
 
     Parameters
     ----------
@@ -424,10 +553,15 @@ def register_sequence(
         Displacement maps on one ellipsoid grid; the first is the reference.
     ellipsoid : Ellipsoid
     mask : array_like, bool, shape (H, W), optional
-        Pixels of each moving map taking part; default :func:`upper_face_mask` of the first
-        map (the same rows for every frame).
+        Pixels of the first map taking part; default :func:`upper_face_mask` of it. For
+        frame t the mask is carried along with the head: frame t's pixels that see a masked
+        point of the first map under the current pose estimate take part, so the same part
+        of the face is used however the head turns.
     refine : bool, optional
         Register each frame directly to frame 0 after chaining (default True).
+    weighting : {"stability", None}, optional
+        ``"stability"``: a second pass weighted by :func:`stability_weights` (with
+        ``refine``, for 3 frames or more). ``None``: every pixel of the mask pulls alike.
     progress : callable, optional
         Called with the index of each frame done.
     **icp_options
@@ -468,6 +602,10 @@ def register_sequence(
         if f.shape != shape:
             raise ValueError(f"maps[{i}]: expected shape {shape} (that of maps[0]), got {f.shape}")
     reference = frames[0]
+    if weighting not in ("stability", None):
+        raise ValueError(f"weighting: expected 'stability' or None, got {weighting!r}")
+    if "weights" in icp_options:
+        raise ValueError("weights: not an option of register_sequence (see weighting=)")
     if mask is None:
         if not np.isfinite(reference).any():
             raise ValueError("maps[0]: has no finite value (all NaN)")
@@ -479,20 +617,33 @@ def register_sequence(
                            results[0].points, results[0].settings)
     if progress is not None:
         progress(0)
+    ref_mask = np.asarray(mask, dtype=bool)
+    masks = [ref_mask]
     step = np.eye(4)
     for t in range(1, len(frames)):
         # Frame to frame, starting from the previous step's motion (heads move smoothly).
-        local = icp(frames[t - 1], frames[t], ellipsoid=e, mask=mask, init=step, **icp_options)
+        local = icp(frames[t - 1], frames[t], ellipsoid=e, mask=masks[t - 1], init=step, **icp_options)
         step = local.transform
         chained = poses[t - 1] @ step
         if refine:
-            result = icp(reference, frames[t], ellipsoid=e, mask=mask, init=chained, **icp_options)
+            # The mask is the reference's, carried along with the head into frame t.
+            (m,) = _carried(reference, chained, e, ref_mask)
+            result = icp(reference, frames[t], ellipsoid=e, mask=m, init=chained, **icp_options)
             poses[t] = result.transform
         else:
             result, poses[t] = local, chained
+        (m,) = _carried(reference, poses[t], e, ref_mask)
+        masks.append(m)
         results.append(result)
         if progress is not None:
             progress(t)
+    if weighting == "stability" and refine and len(frames) >= 3:
+        weights = stability_weights(frames, poses, ellipsoid=e)
+        for t in range(1, len(frames)):
+            m, w = _carried(reference, poses[t], e, ref_mask, weights)
+            result = icp(reference, frames[t], ellipsoid=e, mask=m, init=poses[t], weights=w, **icp_options)
+            poses[t] = result.transform
+            results[t] = result
     return poses, results
 
 
@@ -501,6 +652,7 @@ def register_video(
     *,
     mask: ArrayLike | None = None,
     reference: int = 0,
+    weighting: Literal["stability"] | None = "stability",
     resample: bool = True,
     progress: bool = False,
     **icp_options: Any,
@@ -520,6 +672,8 @@ def register_video(
         Default :func:`upper_face_mask` of the reference frame.
     reference : int, optional
         Must be 0 (the paper registers to the first frame); reserved.
+    weighting : {"stability", None}, optional
+        As :func:`register_sequence`.
     resample : bool, optional
         Resample the maps into the reference pose (default True).
     progress : bool, optional
@@ -550,7 +704,7 @@ def register_video(
 
         bar = tqdm(total=2 * n if resample else n, desc="register", unit="frame")
     poses, results = register_sequence(
-        maps, ellipsoid=e, mask=mask, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
+        maps, ellipsoid=e, mask=mask, weighting=weighting, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
     )
     old = video.poses
     new = np.array([poses[t] @ old[t] for t in range(n)])
@@ -571,7 +725,7 @@ def register_video(
         rms = [r.rms for r in results[1:]] or [0.0]
         video.add_provenance(
             "register",
-            settings={**(results[-1].settings if results else {}), "resampled": bool(resample),
+            settings={**(results[-1].settings if results else {}), "resampled": bool(resample), "weighting": weighting,
                       "mask": "given" if mask is not None else "upper_face_mask"},
             inputs=[str(video.path)],
             rms_mm_median=float(np.median(rms)),

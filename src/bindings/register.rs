@@ -50,6 +50,10 @@ fn to_array(t: &Transform) -> Array2<f64> {
 ///     Huber/Tukey threshold in robust standard deviations.
 /// max_distance : float
 ///     Pairs farther apart (mm) are ignored.
+/// weights : ndarray, float32, shape (H, W), optional
+///     Per-pixel weights (finite, >= 0) of moving's points; 0 leaves a pixel out.
+/// normal_sigma : float
+///     Gaussian (pixels) smoothing the reference before its normals are taken.
 ///
 /// Returns
 /// -------
@@ -57,7 +61,8 @@ fn to_array(t: &Transform) -> Array2<f64> {
 ///     transform (4, 4) float64, rms, iterations, converged, inliers, fitness, points.
 #[pyfunction]
 #[pyo3(signature = (reference, moving, ellipsoid, extent, init, *, mask=None, method="point_to_plane",
-    max_iterations=50, tolerance=1e-4, trim=1.0, loss="huber", loss_scale=3.0, max_distance=10.0))]
+    max_iterations=50, tolerance=1e-4, trim=1.0, loss="huber", loss_scale=3.0, max_distance=10.0, weights=None,
+    normal_sigma=0.7))] // 0.7: crate::register::DEFAULT_NORMAL_SIGMA (a literal, for the text signature)
 #[allow(clippy::too_many_arguments)]
 fn icp_maps<'py>(
     py: Python<'py>,
@@ -74,6 +79,8 @@ fn icp_maps<'py>(
     loss: &str,
     loss_scale: f64,
     max_distance: f64,
+    weights: Option<&Bound<'py, PyAny>>,
+    normal_sigma: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let e = arrays::ellipsoid(ellipsoid)?;
     let r = arrays::array::<f32, numpy::Ix2>(reference, "reference", "(H, W)")?;
@@ -84,6 +91,14 @@ fn icp_maps<'py>(
         Some(obj) => {
             let a = arrays::array::<bool, numpy::Ix2>(obj, "mask", "(H, W)")?;
             arrays::require_same_hw("moving", m.shape(), "mask", a.shape())?;
+            Some(a)
+        }
+        None => None,
+    };
+    let weights = match weights {
+        Some(obj) => {
+            let a = arrays::array::<f32, numpy::Ix2>(obj, "weights", "(H, W)")?;
+            arrays::require_same_hw("moving", m.shape(), "weights", a.shape())?;
             Some(a)
         }
         None => None,
@@ -104,10 +119,11 @@ fn icp_maps<'py>(
         "tukey" => Loss::Tukey(loss_scale),
         other => return Err(PyValueError::new_err(format!("loss: expected 'l2', 'huber' or 'tukey', got {other:?}"))),
     };
-    let params = IcpParams { method, max_iterations, tolerance, trim, loss, max_distance };
+    let params = IcpParams { method, max_iterations, tolerance, trim, loss, max_distance, normal_sigma };
     let (rv, mv) = (r.as_array(), m.as_array());
     let maskv = mask.as_ref().map(|a| a.as_array());
-    let out = super::run(py, move || crate::register::icp(rv, mv, maskv, &e, &g, &init, &params))?;
+    let weightv = weights.as_ref().map(|a| a.as_array());
+    let out = super::run(py, move || crate::register::icp(rv, mv, maskv, weightv, &e, &g, &init, &params))?;
     let d = PyDict::new(py);
     d.set_item("transform", to_array(&out.transform).into_pyarray(py))?;
     d.set_item("rms", out.rms)?;

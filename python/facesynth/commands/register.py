@@ -25,6 +25,8 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--loss", choices=["huber", "l2", "tukey"], default="huber")
     p.add_argument("--max-distance", type=float, default=10.0, help="pair gate, mm (default 10)")
     p.add_argument("--mask", help="a .npy boolean (H, W) mask of the pixels to register (default: above the nose tip)")
+    p.add_argument("--weighting", choices=["stability", "none"], default="stability",
+                   help="second pass weighted by each pixel's steadiness over the video (default), or none")
     p.add_argument("--no-resample", action="store_true", help="only write the poses")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -43,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     results = register_video(
         video,
         mask=mask,
+        weighting=None if args.weighting == "none" else "stability",
         resample=not args.no_resample,
         progress=not args.quiet,
         method=args.method,
