@@ -328,8 +328,22 @@ pub struct Rays<'a> {
     pub e2: ArrayView2<'a, f64>,
 }
 
-/// One ray's Newton solve of `X(m)` onto the ray, as `facesynth.rig.truth._solve_skin`:
-/// returns (t along the ray, the material point, converged).
+/// A ray's solve: t along the ray, the material point, whether it converged onto the
+/// ray, the last Jacobian of the residual and whether the residual fell below tolerance.
+#[derive(Clone, Copy, Debug)]
+struct Solved {
+    t: f64,
+    m: [f64; 2],
+    ok: bool,
+    jac: [f64; 4],
+    converged: bool,
+}
+
+/// One ray's Newton solve of `X(m)` onto the ray, as `facesynth.rig.truth._solve_skin`.
+///
+/// Cold (`warm` None): the Jacobian (finite differences) is refreshed on the first two
+/// steps and every third one after. Warm (`warm` the Jacobian predicted from solved
+/// neighbours): chord steps with it for two steps, refreshed on every step after.
 #[allow(clippy::too_many_arguments)]
 fn solve_one(
     model: &SkinModel<'_>,
@@ -341,7 +355,8 @@ fn solve_one(
     m0: [f64; 2],
     sheet: u8,
     iters: usize,
-) -> (f64, [f64; 2], bool) {
+    warm: Option<[f64; 4]>,
+) -> Solved {
     let h = 1e-6;
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
     let residual = |m: [f64; 2]| {
@@ -350,10 +365,11 @@ fn solve_one(
         (dot(rel, e1), dot(rel, e2), rel)
     };
     let mut m = m0;
-    let mut jac = [0.0f64; 4];
+    let mut jac = warm.unwrap_or([0.0f64; 4]);
     let mut prev = f64::INFINITY;
     let mut rel_last = [0.0f64; 3];
     let mut stopped = false;
+    let mut converged = false;
     for it in 0..iters {
         let (r1, r2, rel) = residual(m);
         rel_last = rel;
@@ -366,9 +382,14 @@ fn solve_one(
         prev = res;
         if conv || hopeless {
             stopped = true;
+            converged = conv;
             break;
         }
-        if it < 2 || it % 3 == 0 {
+        let refresh = match warm {
+            None => it < 2 || it % 3 == 0,
+            Some(_) => it >= 2,
+        };
+        if refresh {
             let (a1, a2, _) = residual([m[0] + h, m[1]]);
             let (b1, b2, _) = residual([m[0], m[1] + h]);
             jac = [(a1 - r1) / h, (b1 - r1) / h, (a2 - r2) / h, (b2 - r2) / h];
@@ -389,25 +410,22 @@ fn solve_one(
     }
     let t = dot(rel_last, dir);
     let miss = dot(rel_last, e1).hypot(dot(rel_last, e2));
-    (t, m, miss < 1e-3 && t > 0.0)
+    Solved {
+        t,
+        m,
+        ok: miss < 1e-3 && t > 0.0,
+        jac,
+        converged,
+    }
 }
 
-/// Newton solves of the skin onto many rays (see [`solve_one`]), in parallel over rays.
-/// Returns t (N,), material (N, 2) and converged (N,).
-pub fn solve_skin(
-    model: &SkinModel<'_>,
-    state: &SkinState,
-    rays: &Rays<'_>,
-    m0: ArrayView2<'_, f64>,
-    sheet: u8,
-    iters: usize,
-) -> Result<(Array1<f64>, Array2<f64>, Array1<bool>)> {
+fn check_rays(rays: &Rays<'_>, m0: &ArrayView2<'_, f64>, sheet: u8) -> Result<usize> {
     let n = rays.d.nrows();
     for (name, a, cols) in [
         ("d", &rays.d, 3),
         ("e1", &rays.e1, 3),
         ("e2", &rays.e2, 3),
-        ("m0", &m0, 2),
+        ("m0", m0, 2),
     ] {
         if a.nrows() != n || a.ncols() != cols {
             return Err(Error::invalid(
@@ -422,8 +440,32 @@ pub fn solve_skin(
             format!("expected 0 or 1, got {sheet}"),
         ));
     }
-    let row3 = |a: &ArrayView2<'_, f64>, i: usize| [a[[i, 0]], a[[i, 1]], a[[i, 2]]];
-    let solved: Vec<(f64, [f64; 2], bool)> = (0..n)
+    Ok(n)
+}
+
+fn row3(a: &ArrayView2<'_, f64>, i: usize) -> [f64; 3] {
+    [a[[i, 0]], a[[i, 1]], a[[i, 2]]]
+}
+
+fn unpack(solved: &[Solved]) -> (Array1<f64>, Array2<f64>, Array1<bool>) {
+    let t = Array1::from_iter(solved.iter().map(|s| s.t));
+    let m = Array2::from_shape_fn((solved.len(), 2), |(i, k)| solved[i].m[k]);
+    let ok = Array1::from_iter(solved.iter().map(|s| s.ok));
+    (t, m, ok)
+}
+
+/// Newton solves of the skin onto many rays (see [`solve_one`]), in parallel over rays.
+/// Returns t (N,), material (N, 2) and converged (N,).
+pub fn solve_skin(
+    model: &SkinModel<'_>,
+    state: &SkinState,
+    rays: &Rays<'_>,
+    m0: ArrayView2<'_, f64>,
+    sheet: u8,
+    iters: usize,
+) -> Result<(Array1<f64>, Array2<f64>, Array1<bool>)> {
+    let n = check_rays(rays, &m0, sheet)?;
+    let solved: Vec<Solved> = (0..n)
         .into_par_iter()
         .map(|i| {
             solve_one(
@@ -436,13 +478,166 @@ pub fn solve_skin(
                 [m0[[i, 0]], m0[[i, 1]]],
                 sheet,
                 iters,
+                None,
             )
         })
         .collect();
-    let t = Array1::from_iter(solved.iter().map(|s| s.0));
-    let m = Array2::from_shape_fn((n, 2), |(i, k)| solved[i].1[k]);
-    let ok = Array1::from_iter(solved.iter().map(|s| s.2));
-    Ok((t, m, ok))
+    Ok(unpack(&solved))
+}
+
+/// Steps a warm start may take before the ray is solved cold instead.
+const WARM_ITERS: usize = 6;
+/// Neighbours whose t differ by more than this (mm) straddle an edge: no warm start.
+const WARM_T_SPREAD: f64 = 3.0;
+
+/// [`solve_skin`] for rays on a pixel grid, coarse to fine: the rays on every 4th row and
+/// column are solved cold from `m0`; then those on every 2nd, then the rest, each warm
+/// from its solved neighbours on the coarser lattice (start: its own `m0` moved by their
+/// mean correction, Jacobian: their mean). A warm start that does not converge, or whose
+/// neighbours failed or straddle an edge, is solved cold. Every ray reads only coarser
+/// lattices, so the result is a function of the inputs alone, for any thread count.
+///
+/// `pixels` (N,) are the rays' flat grid indices (row * `width` + col), strictly
+/// increasing.
+#[allow(clippy::too_many_arguments)]
+pub fn solve_skin_lattice(
+    model: &SkinModel<'_>,
+    state: &SkinState,
+    rays: &Rays<'_>,
+    m0: ArrayView2<'_, f64>,
+    sheet: u8,
+    iters: usize,
+    pixels: ArrayView1<'_, i64>,
+    width: usize,
+) -> Result<(Array1<f64>, Array2<f64>, Array1<bool>)> {
+    let n = check_rays(rays, &m0, sheet)?;
+    if pixels.len() != n {
+        return Err(Error::invalid(
+            "pixels",
+            format!("expected {n} values, got {}", pixels.len()),
+        ));
+    }
+    if width == 0 {
+        return Err(Error::invalid("width", "must be positive"));
+    }
+    let px: Vec<i64> = pixels.iter().copied().collect();
+    if px.first().is_some_and(|&p| p < 0) || px.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(Error::invalid(
+            "pixels",
+            "expected non-negative, strictly increasing grid indices",
+        ));
+    }
+    if n == 0 {
+        return Ok((Array1::zeros(0), Array2::zeros((0, 2)), Array1::from_elem(0, false)));
+    }
+    let wi = width as i64;
+    let rows = (px[n - 1] / wi + 1) as usize;
+    // ray indices of grid row r: row_start[r]..row_start[r + 1]
+    let mut row_start = vec![0usize; rows + 1];
+    for &p in &px {
+        row_start[(p / wi) as usize + 1] += 1;
+    }
+    for r in 0..rows {
+        row_start[r + 1] += row_start[r];
+    }
+    let find = |r: i64, c: i64| -> Option<usize> {
+        if r < 0 || c < 0 || c >= wi || r >= rows as i64 {
+            return None;
+        }
+        let (a, b) = (row_start[r as usize], row_start[r as usize + 1]);
+        px[a..b].binary_search(&(r * wi + c)).ok().map(|k| a + k)
+    };
+    let stride = |p: i64| {
+        let (r, c) = (p / wi, p % wi);
+        if r % 4 == 0 && c % 4 == 0 {
+            4
+        } else if r % 2 == 0 && c % 2 == 0 {
+            2
+        } else {
+            1
+        }
+    };
+    let mm0 = |i: usize| [m0[[i, 0]], m0[[i, 1]]];
+    let cold = |i: usize| {
+        solve_one(
+            model,
+            state,
+            rays.origin,
+            row3(&rays.d, i),
+            row3(&rays.e1, i),
+            row3(&rays.e2, i),
+            mm0(i),
+            sheet,
+            iters,
+            None,
+        )
+    };
+    let mut solved: Vec<Option<Solved>> = vec![None; n];
+    for s in [4i64, 2, 1] {
+        let members: Vec<usize> = (0..n).filter(|&i| stride(px[i]) == s).collect();
+        let done = &solved;
+        let level: Vec<Solved> = members
+            .par_iter()
+            .map(|&i| {
+                if s == 4 {
+                    return cold(i);
+                }
+                let (r, c) = (px[i] / wi, px[i] % wi);
+                let mut count = 0.0;
+                let (mut dm, mut jac) = ([0.0f64; 2], [0.0f64; 4]);
+                let (mut t_lo, mut t_hi) = (f64::INFINITY, f64::NEG_INFINITY);
+                for dr in [-s, 0, s] {
+                    for dc in [-s, 0, s] {
+                        let (rr, cc) = (r + dr, c + dc);
+                        if (dr, dc) == (0, 0) || rr % (2 * s) != 0 || cc % (2 * s) != 0 {
+                            continue;
+                        }
+                        let Some(j) = find(rr, cc) else { continue };
+                        let Some(nb) = done[j] else { continue };
+                        if !nb.ok || !nb.converged {
+                            return cold(i);
+                        }
+                        let start = mm0(j);
+                        dm[0] += nb.m[0] - start[0];
+                        dm[1] += nb.m[1] - start[1];
+                        for (a, b) in jac.iter_mut().zip(nb.jac) {
+                            *a += b;
+                        }
+                        t_lo = t_lo.min(nb.t);
+                        t_hi = t_hi.max(nb.t);
+                        count += 1.0;
+                    }
+                }
+                if count == 0.0 || t_hi - t_lo > WARM_T_SPREAD {
+                    return cold(i);
+                }
+                let own = mm0(i);
+                let start = [own[0] + dm[0] / count, own[1] + dm[1] / count];
+                let warm = solve_one(
+                    model,
+                    state,
+                    rays.origin,
+                    row3(&rays.d, i),
+                    row3(&rays.e1, i),
+                    row3(&rays.e2, i),
+                    start,
+                    sheet,
+                    WARM_ITERS.min(iters),
+                    Some(jac.map(|v| v / count)),
+                );
+                if warm.converged && warm.ok {
+                    warm
+                } else {
+                    cold(i)
+                }
+            })
+            .collect();
+        for (&i, v) in members.iter().zip(level) {
+            solved[i] = Some(v);
+        }
+    }
+    let solved: Vec<Solved> = solved.into_iter().map(|s| s.expect("every ray is on a lattice")).collect();
+    Ok(unpack(&solved))
 }
 
 /// Whether points (N, 3) are the nearest surface a camera sees: projected with OpenCV's
@@ -598,9 +793,186 @@ impl PackedCamera<'_> {
     }
 }
 
+/// Bilinear lookup of `texture` (H, W, C) at `uv` (N, 2) (`x / W`, `y / H` from the
+/// top-left corner, texel centres at half-integers, clamped to the edge texels), as
+/// `facesynth.rig.texture.sample` computes it in numpy, to the bit. Parallel over points.
+pub fn sample_texture(
+    texture: ndarray::ArrayView3<'_, f32>,
+    uv: ArrayView2<'_, f64>,
+) -> Result<Array2<f32>> {
+    let (h, w, ch) = texture.dim();
+    if h < 2 || w < 2 || ch == 0 {
+        return Err(Error::invalid(
+            "texture",
+            format!("expected (H, W, C) with H, W >= 2, got {:?}", texture.dim()),
+        ));
+    }
+    if uv.ncols() != 2 {
+        return Err(Error::invalid(
+            "uv",
+            format!("expected shape (N, 2), got {:?}", uv.shape()),
+        ));
+    }
+    let tex = standard(&texture);
+    let t = tex.as_slice().expect("standard layout");
+    let n = uv.nrows();
+    let mut out = vec![0.0f32; n * ch];
+    out.par_chunks_mut(ch).enumerate().for_each(|(i, o)| {
+        let x = (uv[[i, 0]] * w as f64 - 0.5).clamp(0.0, w as f64 - 1.000001);
+        let y = (uv[[i, 1]] * h as f64 - 0.5).clamp(0.0, h as f64 - 1.000001);
+        // a NaN coordinate reads texel 0 with a NaN weight: NaN out
+        let (ix, iy) = (x as usize, y as usize);
+        let (tx, ty) = ((x - ix as f64) as f32, (y - iy as f64) as f32);
+        let at = |r: usize, c: usize, k: usize| t[(r * w + c) * ch + k];
+        for (k, v) in o.iter_mut().enumerate() {
+            *v = (at(iy, ix, k) * (1.0 - tx) + at(iy, ix + 1, k) * tx) * (1.0 - ty)
+                + (at(iy + 1, ix, k) * (1.0 - tx) + at(iy + 1, ix + 1, k) * tx) * ty;
+        }
+    });
+    Array2::from_shape_vec((n, ch), out).map_err(|e| Error::invalid("uv", e.to_string()))
+}
+
+// ---------------------------------------------------------------------------- noise
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Counter-based random numbers: a pixel's draws are a function of (key, pixel index)
+/// alone, so a frame's noise does not depend on the order or the threads pixels run in.
+/// Seeded by SplitMix64 of the pair, stepped by wyrand.
+#[derive(Clone, Copy, Debug)]
+pub struct PixelRng(u64);
+
+struct Ziggurat {
+    k: [u32; 128],
+    w: [f64; 128],
+    f: [f64; 128],
+}
+
+/// Right edge of the base layer of the 128-layer ziggurat.
+const ZIG_R: f64 = 3.442619855899;
+
+fn ziggurat() -> &'static Ziggurat {
+    static TABLES: std::sync::OnceLock<Ziggurat> = std::sync::OnceLock::new();
+    TABLES.get_or_init(|| {
+        // Marsaglia and Tsang (2000), "The ziggurat method for generating random variables".
+        let m1 = 2147483648.0f64;
+        let vn = 9.91256303526217e-3f64;
+        let mut dn = ZIG_R;
+        let mut tn = dn;
+        let q = vn / (-0.5 * dn * dn).exp();
+        let mut z = Ziggurat {
+            k: [0; 128],
+            w: [0.0; 128],
+            f: [0.0; 128],
+        };
+        z.k[0] = ((dn / q) * m1) as u32;
+        z.k[1] = 0;
+        z.w[0] = q / m1;
+        z.w[127] = dn / m1;
+        z.f[0] = 1.0;
+        z.f[127] = (-0.5 * dn * dn).exp();
+        for i in (1..=126).rev() {
+            dn = (-2.0 * (vn / dn + (-0.5 * dn * dn).exp()).ln()).sqrt();
+            z.k[i + 1] = ((dn / tn) * m1) as u32;
+            tn = dn;
+            z.f[i] = (-0.5 * dn * dn).exp();
+            z.w[i] = dn / m1;
+        }
+        z
+    })
+}
+
+impl PixelRng {
+    pub fn new(key: u64, index: u64) -> Self {
+        Self(splitmix(key ^ splitmix(index)))
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0xA076_1D64_78BD_642F);
+        let t = u128::from(self.0).wrapping_mul(u128::from(self.0 ^ 0xE703_7ED1_A0B4_28DB));
+        ((t >> 64) as u64) ^ (t as u64)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / 9007199254740992.0)
+    }
+
+    /// Standard normal, by the ziggurat (layer and value from independent bits).
+    pub fn normal(&mut self) -> f64 {
+        let z = ziggurat();
+        loop {
+            let u = self.next_u64();
+            let i = (u & 127) as usize;
+            let hz = (u >> 32) as u32 as i32;
+            let x = f64::from(hz) * z.w[i];
+            if hz.unsigned_abs() < z.k[i] {
+                return x;
+            }
+            if i == 0 {
+                // the tail beyond ZIG_R
+                loop {
+                    let a = -(1.0 - self.uniform()).ln() / ZIG_R;
+                    let b = -(1.0 - self.uniform()).ln();
+                    if b + b >= a * a {
+                        return if hz > 0 { ZIG_R + a } else { -(ZIG_R + a) };
+                    }
+                }
+            }
+            if z.f[i] + self.uniform() * (z.f[i - 1] - z.f[i]) < (-0.5 * x * x).exp() {
+                return x;
+            }
+        }
+    }
+}
+
+/// A window of a keyed noise field over an (H, W) image: pixel (r, c) of the image gets
+/// the first draw of `PixelRng::new(key, r * W + c)`, standard normal or uniform [0, 1);
+/// the window is rows `r0..r1`, columns `c0..c1`. Parallel over rows.
+pub fn noise_field(
+    key: u64,
+    shape: (usize, usize),
+    window: (usize, usize, usize, usize),
+    uniform: bool,
+) -> Result<Array2<f32>> {
+    let (h, w) = shape;
+    let (r0, r1, c0, c1) = window;
+    if r0 > r1 || c0 > c1 || r1 > h || c1 > w {
+        return Err(Error::invalid(
+            "window",
+            format!("expected 0 <= r0 <= r1 <= {h} and 0 <= c0 <= c1 <= {w}, got {window:?}"),
+        ));
+    }
+    let (wh, ww) = (r1 - r0, c1 - c0);
+    let mut out = vec![0.0f32; wh * ww];
+    if ww > 0 {
+        out.par_chunks_mut(ww).enumerate().for_each(|(i, row)| {
+            let base = ((r0 + i) * w + c0) as u64;
+            for (j, v) in row.iter_mut().enumerate() {
+                let mut rng = PixelRng::new(key, base + j as u64);
+                *v = if uniform { rng.uniform() } else { rng.normal() } as f32;
+            }
+        });
+    }
+    Array2::from_shape_vec((wh, ww), out).map_err(|e| Error::invalid("window", e.to_string()))
+}
+
+fn standard<'a, T: Clone, D: ndarray::Dimension>(
+    a: &'a ndarray::ArrayView<'a, T, D>,
+) -> ndarray::CowArray<'a, T, D> {
+    a.as_standard_layout()
+}
+
+// ---------------------------------------------------------------------------- stereo
+
 /// Everything [`stereo_measure`] reads: the left IR camera's render and rays, the right
-/// camera's and projector's z-buffers, the true surface's faces, the noise fields drawn by
-/// the caller (so the kernel holds no random state) and the unit's faults.
+/// camera's and projector's z-buffers, the true surface's faces, the fields over a window
+/// of the image holding every rendered pixel, the noise key and the unit's faults.
 pub struct StereoInputs<'a> {
     pub left: &'a [f64],
     pub right: &'a [f64],
@@ -612,18 +984,22 @@ pub struct StereoInputs<'a> {
     pub projector_depth: ArrayView2<'a, f32>,
     pub normals: ArrayView2<'a, f64>,
     pub face_albedo: ArrayView1<'a, f32>,
+    /// Top-left (row, col) of the window the four fields below cover; every pixel with a
+    /// triangle must lie inside it.
+    pub window: (usize, usize),
     /// Depth of the surface closing over cavities (a grey opening of the depth), mm.
     pub lid: ArrayView2<'a, f32>,
     /// Depth range over each 3x3 neighbourhood, mm.
     pub local_range: ArrayView2<'a, f32>,
-    pub dropout: ArrayView2<'a, bool>,
-    /// Spatially correlated and white unit Gaussian noise, (H, W) each.
+    /// Unit-variance correlated Gaussian fields: speckle dropout blobs (a dropout where
+    /// above `blob_threshold`) and the block matcher's correlated depth noise.
+    pub blobs: ArrayView2<'a, f32>,
     pub correlated: ArrayView2<'a, f32>,
-    pub white: ArrayView2<'a, f32>,
-    /// Uniform [0, 1) per pixel: an outlier where below `outlier_rate`; and the outlier's
-    /// signed offset in mm.
-    pub outlier_draw: ArrayView2<'a, f32>,
-    pub outlier_offset: ArrayView2<'a, f32>,
+    pub blob_threshold: f64,
+    /// Rate of single-pixel speckle dropouts.
+    pub pixel_dropout: f64,
+    /// Key of the per-pixel draws (white depth noise, dropouts, outliers): see [`PixelRng`].
+    pub key: u64,
     pub depth_noise: f64,
     pub outlier_rate: f64,
 }
@@ -640,29 +1016,38 @@ pub struct StereoScan {
 /// The unit's active-stereo measurement (`facesynth.rig.capture.measure_unit`): visibility
 /// from the right camera and the projector, speckle contrast from the projector's
 /// irradiance, the IR albedo and cavities, the view angle, dropouts, depth noise along the
-/// viewing ray growing at grazing angles, outliers and a confidence. Parallel over rows;
-/// the same for any thread count.
+/// viewing ray growing at grazing angles, outliers 3-25 mm off either way and a confidence.
+/// Parallel over rows; the same for any thread count.
 pub fn stereo_measure(inp: &StereoInputs<'_>) -> Result<StereoScan> {
     let left = PackedCamera::new(inp.left, "left")?;
     let right = PackedCamera::new(inp.right, "right")?;
     let projector = PackedCamera::new(inp.projector, "projector")?;
     let (h, w) = inp.depth.dim();
+    if inp.triangle.dim() != (h, w) {
+        return Err(Error::invalid(
+            "triangle",
+            format!("expected shape ({h}, {w}) as depth, got {:?}", inp.triangle.dim()),
+        ));
+    }
+    let (wr, wc) = inp.window;
+    let (fh, fw) = inp.lid.dim();
     for (name, shape) in [
-        ("triangle", inp.triangle.dim()),
-        ("lid", inp.lid.dim()),
         ("local_range", inp.local_range.dim()),
-        ("dropout", inp.dropout.dim()),
+        ("blobs", inp.blobs.dim()),
         ("correlated", inp.correlated.dim()),
-        ("white", inp.white.dim()),
-        ("outlier_draw", inp.outlier_draw.dim()),
-        ("outlier_offset", inp.outlier_offset.dim()),
     ] {
-        if shape != (h, w) {
+        if shape != (fh, fw) {
             return Err(Error::invalid(
                 name,
-                format!("expected shape ({h}, {w}) as depth, got {shape:?}"),
+                format!("expected shape ({fh}, {fw}) as lid, got {shape:?}"),
             ));
         }
+    }
+    if wr + fh > h || wc + fw > w {
+        return Err(Error::invalid(
+            "window",
+            format!("a ({fh}, {fw}) window at {:?} leaves the ({h}, {w}) image", inp.window),
+        ));
     }
     if inp.ray3.dim() != (h, w, 3) {
         return Err(Error::invalid(
@@ -677,12 +1062,29 @@ pub fn stereo_measure(inp: &StereoInputs<'_>) -> Result<StereoScan> {
             "expected (M, 3) normals and (M,) albedo",
         ));
     }
-    if inp.triangle.iter().any(|&t| t >= faces as i32) {
+    let triangle = standard(&inp.triangle);
+    let tri_s = triangle.as_slice().expect("standard layout");
+    let bad = tri_s.par_chunks(w.max(1)).enumerate().any(|(r, row)| {
+        row.iter().enumerate().any(|(c, &t)| {
+            t >= faces as i32
+                || (t >= 0 && (r < wr || r >= wr + fh || c < wc || c >= wc + fw))
+        })
+    });
+    if bad {
         return Err(Error::invalid(
             "triangle",
-            format!("index out of range for {faces} faces"),
+            format!(
+                "index out of range for {faces} faces, or a rendered pixel outside the ({fh}, {fw}) window at {:?}",
+                inp.window
+            ),
         ));
     }
+    let depth = standard(&inp.depth);
+    let depth_s = depth.as_slice().expect("standard layout");
+    let ray3 = standard(&inp.ray3);
+    let ray_s = ray3.as_slice().expect("standard layout");
+    let fields = [&inp.lid, &inp.local_range, &inp.blobs, &inp.correlated].map(standard);
+    let [lid, local_range, blobs, correlated] = [0, 1, 2, 3].map(|k| fields[k].as_slice().expect("standard layout"));
     let proj_centre = projector.centre();
     let sqrt_c = 0.75f64.sqrt();
     let sqrt_w = 0.25f64.sqrt();
@@ -691,16 +1093,20 @@ pub fn stereo_measure(inp: &StereoInputs<'_>) -> Result<StereoScan> {
         .into_par_iter()
         .map(|r| {
             let mut out = Vec::new();
-            for c in 0..w {
-                let tri = inp.triangle[[r, c]];
+            if r < wr || r >= wr + fh {
+                return out;
+            }
+            for c in wc..wc + fw {
+                let tri = tri_s[r * w + c];
                 if tri < 0 {
                     continue;
                 }
-                let z = inp.depth[[r, c]] as f64;
+                let fi = (r - wr) * fw + (c - wc);
+                let z = depth_s[r * w + c] as f64;
                 let ray = [
-                    inp.ray3[[r, c, 0]] as f64,
-                    inp.ray3[[r, c, 1]] as f64,
-                    inp.ray3[[r, c, 2]] as f64,
+                    ray_s[3 * (r * w + c)] as f64,
+                    ray_s[3 * (r * w + c) + 1] as f64,
+                    ray_s[3 * (r * w + c) + 2] as f64,
                 ];
                 let p_cam = [ray[0] * z, ray[1] * z, ray[2] * z];
                 let p = left.to_rig(p_cam);
@@ -729,26 +1135,36 @@ pub fn stereo_measure(inp: &StereoInputs<'_>) -> Result<StereoScan> {
                 let cos_proj = ((n[0] * to_proj[0] + n[1] * to_proj[1] + n[2] * to_proj[2]).abs()
                     / dist_proj)
                     .clamp(0.0, 1.0);
-                let cavity = (z - inp.lid[[r, c]] as f64).max(0.0);
+                let cavity = (z - lid[fi] as f64).max(0.0);
                 let irradiance = cos_proj * (700.0f64 / dist_proj).powi(2);
                 let contrast = inp.face_albedo[f] as f64 * irradiance * (-cavity / 6.0).exp();
                 let grazing = ((cos_view - 0.26) / 0.45).clamp(0.0, 1.0);
                 let speckle = (contrast / 0.55).clamp(0.0, 1.0);
                 let mut confidence = (grazing.powf(0.8) * speckle).clamp(0.0, 1.0);
-                let matched = confidence > 0.12
+                if !(confidence > 0.12
                     && cos_view > 0.34
-                    && !inp.dropout[[r, c]]
-                    && inp.local_range[[r, c]] < 6.0;
-                if !matched {
+                    && (blobs[fi] as f64) <= inp.blob_threshold
+                    && local_range[fi] < 6.0)
+                {
                     continue;
                 }
+                let mut rng = PixelRng::new(inp.key, (r * w + c) as u64);
+                if rng.uniform() < inp.pixel_dropout {
+                    continue;
+                }
+                let outlier = rng.uniform() < inp.outlier_rate;
+                let offset = rng.uniform();
+                let white = rng.normal();
                 let sigma = inp.depth_noise
                     * (1.0 / cos_view.max(0.2).powf(0.75)).min(3.5)
                     * (1.0 + 0.5 * (1.0 - speckle));
-                let mut noise = sigma
-                    * (sqrt_c * inp.correlated[[r, c]] as f64 + sqrt_w * inp.white[[r, c]] as f64);
-                if (inp.outlier_draw[[r, c]] as f64) < inp.outlier_rate {
-                    noise += inp.outlier_offset[[r, c]] as f64;
+                let mut noise = sigma * (sqrt_c * correlated[fi] as f64 + sqrt_w * white);
+                if outlier {
+                    noise += if offset < 0.5 {
+                        -(3.0 + 44.0 * offset)
+                    } else {
+                        3.0 + 44.0 * (offset - 0.5)
+                    };
                     confidence *= 0.6;
                 }
                 // along the viewing ray by `noise` mm: camera coordinates scale by 1 + noise / (z |ray|)
@@ -791,8 +1207,10 @@ pub fn stereo_measure(inp: &StereoInputs<'_>) -> Result<StereoScan> {
     })
 }
 
+// ---------------------------------------------------------------------------- colour
+
 /// What [`colour_image`] reads: a colour camera's render, its per-pixel response, offset,
-/// noise and the 16-bit-to-sRGB8 table.
+/// noise levels and key, and the 16-bit-to-sRGB8 table.
 pub struct ColourInputs<'a> {
     /// The albedo the renderer sampled, (H, W, 3), and the triangle seen, (H, W) (-1 none).
     pub albedo: ndarray::ArrayView3<'a, f32>,
@@ -806,8 +1224,8 @@ pub struct ColourInputs<'a> {
     pub backdrop: [f32; 3],
     pub shot_noise: f32,
     pub read_noise: f32,
-    /// Unit Gaussian noise, (H, W, 3).
-    pub noise: ndarray::ArrayView3<'a, f32>,
+    /// Key of the sensor noise (three normal draws per pixel): see [`PixelRng`].
+    pub key: u64,
     /// sRGB code of each linear value k / 65535, (65536,).
     pub lut: ArrayView1<'a, u8>,
 }
@@ -821,7 +1239,6 @@ pub fn colour_image(inp: &ColourInputs<'_>) -> Result<ndarray::Array3<u8>> {
         ("albedo", inp.albedo.dim()),
         ("rays", inp.rays.dim()),
         ("response", inp.response.dim()),
-        ("noise", inp.noise.dim()),
     ] {
         if dim != (h, w, 3) {
             return Err(Error::invalid(
@@ -837,46 +1254,48 @@ pub fn colour_image(inp: &ColourInputs<'_>) -> Result<ndarray::Array3<u8>> {
         ));
     }
     let faces = inp.normals.nrows() as i32;
-    if inp.normals.ncols() != 3 || inp.triangle.iter().any(|&t| t >= faces) {
+    let triangle = standard(&inp.triangle);
+    let tri_s = triangle.as_slice().expect("standard layout");
+    if inp.normals.ncols() != 3 || tri_s.par_iter().any(|&t| t >= faces) {
         return Err(Error::invalid(
             "triangle",
             format!("index out of range for {faces} faces"),
         ));
     }
-    let rows: Vec<Vec<u8>> = (0..h)
-        .into_par_iter()
-        .map(|r| {
-            let mut out = Vec::with_capacity(w * 3);
+    let views = [&inp.albedo, &inp.rays, &inp.response].map(standard);
+    let [albedo, rays, response] = [0, 1, 2].map(|k| views[k].as_slice().expect("standard layout"));
+    let lut = standard(&inp.lut);
+    let lut = lut.as_slice().expect("standard layout");
+    let read2 = inp.read_noise * inp.read_noise;
+    let mut image = vec![0u8; h * w * 3];
+    if w > 0 {
+        image.par_chunks_mut(w * 3).enumerate().for_each(|(r, out)| {
             for c in 0..w {
-                let tri = inp.triangle[[r, c]];
+                let p = r * w + c;
+                let tri = tri_s[p];
                 let radiance = if tri >= 0 {
                     let f = tri as usize;
-                    let cos = (inp.normals[[f, 0]] * inp.rays[[r, c, 0]] as f64
-                        + inp.normals[[f, 1]] * inp.rays[[r, c, 1]] as f64
-                        + inp.normals[[f, 2]] * inp.rays[[r, c, 2]] as f64)
+                    let cos = (inp.normals[[f, 0]] * rays[3 * p] as f64
+                        + inp.normals[[f, 1]] * rays[3 * p + 1] as f64
+                        + inp.normals[[f, 2]] * rays[3 * p + 2] as f64)
                         .abs() as f32;
                     let shade = 0.9 + 0.1 * cos;
-                    [
-                        inp.albedo[[r, c, 0]] * shade,
-                        inp.albedo[[r, c, 1]] * shade,
-                        inp.albedo[[r, c, 2]] * shade,
-                    ]
+                    [albedo[3 * p] * shade, albedo[3 * p + 1] * shade, albedo[3 * p + 2] * shade]
                 } else {
                     inp.backdrop
                 };
-                for (k, (&value, &offset)) in radiance.iter().zip(&inp.offset).enumerate() {
-                    let signal = (value * inp.response[[r, c, k]] + offset).max(0.0);
-                    let sd = (inp.shot_noise * signal + inp.read_noise * inp.read_noise).sqrt();
-                    let noisy = signal + sd * inp.noise[[r, c, k]];
+                let mut rng = PixelRng::new(inp.key, p as u64);
+                for k in 0..3 {
+                    let signal = (radiance[k] * response[3 * p + k] + inp.offset[k]).max(0.0);
+                    let sd = (inp.shot_noise * signal + read2).sqrt();
+                    let noisy = signal + sd * rng.normal() as f32;
                     let index = (noisy * 65535.0 + 0.5).clamp(0.0, 65535.0) as usize;
-                    out.push(inp.lut[index]);
+                    out[3 * c + k] = lut[index];
                 }
             }
-            out
-        })
-        .collect();
-    let flat: Vec<u8> = rows.into_iter().flatten().collect();
-    ndarray::Array3::from_shape_vec((h, w, 3), flat)
+        });
+    }
+    ndarray::Array3::from_shape_vec((h, w, 3), image)
         .map_err(|e| Error::invalid("image", e.to_string()))
 }
 
@@ -922,9 +1341,8 @@ mod tests {
         let normals = array![[0.0, 0.0, -1.0]];
         let albedo = array![0.85f32];
         let zeros = Array2::<f32>::zeros((h, w));
-        let ones = Array2::<f32>::ones((h, w));
-        let mut dropout = Array2::from_elem((h, w), false);
-        dropout[[0, 0]] = true;
+        let mut blobs = Array2::<f32>::zeros((h, w));
+        blobs[[0, 0]] = 5.0;
         let inp = StereoInputs {
             left: &cam,
             right: &cam,
@@ -936,15 +1354,16 @@ mod tests {
             projector_depth: depth.view(),
             normals: normals.view(),
             face_albedo: albedo.view(),
+            window: (0, 0),
             lid: depth.view(),
             local_range: zeros.view(),
-            dropout: dropout.view(),
+            blobs: blobs.view(),
             correlated: zeros.view(),
-            white: zeros.view(),
-            outlier_draw: ones.view(),
-            outlier_offset: zeros.view(),
-            depth_noise: 0.4,
-            outlier_rate: 1e-3,
+            blob_threshold: 2.0,
+            pixel_dropout: 0.0,
+            key: 1,
+            depth_noise: 0.0,
+            outlier_rate: 0.0,
         };
         let scan = stereo_measure(&inp).unwrap();
         assert_eq!(scan.vertices.nrows(), h * w - 1);
@@ -971,7 +1390,6 @@ mod tests {
         );
         let normals = array![[0.0, 0.0, -1.0]];
         let response = ndarray::Array3::from_elem((h, w, 3), 0.8f32);
-        let noise = ndarray::Array3::<f32>::zeros((h, w, 3));
         let lut = Array1::from_iter((0..65536u32).map(|k| (k >> 8) as u8));
         let inp = ColourInputs {
             albedo: albedo.view(),
@@ -983,7 +1401,7 @@ mod tests {
             backdrop: [0.1; 3],
             shot_noise: 0.0,
             read_noise: 0.0,
-            noise: noise.view(),
+            key: 3,
             lut: lut.view(),
         };
         let img = colour_image(&inp).unwrap();
@@ -1096,5 +1514,143 @@ mod tests {
             (mat[[0, 0]] - 0.05).abs() < 1e-6 && (mat[[0, 1]] + 0.5).abs() < 1e-6,
             "{mat:?}"
         );
+    }
+
+    #[test]
+    fn stereo_measure_refuses_a_window_that_misses_rendered_pixels() {
+        let (h, w) = (6usize, 8usize);
+        let mut cam = vec![0.0; 29];
+        cam[..9].copy_from_slice(&[100.0, 0.0, 3.5, 0.0, 100.0, 2.5, 0.0, 0.0, 1.0]);
+        cam[17..26].copy_from_slice(&[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        let depth = Array2::from_elem((h, w), 500.0f32);
+        let triangle = Array2::from_elem((h, w), 0i32);
+        let ray3 = ndarray::Array3::from_elem((h, w, 3), 1.0f32);
+        let normals = array![[0.0, 0.0, -1.0]];
+        let albedo = array![0.85f32];
+        let small = Array2::<f32>::zeros((h - 1, w));
+        let inp = StereoInputs {
+            left: &cam,
+            right: &cam,
+            projector: &cam,
+            depth: depth.view(),
+            triangle: triangle.view(),
+            ray3: ray3.view(),
+            right_depth: depth.view(),
+            projector_depth: depth.view(),
+            normals: normals.view(),
+            face_albedo: albedo.view(),
+            window: (1, 0),
+            lid: small.view(),
+            local_range: small.view(),
+            blobs: small.view(),
+            correlated: small.view(),
+            blob_threshold: 2.0,
+            pixel_dropout: 0.0,
+            key: 1,
+            depth_noise: 0.4,
+            outlier_rate: 0.0,
+        };
+        assert!(stereo_measure(&inp).is_err());
+    }
+
+    #[test]
+    fn pixel_rng_normals_have_the_normal_moments_and_tails() {
+        let n = 2_000_000usize;
+        let (mut s1, mut s2, mut s4, mut beyond3, mut beyond4) = (0.0, 0.0, 0.0, 0usize, 0usize);
+        for i in 0..n {
+            let x = PixelRng::new(42, i as u64).normal();
+            s1 += x;
+            s2 += x * x;
+            s4 += x * x * x * x;
+            beyond3 += usize::from(x.abs() > 3.0);
+            beyond4 += usize::from(x.abs() > ZIG_R + 0.5);
+        }
+        let nf = n as f64;
+        assert!((s1 / nf).abs() < 0.003, "mean {}", s1 / nf);
+        assert!((s2 / nf - 1.0).abs() < 0.004, "variance {}", s2 / nf);
+        assert!((s4 / nf - 3.0).abs() < 0.03, "fourth moment {}", s4 / nf);
+        // P(|x| > 3) = 0.0026998; P(|x| > 3.94) = 8.1e-5 (drawn by the tail branch)
+        let p3 = beyond3 as f64 / nf;
+        assert!((p3 - 0.0026998).abs() < 0.0002, "{p3}");
+        let p4 = beyond4 as f64 / nf;
+        assert!(p4 > 4e-5 && p4 < 1.3e-4, "{p4}");
+    }
+
+    #[test]
+    fn pixel_rng_uniforms_are_uniform_and_keyed() {
+        let n = 1_000_000usize;
+        let mut bins = [0usize; 10];
+        for i in 0..n {
+            let u = PixelRng::new(7, i as u64).uniform();
+            assert!((0.0..1.0).contains(&u));
+            bins[(u * 10.0) as usize] += 1;
+        }
+        assert!(bins.iter().all(|&b| (b as f64 - 1e5).abs() < 1500.0), "{bins:?}");
+        assert_ne!(PixelRng::new(7, 0).next_u64(), PixelRng::new(8, 0).next_u64());
+        assert_eq!(PixelRng::new(7, 5).next_u64(), PixelRng::new(7, 5).next_u64());
+        let field = noise_field(9, (4, 5), (1, 3, 2, 5), false).unwrap();
+        assert_eq!(field[[1, 2]], PixelRng::new(9, 2 * 5 + 4).normal() as f32);
+        assert!(noise_field(9, (4, 5), (1, 5, 0, 1), false).is_err());
+    }
+
+    #[test]
+    fn lattice_solve_matches_the_cold_solve() {
+        let table = sphere_table();
+        let m = model(&table);
+        let mut s = [0.0; STATE_LEN];
+        s[0] = 8.0;
+        s[1] = 4.0;
+        s[4] = 0.5;
+        let st = SkinState::from_packed(&s).unwrap();
+        // rays from the centre over a 24 x 20 patch of the chin, their neutral hits as starts
+        let (gh, gw) = (18usize, 20usize);
+        let mut d = Vec::new();
+        let mut m0 = Vec::new();
+        let mut pixels = Vec::new();
+        for r in 0..gh {
+            for c in 0..gw {
+                let (lon, lat) = (-0.2 + 0.02 * c as f64, -0.7 + 0.02 * r as f64);
+                let x = m.skin_point(lon, lat, 1, &SkinState::from_packed(&[0.0; STATE_LEN]).unwrap());
+                let k = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+                d.push([x[0] / k, x[1] / k, x[2] / k]);
+                m0.push([lon, lat]);
+                pixels.push((r * gw + c) as i64);
+            }
+        }
+        let n = d.len();
+        let cross = |a: [f64; 3], b: [f64; 3]| {
+            [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        };
+        let da = Array2::from_shape_fn((n, 3), |(i, k)| d[i][k]);
+        let e1a = Array2::from_shape_fn((n, 3), |(i, k)| {
+            let e = cross([0.0, 1.0, 0.0], d[i]);
+            let l = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+            e[k] / l
+        });
+        let e2a = Array2::from_shape_fn((n, 3), |(i, k)| {
+            cross(d[i], [e1a[[i, 0]], e1a[[i, 1]], e1a[[i, 2]]])[k]
+        });
+        let m0a = Array2::from_shape_fn((n, 2), |(i, k)| m0[i][k]);
+        let rays = Rays {
+            origin: [0.0; 3],
+            d: da.view(),
+            e1: e1a.view(),
+            e2: e2a.view(),
+        };
+        let px = Array1::from(pixels);
+        let (t0, mat0, ok0) = solve_skin(&m, &st, &rays, m0a.view(), 1, 14).unwrap();
+        let (t1, mat1, ok1) =
+            solve_skin_lattice(&m, &st, &rays, m0a.view(), 1, 14, px.view(), gw).unwrap();
+        assert!(ok0.iter().filter(|&&o| o).count() > n * 9 / 10);
+        assert_eq!(ok0, ok1);
+        for i in 0..n {
+            if ok0[i] {
+                assert!((t0[i] - t1[i]).abs() < 1e-3, "{i}: {} vs {}", t0[i], t1[i]);
+                assert!((mat0[[i, 0]] - mat1[[i, 0]]).abs() < 1e-5);
+                assert!((mat0[[i, 1]] - mat1[[i, 1]]).abs() < 1e-5);
+            }
+        }
+        let unsorted = Array1::from_iter((0..n as i64).rev());
+        assert!(solve_skin_lattice(&m, &st, &rays, m0a.view(), 1, 14, unsorted.view(), gw).is_err());
     }
 }

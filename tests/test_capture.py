@@ -400,3 +400,31 @@ def test_each_colour_camera_vignettes(capture: Path, truth: CaptureTruth) -> Non
         strengths.append(-slope / intercept)
         assert abs(strengths[-1] - f["vignetting"]) < 0.04, (strengths[-1], f["vignetting"])
     assert min(strengths) > 0.1
+
+
+def test_counter_based_noise_is_normal_uniform_and_windowed() -> None:
+    # The rig's noise (a counter-based generator per pixel) against scipy's distributions;
+    # a window of a field is the field there; keys give independent fields.
+    from scipy import stats
+
+    from facesynth import _core
+    from facesynth.rig.capture import _smooth_noise, noise_keys
+
+    normal = _core.rig_noise(5, (300, 400)).ravel().astype(np.float64)
+    assert stats.kstest(normal, "norm").pvalue > 1e-3
+    assert abs(stats.kurtosis(normal)) < 0.05
+    uniform = _core.rig_noise(5, (300, 400), uniform=True).ravel().astype(np.float64)
+    assert stats.kstest(uniform, "uniform").pvalue > 1e-3 and 0 <= uniform.min() and uniform.max() < 1
+    assert abs(np.corrcoef(normal[:-1], normal[1:])[0, 1]) < 0.01
+    assert abs(np.corrcoef(normal, _core.rig_noise(6, (300, 400)).ravel())[0, 1]) < 0.01
+    window = _core.rig_noise(5, (300, 400), window=(10, 50, 100, 180))
+    assert np.array_equal(window, normal.reshape(300, 400)[10:50, 100:180].astype(np.float32))
+    with pytest.raises(ValueError, match="window"):
+        _core.rig_noise(5, (300, 400), window=(10, 500, 0, 1))
+    # the smoothed fields have unit variance, and a window away from its border is exact
+    keys = noise_keys((1, 2, 3), 1, 2)
+    assert keys == noise_keys([1, 2, 3], 1, 2) and keys != noise_keys((1, 2, 4), 1, 2)
+    full = _smooth_noise(keys[0], (400, 500), (0, 400, 0, 500), 1.6)
+    assert abs(full.std() - 1.0) < 0.03
+    part = _smooth_noise(keys[0], (400, 500), (100, 300, 50, 400), 1.6)
+    np.testing.assert_array_equal(part[10:-10, 10:-10], full[110:290, 60:390])

@@ -278,3 +278,58 @@ def test_rust_skin_warp_and_solve_match_the_python_model(person):
     t_rs, m_rs, ok_rs = truth_module._solve_skin(person, s, c, d, e1, e2, m0, 1)
     assert ok_rs.mean() > 0.9 and np.array_equal(ok_py, ok_rs)
     assert np.abs(t_py - t_rs)[ok_rs].max() < 1e-6 and np.abs(m_py - m_rs)[ok_rs].max() < 1e-8
+
+
+def test_coarse_to_fine_truth_matches_the_cold_solve_and_the_mesh(person, ellipsoid, monkeypatch):
+    # The truth's lattice solve (every 4th ray cold, the rest warm from their neighbours)
+    # against every ray solved cold from its neutral hit: the same surface to the solve's
+    # tolerance almost everywhere. Where the two land on different roots (an open mouth or
+    # a closing lid folds the skin over a ray), trimesh's ray cast on the fine mesh decides:
+    # the lattice must agree with it at least as often as the cold solve.
+    import trimesh
+
+    from facesynth.rig import truth as truth_module
+
+    shape = (160, 200)
+    cold = lambda person, state, c, d, e1, e2, m0, sheet, pixels, width: truth_module._solve_skin(  # noqa: E731
+        person, state, c, d, e1, e2, m0, sheet
+    )
+    rays = ellipsoid.rays(shape).astype(np.float64)
+    wins = {"lattice": 0, "cold": 0}
+    for v, blink in ((0, 0.0), (9, 0.4), (12, 0.0), (14, 0.9)):
+        s = state(v, blink)
+        fast = truth_maps(person, s, ellipsoid, shape)
+        with monkeypatch.context() as mp:
+            mp.setattr(truth_module, "_solve_skin_grid", cold)
+            slow = truth_maps(person, s, ellipsoid, shape)
+        assert np.array_equal(np.isfinite(fast.displacement), np.isfinite(slow.displacement))
+        assert (fast.layer != slow.layer).mean() < 5e-4
+        both = np.isfinite(fast.displacement)
+        diff = np.abs(fast.displacement - slow.displacement)
+        differ = both & (diff > 1e-3)
+        assert differ.mean() < 5e-4
+        skin = both & ~differ & (fast.layer == SKIN) & (slow.layer == SKIN)
+        assert np.abs(fast.material - slow.material)[skin].max() < 1e-4
+        if differ.any():
+            m = person.mesh(s, resolution=2.0)
+            mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
+            d = rays[differ]
+            origins = ellipsoid.centre + 400.0 * d
+            loc, idx, _ = mesh.ray.intersects_location(origins, -d, multiple_hits=False)
+            hit = np.full(len(d), np.nan)
+            hit[idx] = 400.0 - np.linalg.norm(loc - origins[idx], axis=1)
+            f_err = np.abs(fast.displacement[differ] - hit)
+            s_err = np.abs(slow.displacement[differ] - hit)
+            wins["lattice"] += int((f_err < s_err).sum())
+            wins["cold"] += int((s_err < f_err).sum())
+    assert wins["lattice"] >= wins["cold"], wins
+
+
+def test_rust_texture_lookup_is_the_numpy_one():
+    from facesynth.rig.texture import sample, sample_reference
+
+    rng = np.random.default_rng(3)
+    tex = rng.random((64, 48, 3), dtype=np.float32)
+    uv = np.concatenate([rng.uniform(-0.1, 1.1, (5000, 2)), [[0.0, 0.0], [1.0, 1.0], [0.5, 0.999999]]])
+    assert sample(tex, uv).tobytes() == sample_reference(tex, uv).tobytes()
+    assert sample(tex, uv.reshape(-1, 1, 2)).shape == (len(uv), 1, 3)

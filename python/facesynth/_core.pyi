@@ -252,6 +252,25 @@ def rig_solve_skin(
     sheet: int,
     iters: int = 14,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]: ...
+def rig_solve_skin_lattice(
+    model: NDArray[np.float64],
+    table: NDArray[np.float64],
+    state: NDArray[np.float64],
+    origin: tuple[float, float, float],
+    d: NDArray[np.float64],
+    e1: NDArray[np.float64],
+    e2: NDArray[np.float64],
+    m0: NDArray[np.float64],
+    pixels: NDArray[np.int64],
+    *,
+    width: int,
+    sheet: int,
+    iters: int = 14,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]: ...
+def rig_noise(
+    key: int, shape: tuple[int, int], *, window: tuple[int, int, int, int] | None = None, uniform: bool = False
+) -> NDArray[np.float32]: ...
+def rig_sample_texture(texture: NDArray[np.float32], uv: NDArray[np.float64]) -> NDArray[np.float32]: ...
 def rig_visible_from(
     camera: NDArray[np.float64], depth: NDArray[np.float32], points: NDArray[np.float64], tolerance: float
 ) -> NDArray[np.bool_]: ...
@@ -269,12 +288,13 @@ def rig_stereo_measure(
     face_albedo: NDArray[np.float32],
     lid: NDArray[np.float32],
     local_range: NDArray[np.float32],
-    dropout: NDArray[np.bool_],
+    blobs: NDArray[np.float32],
     correlated: NDArray[np.float32],
-    white: NDArray[np.float32],
-    outlier_draw: NDArray[np.float32],
-    outlier_offset: NDArray[np.float32],
     *,
+    window: tuple[int, int],
+    blob_threshold: float,
+    pixel_dropout: float,
+    key: int,
     depth_noise: float,
     outlier_rate: float,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int32], NDArray[np.float32]]: ...
@@ -284,11 +304,11 @@ def rig_colour_image(
     rays: NDArray[np.float32],
     normals: NDArray[np.float64],
     response: NDArray[np.float32],
-    noise: NDArray[np.float32],
     lut: NDArray[np.uint8],
     *,
     offset: tuple[float, float, float],
     backdrop: tuple[float, float, float],
     shot_noise: float,
     read_noise: float,
+    key: int,
 ) -> NDArray[np.uint8]: ...

@@ -131,6 +131,126 @@ fn rig_solve_skin<'py>(
     ))
 }
 
+/// :func:`rig_solve_skin` for rays on a pixel grid, coarse to fine: every 4th row and
+/// column cold from ``m0``, then every 2nd, then the rest, each warm from its solved
+/// neighbours (falling back to a cold solve); the result depends on the inputs alone.
+///
+/// Parameters
+/// ----------
+/// model, table, state, origin, d, e1, e2, m0, sheet, iters
+///     As :func:`rig_solve_skin`.
+/// pixels : ndarray, int64, shape (N,)
+///     Each ray's flat grid index (row * width + col), strictly increasing.
+/// width : int
+///     The grid's width.
+///
+/// Returns
+/// -------
+/// (t (N,) float64, material (N, 2) float64, converged (N,) bool)
+#[pyfunction]
+#[pyo3(signature = (model, table, state, origin, d, e1, e2, m0, pixels, *, width, sheet, iters=14))]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn rig_solve_skin_lattice<'py>(
+    py: Python<'py>,
+    model: &Bound<'py, PyAny>,
+    table: &Bound<'py, PyAny>,
+    state: &Bound<'py, PyAny>,
+    origin: (f64, f64, f64),
+    d: &Bound<'py, PyAny>,
+    e1: &Bound<'py, PyAny>,
+    e2: &Bound<'py, PyAny>,
+    m0: &Bound<'py, PyAny>,
+    pixels: &Bound<'py, PyAny>,
+    width: usize,
+    sheet: u8,
+    iters: usize,
+) -> PyResult<(
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<bool>>,
+)> {
+    let (p, t, st) = model_views(model, table, state)?;
+    let d = arrays::array::<f64, numpy::Ix2>(d, "d", "(N, 3)")?;
+    let e1 = arrays::array::<f64, numpy::Ix2>(e1, "e1", "(N, 3)")?;
+    let e2 = arrays::array::<f64, numpy::Ix2>(e2, "e2", "(N, 3)")?;
+    let m0 = arrays::array::<f64, numpy::Ix2>(m0, "m0", "(N, 2)")?;
+    let px = arrays::array::<i64, numpy::Ix1>(pixels, "pixels", "(N,)")?;
+    let (pv, tv) = (p.as_array(), t.as_array());
+    let (dv, e1v, e2v, m0v, pxv) = (d.as_array(), e1.as_array(), e2.as_array(), m0.as_array(), px.as_array());
+    let (tt, mm, ok) = super::run(py, move || {
+        let packed = pv.to_vec();
+        let model = SkinModel::from_packed(&packed, tv)?;
+        let rays = Rays {
+            origin: [origin.0, origin.1, origin.2],
+            d: dv,
+            e1: e1v,
+            e2: e2v,
+        };
+        rig_kernels::solve_skin_lattice(&model, &st, &rays, m0v, sheet, iters, pxv, width)
+    })?;
+    Ok((
+        tt.into_pyarray(py),
+        mm.into_pyarray(py),
+        ok.into_pyarray(py),
+    ))
+}
+
+/// A window of a keyed noise field: pixel (r, c) of an (H, W) image gets the first draw
+/// of a counter-based generator keyed by (``key``, r * W + c), so any window of the field
+/// holds the same values as the whole field there, in any thread count.
+///
+/// Parameters
+/// ----------
+/// key : int
+///     0 .. 2**64 - 1.
+/// shape : tuple of 2 ints
+///     (H, W) of the whole field.
+/// window : tuple of 4 ints, optional
+///     (r0, r1, c0, c1); default the whole field.
+/// uniform : bool
+///     Uniform [0, 1) instead of standard normal.
+///
+/// Returns
+/// -------
+/// ndarray, float32, shape (r1 - r0, c1 - c0)
+#[pyfunction]
+#[pyo3(signature = (key, shape, *, window=None, uniform=false))]
+fn rig_noise<'py>(
+    py: Python<'py>,
+    key: u64,
+    shape: (usize, usize),
+    window: Option<(usize, usize, usize, usize)>,
+    uniform: bool,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let window = window.unwrap_or((0, shape.0, 0, shape.1));
+    let out = super::run(py, move || rig_kernels::noise_field(key, shape, window, uniform))?;
+    Ok(out.into_pyarray(py))
+}
+
+/// Bilinear texture lookup (``facesynth.rig.texture.sample``) in parallel.
+///
+/// Parameters
+/// ----------
+/// texture : ndarray, float32, shape (H, W, C)
+/// uv : ndarray, float64, shape (N, 2)
+///     ``(x / W, y / H)`` from the top-left corner.
+///
+/// Returns
+/// -------
+/// ndarray, float32, shape (N, C)
+#[pyfunction]
+fn rig_sample_texture<'py>(
+    py: Python<'py>,
+    texture: &Bound<'py, PyAny>,
+    uv: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let t = arrays::array::<f32, numpy::Ix3>(texture, "texture", "(H, W, C)")?;
+    let u = arrays::array::<f64, numpy::Ix2>(uv, "uv", "(N, 2)")?;
+    let (tv, uvv) = (t.as_array(), u.as_array());
+    let out = super::run(py, move || rig_kernels::sample_texture(tv, uvv))?;
+    Ok(out.into_pyarray(py))
+}
+
 /// Whether rig points are the nearest surface a camera sees (to ``tolerance`` mm).
 ///
 /// Parameters
@@ -209,18 +329,24 @@ fn rig_grid_faces<'py>(
 ///     Unit face normals of the true surface.
 /// face_albedo : ndarray, float32, shape (M,)
 ///     IR reflectance of each face.
-/// lid, local_range : ndarray, float32, shape (H, W)
-///     Grey opening of the depth (cavities) and its 3x3 range (discontinuities), mm.
-/// dropout : ndarray, bool, shape (H, W)
-/// correlated, white, outlier_draw, outlier_offset : ndarray, float32, shape (H, W)
-///     The noise fields (see ``crate::rig_kernels::StereoInputs``).
+/// lid, local_range, blobs, correlated : ndarray, float32, shape (h, w)
+///     Over the window at ``window`` (row, col), which must hold every pixel with a
+///     triangle: grey opening of the depth (cavities), its 3x3 range (discontinuities),
+///     mm; unit-variance correlated fields for the dropout blobs and the depth noise.
+/// window : tuple of 2 ints
+/// blob_threshold : float
+///     A dropout where ``blobs`` is above it.
+/// pixel_dropout : float
+///     Rate of single-pixel dropouts.
+/// key : int
+///     Key of the per-pixel draws (white depth noise, dropouts, outliers).
 /// depth_noise, outlier_rate : float
 ///
 /// Returns
 /// -------
 /// (vertices (N, 3) float32, confidence (N,) float32, pixel (N, 2) int32, measured (H, W) float32)
 #[pyfunction]
-#[pyo3(signature = (left, right, projector, depth, triangle, ray3, right_depth, projector_depth, normals, face_albedo, lid, local_range, dropout, correlated, white, outlier_draw, outlier_offset, *, depth_noise, outlier_rate))]
+#[pyo3(signature = (left, right, projector, depth, triangle, ray3, right_depth, projector_depth, normals, face_albedo, lid, local_range, blobs, correlated, *, window, blob_threshold, pixel_dropout, key, depth_noise, outlier_rate))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn rig_stereo_measure<'py>(
     py: Python<'py>,
@@ -236,11 +362,12 @@ fn rig_stereo_measure<'py>(
     face_albedo: &Bound<'py, PyAny>,
     lid: &Bound<'py, PyAny>,
     local_range: &Bound<'py, PyAny>,
-    dropout: &Bound<'py, PyAny>,
+    blobs: &Bound<'py, PyAny>,
     correlated: &Bound<'py, PyAny>,
-    white: &Bound<'py, PyAny>,
-    outlier_draw: &Bound<'py, PyAny>,
-    outlier_offset: &Bound<'py, PyAny>,
+    window: (usize, usize),
+    blob_threshold: f64,
+    pixel_dropout: f64,
+    key: u64,
     depth_noise: f64,
     outlier_rate: f64,
 ) -> PyResult<(
@@ -270,11 +397,8 @@ fn rig_stereo_measure<'py>(
     let fa = arrays::array::<f32, numpy::Ix1>(face_albedo, "face_albedo", "(M,)")?;
     let li = img(lid, "lid")?;
     let lr = img(local_range, "local_range")?;
-    let dr = arrays::array::<bool, numpy::Ix2>(dropout, "dropout", "(H, W)")?;
+    let bl = img(blobs, "blobs")?;
     let co = img(correlated, "correlated")?;
-    let wh = img(white, "white")?;
-    let od = img(outlier_draw, "outlier_draw")?;
-    let oo = img(outlier_offset, "outlier_offset")?;
     let (lv, rv, pv) = (
         l.as_array().to_vec(),
         r.as_array().to_vec(),
@@ -291,13 +415,14 @@ fn rig_stereo_measure<'py>(
         projector_depth: pd.as_array(),
         normals: nn.as_array(),
         face_albedo: fa.as_array(),
+        window,
         lid: li.as_array(),
         local_range: lr.as_array(),
-        dropout: dr.as_array(),
+        blobs: bl.as_array(),
         correlated: co.as_array(),
-        white: wh.as_array(),
-        outlier_draw: od.as_array(),
-        outlier_offset: oo.as_array(),
+        blob_threshold,
+        pixel_dropout,
+        key,
         depth_noise,
         outlier_rate,
     };
@@ -322,14 +447,15 @@ fn rig_stereo_measure<'py>(
 /// response : ndarray, float32, shape (H, W, 3)
 /// offset, backdrop : tuple of 3 floats
 /// shot_noise, read_noise : float
-/// noise : ndarray, float32, shape (H, W, 3)
+/// key : int
+///     Key of the sensor noise (three standard normal draws per pixel).
 /// lut : ndarray, uint8, shape (65536,)
 ///
 /// Returns
 /// -------
 /// ndarray, uint8, shape (H, W, 3)
 #[pyfunction]
-#[pyo3(signature = (albedo, triangle, rays, normals, response, noise, lut, *, offset, backdrop, shot_noise, read_noise))]
+#[pyo3(signature = (albedo, triangle, rays, normals, response, lut, *, offset, backdrop, shot_noise, read_noise, key))]
 #[allow(clippy::too_many_arguments)]
 fn rig_colour_image<'py>(
     py: Python<'py>,
@@ -338,19 +464,18 @@ fn rig_colour_image<'py>(
     rays: &Bound<'py, PyAny>,
     normals: &Bound<'py, PyAny>,
     response: &Bound<'py, PyAny>,
-    noise: &Bound<'py, PyAny>,
     lut: &Bound<'py, PyAny>,
     offset: (f32, f32, f32),
     backdrop: (f32, f32, f32),
     shot_noise: f32,
     read_noise: f32,
+    key: u64,
 ) -> PyResult<Bound<'py, numpy::PyArray3<u8>>> {
     let al = arrays::array::<f32, numpy::Ix3>(albedo, "albedo", "(H, W, 3)")?;
     let tri = arrays::array::<i32, numpy::Ix2>(triangle, "triangle", "(H, W)")?;
     let ry = arrays::array::<f32, numpy::Ix3>(rays, "rays", "(H, W, 3)")?;
     let nn = arrays::array::<f64, numpy::Ix2>(normals, "normals", "(M, 3)")?;
     let re = arrays::array::<f32, numpy::Ix3>(response, "response", "(H, W, 3)")?;
-    let no = arrays::array::<f32, numpy::Ix3>(noise, "noise", "(H, W, 3)")?;
     let lu = arrays::array::<u8, numpy::Ix1>(lut, "lut", "(65536,)")?;
     let inputs = rig_kernels::ColourInputs {
         albedo: al.as_array(),
@@ -362,7 +487,7 @@ fn rig_colour_image<'py>(
         backdrop: [backdrop.0, backdrop.1, backdrop.2],
         shot_noise,
         read_noise,
-        noise: no.as_array(),
+        key,
         lut: lu.as_array(),
     };
     let image = super::run(py, move || rig_kernels::colour_image(&inputs))?;
@@ -372,6 +497,9 @@ fn rig_colour_image<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(rig_skin_points, m)?)?;
     m.add_function(wrap_pyfunction!(rig_solve_skin, m)?)?;
+    m.add_function(wrap_pyfunction!(rig_solve_skin_lattice, m)?)?;
+    m.add_function(wrap_pyfunction!(rig_noise, m)?)?;
+    m.add_function(wrap_pyfunction!(rig_sample_texture, m)?)?;
     m.add_function(wrap_pyfunction!(rig_visible_from, m)?)?;
     m.add_function(wrap_pyfunction!(rig_grid_faces, m)?)?;
     m.add_function(wrap_pyfunction!(rig_stereo_measure, m)?)?;

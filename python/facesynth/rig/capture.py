@@ -35,7 +35,8 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Union
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -661,21 +662,57 @@ def _visible_from(cam: Camera, depth_image: F32, points_rig: F64, tolerance: flo
     return _core.rig_visible_from(_packed(cam), depth_image, np.ascontiguousarray(points_rig, dtype=np.float64), float(tolerance))
 
 
-def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> F32:
-    """Unit-variance Gaussian noise correlated over ``sigma`` pixels."""
+#: What seeds a unit's noise: a numpy Generator (keys drawn from it) or integers (the
+#: entropy of the keys, e.g. ``[seed, frame, unit]``).
+Noise = Union[np.random.Generator, int, Sequence[int]]
+
+
+def noise_keys(noise: Noise, tag: int, count: int) -> list[int]:
+    """``count`` 64-bit keys of the counter-based noise (:func:`facesynth._core.rig_noise`)
+    for one purpose (``tag``): drawn from a Generator, or hashed from integers by numpy's
+    SeedSequence, so (seed, frame, unit) give the same noise in any order."""
+    if isinstance(noise, np.random.Generator):
+        return [int(k) for k in noise.integers(0, 2**64, size=count, dtype=np.uint64)]
+    entropy = [int(noise)] if isinstance(noise, (int, np.integer)) else [int(v) for v in noise]
+    if any(v < 0 for v in entropy):
+        raise ValueError(f"noise: expected non-negative integers, got {entropy}")
+    return [int(k) for k in np.random.SeedSequence(entropy + [tag]).generate_state(count, np.uint64)]
+
+
+def _gaussian_kernel_norm(sigma: float) -> float:
+    """1 / std of white unit noise after ``cv2.GaussianBlur`` with ``sigma`` (float32)."""
     import cv2
 
-    white = rng.standard_normal(shape, dtype=np.float32)
+    k = cv2.getGaussianKernel(int(round(sigma * 8 + 1)) | 1, sigma, cv2.CV_64F).ravel()
+    return float(1.0 / (k @ k))
+
+
+def _smooth_noise(key: int, shape: tuple[int, int], window: tuple[int, int, int, int], sigma: float) -> F32:
+    """Exactly unit-variance Gaussian noise correlated over ``sigma`` pixels, over
+    ``window`` (r0, r1, c0, c1) of an image of ``shape``; the same there as the whole
+    image's field wherever the window's border lies 4 sigma or more away."""
+    import cv2
+
+    white = _core.rig_noise(key, shape, window=window)
     if sigma <= 0:
         return white
     smooth = cv2.GaussianBlur(white, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-    smooth *= np.float32(2.0 * math.sqrt(math.pi) * sigma)
+    smooth *= np.float32(_gaussian_kernel_norm(sigma))
     return smooth
 
 
-def measure_unit(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> RangeScan:
-    """The unit's IR stereo measurement of ``scene`` (see the module docstring)."""
+#: Pixels around the rendered ones that the neighbourhood filters (the 31 x 31 opening, the
+#: blurs) need for their values there to be those of the whole image.
+_MARGIN = 32
+
+
+def measure_unit(unit: Unit, scene: SceneMesh, noise: Noise) -> RangeScan:
+    """The unit's IR stereo measurement of ``scene`` (see the module docstring).
+
+    ``noise`` seeds the unit's faults (see :data:`Noise`).
+    """
     import cv2
+    from statistics import NormalDist
 
     left, right = unit.ir
     faults = unit.stereo_faults
@@ -688,24 +725,30 @@ def measure_unit(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> Rang
     depth = L["depth"]
     tri = L["triangle"]
     hit = tri >= 0
+    rows, cols = np.nonzero(hit.any(1))[0], np.nonzero(hit.any(0))[0]
+    if rows.size == 0:
+        rows, cols = np.zeros(1, np.intp), np.zeros(1, np.intp)
+    # The fields are made over the rendered pixels' bounding box plus a margin, and cut to
+    # the box: the same values as over the whole image, at a fraction of the cost.
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    R0, R1, C0, C1 = max(r0 - _MARGIN, 0), min(r1 + _MARGIN, H), max(c0 - _MARGIN, 0), min(c1 + _MARGIN, W)
+    inner = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
+    d = depth[R0:R1, C0:C1]
+    h = hit[R0:R1, C0:C1]
 
     # Cavities: how far a pixel lies behind the surface closing over it (mm).
-    far = np.where(hit, depth, np.float32(depth[hit].max() + 200.0 if hit.any() else 1e4))
+    far = np.where(h, d, np.float32(depth[hit].max() + 200.0 if hit.any() else 1e4))
     lid = cv2.morphologyEx(far, cv2.MORPH_OPEN, np.ones((31, 31), np.uint8))
     # Block matching fails across depth discontinuities: lose a pixel beside each jump.
     box = np.ones((3, 3), np.uint8)
     local_range = cv2.dilate(far, box) - cv2.erode(far, box)
-    # Random speckle dropouts: small blobs and single pixels.
-    blobs = _smooth_noise(rng, (H, W), 1.6)
-    thresh = float(np.quantile(blobs[::4, ::4], 1.0 - faults.dropout_rate * 0.7))
-    dropout = (blobs > thresh) | (rng.random((H, W), dtype=np.float32) < faults.dropout_rate * 0.3)
-    # Depth noise: correlated over a pixel or two as block matching gives, plus white noise;
-    # outliers 3-25 mm off either way.
-    correlated = _smooth_noise(rng, (H, W), 1.0)
-    white = rng.standard_normal((H, W), dtype=np.float32)
-    outlier_draw = rng.random((H, W), dtype=np.float32)
-    v_off = rng.random((H, W), dtype=np.float32)
-    outlier_offset = np.where(v_off < 0.5, -(3.0 + 44.0 * v_off), 3.0 + 44.0 * (v_off - 0.5)).astype(np.float32)
+    # Random speckle dropouts: small blobs (a unit field above its quantile) and single
+    # pixels; depth noise correlated over a pixel or two as block matching gives, plus
+    # white noise and outliers (drawn per pixel in the kernel).
+    k_blobs, k_corr, k_pixel = noise_keys(noise, 1, 3)
+    blobs = _smooth_noise(k_blobs, (H, W), (R0, R1, C0, C1), 1.6)
+    correlated = _smooth_noise(k_corr, (H, W), (R0, R1, C0, C1), 1.0)
+    threshold = NormalDist().inv_cdf(1.0 - faults.dropout_rate * 0.7)
     # Visibility from the right camera and the projector, speckle contrast, the view angle,
     # noise along the viewing ray and confidence, per pixel.
     vertices, confidence, pixel, measured = _core.rig_stereo_measure(
@@ -719,13 +762,14 @@ def measure_unit(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> Rang
         projector_depth,
         scene.face_normals(),
         scene.face_ir_albedo(),
-        lid,
-        local_range,
-        dropout,
-        correlated,
-        white,
-        outlier_draw,
-        outlier_offset,
+        np.ascontiguousarray(lid[inner]),
+        np.ascontiguousarray(local_range[inner]),
+        np.ascontiguousarray(blobs[inner]),
+        np.ascontiguousarray(correlated[inner]),
+        window=(r0, c0),
+        blob_threshold=float(threshold),
+        pixel_dropout=float(faults.dropout_rate * 0.3),
+        key=k_pixel,
         depth_noise=float(faults.depth_noise),
         outlier_rate=float(faults.outlier_rate),
     )
@@ -764,15 +808,15 @@ def srgb_to_linear(x: ArrayLike) -> F32:
 BACKDROP = np.array([0.09, 0.1, 0.12], dtype=np.float32)
 
 
-def colour_image(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> NDArray[np.uint8]:
-    """The unit's colour image of ``scene`` (H, W, 3) uint8 sRGB (RGB order)."""
+def colour_image(unit: Unit, scene: SceneMesh, noise: Noise) -> NDArray[np.uint8]:
+    """The unit's colour image of ``scene`` (H, W, 3) uint8 sRGB (RGB order); ``noise``
+    seeds its sensor noise (see :data:`Noise`)."""
     if scene.uv is None or scene.texture is None:
         raise ValueError("scene: the colour cameras need uv and texture")
     cam = unit.colour
     faults = unit.colour_faults
-    H, W = cam.size
     out = cam.render(scene.vertices, scene.faces, uv=scene.uv, texture=scene.texture, barycentric=False)
-    noise = rng.standard_normal((H, W, 3), dtype=np.float32)
+    (key,) = noise_keys(noise, 2, 1)
     # Uniform white light from all round the camera: at most a mild fall-off at grazing;
     # then the response, offset, shot and read noise and 8-bit sRGB, per pixel.
     return _core.rig_colour_image(  # type: ignore[no-any-return]
@@ -781,12 +825,12 @@ def colour_image(unit: Unit, scene: SceneMesh, rng: np.random.Generator) -> NDAr
         _unit_rays_rig(cam),
         scene.face_normals(),
         _response(cam, faults),
-        noise,
         _SRGB_LUT,
         offset=tuple(float(v) for v in faults.offset),
         backdrop=tuple(float(v) for v in BACKDROP),
         shot_noise=float(faults.shot_noise),
         read_noise=float(faults.read_noise),
+        key=key,
     )
 
 

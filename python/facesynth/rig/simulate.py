@@ -334,13 +334,13 @@ class FrameJob:
         folder = self.frames_dir / f"{i:06d}"
         folder.mkdir(exist_ok=True)
         for k, unit in enumerate(self.rig.units):
-            rng = np.random.default_rng([self.seed, i, k, 0xCA9])
+            noise = (self.seed, i, k, 0xCA9)
             with clock("stereo"):
-                scan = measure_unit(unit, scene, rng)
+                scan = measure_unit(unit, scene, noise)
             with clock("ply"):
                 write_ply(folder / f"unit{k}.ply", scan.vertices, scan.faces, scan.confidence)
             with clock("colour"):
-                image = colour_image(unit, scene, rng)
+                image = colour_image(unit, scene, noise)
             with clock("png"):
                 _write_png(folder / f"unit{k}.png", image)
         with clock("truth"):

@@ -332,7 +332,19 @@ def _inner_tiles(person: Person, rng: np.random.Generator, out: F32) -> None:
 
 
 def sample(texture: F32, uv: NDArray[np.float64]) -> F32:
-    """Bilinear texture lookup at ``uv`` (..., 2) (the :class:`RigMesh` convention)."""
+    """Bilinear texture lookup at ``uv`` (..., 2) (the :class:`RigMesh` convention) of an
+    (H, W, C) float32 texture, in Rust (:func:`sample_reference` is the same in numpy)."""
+    from .. import _core
+
+    tex = np.ascontiguousarray(texture, dtype=np.float32)
+    if tex.ndim != 3:
+        return sample_reference(tex, uv)
+    flat = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
+    return _core.rig_sample_texture(tex, flat).reshape(np.shape(uv)[:-1] + (tex.shape[2],))
+
+
+def sample_reference(texture: F32, uv: NDArray[np.float64]) -> F32:
+    """:func:`sample` in numpy."""
     h, w = texture.shape[:2]
     x = np.clip(uv[..., 0] * w - 0.5, 0.0, w - 1.000001)
     y = np.clip(uv[..., 1] * h - 0.5, 0.0, h - 1.000001)

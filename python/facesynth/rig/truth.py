@@ -85,6 +85,11 @@ class _RayCache:
             ue, ve, _ = person._cut_coords(lon, lat, which)
             mobile |= (np.abs(ue) < 30.0) & (np.abs(ve - 4.0) < 26.0)
         self.active = np.nonzero(mobile & self.ok_n)[0]
+        act = self.active
+        self.d_act, self.e1_act, self.e2_act = rays[act], e1[act], self.e2[act]
+        self.m_act = self.m_n[act]
+        # the solves' starts on each sheet: the neutral hits, moved to the sheet's side of a cut
+        self.start_act = (_onto_sheet(person, self.m_act, 0), _onto_sheet(person, self.m_act, 1))
         # pixels whose rays can meet the inner layers: through the mouth or an eye region
         lon_r, lat_r = _ref_angles(person, self.c[None, :] + 100.0 * rays)
         box = person.mouth_geometry["box"]
@@ -97,7 +102,8 @@ class _RayCache:
             ue, ve, _ = person._cut_coords(lon_r, lat_r, which)
             eye_px |= (np.abs(ue) < 30.0) & (np.abs(ve) < 26.0)
         self.eye_px = np.nonzero(eye_px)[0]
-        self.eye_t, self.eye_m = _eyeball_hits(person, self.c, rays[self.eye_px])
+        self.d_eye, self.d_mouth = rays[self.eye_px], rays[self.mouth_px]
+        self.eye_t, self.eye_m = _eyeball_hits(person, self.c, self.d_eye)
         self.static_tex: NDArray[np.float32] | None = None
         self.changed = np.zeros(0, np.intp)
 
@@ -178,6 +184,45 @@ def _solve_skin(
         np.ascontiguousarray(e1, dtype=np.float64),
         np.ascontiguousarray(e2, dtype=np.float64),
         np.ascontiguousarray(m0, dtype=np.float64),
+        sheet=int(sheet),
+        iters=int(iters),
+    )
+    return t, m, ok
+
+
+def _solve_skin_grid(
+    person: Person,
+    state: FrameState,
+    c: F64,
+    d: F64,
+    e1: F64,
+    e2: F64,
+    m0: F64,
+    sheet: int,
+    pixels: NDArray[np.intp],
+    width: int,
+    iters: int = 14,
+) -> tuple[F64, F64, NDArray[np.bool_]]:
+    """:func:`_solve_skin` for rays on the map's pixel grid (flat indices ``pixels``,
+    increasing), coarse to fine: every 4th row and column solved cold from ``m0``, the rest
+    warm from their solved neighbours (``facesynth._core.rig_solve_skin_lattice``). Still a
+    function of the state alone; it lands on the cold solve's points to the solve's
+    tolerance, with about a third of the warp evaluations."""
+    from .. import _core
+
+    if len(d) == 0:
+        return np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=bool)
+    t, m, ok = _core.rig_solve_skin_lattice(
+        person.packed_skin_cached(),
+        person.table[2],
+        skin_state(state),
+        (float(c[0]), float(c[1]), float(c[2])),
+        np.ascontiguousarray(d, dtype=np.float64),
+        np.ascontiguousarray(e1, dtype=np.float64),
+        np.ascontiguousarray(e2, dtype=np.float64),
+        np.ascontiguousarray(m0, dtype=np.float64),
+        np.ascontiguousarray(pixels, dtype=np.int64),
+        width=int(width),
         sheet=int(sheet),
         iters=int(iters),
     )
@@ -403,29 +448,35 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
     if act.size:
         best_t[act] = np.nan
         layer[act] = NO_LAYER
-        c, d, e1, e2 = rc.c, rc.d[act], rc.e1[act], rc.e2[act]
+        c, d, e1, e2, m_act = rc.c, rc.d_act, rc.e1_act, rc.e2_act, rc.m_act
         cand = []
         for s in (0, 1):
             if s == 0:
-                idx = np.arange(len(act))
-            else:
-                # the lower sheet matters only where the upper failed or near a cut
-                m_up, ok_up = cand[0][1], cand[0][2]
-                u, v, L = person._cut_coords(m_up[:, 0], m_up[:, 1], "mouth")
-                near = (np.abs(u) < L + 10.0) & (np.abs(v) < 30.0)
-                for which in ("eye_left", "eye_right"):
-                    ue, ve, Le = person._cut_coords(m_up[:, 0], m_up[:, 1], which)
-                    near |= (np.abs(ue) < Le + 6.0) & (np.abs(ve) < 16.0)
-                idx = np.nonzero(near | ~ok_up)[0]
-            # start from the neutral hit: the result is a function of the state alone
-            m0 = _onto_sheet(person, rc.m_n[act][idx], s)
-            t, m, ok = _solve_skin(person, state, c, d[idx], e1[idx], e2[idx], m0, s)
-            ok &= person.sheet_valid(m[:, 0], m[:, 1], np.full(len(m), s))
+                # start from the neutral hit: the result is a function of the state alone
+                t, m, ok = _solve_skin_grid(person, state, c, d, e1, e2, rc.start_act[0], s, act, rc.shape[1])
+                ok &= person.sheet_valid(m[:, 0], m[:, 1], np.zeros(len(m), np.uint8))
+                bad = ~np.isfinite(m[:, 0])
+                if bad.any():
+                    m[bad] = m_act[bad]
+                cand.append((t, m, ok))
+                continue
+            # the lower sheet matters only where the upper failed or near a cut
+            m_up, ok_up = cand[0][1], cand[0][2]
+            u, v, L = person._cut_coords(m_up[:, 0], m_up[:, 1], "mouth")
+            near = (np.abs(u) < L + 10.0) & (np.abs(v) < 30.0)
+            for which in ("eye_left", "eye_right"):
+                ue, ve, Le = person._cut_coords(m_up[:, 0], m_up[:, 1], which)
+                near |= (np.abs(ue) < Le + 6.0) & (np.abs(ve) < 16.0)
+            idx = np.nonzero(near | ~ok_up)[0]
+            m0 = rc.start_act[1][idx]
+            t, m, ok = _solve_skin_grid(person, state, c, d[idx], e1[idx], e2[idx], m0, s, act[idx], rc.shape[1])
+            ok &= person.sheet_valid(m[:, 0], m[:, 1], np.ones(len(m), np.uint8))
             full_t = np.full(len(act), np.nan)
-            full_m = np.full((len(act), 2), np.nan)
+            full_m = m_act.copy()
             full_ok = np.zeros(len(act), dtype=bool)
-            full_t[idx], full_m[idx], full_ok[idx] = t, m, ok
-            full_m[~np.isfinite(full_m[:, 0])] = rc.m_n[act][~np.isfinite(full_m[:, 0])]
+            full_t[idx], full_ok[idx] = t, ok
+            good = np.isfinite(m[:, 0])
+            full_m[idx[good]] = m[good]
             cand.append((full_t, full_m, full_ok))
         bt = np.full(len(act), np.nan)
         bm = np.full((len(act), 2), np.nan)
@@ -444,7 +495,7 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
     if ep.size:
         t, eye_m = rc.eye_t, rc.eye_m
         if state.gaze != (0.0, 0.0):
-            t, eye_m = _eyeball_hits(person, rc.c, rc.d[ep], state.gaze_rotation())
+            t, eye_m = _eyeball_hits(person, rc.c, rc.d_eye, state.gaze_rotation())
         better = np.isfinite(t) & ~(best_t[ep] >= t)
         sel = ep[better]
         best_t[sel] = t[better]
@@ -452,7 +503,7 @@ def truth_maps(person: Person, state: FrameState, ellipsoid: Ellipsoid, shape: t
         layer[sel] = EYEBALL
     mp = rc.mouth_px
     if mp.size:
-        for lay, t, m in _inner_hits(person, state, rc.c, rc.d[mp]):
+        for lay, t, m in _inner_hits(person, state, rc.c, rc.d_mouth):
             better = np.isfinite(t) & ~(best_t[mp] >= t)
             sel = mp[better]
             best_t[sel] = t[better]
