@@ -100,6 +100,43 @@ def main() -> None:
     est = cpu_frame * total_frames / 2 + once_cpu
     print(f"\nextrapolated to {total_frames} frames on 2 cores (frame CPU / 2 + once): "
           f"**{est:.0f} s** (target 60 s, ratio {est / 60:.2f})")
+    kernels_side_by_side(person, perf, ellipsoid)
+
+
+def kernels_side_by_side(person, perf, ellipsoid) -> None:  # type: ignore[no-untyped-def]
+    """The rig's kernels against what they replaced, one thread, best of 3 (CPU ms)."""
+    from facesynth import _core
+    from facesynth.rig import truth as T
+    from facesynth.rig.texture import sample, sample_reference
+
+    def cpu(f) -> float:  # type: ignore[no-untyped-def]
+        best = float("inf")
+        for _ in range(3):
+            c = time.process_time()
+            f()
+            best = min(best, time.process_time() - c)
+        return 1000 * best
+
+    rows = []
+    rng = np.random.default_rng(0)
+    rows.append(("noise: 576x720x3 normals", cpu(lambda: _core.rig_noise(1, (576, 720 * 3))),
+                 "numpy default_rng().standard_normal(float32)",
+                 cpu(lambda: rng.standard_normal((576, 720, 3), dtype=np.float32))))
+    s = perf.state(60)
+    T.truth_maps(person, s, ellipsoid, (512, 512))
+    rc = T._cache(person, ellipsoid, (512, 512))
+    rows.append((f"truth skin solve, {rc.active.size} rays (lattice)",
+                 cpu(lambda: T._solve_skin_grid(person, s, rc.c, rc.d_act, rc.e1_act, rc.e2_act, rc.start_act[0], 0,
+                                                rc.active, 512)),
+                 "every ray cold from its neutral hit",
+                 cpu(lambda: T._solve_skin(person, s, rc.c, rc.d_act, rc.e1_act, rc.e2_act, rc.start_act[0], 0))))
+    uv = rng.random((150_000, 2))
+    rows.append(("texture lookup, 150k points", cpu(lambda: sample(person.texture, uv)), "numpy bilinear",
+                 cpu(lambda: sample_reference(person.texture, uv))))
+    print("\n| kernel | cpu ms | reference | cpu ms | ratio |")
+    print("|---|---|---|---|---|")
+    for name, ours, ref_name, ref in rows:
+        print(f"| {name} | {ours:.1f} | {ref_name} | {ref:.1f} | {ref / ours:.1f}x |")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ pub const STATE_LEN: usize = 10;
 pub struct SkinModel<'a> {
     abc: [f64; 3],
     k_lon: f64,
+    /// sinh(k_lon) / pi, hoisted out of [`SkinModel::r0`].
+    sinh_k_pi: f64,
     k_lat: f64,
     lat_c: f64,
     lat_a: f64,
@@ -129,6 +131,7 @@ impl<'a> SkinModel<'a> {
         Ok(Self {
             abc: [p[0], p[1], p[2]],
             k_lon: p[3],
+            sinh_k_pi: p[3].sinh() / PI,
             k_lat: p[4],
             lat_c: p[5],
             lat_a: p[6],
@@ -150,7 +153,7 @@ impl<'a> SkinModel<'a> {
     fn r0(&self, lon: f64, lat: f64) -> f64 {
         let (n_lat, n_lon) = self.table.dim();
         let k = self.k_lon;
-        let mut fx = ((lon * (k.sinh() / PI)).asinh() / k + 1.0) * (0.5 * (n_lon as f64 - 1.0));
+        let mut fx = ((lon * self.sinh_k_pi).asinh() / k + 1.0) * (0.5 * (n_lon as f64 - 1.0));
         let s = ((lat - self.lat_c) / self.lat_a).asinh() / self.k_lat;
         let mut fy = (s - self.s0) * ((n_lat as f64 - 1.0) / (self.s1 - self.s0));
         fx = fx.clamp(0.0, n_lon as f64 - 1.000001);
@@ -373,7 +376,7 @@ fn solve_one(
     for it in 0..iters {
         let (r1, r2, rel) = residual(m);
         rel_last = rel;
-        let res = r1.hypot(r2);
+        let res = (r1 * r1 + r2 * r2).sqrt();
         let conv = res < 1e-4;
         let mut hopeless = it >= 5 && res > 2.0;
         if it >= 4 {
@@ -401,7 +404,7 @@ fn solve_one(
         }
         let dl = -(j22 * r1 - j12 * r2) / det;
         let db = -(-j21 * r1 + j11 * r2) / det;
-        let scale = (0.08 / dl.hypot(db).max(1e-15)).min(1.0);
+        let scale = (0.08 / (dl * dl + db * db).sqrt().max(1e-15)).min(1.0);
         m[0] += dl * scale;
         m[1] += db * scale;
     }
@@ -676,41 +679,63 @@ pub fn visible_from(
 /// row-major block order, then all second ones (as `facesynth.rig.capture.grid_faces`).
 pub fn grid_faces(depth: ArrayView2<'_, f32>, max_jump: f32) -> Array2<i32> {
     let (h, w) = depth.dim();
-    let mut index = vec![-1i64; h * w];
-    let mut next = 0i64;
-    for (i, v) in depth.iter().enumerate() {
-        if v.is_finite() {
-            index[i] = next;
-            next += 1;
-        }
+    if h < 2 || w < 2 {
+        return Array2::zeros((0, 3));
     }
+    let depth = depth.as_standard_layout();
+    let z = depth.as_slice().expect("standard layout");
+    // vertex numbers: the valid pixels in row-major order
+    let counts: Vec<i64> = z
+        .par_chunks(w)
+        .map(|row| row.iter().filter(|v| v.is_finite()).count() as i64)
+        .collect();
+    let mut starts = vec![0i64; h];
+    for r in 1..h {
+        starts[r] = starts[r - 1] + counts[r - 1];
+    }
+    let mut index = vec![-1i64; h * w];
+    index.par_chunks_mut(w).enumerate().for_each(|(r, out)| {
+        let mut next = starts[r];
+        for (o, v) in out.iter_mut().zip(&z[r * w..(r + 1) * w]) {
+            if v.is_finite() {
+                *o = next;
+                next += 1;
+            }
+        }
+    });
     let span_ok = |zs: [f32; 3]| {
         let hi = zs[0].max(zs[1]).max(zs[2]);
         let lo = zs[0].min(zs[1]).min(zs[2]);
         hi - lo <= max_jump
     };
-    let mut first = Vec::new();
-    let mut second = Vec::new();
-    for y in 0..h.saturating_sub(1) {
-        for x in 0..w.saturating_sub(1) {
-            let (ia, ib, ic, id) = (
-                y * w + x,
-                y * w + x + 1,
-                (y + 1) * w + x,
-                (y + 1) * w + x + 1,
-            );
-            let (a, b, c, d) = (index[ia], index[ib], index[ic], index[id]);
-            let z = |i: usize| depth[[i / w, i % w]];
-            if a >= 0 && b >= 0 && c >= 0 && span_ok([z(ia), z(ic), z(ib)]) {
-                first.push([a as i32, c as i32, b as i32]);
+    type Tris = Vec<[i32; 3]>;
+    let rows: Vec<(Tris, Tris)> = (0..h - 1)
+        .into_par_iter()
+        .map(|y| {
+            let (mut first, mut second) = (Vec::new(), Vec::new());
+            for x in 0..w - 1 {
+                let (ia, ib, ic, id) = (y * w + x, y * w + x + 1, (y + 1) * w + x, (y + 1) * w + x + 1);
+                let (a, b, c, d) = (index[ia], index[ib], index[ic], index[id]);
+                if a >= 0 && b >= 0 && c >= 0 && span_ok([z[ia], z[ic], z[ib]]) {
+                    first.push([a as i32, c as i32, b as i32]);
+                }
+                if b >= 0 && c >= 0 && d >= 0 && span_ok([z[ib], z[ic], z[id]]) {
+                    second.push([b as i32, c as i32, d as i32]);
+                }
             }
-            if b >= 0 && c >= 0 && d >= 0 && span_ok([z(ib), z(ic), z(id)]) {
-                second.push([b as i32, c as i32, d as i32]);
-            }
-        }
-    }
-    first.extend(second);
-    Array2::from_shape_fn((first.len(), 3), |(i, k)| first[i][k])
+            (first, second)
+        })
+        .collect();
+    // every row's first triangles, then every row's second ones
+    let flat: Vec<i32> = rows
+        .iter()
+        .flat_map(|r| r.0.iter())
+        .chain(rows.iter().flat_map(|r| r.1.iter()))
+        .flatten()
+        .copied()
+        .collect();
+    let n = flat.len() / 3;
+    Array2::from_shape_vec((n, 3), flat).expect("three indices per triangle")
 }
 
 /// A camera for the per-pixel kernels: K (9), dist (8), R (9), t (3), OpenCV's convention.
@@ -1182,23 +1207,23 @@ pub fn stereo_measure(inp: &StereoInputs<'_>) -> Result<StereoScan> {
         })
         .collect();
     let total: usize = rows.iter().map(Vec::len).sum();
-    let mut vertices = Array2::<f32>::zeros((total, 3));
-    let mut confidence = Array1::<f32>::zeros(total);
-    let mut pixel = Array2::<i32>::zeros((total, 2));
-    let mut measured = Array2::<f32>::from_elem((h, w), f32::NAN);
-    let mut k = 0;
+    let mut vertices = Vec::with_capacity(total * 3);
+    let mut confidence = Vec::with_capacity(total);
+    let mut pixel = Vec::with_capacity(total * 2);
+    let mut measured = vec![f32::NAN; h * w];
     for (r, row) in rows.iter().enumerate() {
         for &(c, x, depth, conf) in row {
-            vertices[[k, 0]] = x[0];
-            vertices[[k, 1]] = x[1];
-            vertices[[k, 2]] = x[2];
-            confidence[k] = conf;
-            pixel[[k, 0]] = r as i32;
-            pixel[[k, 1]] = c as i32;
-            measured[[r, c]] = depth;
-            k += 1;
+            vertices.extend_from_slice(&x);
+            confidence.push(conf);
+            pixel.extend_from_slice(&[r as i32, c as i32]);
+            measured[r * w + c] = depth;
         }
     }
+    let shape_err = |e: ndarray::ShapeError| Error::invalid("scan", e.to_string());
+    let vertices = Array2::from_shape_vec((total, 3), vertices).map_err(shape_err)?;
+    let confidence = Array1::from_vec(confidence);
+    let pixel = Array2::from_shape_vec((total, 2), pixel).map_err(shape_err)?;
+    let measured = Array2::from_shape_vec((h, w), measured).map_err(shape_err)?;
     Ok(StereoScan {
         vertices,
         confidence,

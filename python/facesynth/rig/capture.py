@@ -23,6 +23,10 @@ then applies its own gain, offset and white balance per channel, vignetting, sho
 noise, and 8-bit sRGB quantisation; its lens distortion comes from the renderer, which
 inverts OpenCV's model exactly per pixel.
 
+All the noise is counter-based (:func:`facesynth._core.rig_noise`): each pixel's draws are
+a function of the keys (from seed, frame and unit) and the pixel alone, drawn inside the Rust
+kernels, so any frame can be made in any order, in any number of threads.
+
 Only the calibration goes into ``rig.json``; the faults (gains, noise levels) are the rig's
 secret and go into the capture's ``truth/rig_faults.json``.
 """
