@@ -346,7 +346,8 @@ struct Solved {
 ///
 /// Cold (`warm` None): the Jacobian (finite differences) is refreshed on the first two
 /// steps and every third one after. Warm (`warm` the Jacobian predicted from solved
-/// neighbours): chord steps with it for two steps, refreshed on every step after.
+/// neighbours): chord steps with it for four steps (its error shrinks the residual by a
+/// few hundredths a step), refreshed on every step after.
 #[allow(clippy::too_many_arguments)]
 fn solve_one(
     model: &SkinModel<'_>,
@@ -390,7 +391,7 @@ fn solve_one(
         }
         let refresh = match warm {
             None => it < 2 || it % 3 == 0,
-            Some(_) => it >= 2,
+            Some(_) => it >= 4,
         };
         if refresh {
             let (a1, a2, _) = residual([m[0] + h, m[1]]);
@@ -489,7 +490,7 @@ pub fn solve_skin(
 }
 
 /// Steps a warm start may take before the ray is solved cold instead.
-const WARM_ITERS: usize = 6;
+const WARM_ITERS: usize = 8;
 /// Neighbours whose t differ by more than this (mm) straddle an edge: no warm start.
 const WARM_T_SPREAD: f64 = 3.0;
 
@@ -586,7 +587,7 @@ pub fn solve_skin_lattice(
                     return cold(i);
                 }
                 let (r, c) = (px[i] / wi, px[i] % wi);
-                let mut count = 0.0;
+                let (mut count, mut with_jac) = (0.0, 0.0);
                 let (mut dm, mut jac) = ([0.0f64; 2], [0.0f64; 4]);
                 let (mut t_lo, mut t_hi) = (f64::INFINITY, f64::NEG_INFINITY);
                 for dr in [-s, 0, s] {
@@ -603,8 +604,12 @@ pub fn solve_skin_lattice(
                         let start = mm0(j);
                         dm[0] += nb.m[0] - start[0];
                         dm[1] += nb.m[1] - start[1];
-                        for (a, b) in jac.iter_mut().zip(nb.jac) {
-                            *a += b;
+                        // a ray that started on the ray never computed its Jacobian
+                        if nb.jac != [0.0; 4] {
+                            for (a, b) in jac.iter_mut().zip(nb.jac) {
+                                *a += b;
+                            }
+                            with_jac += 1.0;
                         }
                         t_lo = t_lo.min(nb.t);
                         t_hi = t_hi.max(nb.t);
@@ -626,7 +631,7 @@ pub fn solve_skin_lattice(
                     start,
                     sheet,
                     WARM_ITERS.min(iters),
-                    Some(jac.map(|v| v / count)),
+                    (with_jac > 0.0).then(|| jac.map(|v| v / with_jac)),
                 );
                 if warm.converged && warm.ok {
                     warm
