@@ -7,7 +7,7 @@
 //! A map has data at a pixel where its D is finite and its confidence W is above 0. Where
 //! no map has data, D is NaN and W is 0.
 
-use ndarray::{s, Array2, ArrayView3, ArrayViewMut2, Axis};
+use ndarray::{Array2, ArrayView3, ArrayViewMut2, Axis};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -42,46 +42,62 @@ pub fn fuse_into(
     if d_out.dim() != (h, w) || w_out.dim() != (h, w) {
         return Err(Error::invalid("out", format!("outputs must be {:?}", (h, w))));
     }
-    if let Some(v) = confidences.iter().find(|v| !(v.is_nan() || (0.0..=1.0).contains(*v))) {
+    // Contiguous copies only if the caller's arrays are not (they are from Python).
+    let (d_std, c_std) = (displacements.as_standard_layout(), confidences.as_standard_layout());
+    let (ds, cs) = (d_std.as_slice().expect("standard layout"), c_std.as_slice().expect("standard layout"));
+    let bad = |v: &f32| !(v.is_nan() || (0.0..=1.0).contains(v));
+    if cs.par_chunks(1 << 16).any(|chunk| chunk.iter().any(bad)) {
+        let v = cs.iter().find(|v| bad(v)).expect("found in parallel");
         return Err(Error::invalid("confidences", format!("must lie in [0, 1] (or NaN for no data), found {v}")));
     }
+    let plane = h * w;
     // Row by row, the maps accumulated one after the other: each pixel's sums are formed in
     // map order whatever the threads.
+    let fuse_row = |y: usize, d_row: &mut [f32], w_row: &mut [f32], acc: &mut Vec<(f64, f64, f32)>| {
+        acc.clear();
+        acc.resize(w, (0.0, 0.0, 0.0));
+        for map in 0..k {
+            let at = map * plane + y * w;
+            for ((a, &dv), &cv) in acc.iter_mut().zip(&ds[at..at + w]).zip(&cs[at..at + w]) {
+                if dv.is_finite() && cv > 0.0 {
+                    a.0 += cv as f64;
+                    a.1 += cv as f64 * dv as f64;
+                    a.2 = a.2.max(cv);
+                }
+            }
+        }
+        for ((d, c), &(weight, sum, best)) in d_row.iter_mut().zip(w_row.iter_mut()).zip(acc.iter()) {
+            if weight > 0.0 {
+                *d = (sum / weight) as f32;
+                *c = match combine {
+                    Combine::Max => best,
+                    Combine::Sum => weight.min(1.0) as f32,
+                };
+            } else {
+                *d = f32::NAN;
+                *c = 0.0;
+            }
+        }
+    };
     let (mut d_out, mut w_out) = (d_out, w_out);
-    d_out.axis_iter_mut(Axis(0)).into_par_iter().zip(w_out.axis_iter_mut(Axis(0))).enumerate().for_each_init(
-        || (Vec::<f64>::new(), Vec::<f64>::new(), Vec::<f32>::new()),
-        |(weight, sum, best), (y, (mut d_row, mut w_row))| {
-            weight.clear();
-            weight.resize(w, 0.0);
-            sum.clear();
-            sum.resize(w, 0.0);
-            best.clear();
-            best.resize(w, 0.0);
-            for map in 0..k {
-                let (ds, cs) = (displacements.slice(s![map, y, ..]), confidences.slice(s![map, y, ..]));
-                for x in 0..w {
-                    let (dv, cv) = (ds[x], cs[x]);
-                    if dv.is_finite() && cv > 0.0 {
-                        weight[x] += cv as f64;
-                        sum[x] += cv as f64 * dv as f64;
-                        best[x] = best[x].max(cv);
-                    }
-                }
-            }
-            for x in 0..w {
-                if weight[x] > 0.0 {
-                    d_row[x] = (sum[x] / weight[x]) as f32;
-                    w_row[x] = match combine {
-                        Combine::Max => best[x],
-                        Combine::Sum => weight[x].min(1.0) as f32,
-                    };
-                } else {
-                    d_row[x] = f32::NAN;
-                    w_row[x] = 0.0;
-                }
-            }
-        },
-    );
+    match (d_out.as_slice_mut(), w_out.as_slice_mut()) {
+        (Some(d_flat), Some(w_flat)) => {
+            d_flat.par_chunks_mut(w.max(1)).zip(w_flat.par_chunks_mut(w.max(1))).enumerate().for_each_init(
+                Vec::new,
+                |acc, (y, (d_row, w_row))| fuse_row(y, d_row, w_row, acc),
+            );
+        }
+        _ => {
+            d_out.axis_iter_mut(Axis(0)).into_par_iter().zip(w_out.axis_iter_mut(Axis(0))).enumerate().for_each_init(
+                || (Vec::new(), vec![0.0f32; w], vec![0.0f32; w]),
+                |(acc, dr, wr), (y, (mut d_row, mut w_row))| {
+                    fuse_row(y, dr, wr, acc);
+                    d_row.iter_mut().zip(dr.iter()).for_each(|(o, v)| *o = *v);
+                    w_row.iter_mut().zip(wr.iter()).for_each(|(o, v)| *o = *v);
+                },
+            );
+        }
+    }
     Ok(())
 }
 

@@ -328,9 +328,10 @@ impl Window {
         if !(umin <= cwf && umax >= 0.0 && vmin <= chf && vmax >= 0.0) {
             return None;
         }
-        let x0 = umin.max(0.0).floor() as usize;
+        // A sampled point's top-left neighbour is at most (cw - 2, ch - 2).
+        let x0 = (umin.max(0.0).floor() as usize).min(cw - 2);
         let x1 = (umax.min(cwf).ceil() as usize + 1).min(cw - 1);
-        let y0 = vmin.max(0.0).floor() as usize;
+        let y0 = (vmin.max(0.0).floor() as usize).min(ch - 2);
         let y1 = (vmax.min(chf).ceil() as usize + 1).min(ch - 1);
         Some(Window { x0, y0, width: x1 - x0 + 1, height: y1 - y0 + 1 })
     }
@@ -588,11 +589,10 @@ fn distance_transform(mask: &[bool], h: usize, w: usize) -> Vec<f32> {
 /// A box of a map: first row, first column, rows, columns.
 type Crop = (usize, usize, usize, usize);
 
-/// The distance transform of the `true` pixels of an (h, w) mask (as [`distance_to_false`])
-/// computed only over the bounding box of those pixels grown by one: pixels outside it
-/// are `false`, so no nearest `false` pixel lies further out than its border. Returns the
-/// box (y0, x0, rows, cols) and the distances within it, or `None` if nothing is `true`.
-fn cropped_distance(mask: &[bool], h: usize, w: usize) -> Option<(Crop, Vec<f32>)> {
+/// The bounding box of the `true` pixels of an (h, w) mask grown by one pixel (within the
+/// map), or `None` if nothing is `true`. Pixels outside it are `false`, so no nearest
+/// `false` pixel of a pixel inside lies further out than its border.
+fn true_box(mask: &[bool], h: usize, w: usize) -> Option<Crop> {
     let rows: Vec<Option<(usize, usize)>> = mask
         .par_chunks(w.max(1))
         .map(|row| {
@@ -607,12 +607,76 @@ fn cropped_distance(mask: &[bool], h: usize, w: usize) -> Option<(Crop, Vec<f32>
     let x1 = rows.iter().flatten().map(|r| r.1).max()?;
     let (y0, x0) = (y0.saturating_sub(1), x0.saturating_sub(1));
     let (y1, x1) = ((y1 + 1).min(h - 1), (x1 + 1).min(w - 1));
-    let (bh, bw) = (y1 - y0 + 1, x1 - x0 + 1);
-    let mut crop = vec![false; bh * bw];
-    crop.par_chunks_mut(bw).enumerate().for_each(|(r, row)| {
-        row.copy_from_slice(&mask[(y0 + r) * w + x0..(y0 + r) * w + x0 + bw]);
+    Some((y0, x0, y1 - y0 + 1, x1 - x0 + 1))
+}
+
+/// Rows per parallel task of [`capped_distance2`].
+const CAPPED_ROWS: usize = 32;
+
+/// The squared Euclidean distance from each pixel of the box `crop` of an (h, w) mask to
+/// the nearest `false` pixel, exact where it is below `cap^2` and `cap^2` otherwise
+/// (outside the map counts as `true`). Row-major over the box.
+///
+/// Truncated, the exact transform needs only the pixels within `cap` of each: a column's
+/// distance to its nearest `false` pixel is counted down each way and capped at `cap`;
+/// then each pixel takes the least of `dx^2 + g(x + dx)^2` over `|dx| <= cap`. Where the
+/// true distance d is below `cap` both steps find it (its nearest `false` pixel lies within
+/// `cap` along each axis); elsewhere every term is at least `cap^2`. In f32, exact: the
+/// values are integers far below 2^24. All of it runs along rows, which vectorises.
+fn capped_distance2(mask: &[bool], w: usize, crop: Crop, cap: usize) -> Vec<f32> {
+    let (y0, x0, bh, bw) = crop;
+    let capf = cap as f32;
+    let cap2 = capf * capf;
+    let at = |y: usize| &mask[(y0 + y) * w + x0..(y0 + y) * w + x0 + bw];
+    // Vertical distances (capped), then squared, padded by `cap` columns of `cap^2` on
+    // each side for the horizontal step.
+    let stride = bw + 2 * cap;
+    let mut g2 = vec![cap2; bh * stride];
+    g2.par_chunks_mut(CAPPED_ROWS * stride).enumerate().for_each(|(block, out)| {
+        let first = block * CAPPED_ROWS;
+        let rows = out.len() / stride;
+        let mut count = vec![capf; bw];
+        let step = |count: &mut [f32], m: &[bool]| {
+            for (c, &m) in count.iter_mut().zip(m) {
+                let next = *c + 1.0;
+                // Branch-free, so that it vectorises: 0 on a `false` pixel.
+                *c = if next < capf { next } else { capf } * (m as u8 as f32);
+            }
+        };
+        // Downwards: started `cap` rows above the block, where the count is exact (to the cap).
+        for y in first.saturating_sub(cap)..first + rows {
+            step(&mut count, at(y));
+            if y >= first {
+                out[(y - first) * stride + cap..(y - first) * stride + cap + bw].copy_from_slice(&count);
+            }
+        }
+        count.fill(capf);
+        for y in (first..(first + rows + cap).min(bh)).rev() {
+            step(&mut count, at(y));
+            if y < first + rows {
+                let o = &mut out[(y - first) * stride + cap..(y - first) * stride + cap + bw];
+                for (o, &c) in o.iter_mut().zip(&count) {
+                    let c2 = c * c;
+                    let d2 = *o * *o;
+                    *o = if c2 < d2 { c2 } else { d2 };
+                }
+            }
+        }
     });
-    Some(((y0, x0, bh, bw), distance_transform(&crop, bh, bw)))
+    let mut out = vec![0.0f32; bh * bw];
+    out.par_chunks_mut(bw).zip(g2.par_chunks(stride)).with_min_len(8).for_each(|(row, g)| {
+        row.copy_from_slice(&g[cap..cap + bw]);
+        for dx in 1..=cap {
+            let dx2 = (dx * dx) as f32;
+            let (left, right) = (&g[cap - dx..cap - dx + bw], &g[cap + dx..cap + dx + bw]);
+            for ((o, &l), &r) in row.iter_mut().zip(left).zip(right) {
+                let (l, r) = (l + dx2, r + dx2);
+                let m = if l < r { l } else { r };
+                *o = if m < *o { m } else { *o };
+            }
+        }
+    });
+    out
 }
 
 fn smoothstep(t: f64) -> f64 {
@@ -795,12 +859,10 @@ fn sample_camera(
     let tol = settings.depth_tolerance as f32;
     let (kx, ky) = (camera.k[0][2] as f32, camera.k[1][2] as f32);
     let inv_diag2 = 1.0 / ((cw as f32 / 2.0).powi(2) + (ch as f32 / 2.0).powi(2));
-    let depth_at = |u: usize, v: usize| -> f32 {
-        match (u.checked_sub(window.x0), v.checked_sub(window.y0)) {
-            (Some(x), Some(y)) if x < window.width && y < window.height => zbuf[y * window.width + x],
-            _ => f32::INFINITY,
-        }
-    };
+    // The window holds every projected point with its bilinear neighbours (see
+    // `Window::of`), so a sampled point's four depths are inside it.
+    let ww = window.width;
+    let depth_at = |u: usize, v: usize| -> f32 { zbuf[(v - window.y0) * ww + (u - window.x0)] };
     texture
         .par_chunks_mut(w * 3)
         .zip(weight.par_chunks_mut(w))
@@ -813,7 +875,9 @@ fn sample_camera(
                 }
                 let u0 = (u as usize).min(cw - 2);
                 let v0 = (v as usize).min(ch - 2);
-                let nearest = depth_at(u0, v0).min(depth_at(u0 + 1, v0)).min(depth_at(u0, v0 + 1)).min(depth_at(u0 + 1, v0 + 1));
+                let (top_left, bottom_left) = (depth_at(u0, v0), depth_at(u0, v0 + 1));
+                let (top_right, bottom_right) = (zbuf[(v0 - window.y0) * ww + u0 + 1 - window.x0], zbuf[(v0 + 1 - window.y0) * ww + u0 + 1 - window.x0]);
+                let nearest = top_left.min(top_right).min(bottom_left).min(bottom_right);
                 if !(nearest.is_finite() && z <= nearest + tol) {
                     continue;
                 }
@@ -832,13 +896,20 @@ fn sample_camera(
         });
     if settings.edge_ramp > 0.0 {
         let covered: Vec<bool> = weight.par_iter().map(|&a| a > 0.0).collect();
-        if let Some(((y0, x0, bh, bw), edge)) = cropped_distance(&covered, h, w) {
+        if let Some(crop) = true_box(&covered, h, w) {
+            let (y0, x0, bh, bw) = crop;
             let ramp = settings.edge_ramp;
-            weight[y0 * w..(y0 + bh) * w].par_chunks_mut(w).zip(edge.par_chunks(bw)).for_each(|(row, erow)| {
-                for (wt, &e) in row[x0..x0 + bw].iter_mut().zip(erow) {
-                    if *wt > 0.0 {
+            // The smoothstep reaches 1 at a distance of ramp + 0.5: beyond it (the cap and
+            // more) the weight is left as it is.
+            // No distance within the box reaches bh + bw.
+            let cap = ((ramp + 0.5).ceil() as usize).min(bh + bw);
+            let edge2 = capped_distance2(&covered, w, crop, cap);
+            let full = (cap * cap) as f32;
+            weight[y0 * w..(y0 + bh) * w].par_chunks_mut(w).zip(edge2.par_chunks(bw)).for_each(|(row, erow)| {
+                for (wt, &e2) in row[x0..x0 + bw].iter_mut().zip(erow) {
+                    if *wt > 0.0 && e2 < full {
                         // A covered pixel is at least 1 from the edge; the ramp starts at 0.5.
-                        *wt *= smoothstep((e as f64 - 0.5) / ramp) as f32;
+                        *wt *= smoothstep((e2.sqrt() as f64 - 0.5) / ramp) as f32;
                     }
                 }
             });
@@ -1109,6 +1180,37 @@ mod tests {
         }
         let all = Array2::from_elem((4, 5), true);
         assert!(distance_to_false(all.view()).iter().all(|v| v.is_infinite()));
+    }
+
+    #[test]
+    fn capped_distance_is_exact_below_the_cap() {
+        let mut seed = 987u64;
+        for &(h, w, cap) in &[(1, 1, 3), (40, 70, 5), (70, 40, 17), (33, 65, 1)] {
+            let mask = Array2::from_shape_fn((h, w), |(y, x)| {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                // Sparse holes, and a solid block far from any.
+                ((y > 20 && x > 20) || !(seed >> 33).is_multiple_of(37)) && !(y == 0 && x == 0)
+            });
+            let flat: Vec<bool> = mask.iter().copied().collect();
+            let exact = brute_distance(&mask);
+            for crop in [(0, 0, h, w), (h / 3, w / 4, h - h / 3, w - w / 4)] {
+                let (y0, x0, bh, bw) = crop;
+                let got = capped_distance2(&flat, w, crop, cap);
+                // Within a box the nearest false pixel may lie outside it: compare against the
+                // transform of the box alone.
+                let sub = mask.slice(ndarray::s![y0..y0 + bh, x0..x0 + bw]).to_owned();
+                let inside = brute_distance(&sub);
+                for ((&g, &e), _) in got.iter().zip(inside.iter()).zip(exact.iter()) {
+                    let e2 = e * e;
+                    let c2 = (cap * cap) as f32;
+                    if e2 < c2 {
+                        assert!((g - e2).abs() < 1e-3, "{g} vs {e2} (cap {cap})");
+                    } else {
+                        assert_eq!(g, c2);
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -374,7 +374,9 @@ def test_colour_correction_brings_cameras_together(rig_capture: Path, built: fac
     # wrote into meta.json, applied to frame 0's per-camera textures.
     fit = built.provenance[-1]["colour"]
     assert fit["fit"] == "capture" and len(fit["frames"]) >= 2
-    response = ColourResponse(np.asarray(fit["gain"]), np.asarray(fit["offset"]), np.asarray(fit["samples"]))
+    response = ColourResponse(np.asarray(fit["gain"]), np.asarray(fit["offset"]), np.asarray(fit["samples"]), np.asarray(fit["vignetting"]))
+    # The default model: each side camera's fall-off relative to the centre camera's.
+    assert fit["vignetting"][centre] == [0.0] and any(abs(a[0]) > 0.02 for a in fit["vignetting"])
     frame = build_frame(cap.load_frame(0), cap.cameras, ellipsoid=built.ellipsoid, settings=BuildSettings(centre=centre), response=response)
     corrected = apply_colour_response(frame.textures, response, frame.radius2)
     for side in range(3):

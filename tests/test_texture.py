@@ -540,6 +540,31 @@ def test_vignetting_is_fitted_on_the_overlap(scene: Scene) -> None:
     assert psnr(tex[seen], scene.colour[seen]) > psnr(tex_plain[seen], scene.colour[seen]) + 2
 
 
+def test_relative_vignetting_takes_up_the_ratio_of_fall_offs(scene: Scene) -> None:
+    from facesynth.colour import fit_response_from_samples, overlap_samples
+
+    strengths = [0.3, 0.2, 0.35]
+    textures, weights, radius2 = _vignetted(scene, strengths)
+    samples = overlap_samples(textures, weights, radius2, reference=1)
+    rel = fit_response_from_samples(samples, reference=1, vignetting="relative")
+    plain = fit_response_from_samples(samples, reference=1, vignetting="off")
+    assert rel.vignetting is not None and rel.vignetting[1, 0] == 0
+    for side in (0, 2):
+        # The side falls off more than the reference: corrected, its V rises less than 1.
+        assert rel.vignetting[side, 0] < -0.02, rel.vignetting[:, 0]
+        s = samples[side]
+        assert s is not None and s.side_radius2 is not None
+
+        def residual(response):  # type: ignore[no-untyped-def]
+            v = 1 + response.vignetting_coefficients()[side, 0] * s.side_radius2 if response.vignetting is not None else 1.0
+            corrected = response.gain[side] * s.side / np.atleast_1d(v)[:, None] + response.offset[side]
+            return np.abs(corrected - s.reference).mean()
+
+        assert residual(rel) < 0.8 * residual(plain), (residual(rel), residual(plain))
+    with pytest.raises(ValueError, match="vignetting"):
+        fit_response_from_samples(samples, reference=1, vignetting="both")
+
+
 def test_texture_blend_equals_the_numpy_correction_and_blend(scene: Scene) -> None:
     textures, weights, radius2 = _vignetted(scene, [0.3, 0.2, 0.35])
     fit = fit_colour_response(textures, weights, radius2, reference=1)

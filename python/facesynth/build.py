@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from . import _core
 from ._core import FormatError
 from .capture import Camera, CaptureFrame, RawCapture, file_digest
-from .colour import ColourResponse, OverlapSamples, fit_response_from_samples, overlap_samples
+from .colour import ColourResponse, OverlapSamples, fit_response_from_samples, overlap_samples, vignetting_mode
 from .ellipsoid import Ellipsoid, _shape
 
 log = logging.getLogger("facesynth.build")
@@ -173,7 +173,7 @@ class BuildSettings:
     colour_block: int = 4
     colour_fit: str = "capture"
     colour_frames: int = 3
-    vignetting: bool = False
+    vignetting: str = "relative"
 
 
 class BuiltFrame(NamedTuple):
@@ -235,7 +235,7 @@ def frame_samples(
     return overlap_samples(
         textures,
         weights,
-        radius2 if settings.vignetting else None,
+        radius2 if vignetting_mode(settings.vignetting) != "off" else None,
         reference=settings.centre,
         min_weight=settings.colour_min_weight,
         block=settings.colour_block,
@@ -432,7 +432,7 @@ def build_video(
     colour_block: int = 4,
     colour_fit: str = "capture",
     colour_frames: int = 3,
-    vignetting: bool = False,
+    vignetting: bool | str = "relative",
     overwrite: bool = False,
     progress: bool | Callable[[int, int], None] = False,
 ) -> Any:
@@ -469,13 +469,14 @@ def build_video(
         during a capture), or one per frame.
     colour_frames : int, optional
         Frames pooled by the capture-wide fit.
-    vignetting : bool, optional
-        Model each camera's vignetting (``1 + a r^2`` in the image radius), fitted with the
-        gains and offsets on the overlaps (see :mod:`facesynth.colour`). Off by default:
-        it is only observable where two cameras see the same point at clearly different
-        image radii, and on a rig of units ear to ear aimed at the face the overlap is seen
-        at similar radii by both (on the virtual rig the radii correlate at 0.96), so the
-        fitted coefficients are not trustworthy there.
+    vignetting : {"relative", "off", "joint"} or bool, optional
+        The vignetting model (``1 + a r^2`` in the image radius), fitted with the gains
+        and offsets on the overlaps (see :mod:`facesynth.colour`). ``"relative"`` (the
+        default): each side camera's fall-off relative to the central camera's, which any
+        overlap determines. ``"joint"`` (or True): every camera's own, the central one's
+        included; only observable where two cameras see the same point at clearly
+        different image radii, which a rig of units ear to ear aimed at the face does not
+        give (on the virtual rig the radii correlate at 0.96). ``"off"`` (or False): none.
     overwrite : bool, optional
         Replace an existing 3D video at ``out``.
     progress : bool or callable, optional
@@ -527,7 +528,7 @@ def build_video(
         colour_block=int(colour_block),
         colour_fit=str(colour_fit),
         colour_frames=int(colour_frames),
-        vignetting=bool(vignetting),
+        vignetting=vignetting_mode(vignetting),
     )
     if settings.colour_fit not in ("capture", "frame"):
         raise ValueError(f"colour_fit: expected 'capture' or 'frame', got {colour_fit!r}")

@@ -31,6 +31,14 @@ is seen at clearly different radii by the two cameras: where ``r2_side`` and ``r
 nearly proportional over the overlap (units aimed at the same point from either side), only
 a combination of the coefficients is determined, the gains absorb the rest, and the
 individual ``a`` are not to be trusted.
+
+What such a rig does determine is each side camera's vignetting *relative* to the
+reference's (``vignetting="relative"``): with the reference's ``a`` held at 0, the side's
+``V(r2_side)`` takes up the ratio of the two fall-offs over the overlap, which a constant
+gain cannot (on the virtual rig, units whose strengths differ by 0.1 leave a 1.5% trend
+across the overlap). It is fitted per channel as ``ref = g x + h r2_side x + b`` by
+Tukey-reweighted least squares, ``a = -h / g`` (the median over channels), then gain and
+offset are refitted on ``x / V``. The reference camera's own fall-off stays in the blend.
 """
 
 from __future__ import annotations
@@ -262,6 +270,66 @@ def _tukey(r: NDArray[np.float64], c: float = 4.685) -> NDArray[np.float64]:
     return np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
 
 
+def fit_relative_vignetting(
+    samples: list[OverlapSamples | None], *, reference: int, iterations: int = 10, limit: float = 0.9
+) -> NDArray[np.float64]:
+    """Each side camera's vignetting relative to the reference's, ``a`` of ``V(r2) = 1 + a r2``
+    in the side camera's image radius with the reference's held at 0 (see the module notes).
+
+    Per side camera and channel, ``ref = g x + h r2_side x + b`` (``x`` the side's values)
+    by least squares reweighted with Tukey's biweight; ``a`` is the median over channels of
+    ``-h / g``, clipped to ``[-limit, limit]``. Cameras without samples (or radii) get 0.
+
+    Parameters
+    ----------
+    samples : list of OverlapSamples or None
+        From :func:`overlap_samples` with ``radius2`` (one entry per camera).
+    reference : int
+    iterations : int, optional
+        Reweighting passes.
+    limit : float, optional
+        Bound on the coefficients.
+
+    Returns
+    -------
+    ndarray, float64, shape (C, 1)
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(1)
+    >>> x = rng.uniform(0.1, 0.6, (400, 3)); r2 = rng.uniform(0, 0.5, 400)
+    >>> ref = 1.2 * x / (1 + 0.1 * r2[:, None]) + 0.02   # the side camera falls off less
+    >>> s = OverlapSamples(x, ref, r2, r2)
+    >>> float(fit_relative_vignetting([None, s], reference=0)[1, 0].round(2))
+    0.1
+    """
+    out = np.zeros((len(samples), 1))
+    for p, s in enumerate(samples):
+        if p == reference or s is None or s.side_radius2 is None or len(s.side) < 10:
+            continue
+        rs = np.asarray(s.side_radius2, dtype=np.float64)
+        ratios = []
+        for k in range(3):
+            x, y = s.side[:, k], s.reference[:, k]
+            A = np.stack([x, rs * x, np.ones_like(x)], 1)
+            w = np.ones(len(x))
+            theta = np.zeros(3)
+            for _ in range(iterations):
+                sw = np.sqrt(w)
+                # einsum normal equations, not BLAS (see fit_vignetting).
+                Aw = A * sw[:, None]
+                N = np.einsum("ni,nj->ij", Aw, Aw)
+                try:
+                    theta = np.linalg.solve(N, np.einsum("ni,n->i", Aw, y * sw))
+                except np.linalg.LinAlgError:
+                    break
+                w = _tukey(y - A @ theta)
+            if abs(theta[0]) > 1e-6:
+                ratios.append(-theta[1] / theta[0])
+        out[p, 0] = np.clip(np.median(ratios), -limit, limit) if ratios else 0.0
+    return out
+
+
 def fit_vignetting(
     samples: list[OverlapSamples | None], *, reference: int, iterations: int = 8, limit: float = 0.9
 ) -> NDArray[np.float64]:
@@ -329,7 +397,7 @@ def fit_vignetting(
 
 
 def fit_response_from_samples(
-    samples: list[OverlapSamples | None], *, reference: int, vignetting: bool = True, min_samples: int = 50
+    samples: list[OverlapSamples | None], *, reference: int, vignetting: bool | str = True, min_samples: int = 50
 ) -> ColourResponse:
     """:func:`fit_colour_response` on samples already gathered (e.g. pooled over frames
     with :meth:`OverlapSamples.concatenate`).
@@ -339,8 +407,10 @@ def fit_response_from_samples(
     samples : list of OverlapSamples or None
         One entry per camera, None for the reference.
     reference : int
-    vignetting : bool, optional
-        Fit the vignetting too (needs samples with radii).
+    vignetting : bool or {"off", "relative", "joint"}, optional
+        Fit the vignetting too (needs samples with radii): every camera's, the reference's
+        included (True or "joint", :func:`fit_vignetting`), or each side camera's relative
+        to the reference's ("relative", :func:`fit_relative_vignetting`).
     min_samples : int, optional
         A camera with fewer samples keeps gain 1, offset 0 (and takes no part in the
         vignetting fit).
@@ -353,8 +423,12 @@ def fit_response_from_samples(
     if not 0 <= int(reference) < n:
         raise ValueError(f"reference: expected a camera index in 0..{n - 1}, got {reference}")
     usable: list[OverlapSamples | None] = [s if s is not None and len(s.side) >= min_samples else None for s in samples]
+    mode = vignetting_mode(vignetting)
     with_radii = any(s is not None and s.side_radius2 is not None for s in usable)
-    vig = fit_vignetting(usable, reference=reference) if vignetting and with_radii else None
+    vig = None
+    if mode != "off" and with_radii:
+        fit = fit_relative_vignetting if mode == "relative" else fit_vignetting
+        vig = fit(usable, reference=reference)
     gain = np.ones((n, 3))
     offset = np.zeros((n, 3))
     count = np.zeros(n, dtype=np.int64)
@@ -369,6 +443,16 @@ def fit_response_from_samples(
             gain[p, ch], offset[p, ch] = fit_line(src[:, ch], dst[:, ch])
         count[p] = len(src)
     return ColourResponse(gain, offset, count, vig)
+
+
+def vignetting_mode(vignetting: bool | str) -> str:
+    """``"off"``, ``"relative"`` or ``"joint"`` for a vignetting option (False and True are
+    ``"off"`` and ``"joint"``)."""
+    if isinstance(vignetting, (bool, np.bool_)):
+        return "joint" if vignetting else "off"
+    if vignetting not in ("off", "relative", "joint"):
+        raise ValueError(f"vignetting: expected True, False, 'off', 'relative' or 'joint', got {vignetting!r}")
+    return str(vignetting)
 
 
 def fit_colour_response(

@@ -43,8 +43,13 @@ def add_parser(subparsers: Any) -> None:
     )
     p.add_argument(
         "--vignetting",
-        action="store_true",
-        help="also fit each colour camera's vignetting on the overlaps (needs overlaps seen at different image radii)",
+        nargs="?",
+        choices=("relative", "off", "joint"),
+        const="joint",
+        default="relative",
+        help="vignetting model fitted on the overlaps: each side camera's relative to the central one's "
+        "(default), none, or every camera's own ('joint', also plain --vignetting; needs overlaps seen "
+        "at different image radii)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing 3D video at OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
