@@ -147,18 +147,25 @@ pub struct TextureSettings {
     /// The weight rises smoothly (smoothstep) from the edge of a camera's coverage over this
     /// many map pixels.
     pub edge_ramp: f64,
+    /// View-dependent shading taken out of every sample: it is divided by
+    /// `1 - shading (1 - cos)` (0: none; lights by the cameras make a surface seen at a
+    /// grazing angle darker in that camera than in one facing it).
+    pub shading: f64,
 }
 
 impl Default for TextureSettings {
     fn default() -> Self {
-        TextureSettings { depth_tolerance: 3.0, min_cos: 0.15, edge_ramp: 16.0 }
+        TextureSettings { depth_tolerance: 3.0, min_cos: 0.15, edge_ramp: 16.0, shading: 0.0 }
     }
 }
 
 impl TextureSettings {
-    /// Checks the ranges: tolerance > 0, min_cos in [0, 1), edge_ramp >= 0.
+    /// Checks the ranges: tolerance > 0, min_cos in [0, 1), edge_ramp >= 0, shading in [0, 1).
     pub fn validated(self) -> Result<Self> {
-        require_finite("settings", [self.depth_tolerance, self.min_cos, self.edge_ramp].iter())?;
+        require_finite("settings", [self.depth_tolerance, self.min_cos, self.edge_ramp, self.shading].iter())?;
+        if !(0.0..1.0).contains(&self.shading) {
+            return Err(Error::invalid("shading", format!("must be in [0, 1), got {}", self.shading)));
+        }
         if self.depth_tolerance <= 0.0 {
             return Err(Error::invalid("depth_tolerance", format!("must be > 0 mm, got {}", self.depth_tolerance)));
         }
@@ -743,7 +750,7 @@ pub fn camera_texture_into(
     weight: ArrayViewMut2<f32>,
     radius2: ArrayViewMut2<f32>,
 ) -> Result<()> {
-    camera_texture_impl(surface, image, camera, settings, texture, weight, radius2, false)
+    camera_texture_impl(surface, image, camera, settings, (texture, weight, radius2), None, false)
 }
 
 /// [`camera_texture_into`]; with `zeroed` the outputs are known to hold zeros already
@@ -754,9 +761,8 @@ fn camera_texture_impl(
     image: ArrayView3<u8>,
     camera: &Camera,
     settings: &TextureSettings,
-    mut texture: ArrayViewMut3<f32>,
-    mut weight: ArrayViewMut2<f32>,
-    mut radius2: ArrayViewMut2<f32>,
+    (mut texture, mut weight, mut radius2): (ArrayViewMut3<f32>, ArrayViewMut2<f32>, ArrayViewMut2<f32>),
+    cosine: Option<ArrayViewMut2<f32>>,
     zeroed: bool,
 ) -> Result<()> {
     let settings = settings.validated()?;
@@ -791,11 +797,11 @@ fn camera_texture_impl(
                 wt.fill(0.0);
                 r.fill(0.0);
             }
-            sample_camera(surface, pixels, camera, &settings, t, wt, r)
+            sample_camera(surface, pixels, camera, &settings, t, wt, r, cosine)
         }
         _ => {
             let (mut t, mut wt, mut r) = (vec![0.0; h * w * 3], vec![0.0; h * w], vec![0.0; h * w]);
-            sample_camera(surface, pixels, camera, &settings, &mut t, &mut wt, &mut r);
+            sample_camera(surface, pixels, camera, &settings, &mut t, &mut wt, &mut r, cosine);
             texture.assign(&ArrayView3::from_shape((h, w, 3), &t).expect("sized"));
             weight.assign(&ArrayView2::from_shape((h, w), &wt).expect("sized"));
             radius2.assign(&ArrayView2::from_shape((h, w), &r).expect("sized"));
@@ -805,7 +811,9 @@ fn camera_texture_impl(
 }
 
 /// [`camera_texture_into`] on row-major buffers (texture `h * w * 3`, the others `h * w`),
-/// which must hold zeros: only what the camera sees is written.
+/// which must hold zeros: only what the camera sees is written. With `cosine_out` (H, W),
+/// the cosine of the view angle where the camera sees the point, 0 elsewhere.
+#[allow(clippy::too_many_arguments)]
 fn sample_camera(
     surface: &Surface,
     pixels: &[u8],
@@ -814,6 +822,7 @@ fn sample_camera(
     texture: &mut [f32],
     weight: &mut [f32],
     radius2: &mut [f32],
+    cosine_out: Option<ArrayViewMut2<f32>>,
 ) {
     let (h, w) = (surface.height, surface.width);
     if h == 0 || w == 0 {
@@ -856,6 +865,7 @@ fn sample_camera(
     let (cw, ch) = (camera.width, camera.height);
     let (umax, vmax) = ((cw - 1) as f32, (ch - 1) as f32);
     let min_cos = settings.min_cos as f32;
+    let shading = settings.shading as f32;
     let tol = settings.depth_tolerance as f32;
     let (kx, ky) = (camera.k[0][2] as f32, camera.k[1][2] as f32);
     let inv_diag2 = 1.0 / ((cw as f32 / 2.0).powi(2) + (ch as f32 / 2.0).powi(2));
@@ -884,16 +894,27 @@ fn sample_camera(
                 let (fu, fv) = (u - u0 as f32, v - v0 as f32);
                 let top = (v0 * cw + u0) * 3;
                 let (a, b) = (&pixels[top..top + 6], &pixels[top + cw * 3..top + cw * 3 + 6]);
+                // 1 exactly without shading; cos > min_cos >= 0 keeps the divisor above 1 - shading.
+                let unshade = 1.0 / (1.0 - shading * (1.0 - cos));
                 for k in 0..3 {
                     let upper = lut[a[k] as usize] + (lut[a[k + 3] as usize] - lut[a[k] as usize]) * fu;
                     let lower = lut[b[k] as usize] + (lut[b[k + 3] as usize] - lut[b[k] as usize]) * fu;
-                    t[k] = upper + (lower - upper) * fv;
+                    t[k] = (upper + (lower - upper) * fv) * unshade;
                 }
                 let s = (cos - min_cos) / (1.0 - min_cos);
                 *wt = s * s;
                 *r = ((u - kx) * (u - kx) + (v - ky) * (v - ky)) * inv_diag2;
             }
         });
+    if let Some(mut out) = cosine_out {
+        out.axis_iter_mut(Axis(0)).into_par_iter().zip(weight.par_chunks(w).zip(cosine.par_chunks(w))).for_each(
+            |(mut orow, (wrow, crow))| {
+                for ((o, &wt), &c) in orow.iter_mut().zip(wrow).zip(crow) {
+                    *o = if wt > 0.0 { c } else { 0.0 };
+                }
+            },
+        );
+    }
     if settings.edge_ramp > 0.0 {
         let covered: Vec<bool> = weight.par_iter().map(|&a| a > 0.0).collect();
         if let Some(crop) = true_box(&covered, h, w) {
@@ -940,11 +961,16 @@ pub fn camera_textures_into(
     weights: ArrayViewMut3<f32>,
     radius2: ArrayViewMut3<f32>,
 ) -> Result<()> {
-    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, textures, weights, radius2, false)
+    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, (textures, weights, radius2), None, false)
 }
 
+/// Per-camera textures (C, H, W, 3), weights and image radii (C, H, W), as
+/// [`camera_textures_into`] writes them, and with `with_cosine` the cosine of each seen
+/// point's view angle (C, H, W; 0 where a camera sees nothing).
+pub type CameraMaps = (Array4<f32>, Array3<f32>, Array3<f32>, Option<Array3<f32>>);
+
 /// [`camera_textures_into`] into fresh arrays of zeros (as [`camera_textures`] and the
-/// bindings make), skipping the clearing of the outputs.
+/// bindings make), skipping the clearing of the outputs; see [`CameraMaps`].
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn camera_textures_zeroed(
     ellipsoid: &Ellipsoid,
@@ -953,14 +979,17 @@ pub(crate) fn camera_textures_zeroed(
     images: &[ArrayView3<u8>],
     cameras: &[Camera],
     settings: &TextureSettings,
-) -> Result<(Array4<f32>, Array3<f32>, Array3<f32>)> {
+    with_cosine: bool,
+) -> Result<CameraMaps> {
     let (h, w) = displacement.dim();
     let n = cameras.len();
     let mut textures = Array4::<f32>::zeros((n, h, w, 3));
     let mut weights = Array3::<f32>::zeros((n, h, w));
     let mut radius2 = Array3::<f32>::zeros((n, h, w));
-    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, textures.view_mut(), weights.view_mut(), radius2.view_mut(), true)?;
-    Ok((textures, weights, radius2))
+    let mut cosine = with_cosine.then(|| Array3::<f32>::zeros((n, h, w)));
+    let outs = (textures.view_mut(), weights.view_mut(), radius2.view_mut());
+    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, outs, cosine.as_mut().map(|c| c.view_mut()), true)?;
+    Ok((textures, weights, radius2, cosine))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -971,9 +1000,8 @@ fn camera_textures_impl(
     images: &[ArrayView3<u8>],
     cameras: &[Camera],
     settings: &TextureSettings,
-    mut textures: ArrayViewMut4<f32>,
-    mut weights: ArrayViewMut3<f32>,
-    mut radius2: ArrayViewMut3<f32>,
+    (mut textures, mut weights, mut radius2): (ArrayViewMut4<f32>, ArrayViewMut3<f32>, ArrayViewMut3<f32>),
+    cosine: Option<ArrayViewMut3<f32>>,
     zeroed: bool,
 ) -> Result<()> {
     if images.len() != cameras.len() {
@@ -984,14 +1012,23 @@ fn camera_textures_impl(
     if textures.dim() != (n, h, w, 3) || weights.dim() != (n, h, w) || radius2.dim() != (n, h, w) {
         return Err(Error::invalid("out", format!("expected textures ({n}, {h}, {w}, 3), weights and radius2 ({n}, {h}, {w})")));
     }
+    if cosine.as_ref().is_some_and(|c| c.dim() != (n, h, w)) {
+        return Err(Error::invalid("cosine", format!("expected shape ({n}, {h}, {w})")));
+    }
     let surf = surface(ellipsoid, grid, displacement)?;
+    let mut cosine = cosine;
+    let cosines: Vec<Option<ArrayViewMut2<f32>>> = match cosine.as_mut() {
+        Some(c) => c.axis_iter_mut(Axis(0)).map(Some).collect(),
+        None => (0..n).map(|_| None).collect(),
+    };
     let results: Vec<Result<()>> = textures
         .axis_iter_mut(Axis(0))
         .into_par_iter()
         .zip(weights.axis_iter_mut(Axis(0)))
         .zip(radius2.axis_iter_mut(Axis(0)))
+        .zip(cosines.into_par_iter())
         .zip(images.par_iter().zip(cameras.par_iter()))
-        .map(|(((t, wt), r), (img, cam))| camera_texture_impl(&surf, *img, cam, settings, t, wt, r, zeroed))
+        .map(|((((t, wt), r), c), (img, cam))| camera_texture_impl(&surf, *img, cam, settings, (t, wt, r), c, zeroed))
         .collect();
     results.into_iter().collect()
 }
@@ -1005,7 +1042,7 @@ pub fn camera_textures(
     cameras: &[Camera],
     settings: &TextureSettings,
 ) -> Result<Vec<CameraTexture>> {
-    let (textures, weights, radius2) = camera_textures_zeroed(ellipsoid, grid, displacement, images, cameras, settings)?;
+    let (textures, weights, radius2, _) = camera_textures_zeroed(ellipsoid, grid, displacement, images, cameras, settings, false)?;
     Ok((0..cameras.len())
         .map(|i| CameraTexture {
             texture: textures.index_axis(Axis(0), i).to_owned(),

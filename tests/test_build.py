@@ -363,7 +363,7 @@ def _local_mean(t: np.ndarray, m: np.ndarray, sigma: float = 4.0) -> np.ndarray:
 
 
 def test_colour_correction_brings_cameras_together(rig_capture: Path, built: facesynth.Video3D) -> None:
-    from facesynth.build import BuildSettings, build_frame, central_camera
+    from facesynth.build import BuildSettings, build_frame, central_camera, project_texture
     from facesynth.colour import apply_colour_response, overlap_mask
 
     from facesynth.colour import ColourResponse
@@ -374,10 +374,17 @@ def test_colour_correction_brings_cameras_together(rig_capture: Path, built: fac
     # wrote into meta.json, applied to frame 0's per-camera textures.
     fit = built.provenance[-1]["colour"]
     assert fit["fit"] == "capture" and len(fit["frames"]) >= 2
-    response = ColourResponse(np.asarray(fit["gain"]), np.asarray(fit["offset"]), np.asarray(fit["samples"]), np.asarray(fit["vignetting"]))
-    # The default model: each side camera's fall-off relative to the centre camera's.
+    response = ColourResponse(
+        np.asarray(fit["gain"]), np.asarray(fit["offset"]), np.asarray(fit["samples"]), np.asarray(fit["vignetting"]), fit["shading"]
+    )
+    # The default model: each side camera's fall-off relative to the centre camera's, and
+    # the view shading; the rig's lights give 1 - 0.1 (1 - cos) (rig_kernels::colour_image).
     assert fit["vignetting"][centre] == [0.0] and any(abs(a[0]) > 0.02 for a in fit["vignetting"])
-    frame = build_frame(cap.load_frame(0), cap.cameras, ellipsoid=built.ellipsoid, settings=BuildSettings(centre=centre), response=response)
+    assert 0.06 <= fit["shading"] <= 0.14, fit["shading"]
+    raw_frame = cap.load_frame(0)
+    frame = build_frame(raw_frame, cap.cameras, ellipsoid=built.ellipsoid, settings=BuildSettings(centre=centre), response=response)
+    # Before: the cameras as they sampled the surface, no shading taken out.
+    raw, _ = project_texture(frame.displacement, raw_frame.images, cap.cameras, ellipsoid=built.ellipsoid)
     corrected = apply_colour_response(frame.textures, response, frame.radius2)
     for side in range(3):
         if side == centre:
@@ -387,7 +394,7 @@ def test_colour_correction_brings_cameras_together(rig_capture: Path, built: fac
         m = both.astype(np.float32)
         # The colour response is compared on local means (sigma 4 px): per-pixel sensor noise
         # is not a difference of response and no correction can remove it.
-        before = np.abs(_local_mean(frame.textures[side], m) - _local_mean(frame.textures[centre], m))[inner].mean()
+        before = np.abs(_local_mean(raw[side], m) - _local_mean(raw[centre], m))[inner].mean()
         after = np.abs(_local_mean(corrected[side], m) - _local_mean(corrected[centre], m))[inner].mean()
         assert after * 5 <= before, (side, before, after)
     # Every frame's record names the correction it got.

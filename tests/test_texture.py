@@ -565,6 +565,41 @@ def test_relative_vignetting_takes_up_the_ratio_of_fall_offs(scene: Scene) -> No
         fit_response_from_samples(samples, reference=1, vignetting="both")
 
 
+def test_view_cosine_and_shading_follow_the_analytic_surface(scene: Scene, projected: tuple[np.ndarray, np.ndarray]) -> None:
+    textures, weights = projected
+    shaded, w2, cosine = project_texture(scene.D, scene.images, scene.cameras, ellipsoid=HEAD, shading=0.2, return_cosine=True)
+    np.testing.assert_array_equal(w2, weights)
+    for k, cam in enumerate(scene.cameras):
+        seen = weights[k] > 0
+        assert np.all(cosine[k][~seen] == 0)
+        # Against the analytic normals (the kernel's come from finite differences of the map).
+        assert np.median(np.abs(cosine[k][seen] - facing_cos(scene, cam)[seen])) < 0.01
+        expected = textures[k][seen] / (1 - 0.2 * (1 - facing_cos(scene, cam)[seen]))[:, None]
+        assert np.median(np.abs(shaded[k][seen] - expected)) < 2e-3
+    # No shading in this scene's images: none is found in it.
+    from facesynth.colour import fit_shading, overlap_samples
+
+    _, _, radius2, cos = project_texture(scene.D, scene.images, scene.cameras, ellipsoid=HEAD, return_radius=True, return_cosine=True)
+    assert fit_shading(overlap_samples(textures, weights, radius2, reference=1, cosine=cos), reference=1) < 0.03
+    with pytest.raises(ValueError, match="shading"):
+        project_texture(scene.D, scene.images, scene.cameras, ellipsoid=HEAD, shading=1.0)
+
+
+def test_shading_is_recovered_from_the_overlap(scene: Scene) -> None:
+    from facesynth.colour import fit_response_from_samples, overlap_samples
+
+    # The scene's textures as cameras with lights beside them would see them: darker at
+    # grazing view by 1 - 0.12 (1 - cos), cos from the analytic surface.
+    textures, weights, radius2 = project_texture(scene.D, scene.images, scene.cameras, ellipsoid=HEAD, return_radius=True)
+    cos = np.stack([facing_cos(scene, cam) for cam in scene.cameras]).astype(np.float32)
+    shaded = (textures * (1 - 0.12 * (1 - np.clip(cos, 0, 1)))[..., None]).astype(np.float32)
+    samples = overlap_samples(shaded, weights, radius2, reference=1, cosine=np.where(weights > 0, cos, 0))
+    fit = fit_response_from_samples(samples, reference=1, vignetting="off", shading=True)
+    assert abs(fit.shading - 0.12) < 0.02, fit.shading
+    plain = fit_response_from_samples(samples, reference=1, vignetting="off")
+    assert plain.shading == 0
+
+
 def test_texture_blend_equals_the_numpy_correction_and_blend(scene: Scene) -> None:
     textures, weights, radius2 = _vignetted(scene, [0.3, 0.2, 0.35])
     fit = fit_colour_response(textures, weights, radius2, reference=1)

@@ -205,7 +205,9 @@ def texture_project(
     depth_tolerance: float = 3.0,
     min_cos: float = 0.15,
     edge_ramp: float = 16.0,
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]: ...
+    shading: float = 0.0,
+    return_cosine: bool = False,
+) -> tuple[NDArray[np.float32], ...]: ...
 def texture_blend(
     textures: NDArray[np.float32],
     weights: NDArray[np.float32],

@@ -56,7 +56,9 @@ def project_texture(
     depth_tolerance: float = 3.0,
     min_cos: float = 0.15,
     edge_ramp: float | None = None,
+    shading: float = 0.0,
     return_radius: bool = False,
+    return_cosine: bool = False,
 ) -> Any:
     """Each camera's texture map and blending weight over a displacement map.
 
@@ -85,8 +87,14 @@ def project_texture(
     edge_ramp : float, optional
         Map pixels over which the weight rises smoothly from the edge of a camera's
         coverage; default ``max(4, W / 32)``.
+    shading : float, optional
+        View-dependent shading taken out of every sample, which is divided by
+        ``1 - shading * (1 - cos)`` (cos that of the view angle; see
+        :mod:`facesynth.colour`), in [0, 1).
     return_radius : bool, optional
         Also return where each map pixel lands in each image, for the vignetting model.
+    return_cosine : bool, optional
+        Also return each seen point's view cosine per camera, for the shading fit.
 
     Returns
     -------
@@ -97,6 +105,9 @@ def project_texture(
     radius2 : ndarray, float32, shape (C, H, W)
         Only with ``return_radius``: the squared distance from each camera's principal
         point in units of its image's half diagonal (0 where the camera sees nothing).
+    cosine : ndarray, float32, shape (C, H, W)
+        Only with ``return_cosine`` (after ``radius2`` if both): the cosine of the view
+        angle where the camera sees the point, 0 elsewhere.
 
     Raises
     ------
@@ -135,7 +146,7 @@ def project_texture(
             )
         imgs.append(a)
     ramp = max(4.0, d.shape[1] / 32.0) if edge_ramp is None else float(edge_ramp)
-    textures, weights, radius2 = _core.texture_project(
+    textures, weights, radius2, *cosine = _core.texture_project(
         ellipsoid.packed(),
         ellipsoid.extent_radians,
         d,
@@ -144,8 +155,10 @@ def project_texture(
         depth_tolerance=float(depth_tolerance),
         min_cos=float(min_cos),
         edge_ramp=ramp,
+        shading=float(shading),
+        return_cosine=bool(return_cosine),
     )
-    return (textures, weights, radius2) if return_radius else (textures, weights)
+    return (textures, weights) + ((radius2,) if return_radius else ()) + tuple(cosine)
 
 
 def central_camera(cameras: Sequence[Camera]) -> int:
@@ -174,6 +187,7 @@ class BuildSettings:
     colour_fit: str = "capture"
     colour_frames: int = 3
     vignetting: str = "relative"
+    shading: bool = True
 
 
 class BuiltFrame(NamedTuple):
@@ -184,7 +198,8 @@ class BuiltFrame(NamedTuple):
     texture: NDArray[np.float32]
     response: ColourResponse
     textures: NDArray[np.float32]
-    """(C, H, W, 3) per-camera textures before colour correction."""
+    """(C, H, W, 3) per-camera textures before colour correction (the view shading of
+    ``response.shading`` already divided out)."""
     weights: NDArray[np.float32]
     """(C, H, W) per-camera blending weights."""
     radius2: NDArray[np.float32]
@@ -210,12 +225,19 @@ def fuse_unit_maps(
 
 
 def camera_maps(
-    frame: CaptureFrame, cameras: Sequence[Camera], *, ellipsoid: Ellipsoid, settings: BuildSettings
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    frame: CaptureFrame,
+    cameras: Sequence[Camera],
+    *,
+    ellipsoid: Ellipsoid,
+    settings: BuildSettings,
+    shading: float = 0.0,
+    return_cosine: bool = False,
+) -> tuple[NDArray[np.float32], ...]:
     """One frame's fused shape and every camera's texture, weight and image radius:
-    ``(D, W, textures, weights, radius2)``, before any colour correction."""
+    ``(D, W, textures, weights, radius2)``, before any colour correction but with the view
+    ``shading`` divided out; with ``return_cosine`` the view cosines too, last."""
     d, w = fuse_unit_maps(frame, ellipsoid=ellipsoid, shape=settings.shape)
-    textures, weights, radius2 = project_texture(
+    maps = project_texture(
         d,
         frame.images,
         cameras,
@@ -223,13 +245,20 @@ def camera_maps(
         depth_tolerance=settings.depth_tolerance,
         min_cos=settings.min_cos,
         edge_ramp=settings.edge_ramp,
+        shading=shading,
         return_radius=True,
+        return_cosine=return_cosine,
     )
-    return d, w, textures, weights, radius2
+    return (d, w, *maps)
 
 
 def frame_samples(
-    textures: NDArray[np.float32], weights: NDArray[np.float32], radius2: NDArray[np.float32], *, settings: BuildSettings
+    textures: NDArray[np.float32],
+    weights: NDArray[np.float32],
+    radius2: NDArray[np.float32],
+    *,
+    settings: BuildSettings,
+    cosine: NDArray[np.float32] | None = None,
 ) -> list[OverlapSamples | None]:
     """The colour fit's overlap samples of one frame (see :func:`facesynth.colour.overlap_samples`)."""
     return overlap_samples(
@@ -239,6 +268,7 @@ def frame_samples(
         reference=settings.centre,
         min_weight=settings.colour_min_weight,
         block=settings.colour_block,
+        cosine=cosine if settings.shading else None,
     )
 
 
@@ -268,11 +298,21 @@ def build_frame(
     -------
     BuiltFrame
     """
-    d, w, textures, weights, radius2 = camera_maps(frame, cameras, ellipsoid=ellipsoid, settings=settings)
-    if response is None:
-        response = fit_response_from_samples(
-            frame_samples(textures, weights, radius2, settings=settings), reference=settings.centre, vignetting=settings.vignetting
+    if response is not None:
+        d, w, textures, weights, radius2 = camera_maps(frame, cameras, ellipsoid=ellipsoid, settings=settings, shading=response.shading)
+    else:
+        d, w, textures, weights, radius2, *cosines = camera_maps(
+            frame, cameras, ellipsoid=ellipsoid, settings=settings, return_cosine=settings.shading
         )
+        cosine = cosines[0] if cosines else None
+        response = fit_response_from_samples(
+            frame_samples(textures, weights, radius2, settings=settings, cosine=cosine),
+            reference=settings.centre,
+            vignetting=settings.vignetting,
+            shading=settings.shading,
+        )
+        if response.shading > 0 and cosine is not None:
+            textures = (textures / (1 - response.shading * (1 - cosine))[..., None]).astype(np.float32)
     texture = _core.texture_blend(
         textures, weights, radius2, response.gain, response.offset, response.vignetting_coefficients()
     )
@@ -302,15 +342,18 @@ def fit_capture_response(
             frame = first if first is not None and first.number == number else cap.load_frame(number)
         except (OSError, FormatError):
             continue
-        _, _, textures, weights, radius2 = camera_maps(frame, cameras, ellipsoid=ellipsoid, settings=settings)
-        for p, s in enumerate(frame_samples(textures, weights, radius2, settings=settings)):
+        _, _, textures, weights, radius2, *cosine = camera_maps(
+            frame, cameras, ellipsoid=ellipsoid, settings=settings, return_cosine=settings.shading
+        )
+        for p, s in enumerate(frame_samples(textures, weights, radius2, settings=settings, cosine=cosine[0] if cosine else None)):
             if s is not None:
                 parts[p].append(s)
         used.append(number)
     samples: list[OverlapSamples | None] = [
         None if p == settings.centre else OverlapSamples.concatenate(parts[p]) for p in range(len(cameras))
     ]
-    return fit_response_from_samples(samples, reference=settings.centre, vignetting=settings.vignetting), used
+    response = fit_response_from_samples(samples, reference=settings.centre, vignetting=settings.vignetting, shading=settings.shading)
+    return response, used
 
 
 #: Half the head's width, height and length (mm): adult anthropometric means (head width
@@ -433,6 +476,7 @@ def build_video(
     colour_fit: str = "capture",
     colour_frames: int = 3,
     vignetting: bool | str = "relative",
+    shading: bool = True,
     overwrite: bool = False,
     progress: bool | Callable[[int, int], None] = False,
 ) -> Any:
@@ -477,6 +521,9 @@ def build_video(
         included; only observable where two cameras see the same point at clearly
         different image radii, which a rig of units ear to ear aimed at the face does not
         give (on the virtual rig the radii correlate at 0.96). ``"off"`` (or False): none.
+    shading : bool, optional
+        Fit and take out the view-dependent shading (one ``s`` for the rig, textures
+        divided by ``1 - s (1 - cos)``; see :mod:`facesynth.colour`) before the gains.
     overwrite : bool, optional
         Replace an existing 3D video at ``out``.
     progress : bool or callable, optional
@@ -529,6 +576,7 @@ def build_video(
         colour_fit=str(colour_fit),
         colour_frames=int(colour_frames),
         vignetting=vignetting_mode(vignetting),
+        shading=bool(shading),
     )
     if settings.colour_fit not in ("capture", "frame"):
         raise ValueError(f"colour_fit: expected 'capture' or 'frame', got {colour_fit!r}")
@@ -586,6 +634,7 @@ def build_video(
                 "gain": np.round(response.gain, 6).tolist(),
                 "offset": np.round(response.offset, 6).tolist(),
                 "vignetting": np.round(response.vignetting_coefficients(), 6).tolist(),
+                "shading": round(float(response.shading), 6),
                 "samples": response.samples.tolist(),
             }
         records = _build_frames(
@@ -710,6 +759,7 @@ def _frame_record(index: int, frame: CaptureFrame, built: BuiltFrame) -> dict[st
         "colour_offset": np.round(built.response.offset, 6).tolist(),
         "colour_samples": built.response.samples.tolist(),
         "colour_vignetting": np.round(built.response.vignetting_coefficients(), 6).tolist(),
+        "colour_shading": round(float(built.response.shading), 6),
         "coverage": float(valid.mean()),
         "coloured": float(coloured.sum() / max(1, valid.sum())),
     }

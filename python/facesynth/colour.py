@@ -39,6 +39,15 @@ gain cannot (on the virtual rig, units whose strengths differ by 0.1 leave a 1.5
 across the overlap). It is fitted per channel as ``ref = g x + h r2_side x + b`` by
 Tukey-reweighted least squares, ``a = -h / g`` (the median over channels), then gain and
 offset are refitted on ``x / V``. The reference camera's own fall-off stays in the blend.
+
+View-dependent shading (``shading=True``): with the lights by the cameras, a surface seen at
+a grazing angle is darker in that camera than in one that faces it, a difference no
+per-camera gain can take up (the two cameras' view angles vary independently over the
+overlap). Each sample is divided by ``1 - s (1 - cos)``, cos that of its view angle in its
+camera, with one ``s`` for the rig found by a one-dimensional search that minimises the
+robust scatter of the overlap about the fitted lines (on the virtual rig it removes half of
+the remaining disagreement). The texture kernel takes it out as it samples
+(:func:`facesynth.build.project_texture` with ``shading=s``).
 """
 
 from __future__ import annotations
@@ -62,6 +71,9 @@ class ColourResponse(NamedTuple):
     vignetting: NDArray[np.float64] | None = None
     """(C, P) coefficients ``a1..aP`` of ``V(r2) = 1 + a1 r2 + ... + aP r2^P`` per camera,
     or None for no vignetting model."""
+    shading: float = 0.0
+    """The view-dependent shading ``s`` the gains and offsets were fitted after: textures
+    divided by ``1 - s (1 - cos)`` (0: none; see the module notes)."""
 
     def vignetting_coefficients(self) -> NDArray[np.float64]:
         """``vignetting`` as a (C, P) array, (C, 0) when there is none."""
@@ -178,6 +190,19 @@ class OverlapSamples(NamedTuple):
     """(n,) the side camera's squared image radius, or None."""
     reference_radius2: NDArray[np.float64] | None
     """(n,) the reference camera's squared image radius, or None."""
+    side_cosine: NDArray[np.float64] | None = None
+    """(n,) the cosine of the side camera's view angle, or None."""
+    reference_cosine: NDArray[np.float64] | None = None
+    """(n,) the cosine of the reference camera's view angle, or None."""
+
+    def unshaded(self, shading: float) -> OverlapSamples:
+        """The values with the view shading ``1 - shading (1 - cos)`` divided out (as they
+        are when there are no cosines or ``shading`` is 0)."""
+        if shading == 0 or self.side_cosine is None or self.reference_cosine is None:
+            return self
+        side = self.side / (1 - shading * (1 - self.side_cosine))[:, None]
+        ref = self.reference / (1 - shading * (1 - self.reference_cosine))[:, None]
+        return self._replace(side=side, reference=ref)
 
     @staticmethod
     def concatenate(parts: list[OverlapSamples]) -> OverlapSamples:
@@ -185,11 +210,14 @@ class OverlapSamples(NamedTuple):
         if not parts:
             return OverlapSamples(np.zeros((0, 3)), np.zeros((0, 3)), None, None)
         radii = all(p.side_radius2 is not None and p.reference_radius2 is not None for p in parts)
+        cosines = all(p.side_cosine is not None and p.reference_cosine is not None for p in parts)
         return OverlapSamples(
             np.concatenate([p.side for p in parts]),
             np.concatenate([p.reference for p in parts]),
             np.concatenate([p.side_radius2 for p in parts]) if radii else None,  # type: ignore[misc]
             np.concatenate([p.reference_radius2 for p in parts]) if radii else None,  # type: ignore[misc]
+            np.concatenate([p.side_cosine for p in parts]) if cosines else None,  # type: ignore[misc]
+            np.concatenate([p.reference_cosine for p in parts]) if cosines else None,  # type: ignore[misc]
         )
 
 
@@ -216,6 +244,7 @@ def overlap_samples(
     reference: int,
     min_weight: float = 0.1,
     block: int = 4,
+    cosine: ArrayLike | None = None,
 ) -> list[OverlapSamples | None]:
     """Block means of every camera and the reference over their overlap (blocks entirely
     inside it), the samples :func:`fit_colour_response` fits; None for the reference.
@@ -224,6 +253,8 @@ def overlap_samples(
     ----------
     textures, weights, radius2
         As in :func:`fit_colour_response`.
+    cosine : array_like, float, shape (C, H, W), optional
+        Each seen point's view cosine per camera (for the shading fit).
     reference : int
     min_weight, block
         As in :func:`fit_colour_response`.
@@ -233,6 +264,9 @@ def overlap_samples(
     list of OverlapSamples or None, one per camera
     """
     T, Wt, R = _check_maps(textures, weights, radius2)
+    cos = None
+    if cosine is not None:
+        _, _, cos = _check_maps(textures, weights, cosine)
     n = T.shape[0]
     if not 0 <= int(reference) < n:
         raise ValueError(f"reference: expected a camera index in 0..{n - 1}, got {reference}")
@@ -257,6 +291,8 @@ def overlap_samples(
                 means(T[ref]),
                 None if R is None else means(R[p]),
                 None if R is None else means(R[ref]),
+                None if cos is None else means(cos[p]),
+                None if cos is None else means(cos[ref]),
             )
         )
     return out
@@ -268,6 +304,71 @@ def _tukey(r: NDArray[np.float64], c: float = 4.685) -> NDArray[np.float64]:
         return np.ones_like(r)
     u = r / (c * scale)
     return np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+
+
+def fit_shading(
+    samples: list[OverlapSamples | None], *, reference: int, upper: float = 0.5
+) -> float:
+    """The view-dependent shading ``s`` of a rig (samples divided by ``1 - s (1 - cos)``):
+    the value in ``[0, upper]`` that minimises the summed squared robust scatter (MAD) of
+    every side camera's overlap about its fitted lines, per channel. A grid of 0.025 steps,
+    then golden-section search around the best. 0 without cosines.
+
+    Parameters
+    ----------
+    samples : list of OverlapSamples or None
+        From :func:`overlap_samples` with ``cosine``.
+    reference : int
+    upper : float, optional
+        The largest shading tried.
+
+    Returns
+    -------
+    float
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(2)
+    >>> albedo = rng.uniform(0.1, 0.6, (2000, 3))
+    >>> cs, cr = rng.uniform(0.3, 1, 2000), rng.uniform(0.3, 1, 2000)
+    >>> side = 0.8 * albedo * (1 - 0.1 * (1 - cs))[:, None] + 0.01
+    >>> ref = albedo * (1 - 0.1 * (1 - cr))[:, None]
+    >>> s = OverlapSamples(side, ref, None, None, cs, cr)
+    >>> round(fit_shading([s, None], reference=1), 3)
+    0.1
+    """
+    usable = [s for p, s in enumerate(samples) if p != reference and s is not None and s.side_cosine is not None and len(s.side) >= 10]
+    if not usable:
+        return 0.0
+
+    def scatter(shading: float) -> float:
+        total = 0.0
+        for s in usable:
+            u = s.unshaded(shading)
+            for k in range(3):
+                gain, offset = fit_line(u.side[:, k], u.reference[:, k], iterations=6)
+                r = (u.reference[:, k] - gain * u.side[:, k] - offset) / np.sqrt(1 + gain * gain)
+                total += float(np.median(np.abs(r - np.median(r)))) ** 2
+        return total
+
+    grid = np.arange(0.0, upper + 1e-9, 0.025)
+    values = [scatter(float(v)) for v in grid]
+    i = int(np.argmin(values))
+    lo, hi = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
+    golden = (np.sqrt(5) - 1) / 2
+    a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    fa, fb = scatter(a), scatter(b)
+    for _ in range(12):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - golden * (hi - lo)
+            fa = scatter(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + golden * (hi - lo)
+            fb = scatter(b)
+    best = 0.5 * (lo + hi)
+    return float(best) if scatter(best) <= values[i] else float(grid[i])
 
 
 def fit_relative_vignetting(
@@ -397,7 +498,12 @@ def fit_vignetting(
 
 
 def fit_response_from_samples(
-    samples: list[OverlapSamples | None], *, reference: int, vignetting: bool | str = True, min_samples: int = 50
+    samples: list[OverlapSamples | None],
+    *,
+    reference: int,
+    vignetting: bool | str = True,
+    shading: bool = False,
+    min_samples: int = 50,
 ) -> ColourResponse:
     """:func:`fit_colour_response` on samples already gathered (e.g. pooled over frames
     with :meth:`OverlapSamples.concatenate`).
@@ -411,6 +517,9 @@ def fit_response_from_samples(
         Fit the vignetting too (needs samples with radii): every camera's, the reference's
         included (True or "joint", :func:`fit_vignetting`), or each side camera's relative
         to the reference's ("relative", :func:`fit_relative_vignetting`).
+    shading : bool, optional
+        Fit the view-dependent shading first (:func:`fit_shading`; needs samples with
+        cosines) and the rest on the values with it divided out.
     min_samples : int, optional
         A camera with fewer samples keeps gain 1, offset 0 (and takes no part in the
         vignetting fit).
@@ -423,6 +532,8 @@ def fit_response_from_samples(
     if not 0 <= int(reference) < n:
         raise ValueError(f"reference: expected a camera index in 0..{n - 1}, got {reference}")
     usable: list[OverlapSamples | None] = [s if s is not None and len(s.side) >= min_samples else None for s in samples]
+    shade = fit_shading(usable, reference=reference) if shading else 0.0
+    usable = [None if s is None else s.unshaded(shade) for s in usable]
     mode = vignetting_mode(vignetting)
     with_radii = any(s is not None and s.side_radius2 is not None for s in usable)
     vig = None
@@ -442,7 +553,7 @@ def fit_response_from_samples(
         for ch in range(3):
             gain[p, ch], offset[p, ch] = fit_line(src[:, ch], dst[:, ch])
         count[p] = len(src)
-    return ColourResponse(gain, offset, count, vig)
+    return ColourResponse(gain, offset, count, vig, shade)
 
 
 def vignetting_mode(vignetting: bool | str) -> str:

@@ -1,9 +1,10 @@
 //! Bindings for `crate::texture`.
 
 use numpy::ndarray::{Array2, Array3, ArrayView3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray3, PyUntypedArrayMethods};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyTuple;
 
 use super::arrays;
 use crate::texture::{self, Camera, TextureSettings, CAMERA_PACKED_LEN};
@@ -34,6 +35,11 @@ fn camera_row(values: &[f64], width: usize, height: usize, index: usize) -> PyRe
 ///     Cosine of the view angle at or below which a camera contributes nothing.
 /// edge_ramp : float
 ///     Map pixels over which the weight rises from the edge of a camera's coverage.
+/// shading : float
+///     View-dependent shading taken out of every sample: divided by
+///     ``1 - shading * (1 - cos)``, cos that of the view angle (0: none), in [0, 1).
+/// return_cosine : bool
+///     Also return the cosine of each seen point's view angle per camera.
 ///
 /// Returns
 /// -------
@@ -45,8 +51,11 @@ fn camera_row(values: &[f64], width: usize, height: usize, index: usize) -> PyRe
 ///     Where each map pixel lands in each image: its squared distance from the principal
 ///     point in units of the image's half diagonal (the vignetting model's variable); 0
 ///     where the camera sees nothing.
+/// cosine : ndarray, float32, shape (C, H, W)
+///     Only with ``return_cosine``: the cosine of the view angle where the camera sees the
+///     point, 0 elsewhere.
 #[pyfunction]
-#[pyo3(signature = (ellipsoid, extent, displacement, images, cameras, *, depth_tolerance=3.0, min_cos=0.15, edge_ramp=16.0))]
+#[pyo3(signature = (ellipsoid, extent, displacement, images, cameras, *, depth_tolerance=3.0, min_cos=0.15, edge_ramp=16.0, shading=0.0, return_cosine=false))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn texture_project<'py>(
     py: Python<'py>,
@@ -58,7 +67,9 @@ fn texture_project<'py>(
     depth_tolerance: f64,
     min_cos: f64,
     edge_ramp: f64,
-) -> PyResult<(Bound<'py, PyArray4<f32>>, Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<f32>>)> {
+    shading: f64,
+    return_cosine: bool,
+) -> PyResult<Bound<'py, PyTuple>> {
     let e = arrays::ellipsoid(ellipsoid)?;
     let d = arrays::array::<f32, numpy::Ix2>(displacement, "displacement", "(H, W)")?;
     let g = arrays::grid(extent, (d.shape()[0], d.shape()[1]))?;
@@ -88,11 +99,17 @@ fn texture_project<'py>(
         cam_list.push(camera_row(&row, w, h, i)?);
         imgs.push(a);
     }
-    let settings = TextureSettings { depth_tolerance, min_cos, edge_ramp }.validated()?;
+    let settings = TextureSettings { depth_tolerance, min_cos, edge_ramp, shading }.validated()?;
     let views: Vec<ArrayView3<u8>> = imgs.iter().map(|a| a.as_array()).collect();
     let dv = d.as_array();
-    let (tex, wts, rad) = super::run(py, move || texture::camera_textures_zeroed(&e, &g, dv, &views, &cam_list, &settings))?;
-    Ok((tex.into_pyarray(py), wts.into_pyarray(py), rad.into_pyarray(py)))
+    let (tex, wts, rad, cos) =
+        super::run(py, move || texture::camera_textures_zeroed(&e, &g, dv, &views, &cam_list, &settings, return_cosine))?;
+    let mut out: Vec<Bound<'py, PyAny>> =
+        vec![tex.into_pyarray(py).into_any(), wts.into_pyarray(py).into_any(), rad.into_pyarray(py).into_any()];
+    if let Some(c) = cos {
+        out.push(c.into_pyarray(py).into_any());
+    }
+    PyTuple::new(py, out)
 }
 
 /// The colour-corrected, weight-normalised blend of per-camera textures.

@@ -51,6 +51,11 @@ def add_parser(subparsers: Any) -> None:
         "(default), none, or every camera's own ('joint', also plain --vignetting; needs overlaps seen "
         "at different image radii)",
     )
+    p.add_argument(
+        "--no-shading",
+        action="store_true",
+        help="do not fit and take out the view-dependent shading (darker at grazing view) before the gains",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing 3D video at OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -76,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         centre=centre,
         colour_fit=args.colour_fit,
         vignetting=args.vignetting,
+        shading=not args.no_shading,
         overwrite=args.overwrite,
         progress=not args.quiet,
     )
