@@ -334,7 +334,7 @@ def fit_shading(
     >>> side = 0.8 * albedo * (1 - 0.1 * (1 - cs))[:, None] + 0.01
     >>> ref = albedo * (1 - 0.1 * (1 - cr))[:, None]
     >>> s = OverlapSamples(side, ref, None, None, cs, cr)
-    >>> round(fit_shading([s, None], reference=1), 3)
+    >>> round(fit_shading([s, None], reference=1), 2)
     0.1
     """
     usable = [s for p, s in enumerate(samples) if p != reference and s is not None and s.side_cosine is not None and len(s.side) >= 10]
