@@ -147,18 +147,25 @@ pub struct TextureSettings {
     /// The weight rises smoothly (smoothstep) from the edge of a camera's coverage over this
     /// many map pixels.
     pub edge_ramp: f64,
+    /// View-dependent shading taken out of every sample: it is divided by
+    /// `1 - shading (1 - cos)` (0: none; lights by the cameras make a surface seen at a
+    /// grazing angle darker in that camera than in one facing it).
+    pub shading: f64,
 }
 
 impl Default for TextureSettings {
     fn default() -> Self {
-        TextureSettings { depth_tolerance: 3.0, min_cos: 0.15, edge_ramp: 16.0 }
+        TextureSettings { depth_tolerance: 3.0, min_cos: 0.15, edge_ramp: 16.0, shading: 0.0 }
     }
 }
 
 impl TextureSettings {
-    /// Checks the ranges: tolerance > 0, min_cos in [0, 1), edge_ramp >= 0.
+    /// Checks the ranges: tolerance > 0, min_cos in [0, 1), edge_ramp >= 0, shading in [0, 1).
     pub fn validated(self) -> Result<Self> {
-        require_finite("settings", [self.depth_tolerance, self.min_cos, self.edge_ramp].iter())?;
+        require_finite("settings", [self.depth_tolerance, self.min_cos, self.edge_ramp, self.shading].iter())?;
+        if !(0.0..1.0).contains(&self.shading) {
+            return Err(Error::invalid("shading", format!("must be in [0, 1), got {}", self.shading)));
+        }
         if self.depth_tolerance <= 0.0 {
             return Err(Error::invalid("depth_tolerance", format!("must be > 0 mm, got {}", self.depth_tolerance)));
         }
@@ -328,9 +335,10 @@ impl Window {
         if !(umin <= cwf && umax >= 0.0 && vmin <= chf && vmax >= 0.0) {
             return None;
         }
-        let x0 = umin.max(0.0).floor() as usize;
+        // A sampled point's top-left neighbour is at most (cw - 2, ch - 2).
+        let x0 = (umin.max(0.0).floor() as usize).min(cw - 2);
         let x1 = (umax.min(cwf).ceil() as usize + 1).min(cw - 1);
-        let y0 = vmin.max(0.0).floor() as usize;
+        let y0 = (vmin.max(0.0).floor() as usize).min(ch - 2);
         let y1 = (vmax.min(chf).ceil() as usize + 1).min(ch - 1);
         Some(Window { x0, y0, width: x1 - x0 + 1, height: y1 - y0 + 1 })
     }
@@ -588,11 +596,10 @@ fn distance_transform(mask: &[bool], h: usize, w: usize) -> Vec<f32> {
 /// A box of a map: first row, first column, rows, columns.
 type Crop = (usize, usize, usize, usize);
 
-/// The distance transform of the `true` pixels of an (h, w) mask (as [`distance_to_false`])
-/// computed only over the bounding box of those pixels grown by one: pixels outside it
-/// are `false`, so no nearest `false` pixel lies further out than its border. Returns the
-/// box (y0, x0, rows, cols) and the distances within it, or `None` if nothing is `true`.
-fn cropped_distance(mask: &[bool], h: usize, w: usize) -> Option<(Crop, Vec<f32>)> {
+/// The bounding box of the `true` pixels of an (h, w) mask grown by one pixel (within the
+/// map), or `None` if nothing is `true`. Pixels outside it are `false`, so no nearest
+/// `false` pixel of a pixel inside lies further out than its border.
+fn true_box(mask: &[bool], h: usize, w: usize) -> Option<Crop> {
     let rows: Vec<Option<(usize, usize)>> = mask
         .par_chunks(w.max(1))
         .map(|row| {
@@ -607,12 +614,76 @@ fn cropped_distance(mask: &[bool], h: usize, w: usize) -> Option<(Crop, Vec<f32>
     let x1 = rows.iter().flatten().map(|r| r.1).max()?;
     let (y0, x0) = (y0.saturating_sub(1), x0.saturating_sub(1));
     let (y1, x1) = ((y1 + 1).min(h - 1), (x1 + 1).min(w - 1));
-    let (bh, bw) = (y1 - y0 + 1, x1 - x0 + 1);
-    let mut crop = vec![false; bh * bw];
-    crop.par_chunks_mut(bw).enumerate().for_each(|(r, row)| {
-        row.copy_from_slice(&mask[(y0 + r) * w + x0..(y0 + r) * w + x0 + bw]);
+    Some((y0, x0, y1 - y0 + 1, x1 - x0 + 1))
+}
+
+/// Rows per parallel task of [`capped_distance2`].
+const CAPPED_ROWS: usize = 32;
+
+/// The squared Euclidean distance from each pixel of the box `crop` of an (h, w) mask to
+/// the nearest `false` pixel, exact where it is below `cap^2` and `cap^2` otherwise
+/// (outside the map counts as `true`). Row-major over the box.
+///
+/// Truncated, the exact transform needs only the pixels within `cap` of each: a column's
+/// distance to its nearest `false` pixel is counted down each way and capped at `cap`;
+/// then each pixel takes the least of `dx^2 + g(x + dx)^2` over `|dx| <= cap`. Where the
+/// true distance d is below `cap` both steps find it (its nearest `false` pixel lies within
+/// `cap` along each axis); elsewhere every term is at least `cap^2`. In f32, exact: the
+/// values are integers far below 2^24. All of it runs along rows, which vectorises.
+fn capped_distance2(mask: &[bool], w: usize, crop: Crop, cap: usize) -> Vec<f32> {
+    let (y0, x0, bh, bw) = crop;
+    let capf = cap as f32;
+    let cap2 = capf * capf;
+    let at = |y: usize| &mask[(y0 + y) * w + x0..(y0 + y) * w + x0 + bw];
+    // Vertical distances (capped), then squared, padded by `cap` columns of `cap^2` on
+    // each side for the horizontal step.
+    let stride = bw + 2 * cap;
+    let mut g2 = vec![cap2; bh * stride];
+    g2.par_chunks_mut(CAPPED_ROWS * stride).enumerate().for_each(|(block, out)| {
+        let first = block * CAPPED_ROWS;
+        let rows = out.len() / stride;
+        let mut count = vec![capf; bw];
+        let step = |count: &mut [f32], m: &[bool]| {
+            for (c, &m) in count.iter_mut().zip(m) {
+                let next = *c + 1.0;
+                // Branch-free, so that it vectorises: 0 on a `false` pixel.
+                *c = if next < capf { next } else { capf } * (m as u8 as f32);
+            }
+        };
+        // Downwards: started `cap` rows above the block, where the count is exact (to the cap).
+        for y in first.saturating_sub(cap)..first + rows {
+            step(&mut count, at(y));
+            if y >= first {
+                out[(y - first) * stride + cap..(y - first) * stride + cap + bw].copy_from_slice(&count);
+            }
+        }
+        count.fill(capf);
+        for y in (first..(first + rows + cap).min(bh)).rev() {
+            step(&mut count, at(y));
+            if y < first + rows {
+                let o = &mut out[(y - first) * stride + cap..(y - first) * stride + cap + bw];
+                for (o, &c) in o.iter_mut().zip(&count) {
+                    let c2 = c * c;
+                    let d2 = *o * *o;
+                    *o = if c2 < d2 { c2 } else { d2 };
+                }
+            }
+        }
     });
-    Some(((y0, x0, bh, bw), distance_transform(&crop, bh, bw)))
+    let mut out = vec![0.0f32; bh * bw];
+    out.par_chunks_mut(bw).zip(g2.par_chunks(stride)).with_min_len(8).for_each(|(row, g)| {
+        row.copy_from_slice(&g[cap..cap + bw]);
+        for dx in 1..=cap {
+            let dx2 = (dx * dx) as f32;
+            let (left, right) = (&g[cap - dx..cap - dx + bw], &g[cap + dx..cap + dx + bw]);
+            for ((o, &l), &r) in row.iter_mut().zip(left).zip(right) {
+                let (l, r) = (l + dx2, r + dx2);
+                let m = if l < r { l } else { r };
+                *o = if m < *o { m } else { *o };
+            }
+        }
+    });
+    out
 }
 
 fn smoothstep(t: f64) -> f64 {
@@ -679,7 +750,7 @@ pub fn camera_texture_into(
     weight: ArrayViewMut2<f32>,
     radius2: ArrayViewMut2<f32>,
 ) -> Result<()> {
-    camera_texture_impl(surface, image, camera, settings, texture, weight, radius2, false)
+    camera_texture_impl(surface, image, camera, settings, (texture, weight, radius2), None, false)
 }
 
 /// [`camera_texture_into`]; with `zeroed` the outputs are known to hold zeros already
@@ -690,9 +761,8 @@ fn camera_texture_impl(
     image: ArrayView3<u8>,
     camera: &Camera,
     settings: &TextureSettings,
-    mut texture: ArrayViewMut3<f32>,
-    mut weight: ArrayViewMut2<f32>,
-    mut radius2: ArrayViewMut2<f32>,
+    (mut texture, mut weight, mut radius2): (ArrayViewMut3<f32>, ArrayViewMut2<f32>, ArrayViewMut2<f32>),
+    cosine: Option<ArrayViewMut2<f32>>,
     zeroed: bool,
 ) -> Result<()> {
     let settings = settings.validated()?;
@@ -727,11 +797,11 @@ fn camera_texture_impl(
                 wt.fill(0.0);
                 r.fill(0.0);
             }
-            sample_camera(surface, pixels, camera, &settings, t, wt, r)
+            sample_camera(surface, pixels, camera, &settings, t, wt, r, cosine)
         }
         _ => {
             let (mut t, mut wt, mut r) = (vec![0.0; h * w * 3], vec![0.0; h * w], vec![0.0; h * w]);
-            sample_camera(surface, pixels, camera, &settings, &mut t, &mut wt, &mut r);
+            sample_camera(surface, pixels, camera, &settings, &mut t, &mut wt, &mut r, cosine);
             texture.assign(&ArrayView3::from_shape((h, w, 3), &t).expect("sized"));
             weight.assign(&ArrayView2::from_shape((h, w), &wt).expect("sized"));
             radius2.assign(&ArrayView2::from_shape((h, w), &r).expect("sized"));
@@ -741,7 +811,9 @@ fn camera_texture_impl(
 }
 
 /// [`camera_texture_into`] on row-major buffers (texture `h * w * 3`, the others `h * w`),
-/// which must hold zeros: only what the camera sees is written.
+/// which must hold zeros: only what the camera sees is written. With `cosine_out` (H, W),
+/// the cosine of the view angle where the camera sees the point, 0 elsewhere.
+#[allow(clippy::too_many_arguments)]
 fn sample_camera(
     surface: &Surface,
     pixels: &[u8],
@@ -750,6 +822,7 @@ fn sample_camera(
     texture: &mut [f32],
     weight: &mut [f32],
     radius2: &mut [f32],
+    cosine_out: Option<ArrayViewMut2<f32>>,
 ) {
     let (h, w) = (surface.height, surface.width);
     if h == 0 || w == 0 {
@@ -792,15 +865,14 @@ fn sample_camera(
     let (cw, ch) = (camera.width, camera.height);
     let (umax, vmax) = ((cw - 1) as f32, (ch - 1) as f32);
     let min_cos = settings.min_cos as f32;
+    let shading = settings.shading as f32;
     let tol = settings.depth_tolerance as f32;
     let (kx, ky) = (camera.k[0][2] as f32, camera.k[1][2] as f32);
     let inv_diag2 = 1.0 / ((cw as f32 / 2.0).powi(2) + (ch as f32 / 2.0).powi(2));
-    let depth_at = |u: usize, v: usize| -> f32 {
-        match (u.checked_sub(window.x0), v.checked_sub(window.y0)) {
-            (Some(x), Some(y)) if x < window.width && y < window.height => zbuf[y * window.width + x],
-            _ => f32::INFINITY,
-        }
-    };
+    // The window holds every projected point with its bilinear neighbours (see
+    // `Window::of`), so a sampled point's four depths are inside it.
+    let ww = window.width;
+    let depth_at = |u: usize, v: usize| -> f32 { zbuf[(v - window.y0) * ww + (u - window.x0)] };
     texture
         .par_chunks_mut(w * 3)
         .zip(weight.par_chunks_mut(w))
@@ -813,32 +885,52 @@ fn sample_camera(
                 }
                 let u0 = (u as usize).min(cw - 2);
                 let v0 = (v as usize).min(ch - 2);
-                let nearest = depth_at(u0, v0).min(depth_at(u0 + 1, v0)).min(depth_at(u0, v0 + 1)).min(depth_at(u0 + 1, v0 + 1));
+                let (top_left, bottom_left) = (depth_at(u0, v0), depth_at(u0, v0 + 1));
+                let (top_right, bottom_right) = (zbuf[(v0 - window.y0) * ww + u0 + 1 - window.x0], zbuf[(v0 + 1 - window.y0) * ww + u0 + 1 - window.x0]);
+                let nearest = top_left.min(top_right).min(bottom_left).min(bottom_right);
                 if !(nearest.is_finite() && z <= nearest + tol) {
                     continue;
                 }
                 let (fu, fv) = (u - u0 as f32, v - v0 as f32);
                 let top = (v0 * cw + u0) * 3;
                 let (a, b) = (&pixels[top..top + 6], &pixels[top + cw * 3..top + cw * 3 + 6]);
+                // 1 exactly without shading; cos > min_cos >= 0 keeps the divisor above 1 - shading.
+                let unshade = 1.0 / (1.0 - shading * (1.0 - cos));
                 for k in 0..3 {
                     let upper = lut[a[k] as usize] + (lut[a[k + 3] as usize] - lut[a[k] as usize]) * fu;
                     let lower = lut[b[k] as usize] + (lut[b[k + 3] as usize] - lut[b[k] as usize]) * fu;
-                    t[k] = upper + (lower - upper) * fv;
+                    t[k] = (upper + (lower - upper) * fv) * unshade;
                 }
                 let s = (cos - min_cos) / (1.0 - min_cos);
                 *wt = s * s;
                 *r = ((u - kx) * (u - kx) + (v - ky) * (v - ky)) * inv_diag2;
             }
         });
+    if let Some(mut out) = cosine_out {
+        out.axis_iter_mut(Axis(0)).into_par_iter().zip(weight.par_chunks(w).zip(cosine.par_chunks(w))).for_each(
+            |(mut orow, (wrow, crow))| {
+                for ((o, &wt), &c) in orow.iter_mut().zip(wrow).zip(crow) {
+                    *o = if wt > 0.0 { c } else { 0.0 };
+                }
+            },
+        );
+    }
     if settings.edge_ramp > 0.0 {
         let covered: Vec<bool> = weight.par_iter().map(|&a| a > 0.0).collect();
-        if let Some(((y0, x0, bh, bw), edge)) = cropped_distance(&covered, h, w) {
+        if let Some(crop) = true_box(&covered, h, w) {
+            let (y0, x0, bh, bw) = crop;
             let ramp = settings.edge_ramp;
-            weight[y0 * w..(y0 + bh) * w].par_chunks_mut(w).zip(edge.par_chunks(bw)).for_each(|(row, erow)| {
-                for (wt, &e) in row[x0..x0 + bw].iter_mut().zip(erow) {
-                    if *wt > 0.0 {
+            // The smoothstep reaches 1 at a distance of ramp + 0.5: beyond it (the cap and
+            // more) the weight is left as it is.
+            // No distance within the box reaches bh + bw.
+            let cap = ((ramp + 0.5).ceil() as usize).min(bh + bw);
+            let edge2 = capped_distance2(&covered, w, crop, cap);
+            let full = (cap * cap) as f32;
+            weight[y0 * w..(y0 + bh) * w].par_chunks_mut(w).zip(edge2.par_chunks(bw)).for_each(|(row, erow)| {
+                for (wt, &e2) in row[x0..x0 + bw].iter_mut().zip(erow) {
+                    if *wt > 0.0 && e2 < full {
                         // A covered pixel is at least 1 from the edge; the ramp starts at 0.5.
-                        *wt *= smoothstep((e as f64 - 0.5) / ramp) as f32;
+                        *wt *= smoothstep((e2.sqrt() as f64 - 0.5) / ramp) as f32;
                     }
                 }
             });
@@ -869,11 +961,16 @@ pub fn camera_textures_into(
     weights: ArrayViewMut3<f32>,
     radius2: ArrayViewMut3<f32>,
 ) -> Result<()> {
-    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, textures, weights, radius2, false)
+    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, (textures, weights, radius2), None, false)
 }
 
+/// Per-camera textures (C, H, W, 3), weights and image radii (C, H, W), as
+/// [`camera_textures_into`] writes them, and with `with_cosine` the cosine of each seen
+/// point's view angle (C, H, W; 0 where a camera sees nothing).
+pub type CameraMaps = (Array4<f32>, Array3<f32>, Array3<f32>, Option<Array3<f32>>);
+
 /// [`camera_textures_into`] into fresh arrays of zeros (as [`camera_textures`] and the
-/// bindings make), skipping the clearing of the outputs.
+/// bindings make), skipping the clearing of the outputs; see [`CameraMaps`].
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn camera_textures_zeroed(
     ellipsoid: &Ellipsoid,
@@ -882,14 +979,17 @@ pub(crate) fn camera_textures_zeroed(
     images: &[ArrayView3<u8>],
     cameras: &[Camera],
     settings: &TextureSettings,
-) -> Result<(Array4<f32>, Array3<f32>, Array3<f32>)> {
+    with_cosine: bool,
+) -> Result<CameraMaps> {
     let (h, w) = displacement.dim();
     let n = cameras.len();
     let mut textures = Array4::<f32>::zeros((n, h, w, 3));
     let mut weights = Array3::<f32>::zeros((n, h, w));
     let mut radius2 = Array3::<f32>::zeros((n, h, w));
-    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, textures.view_mut(), weights.view_mut(), radius2.view_mut(), true)?;
-    Ok((textures, weights, radius2))
+    let mut cosine = with_cosine.then(|| Array3::<f32>::zeros((n, h, w)));
+    let outs = (textures.view_mut(), weights.view_mut(), radius2.view_mut());
+    camera_textures_impl(ellipsoid, grid, displacement, images, cameras, settings, outs, cosine.as_mut().map(|c| c.view_mut()), true)?;
+    Ok((textures, weights, radius2, cosine))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -900,9 +1000,8 @@ fn camera_textures_impl(
     images: &[ArrayView3<u8>],
     cameras: &[Camera],
     settings: &TextureSettings,
-    mut textures: ArrayViewMut4<f32>,
-    mut weights: ArrayViewMut3<f32>,
-    mut radius2: ArrayViewMut3<f32>,
+    (mut textures, mut weights, mut radius2): (ArrayViewMut4<f32>, ArrayViewMut3<f32>, ArrayViewMut3<f32>),
+    cosine: Option<ArrayViewMut3<f32>>,
     zeroed: bool,
 ) -> Result<()> {
     if images.len() != cameras.len() {
@@ -913,14 +1012,23 @@ fn camera_textures_impl(
     if textures.dim() != (n, h, w, 3) || weights.dim() != (n, h, w) || radius2.dim() != (n, h, w) {
         return Err(Error::invalid("out", format!("expected textures ({n}, {h}, {w}, 3), weights and radius2 ({n}, {h}, {w})")));
     }
+    if cosine.as_ref().is_some_and(|c| c.dim() != (n, h, w)) {
+        return Err(Error::invalid("cosine", format!("expected shape ({n}, {h}, {w})")));
+    }
     let surf = surface(ellipsoid, grid, displacement)?;
+    let mut cosine = cosine;
+    let cosines: Vec<Option<ArrayViewMut2<f32>>> = match cosine.as_mut() {
+        Some(c) => c.axis_iter_mut(Axis(0)).map(Some).collect(),
+        None => (0..n).map(|_| None).collect(),
+    };
     let results: Vec<Result<()>> = textures
         .axis_iter_mut(Axis(0))
         .into_par_iter()
         .zip(weights.axis_iter_mut(Axis(0)))
         .zip(radius2.axis_iter_mut(Axis(0)))
+        .zip(cosines.into_par_iter())
         .zip(images.par_iter().zip(cameras.par_iter()))
-        .map(|(((t, wt), r), (img, cam))| camera_texture_impl(&surf, *img, cam, settings, t, wt, r, zeroed))
+        .map(|((((t, wt), r), c), (img, cam))| camera_texture_impl(&surf, *img, cam, settings, (t, wt, r), c, zeroed))
         .collect();
     results.into_iter().collect()
 }
@@ -934,7 +1042,7 @@ pub fn camera_textures(
     cameras: &[Camera],
     settings: &TextureSettings,
 ) -> Result<Vec<CameraTexture>> {
-    let (textures, weights, radius2) = camera_textures_zeroed(ellipsoid, grid, displacement, images, cameras, settings)?;
+    let (textures, weights, radius2, _) = camera_textures_zeroed(ellipsoid, grid, displacement, images, cameras, settings, false)?;
     Ok((0..cameras.len())
         .map(|i| CameraTexture {
             texture: textures.index_axis(Axis(0), i).to_owned(),
@@ -1109,6 +1217,37 @@ mod tests {
         }
         let all = Array2::from_elem((4, 5), true);
         assert!(distance_to_false(all.view()).iter().all(|v| v.is_infinite()));
+    }
+
+    #[test]
+    fn capped_distance_is_exact_below_the_cap() {
+        let mut seed = 987u64;
+        for &(h, w, cap) in &[(1, 1, 3), (40, 70, 5), (70, 40, 17), (33, 65, 1)] {
+            let mask = Array2::from_shape_fn((h, w), |(y, x)| {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                // Sparse holes, and a solid block far from any.
+                ((y > 20 && x > 20) || !(seed >> 33).is_multiple_of(37)) && !(y == 0 && x == 0)
+            });
+            let flat: Vec<bool> = mask.iter().copied().collect();
+            let exact = brute_distance(&mask);
+            for crop in [(0, 0, h, w), (h / 3, w / 4, h - h / 3, w - w / 4)] {
+                let (y0, x0, bh, bw) = crop;
+                let got = capped_distance2(&flat, w, crop, cap);
+                // Within a box the nearest false pixel may lie outside it: compare against the
+                // transform of the box alone.
+                let sub = mask.slice(ndarray::s![y0..y0 + bh, x0..x0 + bw]).to_owned();
+                let inside = brute_distance(&sub);
+                for ((&g, &e), _) in got.iter().zip(inside.iter()).zip(exact.iter()) {
+                    let e2 = e * e;
+                    let c2 = (cap * cap) as f32;
+                    if e2 < c2 {
+                        assert!((g - e2).abs() < 1e-3, "{g} vs {e2} (cap {cap})");
+                    } else {
+                        assert_eq!(g, c2);
+                    }
+                }
+            }
+        }
     }
 
     #[test]

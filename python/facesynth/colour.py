@@ -31,6 +31,23 @@ is seen at clearly different radii by the two cameras: where ``r2_side`` and ``r
 nearly proportional over the overlap (units aimed at the same point from either side), only
 a combination of the coefficients is determined, the gains absorb the rest, and the
 individual ``a`` are not to be trusted.
+
+What such a rig does determine is each side camera's vignetting *relative* to the
+reference's (``vignetting="relative"``): with the reference's ``a`` held at 0, the side's
+``V(r2_side)`` takes up the ratio of the two fall-offs over the overlap, which a constant
+gain cannot (on the virtual rig, units whose strengths differ by 0.1 leave a 1.5% trend
+across the overlap). It is fitted per channel as ``ref = g x + h r2_side x + b`` by
+Tukey-reweighted least squares, ``a = -h / g`` (the median over channels), then gain and
+offset are refitted on ``x / V``. The reference camera's own fall-off stays in the blend.
+
+View-dependent shading (``shading=True``): with the lights by the cameras, a surface seen at
+a grazing angle is darker in that camera than in one that faces it, a difference no
+per-camera gain can take up (the two cameras' view angles vary independently over the
+overlap). Each sample is divided by ``1 - s (1 - cos)``, cos that of its view angle in its
+camera, with one ``s`` for the rig found by a one-dimensional search that minimises the
+robust scatter of the overlap about the fitted lines (on the virtual rig it removes half of
+the remaining disagreement). The texture kernel takes it out as it samples
+(:func:`facesynth.build.project_texture` with ``shading=s``).
 """
 
 from __future__ import annotations
@@ -54,6 +71,9 @@ class ColourResponse(NamedTuple):
     vignetting: NDArray[np.float64] | None = None
     """(C, P) coefficients ``a1..aP`` of ``V(r2) = 1 + a1 r2 + ... + aP r2^P`` per camera,
     or None for no vignetting model."""
+    shading: float = 0.0
+    """The view-dependent shading ``s`` the gains and offsets were fitted after: textures
+    divided by ``1 - s (1 - cos)`` (0: none; see the module notes)."""
 
     def vignetting_coefficients(self) -> NDArray[np.float64]:
         """``vignetting`` as a (C, P) array, (C, 0) when there is none."""
@@ -170,6 +190,19 @@ class OverlapSamples(NamedTuple):
     """(n,) the side camera's squared image radius, or None."""
     reference_radius2: NDArray[np.float64] | None
     """(n,) the reference camera's squared image radius, or None."""
+    side_cosine: NDArray[np.float64] | None = None
+    """(n,) the cosine of the side camera's view angle, or None."""
+    reference_cosine: NDArray[np.float64] | None = None
+    """(n,) the cosine of the reference camera's view angle, or None."""
+
+    def unshaded(self, shading: float) -> OverlapSamples:
+        """The values with the view shading ``1 - shading (1 - cos)`` divided out (as they
+        are when there are no cosines or ``shading`` is 0)."""
+        if shading == 0 or self.side_cosine is None or self.reference_cosine is None:
+            return self
+        side = self.side / (1 - shading * (1 - self.side_cosine))[:, None]
+        ref = self.reference / (1 - shading * (1 - self.reference_cosine))[:, None]
+        return self._replace(side=side, reference=ref)
 
     @staticmethod
     def concatenate(parts: list[OverlapSamples]) -> OverlapSamples:
@@ -177,11 +210,14 @@ class OverlapSamples(NamedTuple):
         if not parts:
             return OverlapSamples(np.zeros((0, 3)), np.zeros((0, 3)), None, None)
         radii = all(p.side_radius2 is not None and p.reference_radius2 is not None for p in parts)
+        cosines = all(p.side_cosine is not None and p.reference_cosine is not None for p in parts)
         return OverlapSamples(
             np.concatenate([p.side for p in parts]),
             np.concatenate([p.reference for p in parts]),
             np.concatenate([p.side_radius2 for p in parts]) if radii else None,  # type: ignore[misc]
             np.concatenate([p.reference_radius2 for p in parts]) if radii else None,  # type: ignore[misc]
+            np.concatenate([p.side_cosine for p in parts]) if cosines else None,  # type: ignore[misc]
+            np.concatenate([p.reference_cosine for p in parts]) if cosines else None,  # type: ignore[misc]
         )
 
 
@@ -208,6 +244,7 @@ def overlap_samples(
     reference: int,
     min_weight: float = 0.1,
     block: int = 4,
+    cosine: ArrayLike | None = None,
 ) -> list[OverlapSamples | None]:
     """Block means of every camera and the reference over their overlap (blocks entirely
     inside it), the samples :func:`fit_colour_response` fits; None for the reference.
@@ -216,6 +253,8 @@ def overlap_samples(
     ----------
     textures, weights, radius2
         As in :func:`fit_colour_response`.
+    cosine : array_like, float, shape (C, H, W), optional
+        Each seen point's view cosine per camera (for the shading fit).
     reference : int
     min_weight, block
         As in :func:`fit_colour_response`.
@@ -225,6 +264,9 @@ def overlap_samples(
     list of OverlapSamples or None, one per camera
     """
     T, Wt, R = _check_maps(textures, weights, radius2)
+    cos = None
+    if cosine is not None:
+        _, _, cos = _check_maps(textures, weights, cosine)
     n = T.shape[0]
     if not 0 <= int(reference) < n:
         raise ValueError(f"reference: expected a camera index in 0..{n - 1}, got {reference}")
@@ -249,6 +291,8 @@ def overlap_samples(
                 means(T[ref]),
                 None if R is None else means(R[p]),
                 None if R is None else means(R[ref]),
+                None if cos is None else means(cos[p]),
+                None if cos is None else means(cos[ref]),
             )
         )
     return out
@@ -260,6 +304,131 @@ def _tukey(r: NDArray[np.float64], c: float = 4.685) -> NDArray[np.float64]:
         return np.ones_like(r)
     u = r / (c * scale)
     return np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+
+
+def fit_shading(
+    samples: list[OverlapSamples | None], *, reference: int, upper: float = 0.5
+) -> float:
+    """The view-dependent shading ``s`` of a rig (samples divided by ``1 - s (1 - cos)``):
+    the value in ``[0, upper]`` that minimises the summed squared robust scatter (MAD) of
+    every side camera's overlap about its fitted lines, per channel. A grid of 0.025 steps,
+    then golden-section search around the best. 0 without cosines.
+
+    Parameters
+    ----------
+    samples : list of OverlapSamples or None
+        From :func:`overlap_samples` with ``cosine``.
+    reference : int
+    upper : float, optional
+        The largest shading tried.
+
+    Returns
+    -------
+    float
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(2)
+    >>> albedo = rng.uniform(0.1, 0.6, (2000, 3))
+    >>> cs, cr = rng.uniform(0.3, 1, 2000), rng.uniform(0.3, 1, 2000)
+    >>> side = 0.8 * albedo * (1 - 0.1 * (1 - cs))[:, None] + 0.01
+    >>> ref = albedo * (1 - 0.1 * (1 - cr))[:, None]
+    >>> s = OverlapSamples(side, ref, None, None, cs, cr)
+    >>> round(fit_shading([s, None], reference=1), 2)
+    0.1
+    """
+    usable = [s for p, s in enumerate(samples) if p != reference and s is not None and s.side_cosine is not None and len(s.side) >= 10]
+    if not usable:
+        return 0.0
+
+    def scatter(shading: float) -> float:
+        total = 0.0
+        for s in usable:
+            u = s.unshaded(shading)
+            for k in range(3):
+                gain, offset = fit_line(u.side[:, k], u.reference[:, k], iterations=6)
+                r = (u.reference[:, k] - gain * u.side[:, k] - offset) / np.sqrt(1 + gain * gain)
+                total += float(np.median(np.abs(r - np.median(r)))) ** 2
+        return total
+
+    grid = np.arange(0.0, upper + 1e-9, 0.025)
+    values = [scatter(float(v)) for v in grid]
+    i = int(np.argmin(values))
+    lo, hi = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
+    golden = (np.sqrt(5) - 1) / 2
+    a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    fa, fb = scatter(a), scatter(b)
+    for _ in range(12):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - golden * (hi - lo)
+            fa = scatter(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + golden * (hi - lo)
+            fb = scatter(b)
+    best = 0.5 * (lo + hi)
+    return float(best) if scatter(best) <= values[i] else float(grid[i])
+
+
+def fit_relative_vignetting(
+    samples: list[OverlapSamples | None], *, reference: int, iterations: int = 10, limit: float = 0.9
+) -> NDArray[np.float64]:
+    """Each side camera's vignetting relative to the reference's, ``a`` of ``V(r2) = 1 + a r2``
+    in the side camera's image radius with the reference's held at 0 (see the module notes).
+
+    Per side camera and channel, ``ref = g x + h r2_side x + b`` (``x`` the side's values)
+    by least squares reweighted with Tukey's biweight; ``a`` is the median over channels of
+    ``-h / g``, clipped to ``[-limit, limit]``. Cameras without samples (or radii) get 0.
+
+    Parameters
+    ----------
+    samples : list of OverlapSamples or None
+        From :func:`overlap_samples` with ``radius2`` (one entry per camera).
+    reference : int
+    iterations : int, optional
+        Reweighting passes.
+    limit : float, optional
+        Bound on the coefficients.
+
+    Returns
+    -------
+    ndarray, float64, shape (C, 1)
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(1)
+    >>> x = rng.uniform(0.1, 0.6, (400, 3)); r2 = rng.uniform(0, 0.5, 400)
+    >>> ref = 1.2 * x / (1 + 0.1 * r2[:, None]) + 0.02   # the side camera falls off less
+    >>> s = OverlapSamples(x, ref, r2, r2)
+    >>> float(fit_relative_vignetting([None, s], reference=0)[1, 0].round(2))
+    0.1
+    """
+    out = np.zeros((len(samples), 1))
+    for p, s in enumerate(samples):
+        if p == reference or s is None or s.side_radius2 is None or len(s.side) < 10:
+            continue
+        rs = np.asarray(s.side_radius2, dtype=np.float64)
+        ratios = []
+        for k in range(3):
+            x, y = s.side[:, k], s.reference[:, k]
+            A = np.stack([x, rs * x, np.ones_like(x)], 1)
+            w = np.ones(len(x))
+            theta = np.zeros(3)
+            for _ in range(iterations):
+                sw = np.sqrt(w)
+                # einsum normal equations, not BLAS (see fit_vignetting).
+                Aw = A * sw[:, None]
+                N = np.einsum("ni,nj->ij", Aw, Aw)
+                try:
+                    theta = np.linalg.solve(N, np.einsum("ni,n->i", Aw, y * sw))
+                except np.linalg.LinAlgError:
+                    break
+                w = _tukey(y - A @ theta)
+            if abs(theta[0]) > 1e-6:
+                ratios.append(-theta[1] / theta[0])
+        out[p, 0] = np.clip(np.median(ratios), -limit, limit) if ratios else 0.0
+    return out
 
 
 def fit_vignetting(
@@ -329,7 +498,12 @@ def fit_vignetting(
 
 
 def fit_response_from_samples(
-    samples: list[OverlapSamples | None], *, reference: int, vignetting: bool = True, min_samples: int = 50
+    samples: list[OverlapSamples | None],
+    *,
+    reference: int,
+    vignetting: bool | str = True,
+    shading: bool = False,
+    min_samples: int = 50,
 ) -> ColourResponse:
     """:func:`fit_colour_response` on samples already gathered (e.g. pooled over frames
     with :meth:`OverlapSamples.concatenate`).
@@ -339,8 +513,13 @@ def fit_response_from_samples(
     samples : list of OverlapSamples or None
         One entry per camera, None for the reference.
     reference : int
-    vignetting : bool, optional
-        Fit the vignetting too (needs samples with radii).
+    vignetting : bool or {"off", "relative", "joint"}, optional
+        Fit the vignetting too (needs samples with radii): every camera's, the reference's
+        included (True or "joint", :func:`fit_vignetting`), or each side camera's relative
+        to the reference's ("relative", :func:`fit_relative_vignetting`).
+    shading : bool, optional
+        Fit the view-dependent shading first (:func:`fit_shading`; needs samples with
+        cosines) and the rest on the values with it divided out.
     min_samples : int, optional
         A camera with fewer samples keeps gain 1, offset 0 (and takes no part in the
         vignetting fit).
@@ -353,8 +532,14 @@ def fit_response_from_samples(
     if not 0 <= int(reference) < n:
         raise ValueError(f"reference: expected a camera index in 0..{n - 1}, got {reference}")
     usable: list[OverlapSamples | None] = [s if s is not None and len(s.side) >= min_samples else None for s in samples]
+    shade = fit_shading(usable, reference=reference) if shading else 0.0
+    usable = [None if s is None else s.unshaded(shade) for s in usable]
+    mode = vignetting_mode(vignetting)
     with_radii = any(s is not None and s.side_radius2 is not None for s in usable)
-    vig = fit_vignetting(usable, reference=reference) if vignetting and with_radii else None
+    vig = None
+    if mode != "off" and with_radii:
+        fit = fit_relative_vignetting if mode == "relative" else fit_vignetting
+        vig = fit(usable, reference=reference)
     gain = np.ones((n, 3))
     offset = np.zeros((n, 3))
     count = np.zeros(n, dtype=np.int64)
@@ -368,7 +553,17 @@ def fit_response_from_samples(
         for ch in range(3):
             gain[p, ch], offset[p, ch] = fit_line(src[:, ch], dst[:, ch])
         count[p] = len(src)
-    return ColourResponse(gain, offset, count, vig)
+    return ColourResponse(gain, offset, count, vig, shade)
+
+
+def vignetting_mode(vignetting: bool | str) -> str:
+    """``"off"``, ``"relative"`` or ``"joint"`` for a vignetting option (False and True are
+    ``"off"`` and ``"joint"``)."""
+    if isinstance(vignetting, (bool, np.bool_)):
+        return "joint" if vignetting else "off"
+    if vignetting not in ("off", "relative", "joint"):
+        raise ValueError(f"vignetting: expected True, False, 'off', 'relative' or 'joint', got {vignetting!r}")
+    return str(vignetting)
 
 
 def fit_colour_response(
