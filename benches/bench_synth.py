@@ -142,7 +142,8 @@ def main() -> None:
 
     ours = both(ours_fn(), repeat)
     rows.append(("paper, backward warp (into buffers)", *ours))
-    rows.append(("paper, edge 5 mm (synthesize's default)", *both(ours_fn(edge=5.0), repeat)))
+    edged = both(ours_fn(edge=5.0), repeat)
+    rows.append(("paper, edge 5 mm (synthesize's default)", *edged))
     rows.append(("paper, edge 5 mm + occlusion 5 mm", *both(ours_fn(edge=5.0, occlusion=5.0), repeat)))
     rows.append(("paper, backward warp (new arrays)", *both(lambda: _core.synthesize_frames(maps, flows, weights), repeat)))
     rows.append(("crossfade baseline (no warp)", *both(ours_fn(warp="none"), repeat)))
@@ -166,7 +167,8 @@ def main() -> None:
     for name, t, cpu in rows:
         print(f"| {name} | {t * 1e3:.3f} | {1 / t:.0f} | {cpu * 1e3:.3f} | {theirs[1] / cpu:.2f} |")
     print(f"\nmax |facesynth - cv2| = {diff:.2e} (no edge rule)")
-    print(f"target <= 1 ms a frame on 2 threads: {'met' if ours[0] <= 1e-3 else 'NOT met'} ({ours[0] * 1e3:.3f} ms)")
+    for name, (t, _) in (("paper, backward", ours), ("default (edge 5 mm)", edged)):
+        print(f"target <= 1 ms a frame on {args.threads} threads, {name}: {'met' if t <= 1e-3 else 'NOT met'} ({t * 1e3:.3f} ms)")
     if not args.no_path:
         seconds, cpu, audio, frames = whole_path(size, maps, flows)
         print(f"\nWAV -> 3D video ({frames} frames at {size}x{size}, alignment and EXR writing included): "

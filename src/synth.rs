@@ -168,99 +168,337 @@ fn sample<const C: usize>(src: &[f32], h: usize, w: usize, sx: f32, sy: f32, edg
     all
 }
 
-/// One output row of frame `act` (backward warp or none) for `C` channels.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn row_kernel<const C: usize>(
-    src: &[f32],
-    fl: &[f32],
+/// What every pixel of one output frame reads: the library and the frame's weights.
+#[derive(Clone, Copy)]
+struct Frame<'a> {
+    /// The maps (N, H, W, C) and fields (N, H, W, 2), standard layout.
+    src: &'a [f32],
+    fl: &'a [f32],
     h: usize,
     w: usize,
-    y: usize,
-    act: &[(usize, f32)],
+    /// The nonzero weights (viseme, weight), at most [`MAX_ACTIVE`].
+    act: &'a [(usize, f32)],
     warping: bool,
     blend: Blend,
-    row: &mut [f32],
-    frow: &mut [f32],
-) {
+    /// The occlusion rule applies (finite, more than one viseme).
+    layered: bool,
+    /// The most weighted viseme (the first of equals), its place in `act`.
+    top: usize,
+}
+
+impl<'a> Frame<'a> {
+    fn new(src: &'a [f32], fl: &'a [f32], h: usize, w: usize, act: &'a [(usize, f32)], warping: bool, blend: Blend) -> Self {
+        let act = &act[..act.len().min(MAX_ACTIVE)];
+        let top = act.iter().enumerate().fold(0usize, |b, (n, &(_, wt))| if wt > act[b].1 { n } else { b });
+        Frame { src, fl, h, w, act, warping, blend, layered: blend.occlusion.is_finite() && act.len() > 1, top }
+    }
+}
+
+/// Pixel (x, y) of a frame, `C` channels, into `d`, and its field F^t into `fd`: the
+/// reference path, taken for every pixel the SIMD path does not finish.
+#[inline(always)]
+fn pixel_kernel<const C: usize>(fr: &Frame, x: usize, y: usize, d: &mut [f32; C], fd: &mut [f32; 2]) {
+    let (h, w, src, fl, act, blend) = (fr.h, fr.w, fr.src, fr.fl, fr.act, fr.blend);
     let plane = h * w;
+    let p = y * w + x;
+    let field = |i: usize| <&[f32; 2]>::try_from(&fl[(i * plane + p) * 2..(i * plane + p) * 2 + 2]).expect("2 values");
+    let (mut ftx, mut fty) = (0f32, 0f32);
+    for &(i, wt) in act {
+        let f = field(i);
+        ftx += wt * f[0];
+        fty += wt * f[1];
+    }
+    *fd = [ftx, fty];
     let mut v = [0f32; C];
-    let layered = blend.occlusion.is_finite() && act.len() > 1;
-    // The most weighted viseme (the first of equals), for the occlusion rule.
-    let top = act.iter().enumerate().fold(0usize, |b, (n, &(_, wt))| if wt > act[b].1 { n } else { b });
     let mut best = [0f32; C];
-    let mut fxy = [(0f32, 0f32); MAX_ACTIVE];
-    let act = &act[..act.len().min(MAX_ACTIVE)];
-    for x in 0..w {
-        let p = y * w + x;
-        let (mut ftx, mut fty) = (0f32, 0f32);
-        for (n, &(i, wt)) in act.iter().enumerate() {
-            let f = <&[f32; 2]>::try_from(&fl[(i * plane + p) * 2..(i * plane + p) * 2 + 2]).expect("2 values");
-            fxy[n] = (f[0], f[1]);
-            ftx += wt * f[0];
-            fty += wt * f[1];
+    let mut acc = [0f32; C];
+    let mut wclean = 0f32;
+    let mut dirty = false;
+    let mut wsum = [0f32; C];
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for (n, &(i, wt)) in act.iter().enumerate() {
+        let img = &src[i * plane * C..(i + 1) * plane * C];
+        let f = field(i);
+        let (dx, dy) = (f[0] - ftx, f[1] - fty);
+        let clean = if !fr.warping || (dx == 0.0 && dy == 0.0) {
+            v = *tap::<C>(img, p * C);
+            !v.iter().any(|a| a.is_nan())
+        } else if dx.is_finite() && dy.is_finite() {
+            sample::<C>(img, h, w, x as f32 - dx, y as f32 - dy, blend.edge, &mut v)
+        } else {
+            v = [f32::NAN; C];
+            false
+        };
+        if fr.layered {
+            lo = lo.min(v[0]);
+            hi = hi.max(v[0]);
+            if n == fr.top {
+                best = v;
+            }
         }
-        frow[x * 2] = ftx;
-        frow[x * 2 + 1] = fty;
-        let mut acc = [0f32; C];
-        let mut wclean = 0f32;
-        let mut dirty = false;
-        let mut wsum = [0f32; C];
-        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-        for (n, &(i, wt)) in act.iter().enumerate() {
-            let img = &src[i * plane * C..(i + 1) * plane * C];
-            let (dx, dy) = (fxy[n].0 - ftx, fxy[n].1 - fty);
-            let clean = if !warping || (dx == 0.0 && dy == 0.0) {
-                v = *tap::<C>(img, p * C);
-                !v.iter().any(|a| a.is_nan())
-            } else if dx.is_finite() && dy.is_finite() {
-                sample::<C>(img, h, w, x as f32 - dx, y as f32 - dy, blend.edge, &mut v)
-            } else {
-                v = [f32::NAN; C];
-                false
-            };
-            if layered {
-                lo = lo.min(v[0]);
-                hi = hi.max(v[0]);
-                if n == top {
-                    best = v;
+        if clean && !dirty {
+            for k in 0..C {
+                acc[k] += wt * v[k];
+            }
+            wclean += wt;
+        } else {
+            if !dirty {
+                dirty = true;
+                wsum = [wclean; C];
+            }
+            for k in 0..C {
+                if !v[k].is_nan() {
+                    acc[k] += wt * v[k];
+                    wsum[k] += wt;
                 }
             }
-            if clean && !dirty {
-                for k in 0..C {
-                    acc[k] += wt * v[k];
+        }
+    }
+    if fr.layered && hi - lo > blend.occlusion && !best[0].is_nan() {
+        *d = best;
+        return;
+    }
+    if !dirty {
+        wsum = [wclean; C];
+    }
+    for k in 0..C {
+        d[k] = if wsum[k] >= 1.0 - 1e-6 {
+            acc[k]
+        } else if wsum[k] > 0.0 {
+            acc[k] / wsum[k]
+        } else {
+            f32::NAN
+        };
+    }
+}
+
+/// Output pixels `range` of row `y` through [`pixel_kernel`].
+#[inline(always)]
+fn pixels<const C: usize>(fr: &Frame, y: usize, range: std::ops::Range<usize>, row: &mut [f32], frow: &mut [f32]) {
+    for x in range {
+        let d = <&mut [f32; C]>::try_from(&mut row[x * C..(x + 1) * C]).expect("C values");
+        let fd = <&mut [f32; 2]>::try_from(&mut frow[x * 2..x * 2 + 2]).expect("2 values");
+        pixel_kernel::<C>(fr, x, y, d, fd);
+    }
+}
+
+/// One output row of a frame (backward warp or none), `C` channels.
+#[inline(always)]
+fn row_kernel<const C: usize>(fr: &Frame, y: usize, row: &mut [f32], frow: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd::usable(fr) {
+        // SAFETY: `usable` checked AVX2, H, W >= 2 and the index range; C <= 8 lanes.
+        unsafe { simd::row::<C>(fr, y, row, frow) };
+        return;
+    }
+    pixels::<C>(fr, y, 0..fr.w, row, frow);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    //! The synthesis row with AVX2, for up to 8 channels: each field, F^t and the sampling
+    //! positions, weights and tap offsets of eight pixels at once; then each tap of a pixel
+    //! as one f32x8 (its C channels; no gathers), blended in f32x8. The same operations in
+    //! the same order as [`super::pixel_kernel`] (no fused multiply-add), so the same bits.
+    //! A pixel with anything unusual (NaN about, a non-finite field, the occlusion rule
+    //! choosing a viseme, an edge tap holding NaN) is redone by [`super::pixel_kernel`].
+    use std::arch::x86_64::*;
+
+    use super::Frame;
+
+    pub fn usable(fr: &Frame) -> bool {
+        let total = fr.src.len().max(fr.fl.len());
+        fr.h >= 2 && fr.w >= 2 && total < i32::MAX as usize - 64 && std::is_x86_feature_detected!("avx2")
+    }
+
+    /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
+    #[inline(always)]
+    unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
+        let xs = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+        let ys = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+        (
+            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(xs))),
+            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(ys))),
+        )
+    }
+
+    /// # Safety
+    /// AVX2 available, `1 <= C <= 8`, `fr.h, fr.w >= 2`, the maps and fields shorter than
+    /// `i32::MAX - 64` values; `row` is row `y` (W C values), `frow` its field (2 W).
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn row<const C: usize>(fr: &Frame, y: usize, row: &mut [f32], frow: &mut [f32]) {
+        let (h, w) = (fr.h, fr.w);
+        let plane = h * w;
+        let len = fr.src.len();
+        let lane_mask = (1i32 << C) - 1;
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        let (xmax, ymax) = (_mm256_set1_ps((w - 1) as f32), _mm256_set1_ps((h - 1) as f32));
+        let (x0max, y0max) = (_mm256_set1_epi32(w as i32 - 2), _mm256_set1_epi32(h as i32 - 2));
+        let yv = _mm256_set1_ps(y as f32);
+        let stride_v = _mm256_set1_epi32((w * C) as i32);
+        let cv = _mm256_set1_epi32(C as i32);
+        let act = fr.act;
+        let edge = fr.blend.edge;
+        let edged = edge.is_finite();
+        let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
+        let (wc, normalise) = (_mm256_set1_ps(wclean), !(wclean >= 1.0 - 1e-6));
+        let src = fr.src.as_ptr();
+        let fl = fr.fl.as_ptr();
+        let mut x = 0;
+        while x + 8 <= w {
+            let p = y * w + x;
+            // F^t of the eight pixels, interleaved as stored.
+            let (mut fa, mut fb) = (zero, zero);
+            for &(i, wt) in act {
+                let f = fl.add((i * plane + p) * 2);
+                let wv = _mm256_set1_ps(wt);
+                fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, _mm256_loadu_ps(f)));
+                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, _mm256_loadu_ps(f.add(8))));
+            }
+            _mm256_storeu_ps(frow.as_mut_ptr().add(2 * x), fa);
+            _mm256_storeu_ps(frow.as_mut_ptr().add(2 * x + 8), fb);
+            let mut acc = [zero; 8];
+            let mut dirty = 0u32;
+            let (mut lo, mut hi) = ([f32::INFINITY; 8], [f32::NEG_INFINITY; 8]);
+            let mut best = [zero; 8];
+            for (n, &(i, wt)) in act.iter().enumerate() {
+                let f = fl.add((i * plane + p) * 2);
+                let (dx, dy) = split(_mm256_sub_ps(_mm256_loadu_ps(f), fa), _mm256_sub_ps(_mm256_loadu_ps(f.add(8)), fb));
+                let base = i * plane * C;
+                // Lanes that take their own pixel (no shift), and lanes with a non-finite shift.
+                let still = if fr.warping {
+                    _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)))
+                } else {
+                    0xff
+                };
+                let mut idx = [0i32; 8];
+                let (mut w00, mut w01, mut w10, mut w11) = ([0f32; 8], [0f32; 8], [0f32; 8], [0f32; 8]);
+                let (mut axs, mut ays) = ([0f32; 8], [0f32; 8]);
+                if still != 0xff {
+                    let inf = _mm256_set1_ps(f32::INFINITY);
+                    let finite = _mm256_and_ps(
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
+                    );
+                    dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
+                    let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
+                    let sy = _mm256_sub_ps(yv, dy);
+                    // f32::clamp, to the sign of zero (maxps returns its second operand on ties).
+                    let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
+                    let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
+                    let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
+                    let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
+                    let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+                    let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+                    let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+                    _mm256_storeu_ps(w00.as_mut_ptr(), _mm256_mul_ps(bx, by));
+                    _mm256_storeu_ps(w01.as_mut_ptr(), _mm256_mul_ps(ax, by));
+                    _mm256_storeu_ps(w10.as_mut_ptr(), _mm256_mul_ps(bx, ay));
+                    _mm256_storeu_ps(w11.as_mut_ptr(), _mm256_mul_ps(ax, ay));
+                    _mm256_storeu_ps(axs.as_mut_ptr(), ax);
+                    _mm256_storeu_ps(ays.as_mut_ptr(), ay);
+                    let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), _mm256_mullo_epi32(x0, cv));
+                    _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i00);
                 }
-                wclean += wt;
-            } else {
-                if !dirty {
-                    dirty = true;
-                    wsum = [wclean; C];
-                }
-                for k in 0..C {
-                    if !v[k].is_nan() {
-                        acc[k] += wt * v[k];
-                        wsum[k] += wt;
+                let wv = _mm256_set1_ps(wt);
+                for q in 0..8 {
+                    if dirty & (1 << q) != 0 {
+                        continue;
+                    }
+                    let v = if still & (1 << q) != 0 {
+                        let at = base + (p + q) * C;
+                        if at + 8 > len {
+                            dirty |= 1 << q;
+                            continue;
+                        }
+                        _mm256_loadu_ps(src.add(at))
+                    } else {
+                        let i00 = base + idx[q] as usize;
+                        if i00 + (w + 1) * C + 8 > len {
+                            dirty |= 1 << q;
+                            continue;
+                        }
+                        let t = src.add(i00);
+                        let (t01, t10, t11) = (t.add(C), t.add(w * C), t.add(w * C + C));
+                        let near = if edged {
+                            let (d00, d01, d10, d11) = (*t, *t01, *t10, *t11);
+                            if (d00 + d01 + d10 + d11).is_nan() {
+                                // The scalar rule leaves NaN taps out of the span.
+                                dirty |= 1 << q;
+                                continue;
+                            }
+                            // No NaN here, so plain comparisons are f32::max / f32::min.
+                            let (mx, mn) = (|a: f32, b: f32| if a > b { a } else { b }, |a: f32, b: f32| if a < b { a } else { b });
+                            let span = mx(mx(d00, d01), mx(d10, d11)) - mn(mn(d00, d01), mn(d10, d11));
+                            if span > edge {
+                                let (ax, ay) = (axs[q], ays[q]);
+                                Some(if ay < 0.5 { if ax < 0.5 { t } else { t01 } } else if ax < 0.5 { t10 } else { t11 })
+                            } else {
+                                None
+                            }
+                        } else {
+                            None
+                        };
+                        match near {
+                            Some(nt) => _mm256_loadu_ps(nt),
+                            None => _mm256_add_ps(
+                                _mm256_add_ps(
+                                    _mm256_add_ps(
+                                        _mm256_mul_ps(_mm256_set1_ps(w00[q]), _mm256_loadu_ps(t)),
+                                        _mm256_mul_ps(_mm256_set1_ps(w01[q]), _mm256_loadu_ps(t01)),
+                                    ),
+                                    _mm256_mul_ps(_mm256_set1_ps(w10[q]), _mm256_loadu_ps(t10)),
+                                ),
+                                _mm256_mul_ps(_mm256_set1_ps(w11[q]), _mm256_loadu_ps(t11)),
+                            ),
+                        }
+                    };
+                    if _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(v, v)) & lane_mask != 0 {
+                        dirty |= 1 << q;
+                        continue;
+                    }
+                    acc[q] = _mm256_add_ps(acc[q], _mm256_mul_ps(wv, v));
+                    if fr.layered {
+                        let v0 = _mm256_cvtss_f32(v);
+                        lo[q] = lo[q].min(v0);
+                        hi[q] = hi[q].max(v0);
+                        if n == fr.top {
+                            best[q] = v;
+                        }
                     }
                 }
             }
+            let mut vals = [0f32; 8];
+            for q in 0..8 {
+                if dirty & (1 << q) != 0 {
+                    continue;
+                }
+                let d = if fr.layered && hi[q] - lo[q] > fr.blend.occlusion {
+                    best[q]
+                } else if normalise {
+                    _mm256_div_ps(acc[q], wc)
+                } else {
+                    acc[q]
+                };
+                let at = (x + q) * C;
+                if at + 8 <= row.len() {
+                    _mm256_storeu_ps(row.as_mut_ptr().add(at), d);
+                } else {
+                    _mm256_storeu_ps(vals.as_mut_ptr(), d);
+                    row[at..at + C].copy_from_slice(&vals[..C]);
+                }
+            }
+            // Redone in order after the group, as a later pixel's 8-lane store may run over
+            // an earlier pixel only within the group.
+            for q in 0..8 {
+                if dirty & (1 << q) != 0 {
+                    super::pixels::<C>(fr, y, x + q..x + q + 1, row, frow);
+                }
+            }
+            x += 8;
         }
-        let d = <&mut [f32; C]>::try_from(&mut row[x * C..(x + 1) * C]).expect("C values");
-        if layered && hi - lo > blend.occlusion && !best[0].is_nan() {
-            *d = best;
-            continue;
-        }
-        if !dirty {
-            wsum = [wclean; C];
-        }
-        for k in 0..C {
-            d[k] = if wsum[k] >= 1.0 - 1e-6 {
-                acc[k]
-            } else if wsum[k] > 0.0 {
-                acc[k] / wsum[k]
-            } else {
-                f32::NAN
-            };
-        }
+        super::pixels::<C>(fr, y, x..w, row, frow);
     }
 }
 
@@ -314,24 +552,33 @@ pub fn synthesize_into(
     let dst = out.as_slice_mut().ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
     let dflow = out_flow.as_slice_mut().ok_or_else(|| Error::invalid("out_flow", "must be C-contiguous"))?;
     let warping = warp_mode == Warp::Backward;
-    dst.par_chunks_mut(w * c)
-        .zip(dflow.par_chunks_mut(w * 2))
-        .enumerate()
-        .for_each(|(r, (row, frow))| {
-            let (f, y) = (r / h, r % h);
-            let act = &frames[f];
-            macro_rules! go {
-                ($($n:literal),*) => {
-                    match c {
-                        $($n => row_kernel::<$n>(src, fl, h, w, y, act, warping, blend, row, frow),)*
-                        _ => unreachable!("channels checked"),
+    let frame_len = h * w * c;
+    dst.par_chunks_mut(frame_len).zip(dflow.par_chunks_mut(h * w * 2)).zip(frames.par_iter()).for_each(
+        |((frame, fframe), act)| {
+            let fr = Frame::new(src, fl, h, w, act, warping, blend);
+            frame.par_chunks_mut(SYNTH_ROWS * w * c).zip(fframe.par_chunks_mut(SYNTH_ROWS * w * 2)).enumerate().for_each(
+                |(b, (band, fband))| {
+                    for (r, (row, frow)) in band.chunks_mut(w * c).zip(fband.chunks_mut(w * 2)).enumerate() {
+                        let y = b * SYNTH_ROWS + r;
+                        macro_rules! go {
+                            ($($n:literal),*) => {
+                                match c {
+                                    $($n => row_kernel::<$n>(&fr, y, row, frow),)*
+                                    _ => unreachable!("channels checked"),
+                                }
+                            };
+                        }
+                        go!(1, 2, 3, 4, 5, 6, 7, 8);
                     }
-                };
-            }
-            go!(1, 2, 3, 4, 5, 6, 7, 8);
-        });
+                },
+            );
+        },
+    );
     Ok(())
 }
+
+/// Rows per parallel task of a frame (fixed; every value depends only on its inputs).
+const SYNTH_ROWS: usize = 8;
 
 /// The paper's forward warp: each viseme is splatted by F_i - F^t (at its own pixels).
 fn forward_frames(

@@ -36,34 +36,256 @@ fn check_min_weight(min_weight: f32) -> Result<()> {
     Ok(())
 }
 
-/// Bilinear blend of the 2 x 2 neighbourhood (`top`, `bottom`: two pixels of C channels
-/// each) into `d`; false if the result holds NaN. Monomorphised per channel count.
-#[inline(always)]
-fn interior<const C: usize>(top: &[f32], bottom: &[f32], w: [f32; 4], d: &mut [f32]) -> bool {
-    let (top, bottom, d) = (&top[..2 * C], &bottom[..2 * C], &mut d[..C]);
-    let mut clean = true;
-    for k in 0..C {
-        let v = w[0] * top[k] + w[1] * top[C + k] + w[2] * bottom[k] + w[3] * bottom[C + k];
-        clean &= !v.is_nan();
-        d[k] = v;
-    }
-    clean
+/// Rows of the output per parallel task of the backward warp (fixed, so the split does not
+/// depend on the thread count; each value depends only on its own inputs anyway).
+const WARP_ROWS: usize = 16;
+
+/// What one backward warp reads: the source (standard layout) and the rules.
+#[derive(Clone, Copy)]
+struct Source<'a> {
+    src: &'a [f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    border: Border,
+    min_weight: f32,
 }
 
-fn interior_any(top: &[f32], bottom: &[f32], w: [f32; 4], d: &mut [f32]) -> bool {
-    let c = d.len();
-    let mut clean = true;
-    for k in 0..c {
-        let v = w[0] * top[k] + w[1] * top[c + k] + w[2] * bottom[k] + w[3] * bottom[c + k];
-        clean &= !v.is_nan();
-        d[k] = v;
+/// Bilinear weights of the four taps (00, 01, 10, 11) at fractional offsets (ax, ay). The
+/// SIMD path computes the same products in the same order, so both give the same bits.
+#[inline(always)]
+fn bilinear_weights(ax: f32, ay: f32) -> [f32; 4] {
+    let (bx, by) = (1.0 - ax, 1.0 - ay);
+    [bx * by, ax * by, bx * ay, ax * ay]
+}
+
+/// One output pixel at source position (sx, sy) into `d` (`c` values; `c` a literal at the
+/// call sites, so the channel loops unroll). `scratch` holds 2 c floats.
+#[inline(always)]
+fn backward_pixel(s: &Source, c: usize, sx: f32, sy: f32, d: &mut [f32], scratch: &mut [f32]) {
+    let (h, w, src) = (s.h, s.w, s.src);
+    let stride = w * c;
+    // Interior (all four taps inside): floor is truncation there. NaN fails the test.
+    if sx >= 0.0 && sy >= 0.0 && sx < (w - 1) as f32 && sy < (h - 1) as f32 {
+        let (x0, y0) = (sx as usize, sy as usize);
+        let wt = bilinear_weights(sx - x0 as f32, sy - y0 as f32);
+        let i00 = y0 * stride + x0 * c;
+        let (top, bottom) = (&src[i00..i00 + 2 * c], &src[i00 + stride..i00 + stride + 2 * c]);
+        let mut clean = true;
+        for k in 0..c {
+            let v = wt[0] * top[k] + wt[1] * top[c + k] + wt[2] * bottom[k] + wt[3] * bottom[c + k];
+            clean &= !v.is_nan();
+            d[k] = v;
+        }
+        if clean {
+            return;
+        }
+        // NaN about: the taps with data, their weights renormalised.
+        for k in 0..c {
+            let (mut acc, mut wsum) = (0f32, 0f32);
+            for (v, wt) in [(top[k], wt[0]), (top[c + k], wt[1]), (bottom[k], wt[2]), (bottom[c + k], wt[3])] {
+                if wt > 0.0 && !v.is_nan() {
+                    acc += wt * v;
+                    wsum += wt;
+                }
+            }
+            d[k] = renormalised(acc, wsum, s.min_weight);
+        }
+        return;
     }
-    clean
+    if !(sx.is_finite() && sy.is_finite()) {
+        d[..c].fill(f32::NAN);
+        return;
+    }
+    // At the border: neighbour by neighbour.
+    let (x0f, y0f) = (floor(sx), floor(sy));
+    let wts = bilinear_weights(sx - x0f, sy - y0f);
+    let (xi, yi) = (x0f as i64, y0f as i64);
+    let (acc, wsum) = scratch.split_at_mut(c);
+    acc.fill(0.0);
+    wsum.fill(0.0);
+    for (tx, ty, wt) in [(xi, yi, wts[0]), (xi + 1, yi, wts[1]), (xi, yi + 1, wts[2]), (xi + 1, yi + 1, wts[3])] {
+        if wt <= 0.0 {
+            continue;
+        }
+        let inside = tx >= 0 && ty >= 0 && (tx as usize) < w && (ty as usize) < h;
+        let base = if inside {
+            Some(ty as usize * stride + tx as usize * c)
+        } else {
+            match s.border {
+                Border::Constant(_) => None,
+                Border::Replicate => {
+                    let cx = tx.clamp(0, w as i64 - 1) as usize;
+                    let cy = ty.clamp(0, h as i64 - 1) as usize;
+                    Some(cy * stride + cx * c)
+                }
+            }
+        };
+        for k in 0..c {
+            let v = match (base, s.border) {
+                (Some(b), _) => src[b + k],
+                (None, Border::Constant(v)) => v,
+                (None, Border::Replicate) => unreachable!("replicate always has a base"),
+            };
+            if !v.is_nan() {
+                acc[k] += wt * v;
+                wsum[k] += wt;
+            }
+        }
+    }
+    for k in 0..c {
+        d[k] = renormalised(acc[k], wsum[k], s.min_weight);
+    }
+}
+
+/// The NaN rule: `acc` is the weighted sum of the taps with data, `wsum` their weight.
+#[inline(always)]
+fn renormalised(acc: f32, wsum: f32, min_weight: f32) -> f32 {
+    if wsum >= 1.0 - 1e-6 {
+        acc
+    } else if wsum >= min_weight {
+        acc / wsum
+    } else {
+        f32::NAN
+    }
+}
+
+/// `v.floor()` for finite `v`, without the library call that baseline x86-64 (no SSE4.1)
+/// makes of it.
+#[inline(always)]
+fn floor(v: f32) -> f32 {
+    if v.abs() < 1e9 {
+        let t = v as i64 as f32;
+        if t > v {
+            t - 1.0
+        } else {
+            t
+        }
+    } else {
+        v.floor()
+    }
+}
+
+/// Output pixels `from..to` of row `y` one by one.
+#[inline(always)]
+fn backward_pixels(s: &Source, c: usize, y: usize, frow: &[f32], row: &mut [f32], range: std::ops::Range<usize>, scratch: &mut [f32]) {
+    for x in range {
+        let sx = x as f32 + frow[2 * x];
+        let sy = y as f32 + frow[2 * x + 1];
+        backward_pixel(s, c, sx, sy, &mut row[x * c..(x + 1) * c], scratch);
+    }
+}
+
+/// One output row, `c` channels (a literal at the call sites).
+#[inline(always)]
+fn backward_row(s: &Source, c: usize, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
+    backward_pixels(s, c, y, frow, row, 0..frow.len() / 2, scratch);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    //! The 4-channel backward warp with AVX2: positions, weights and tap offsets of eight
+    //! pixels at once, then each pixel's four taps as one f32x4 each (no gathers). Same
+    //! operations in the same order as the scalar path (no fused multiply-add), so the same
+    //! bits; pixels near the border or with NaN about go through the scalar path.
+    use std::arch::x86_64::*;
+
+    use super::Source;
+
+    pub fn available() -> bool {
+        std::is_x86_feature_detected!("avx2")
+    }
+
+    /// # Safety
+    /// AVX2 must be available; `s.c == 4`; `s.h * s.w * 4 < i32::MAX`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn backward_row4(s: &Source, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
+        let wf = frow.len() / 2;
+        debug_assert!(row.len() == wf * 4 && s.c == 4);
+        let stride = s.w * 4;
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let xmax = _mm256_set1_ps((s.w - 1) as f32);
+        let ymax = _mm256_set1_ps((s.h - 1) as f32);
+        let yv = _mm256_set1_ps(y as f32);
+        let stride_v = _mm256_set1_epi32(stride as i32);
+        let (mut idx, mut w00, mut w01, mut w10, mut w11) = ([0i32; 8], [0f32; 8], [0f32; 8], [0f32; 8], [0f32; 8]);
+        let src = s.src.as_ptr();
+        let mut x = 0;
+        while x + 8 <= wf {
+            let f = frow.as_ptr().add(2 * x);
+            let (a, b) = (_mm256_loadu_ps(f), _mm256_loadu_ps(f.add(8)));
+            // (x0 x1 x4 x5 | x2 x3 x6 x7) -> x0..x7, the same for y.
+            let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+            let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+            let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
+            let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
+            let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
+            let sy = _mm256_add_ps(yv, fy);
+            let inside = _mm256_and_ps(
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
+            );
+            if _mm256_movemask_ps(inside) != 0xff {
+                super::backward_pixels(s, 4, y, frow, row, x..x + 8, scratch);
+                x += 8;
+                continue;
+            }
+            let (x0, y0) = (_mm256_cvttps_epi32(sx), _mm256_cvttps_epi32(sy));
+            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+            _mm256_storeu_ps(w00.as_mut_ptr(), _mm256_mul_ps(bx, by));
+            _mm256_storeu_ps(w01.as_mut_ptr(), _mm256_mul_ps(ax, by));
+            _mm256_storeu_ps(w10.as_mut_ptr(), _mm256_mul_ps(bx, ay));
+            _mm256_storeu_ps(w11.as_mut_ptr(), _mm256_mul_ps(ax, ay));
+            let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), _mm256_slli_epi32::<2>(x0));
+            _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i);
+            let out = row.as_mut_ptr().add(4 * x);
+            let mut bad = _mm_setzero_ps();
+            for p in 0..8 {
+                // Inside: i00 + stride + 8 <= h * stride.
+                let t = src.add(idx[p] as usize);
+                let v = _mm_add_ps(
+                    _mm_add_ps(
+                        _mm_add_ps(
+                            _mm_mul_ps(_mm_set1_ps(w00[p]), _mm_loadu_ps(t)),
+                            _mm_mul_ps(_mm_set1_ps(w01[p]), _mm_loadu_ps(t.add(4))),
+                        ),
+                        _mm_mul_ps(_mm_set1_ps(w10[p]), _mm_loadu_ps(t.add(stride))),
+                    ),
+                    _mm_mul_ps(_mm_set1_ps(w11[p]), _mm_loadu_ps(t.add(stride + 4))),
+                );
+                bad = _mm_or_ps(bad, _mm_cmpunord_ps(v, v));
+                _mm_storeu_ps(out.add(4 * p), v);
+            }
+            if _mm_movemask_ps(bad) != 0 {
+                super::backward_pixels(s, 4, y, frow, row, x..x + 8, scratch);
+            }
+            x += 8;
+        }
+        super::backward_pixels(s, 4, y, frow, row, x..wf, scratch);
+    }
+}
+
+/// Whether the AVX2 4-channel path may run (the scalar path gives the same bits).
+fn simd_row4(s: &Source) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        s.c == 4 && s.h.saturating_mul(s.w).saturating_mul(4) < i32::MAX as usize && simd::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = s;
+        false
+    }
 }
 
 /// Samples `image` at `(x + flow_x, y + flow_y)` for every pixel of `flow`'s grid, writing
 /// `out` (standard layout, shape (Hf, Wf, C)). Pixel centres are at integer coordinates, as
-/// in `cv2.remap`. A NaN flow gives a NaN sample.
+/// in `cv2.remap`. A NaN flow gives a NaN sample. Every value of `out` is written, so it may
+/// start uninitialised.
 pub fn backward_warp_into(
     image: ArrayView3<f32>,
     flow: ArrayView3<f32>,
@@ -82,94 +304,46 @@ pub fn backward_warp_into(
         return Err(Error::invalid("image", format!("must not be empty, got shape {:?}", image.dim())));
     }
     let image = image.as_standard_layout();
-    let src = image.as_slice().expect("standard layout");
     let flow = flow.as_standard_layout();
     let fl = flow.as_slice().expect("standard layout");
     let dst = out.as_slice_mut().ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
     if hf == 0 || wf == 0 {
         return Ok(());
     }
-    let stride = w * c;
-    dst.par_chunks_mut(wf * c).enumerate().for_each(|(y, row)| {
-        let mut acc = vec![0f32; c];
-        let mut wsum = vec![0f32; c];
-        let frow = &fl[y * wf * 2..(y + 1) * wf * 2];
-        for (x, (d, f)) in row.chunks_exact_mut(c).zip(frow.chunks_exact(2)).enumerate() {
-            let sx = x as f32 + f[0];
-            let sy = y as f32 + f[1];
-            if !(sx.is_finite() && sy.is_finite()) {
-                d.fill(f32::NAN);
-                continue;
-            }
-            let x0f = sx.floor();
-            let y0f = sy.floor();
-            let ax = sx - x0f;
-            let ay = sy - y0f;
-            let w00 = (1.0 - ax) * (1.0 - ay);
-            let w01 = ax * (1.0 - ay);
-            let w10 = (1.0 - ax) * ay;
-            let w11 = ax * ay;
-            if x0f >= 0.0 && y0f >= 0.0 && x0f + 1.0 < w as f32 && y0f + 1.0 < h as f32 {
-                let i00 = y0f as usize * stride + x0f as usize * c;
-                let i10 = i00 + stride;
-                let top = &src[i00..i00 + 2 * c];
-                let bottom = &src[i10..i10 + 2 * c];
-                let ws = [w00, w01, w10, w11];
-                let clean = match c {
-                    1 => interior::<1>(top, bottom, ws, d),
-                    2 => interior::<2>(top, bottom, ws, d),
-                    3 => interior::<3>(top, bottom, ws, d),
-                    4 => interior::<4>(top, bottom, ws, d),
-                    _ => interior_any(top, bottom, ws, d),
-                };
-                if clean {
-                    continue;
-                }
-            }
-            // At the border or with NaN about: neighbour by neighbour.
-            let xi = x0f as i64;
-            let yi = y0f as i64;
-            acc.fill(0.0);
-            wsum.fill(0.0);
-            for (tx, ty, wt) in [(xi, yi, w00), (xi + 1, yi, w01), (xi, yi + 1, w10), (xi + 1, yi + 1, w11)] {
-                if wt <= 0.0 {
-                    continue;
-                }
-                let inside = tx >= 0 && ty >= 0 && (tx as usize) < w && (ty as usize) < h;
-                let at = |k: usize| -> f32 {
-                    if inside {
-                        src[ty as usize * stride + tx as usize * c + k]
-                    } else {
-                        match border {
-                            Border::Constant(v) => v,
-                            Border::Replicate => {
-                                let cx = tx.clamp(0, w as i64 - 1) as usize;
-                                let cy = ty.clamp(0, h as i64 - 1) as usize;
-                                src[cy * stride + cx * c + k]
-                            }
-                        }
-                    }
-                };
-                for k in 0..c {
-                    let v = at(k);
-                    if !v.is_nan() {
-                        acc[k] += wt * v;
-                        wsum[k] += wt;
-                    }
-                }
-            }
-            for k in 0..c {
-                d[k] = if wsum[k] >= 1.0 - 1e-6 {
-                    acc[k]
-                } else if wsum[k] >= min_weight {
-                    acc[k] / wsum[k]
-                } else {
-                    f32::NAN
-                };
+    let s = Source { src: image.as_slice().expect("standard layout"), h, w, c, border, min_weight };
+    let simd = simd_row4(&s);
+    let band = |(b, (band, fband)): (usize, (&mut [f32], &[f32]))| {
+        let mut scratch = vec![0f32; 2 * c];
+        for (r, (row, frow)) in band.chunks_mut(wf * c).zip(fband.chunks(wf * 2)).enumerate() {
+            let y = b * WARP_ROWS + r;
+            match c {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `simd_row4` checked AVX2, c == 4 and the index range.
+                4 if simd => unsafe { simd::backward_row4(&s, y, frow, row, &mut scratch) },
+                1 => backward_row(&s, 1, y, frow, row, &mut scratch),
+                2 => backward_row(&s, 2, y, frow, row, &mut scratch),
+                3 => backward_row(&s, 3, y, frow, row, &mut scratch),
+                4 => backward_row(&s, 4, y, frow, row, &mut scratch),
+                5 => backward_row(&s, 5, y, frow, row, &mut scratch),
+                _ => backward_row(&s, c, y, frow, row, &mut scratch),
             }
         }
-    });
+    };
+    if runs_sequentially(hf, wf, c) {
+        dst.chunks_mut(WARP_ROWS * wf * c).zip(fl.chunks(WARP_ROWS * wf * 2)).enumerate().for_each(band);
+    } else {
+        dst.par_chunks_mut(WARP_ROWS * wf * c).zip(fl.par_chunks(WARP_ROWS * wf * 2)).enumerate().for_each(band);
+    }
     Ok(())
+}
+
+/// Output values below which [`backward_warp_into`] runs on the calling thread alone (waking
+/// workers would cost more than the work) and never touches a thread pool.
+const SEQUENTIAL_BELOW: usize = 1 << 15;
+
+/// Whether [`backward_warp_into`] with output (hf, wf, c) runs sequentially.
+pub fn runs_sequentially(hf: usize, wf: usize, c: usize) -> bool {
+    hf.saturating_mul(wf).saturating_mul(c) < SEQUENTIAL_BELOW
 }
 
 /// [`backward_warp_into`] into a new array of shape (Hf, Wf, C).

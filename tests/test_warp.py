@@ -189,3 +189,41 @@ def test_bad_input():
         fs.backward_warp(img, flow, min_weight=0.0)
     with pytest.raises(ValueError, match="image"):
         fs.forward_warp(np.zeros(5, np.float32), flow)
+
+
+@pytest.mark.parametrize("channels", [None, 4])
+def test_backward_warp_into_a_buffer(channels):
+    img = texture((33, 70), channels=channels)  # large enough for the parallel path
+    flow = random_flow(600, 70, amp=4.0)
+    want = fs.backward_warp(img, flow, border="replicate")
+    buf = np.full(want.shape, -7.0, np.float32)
+    got = fs.backward_warp(img, flow, border="replicate", out=buf)
+    assert got is buf and np.array_equal(buf, want)
+    with pytest.raises(ValueError, match="out"):
+        fs.backward_warp(img, flow, out=np.empty((600, 69) + want.shape[2:], np.float32))
+    with pytest.raises(ValueError, match="out"):
+        fs.backward_warp(img, flow, out=np.empty((600, 140) + want.shape[2:], np.float32)[:, ::2])
+    with pytest.raises(TypeError, match="out"):
+        fs.backward_warp(img, flow, out=np.empty(want.shape, np.float64))
+    same = img[:, :, None] if channels is None else img
+    with pytest.raises(ValueError, match="out"):  # the image itself: refused, not overwritten
+        _core_warp(same, flow[:33], out=same)
+
+
+def _core_warp(img, flow, out):
+    return fs._core.backward_warp(img, flow, border="constant", cval=0.0, min_weight=0.5, out=out)
+
+
+def test_backward_warp_4_channels_at_every_border_and_nan():
+    """The 4-channel fast path (8 pixels at a time) against the per-channel one, which the
+    tests above hold to cv2.remap: pixels inside, across each border and next to NaN."""
+    img = texture((37, 45), channels=4)
+    img[10, 11, 2] = np.nan
+    img[20:22, 30, :] = np.nan
+    flow = on_32nd_grid(random_flow(41, 53, amp=7.0))
+    flow[5, 9, 0] = np.nan
+    for border, cval in (("constant", 0.0), ("constant", np.nan), ("replicate", 0.0)):
+        got = fs.backward_warp(img, flow, border=border, cval=cval)
+        each = np.dstack([fs.backward_warp(np.ascontiguousarray(img[..., k]), flow, border=border, cval=cval)
+                          for k in range(4)])  # fmt: skip
+        assert np.array_equal(got, each, equal_nan=True), border

@@ -189,7 +189,13 @@ def hybrid_flow(
 ) -> NDArray[np.float32]: ...
 # --- warp ---
 def backward_warp(
-    image: NDArray[np.float32], flow: NDArray[np.float32], *, border: str, cval: float, min_weight: float
+    image: NDArray[np.float32],
+    flow: NDArray[np.float32],
+    *,
+    border: str,
+    cval: float,
+    min_weight: float,
+    out: NDArray[np.float32] | None = None,
 ) -> NDArray[np.float32]: ...
 def forward_warp(
     image: NDArray[np.float32], flow: NDArray[np.float32], *, min_weight: float, max_gap: int, cval: float

@@ -39,6 +39,7 @@ def backward_warp(
     border: Literal["constant", "replicate"] = "constant",
     cval: float = 0.0,
     min_weight: float = 0.5,
+    out: NDArray[np.float32] | None = None,
 ) -> NDArray[np.float32]:
     """Sample ``image`` at ``grid + flow`` with bilinear interpolation.
 
@@ -64,18 +65,22 @@ def backward_warp(
         otherwise NaN. So a NaN neighbour does not poison a sample that lies mostly on valid
         data, and the edge of a map's support moves by under half a pixel. With no NaN
         about, this is plain bilinear interpolation. A NaN flow gives NaN.
+    out : ndarray, float32, shape (Hf, Wf) or (Hf, Wf, C), optional
+        A C-contiguous buffer to write the result into (not ``image`` or ``flow``), to save
+        an allocation per call in a loop; it is returned.
 
     Returns
     -------
     ndarray, float32, shape (Hf, Wf) or (Hf, Wf, C)
-        The same number of dimensions as ``image``.
+        The same number of dimensions as ``image`` (``out`` if given).
 
     Raises
     ------
     TypeError
         If an array is not float32.
     ValueError
-        If a shape is wrong, ``border`` unknown or ``min_weight`` outside (0, 1].
+        If a shape is wrong, ``border`` unknown or ``min_weight`` outside (0, 1], or ``out``
+        is not a C-contiguous buffer of the result's shape.
 
     Examples
     --------
@@ -87,8 +92,14 @@ def backward_warp(
     array([0.5, 1.5, 2.5, 3. ], dtype=float32)
     """
     arr, squeeze = _as_hwc("image", image)
-    out = _core.backward_warp(arr, flow, border=border, cval=float(cval), min_weight=float(min_weight))
-    return out[:, :, 0] if squeeze else out
+    if out is not None:
+        if not isinstance(out, np.ndarray) or out.ndim != arr.ndim - (1 if squeeze else 0):
+            raise ValueError(f"out: expected an array with the dimensions of image, got {getattr(out, 'shape', out)}")
+        _core.backward_warp(arr, flow, border=border, cval=float(cval), min_weight=float(min_weight),
+                            out=out[:, :, None] if squeeze else out)  # fmt: skip
+        return out
+    res = _core.backward_warp(arr, flow, border=border, cval=float(cval), min_weight=float(min_weight))
+    return res[:, :, 0] if squeeze else res
 
 
 def forward_warp(

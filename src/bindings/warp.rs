@@ -1,7 +1,7 @@
 //! Bindings for `crate::warp`.
 
-use numpy::{IntoPyArray, PyArray3};
-use pyo3::exceptions::PyValueError;
+use numpy::{IntoPyArray, PyArray3, PyArrayMethods};
+use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 use super::arrays;
@@ -18,12 +18,14 @@ use crate::warp::{self, Border};
 ///     The value outside for "constant"; NaN makes outside neighbours "no data".
 /// min_weight : float
 ///     Least bilinear weight of valid neighbours for a sample to be defined.
+/// out : ndarray, float32, shape (Hf, Wf, C), optional
+///     A C-contiguous buffer to write into (not the image itself); returned.
 ///
 /// Returns
 /// -------
 /// ndarray, float32, shape (Hf, Wf, C)
 #[pyfunction]
-#[pyo3(signature = (image, flow, *, border, cval, min_weight))]
+#[pyo3(signature = (image, flow, *, border, cval, min_weight, out=None))]
 fn backward_warp<'py>(
     py: Python<'py>,
     image: &Bound<'py, PyAny>,
@@ -31,6 +33,7 @@ fn backward_warp<'py>(
     border: &str,
     cval: f32,
     min_weight: f32,
+    out: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
     let img = arrays::array::<f32, numpy::Ix3>(image, "image", "(H, W, C)")?;
     let fl = arrays::array::<f32, numpy::Ix3>(flow, "flow", "(H, W, 2)")?;
@@ -42,8 +45,32 @@ fn backward_warp<'py>(
         }
     };
     let (img, fl) = (img.as_array(), fl.as_array());
-    let out = super::run(py, move || warp::backward_warp(img, fl, border, min_weight))?;
-    Ok(out.into_pyarray(py))
+    let (hf, wf, two) = fl.dim();
+    if two != 2 {
+        return Err(PyValueError::new_err(format!("flow: expected shape (H, W, 2), got {:?}", fl.shape())));
+    }
+    let out = match out {
+        Some(o) => o
+            .cast::<PyArray3<f32>>()
+            .map_err(|_| PyTypeError::new_err("out: expected a float32 array of shape (Hf, Wf, C)"))?
+            .clone(),
+        // Not zero-filled: the kernel writes every value.
+        // SAFETY: the array is fully written by `backward_warp_into` before Python sees it;
+        // on an error it is dropped unread.
+        None => unsafe { PyArray3::<f32>::new(py, [hf, wf, img.dim().2], false) },
+    };
+    {
+        // Fails (as a borrow conflict) if `out` is the image or the flow.
+        let mut rw = out.try_readwrite().map_err(|e| PyValueError::new_err(format!("out: {e}")))?;
+        let view = rw.as_array_mut();
+        if warp::runs_sequentially(hf, wf, img.dim().2) {
+            // Small: no worker wake-up; the kernel does not touch the thread pool.
+            py.detach(move || warp::backward_warp_into(img, fl, border, min_weight, view))?;
+        } else {
+            super::run(py, move || warp::backward_warp_into(img, fl, border, min_weight, view))?;
+        }
+    }
+    Ok(out)
 }
 
 /// Forward warp: splats every pixel of `image` to grid + `flow` with bilinear weights.
