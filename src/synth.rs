@@ -306,6 +306,19 @@ mod simd {
 
     use super::Frame;
 
+    /// Eight lanes on a 32-byte boundary (stored with aligned stores).
+    #[repr(C, align(32))]
+    struct Lanes<T>([T; 8]);
+
+    // `_mm256_loadu_ps` / `_mm256_storeu_ps` are copies that, with debug assertions (the dev
+    // profile), carry overlap checks and a trip through the stack: `lddqu` and masked stores
+    // are single instructions in every profile.
+    macro_rules! load8 {
+        ($p:expr) => {
+            _mm256_castsi256_ps(_mm256_lddqu_si256($p as *const __m256i))
+        };
+    }
+
     pub fn usable(fr: &Frame) -> bool {
         let total = fr.src.len().max(fr.fl.len());
         fr.h >= 2 && fr.w >= 2 && total < i32::MAX as usize - 64 && std::is_x86_feature_detected!("avx2")
@@ -338,6 +351,9 @@ mod simd {
         let yv = _mm256_set1_ps(y as f32);
         let stride_v = _mm256_set1_epi32((w * C) as i32);
         let cv = _mm256_set1_epi32(C as i32);
+        let all = _mm256_set1_epi32(-1);
+        // The lanes of one pixel's C channels.
+        let channels = _mm256_cmpgt_epi32(cv, _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
         let act = fr.act;
         let edge = fr.blend.edge;
         let edged = edge.is_finite();
@@ -345,26 +361,26 @@ mod simd {
         let (wc, normalise) = (_mm256_set1_ps(wclean), !(wclean >= 1.0 - 1e-6));
         let src = fr.src.as_ptr();
         let fl = fr.fl.as_ptr();
-        let mut x = 0;
+        let mut x = 0usize;
         while x + 8 <= w {
             let p = y * w + x;
             // F^t of the eight pixels, interleaved as stored.
             let (mut fa, mut fb) = (zero, zero);
             for &(i, wt) in act {
-                let f = fl.add((i * plane + p) * 2);
+                let f = fl.wrapping_add((i * plane + p) * 2);
                 let wv = _mm256_set1_ps(wt);
-                fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, _mm256_loadu_ps(f)));
-                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, _mm256_loadu_ps(f.add(8))));
+                fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, load8!(f)));
+                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load8!(f.wrapping_add(8))));
             }
-            _mm256_storeu_ps(frow.as_mut_ptr().add(2 * x), fa);
-            _mm256_storeu_ps(frow.as_mut_ptr().add(2 * x + 8), fb);
+            _mm256_maskstore_ps(frow.as_mut_ptr().wrapping_add(2 * x), all, fa);
+            _mm256_maskstore_ps(frow.as_mut_ptr().wrapping_add(2 * x + 8), all, fb);
             let mut acc = [zero; 8];
             let mut dirty = 0u32;
             let (mut lo, mut hi) = ([f32::INFINITY; 8], [f32::NEG_INFINITY; 8]);
             let mut best = [zero; 8];
             for (n, &(i, wt)) in act.iter().enumerate() {
-                let f = fl.add((i * plane + p) * 2);
-                let (dx, dy) = split(_mm256_sub_ps(_mm256_loadu_ps(f), fa), _mm256_sub_ps(_mm256_loadu_ps(f.add(8)), fb));
+                let f = fl.wrapping_add((i * plane + p) * 2);
+                let (dx, dy) = split(_mm256_sub_ps(load8!(f), fa), _mm256_sub_ps(load8!(f.wrapping_add(8)), fb));
                 let base = i * plane * C;
                 // Lanes that take their own pixel (no shift), and lanes with a non-finite shift.
                 let still = if fr.warping {
@@ -372,9 +388,9 @@ mod simd {
                 } else {
                     0xff
                 };
-                let mut idx = [0i32; 8];
-                let (mut w00, mut w01, mut w10, mut w11) = ([0f32; 8], [0f32; 8], [0f32; 8], [0f32; 8]);
-                let (mut axs, mut ays) = ([0f32; 8], [0f32; 8]);
+                let mut idx = Lanes([0i32; 8]);
+                let (mut w00, mut w01, mut w10, mut w11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+                let (mut axs, mut ays) = (Lanes([0f32; 8]), Lanes([0f32; 8]));
                 if still != 0xff {
                     let inf = _mm256_set1_ps(f32::INFINITY);
                     let finite = _mm256_and_ps(
@@ -392,14 +408,14 @@ mod simd {
                     let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
                     let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
                     let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                    _mm256_storeu_ps(w00.as_mut_ptr(), _mm256_mul_ps(bx, by));
-                    _mm256_storeu_ps(w01.as_mut_ptr(), _mm256_mul_ps(ax, by));
-                    _mm256_storeu_ps(w10.as_mut_ptr(), _mm256_mul_ps(bx, ay));
-                    _mm256_storeu_ps(w11.as_mut_ptr(), _mm256_mul_ps(ax, ay));
-                    _mm256_storeu_ps(axs.as_mut_ptr(), ax);
-                    _mm256_storeu_ps(ays.as_mut_ptr(), ay);
+                    _mm256_store_ps(w00.0.as_mut_ptr(), _mm256_mul_ps(bx, by));
+                    _mm256_store_ps(w01.0.as_mut_ptr(), _mm256_mul_ps(ax, by));
+                    _mm256_store_ps(w10.0.as_mut_ptr(), _mm256_mul_ps(bx, ay));
+                    _mm256_store_ps(w11.0.as_mut_ptr(), _mm256_mul_ps(ax, ay));
+                    _mm256_store_ps(axs.0.as_mut_ptr(), ax);
+                    _mm256_store_ps(ays.0.as_mut_ptr(), ay);
                     let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), _mm256_mullo_epi32(x0, cv));
-                    _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i00);
+                    _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
                 }
                 let wv = _mm256_set1_ps(wt);
                 for q in 0..8 {
@@ -412,15 +428,15 @@ mod simd {
                             dirty |= 1 << q;
                             continue;
                         }
-                        _mm256_loadu_ps(src.add(at))
+                        load8!(src.wrapping_add(at))
                     } else {
-                        let i00 = base + idx[q] as usize;
+                        let i00 = base + idx.0[q] as usize;
                         if i00 + (w + 1) * C + 8 > len {
                             dirty |= 1 << q;
                             continue;
                         }
-                        let t = src.add(i00);
-                        let (t01, t10, t11) = (t.add(C), t.add(w * C), t.add(w * C + C));
+                        let t = src.wrapping_add(i00);
+                        let (t01, t10, t11) = (t.wrapping_add(C), t.wrapping_add(w * C), t.wrapping_add(w * C + C));
                         let near = if edged {
                             let (d00, d01, d10, d11) = (*t, *t01, *t10, *t11);
                             if (d00 + d01 + d10 + d11).is_nan() {
@@ -432,7 +448,7 @@ mod simd {
                             let (mx, mn) = (|a: f32, b: f32| if a > b { a } else { b }, |a: f32, b: f32| if a < b { a } else { b });
                             let span = mx(mx(d00, d01), mx(d10, d11)) - mn(mn(d00, d01), mn(d10, d11));
                             if span > edge {
-                                let (ax, ay) = (axs[q], ays[q]);
+                                let (ax, ay) = (axs.0[q], ays.0[q]);
                                 Some(if ay < 0.5 { if ax < 0.5 { t } else { t01 } } else if ax < 0.5 { t10 } else { t11 })
                             } else {
                                 None
@@ -441,16 +457,16 @@ mod simd {
                             None
                         };
                         match near {
-                            Some(nt) => _mm256_loadu_ps(nt),
+                            Some(nt) => load8!(nt),
                             None => _mm256_add_ps(
                                 _mm256_add_ps(
                                     _mm256_add_ps(
-                                        _mm256_mul_ps(_mm256_set1_ps(w00[q]), _mm256_loadu_ps(t)),
-                                        _mm256_mul_ps(_mm256_set1_ps(w01[q]), _mm256_loadu_ps(t01)),
+                                        _mm256_mul_ps(_mm256_set1_ps(w00.0[q]), load8!(t)),
+                                        _mm256_mul_ps(_mm256_set1_ps(w01.0[q]), load8!(t01)),
                                     ),
-                                    _mm256_mul_ps(_mm256_set1_ps(w10[q]), _mm256_loadu_ps(t10)),
+                                    _mm256_mul_ps(_mm256_set1_ps(w10.0[q]), load8!(t10)),
                                 ),
-                                _mm256_mul_ps(_mm256_set1_ps(w11[q]), _mm256_loadu_ps(t11)),
+                                _mm256_mul_ps(_mm256_set1_ps(w11.0[q]), load8!(t11)),
                             ),
                         }
                     };
@@ -469,9 +485,10 @@ mod simd {
                     }
                 }
             }
-            let mut vals = [0f32; 8];
             for q in 0..8 {
                 if dirty & (1 << q) != 0 {
+                    // Redone by the reference path (it writes F^t again, the same).
+                    super::pixels::<C>(fr, y, x + q..x + q + 1, row, frow);
                     continue;
                 }
                 let d = if fr.layered && hi[q] - lo[q] > fr.blend.occlusion {
@@ -481,20 +498,8 @@ mod simd {
                 } else {
                     acc[q]
                 };
-                let at = (x + q) * C;
-                if at + 8 <= row.len() {
-                    _mm256_storeu_ps(row.as_mut_ptr().add(at), d);
-                } else {
-                    _mm256_storeu_ps(vals.as_mut_ptr(), d);
-                    row[at..at + C].copy_from_slice(&vals[..C]);
-                }
-            }
-            // Redone in order after the group, as a later pixel's 8-lane store may run over
-            // an earlier pixel only within the group.
-            for q in 0..8 {
-                if dirty & (1 << q) != 0 {
-                    super::pixels::<C>(fr, y, x + q..x + q + 1, row, frow);
-                }
+                // Only this pixel's C lanes.
+                _mm256_maskstore_ps(row.as_mut_ptr().wrapping_add((x + q) * C), channels, d);
             }
             x += 8;
         }
@@ -779,6 +784,53 @@ mod tests {
         assert!((out[[0, 0, 0, 1]] - (0.4 * 0.2 + 0.6 * 0.8)).abs() < 1e-6);
         let bad = Blend { edge: 0.0, ..Blend::default() };
         assert!(synthesize(maps.view(), flows.view(), wts.view(), Warp::None, bad).is_err());
+    }
+
+    #[test]
+    fn simd_rows_are_bitwise_the_reference_path() {
+        // Fields that vary per pixel, a hole of no data, NaN fields, depth steps for the edge
+        // rule, frames of one, two and four visemes, for 1 to 8 channels.
+        let (h, w) = (13, 37);
+        for c in 1..=MAX_CHANNELS {
+            let n = 5;
+            let mut maps = Array4::from_shape_fn((n, h, w, c), |(i, y, x, k)| {
+                let base = if k == 0 { if (x + 2 * i) % 9 < 3 { 130.0 } else { 100.0 } } else { 0.0 };
+                base + ((x * 7 + y * 3 + k * 5 + i) % 17) as f32 * 0.13
+            });
+            maps[[1, 4, 6, 0]] = f32::NAN;
+            maps[[2, 7, 20, c - 1]] = f32::NAN;
+            let mut flows = Array4::from_shape_fn((n, h, w, 2), |(i, y, x, k)| {
+                if i == 0 { 0.0 } else { ((x * (3 + k) + y * 5 + i * 11) % 13) as f32 * 0.37 - 2.2 }
+            });
+            flows[[3, 5, 9, 0]] = f32::NAN;
+            let wts = Array2::from_shape_vec(
+                (4, n),
+                vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 0.7, 0.0, 0.0, 0.1, 0.2, 0.3, 0.25, 0.15, 0.0, 0.0, 0.0, 0.6, 0.4],
+            )
+            .unwrap();
+            for mode in [Warp::Backward, Warp::None] {
+                for blend in [Blend::default(), Blend { edge: 5.0, occlusion: f32::INFINITY }, Blend { edge: 5.0, occlusion: 8.0 }] {
+                    let (out, ft) = synthesize(maps.view(), flows.view(), wts.view(), mode, blend).unwrap();
+                    let (src, fl) = (maps.as_slice().unwrap(), flows.as_slice().unwrap());
+                    for (f, wrow) in wts.outer_iter().enumerate() {
+                        let act = active(wrow);
+                        let fr = Frame::new(src, fl, h, w, &act, mode == Warp::Backward, blend);
+                        for y in 0..h {
+                            let mut row = vec![0f32; w * c];
+                            let mut frow = vec![0f32; w * 2];
+                            macro_rules! go {
+                                ($($k:literal),*) => { match c { $($k => pixels::<$k>(&fr, y, 0..w, &mut row, &mut frow),)* _ => unreachable!() } };
+                            }
+                            go!(1, 2, 3, 4, 5, 6, 7, 8);
+                            let got = out.slice(s![f, y, .., ..]);
+                            let same = got.iter().zip(&row).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()));
+                            assert!(same, "c {c} {mode:?} {blend:?} frame {f} row {y}");
+                            assert!(ft.slice(s![f, y, .., ..]).iter().zip(&frow).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())));
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -188,12 +188,31 @@ mod simd {
     //! pixels at once, then each pixel's four taps as one f32x4 each (no gathers). Same
     //! operations in the same order as the scalar path (no fused multiply-add), so the same
     //! bits; pixels near the border or with NaN about go through the scalar path.
+    //!
+    //! Loads are `lddqu` and stores masked or aligned: `_mm_loadu_ps` and `_mm_storeu_ps`
+    //! are copies that, with debug assertions (the dev profile), carry overlap checks and a
+    //! trip through the stack on every call.
     use std::arch::x86_64::*;
 
     use super::Source;
 
     pub fn available() -> bool {
         std::is_x86_feature_detected!("avx2")
+    }
+
+    /// Eight lanes on a 32-byte boundary (stored with aligned stores).
+    #[repr(C, align(32))]
+    struct Lanes<T>([T; 8]);
+
+    macro_rules! load4 {
+        ($p:expr) => {
+            _mm_castsi128_ps(_mm_lddqu_si128($p as *const __m128i))
+        };
+    }
+    macro_rules! load8 {
+        ($p:expr) => {
+            _mm256_castsi256_ps(_mm256_lddqu_si256($p as *const __m256i))
+        };
     }
 
     /// # Safety
@@ -206,16 +225,19 @@ mod simd {
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
         let zero = _mm256_setzero_ps();
         let one = _mm256_set1_ps(1.0);
+        let all = _mm_set1_epi32(-1);
         let xmax = _mm256_set1_ps((s.w - 1) as f32);
         let ymax = _mm256_set1_ps((s.h - 1) as f32);
         let yv = _mm256_set1_ps(y as f32);
         let stride_v = _mm256_set1_epi32(stride as i32);
-        let (mut idx, mut w00, mut w01, mut w10, mut w11) = ([0i32; 8], [0f32; 8], [0f32; 8], [0f32; 8], [0f32; 8]);
+        let mut idx = Lanes([0i32; 8]);
+        let (mut w00, mut w01, mut w10, mut w11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
         let src = s.src.as_ptr();
-        let mut x = 0;
+        let fl = frow.as_ptr();
+        let mut x = 0usize;
         while x + 8 <= wf {
-            let f = frow.as_ptr().add(2 * x);
-            let (a, b) = (_mm256_loadu_ps(f), _mm256_loadu_ps(f.add(8)));
+            let f = fl.wrapping_add(2 * x);
+            let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
             // (x0 x1 x4 x5 | x2 x3 x6 x7) -> x0..x7, the same for y.
             let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
             let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
@@ -236,29 +258,29 @@ mod simd {
             let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
             let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
             let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-            _mm256_storeu_ps(w00.as_mut_ptr(), _mm256_mul_ps(bx, by));
-            _mm256_storeu_ps(w01.as_mut_ptr(), _mm256_mul_ps(ax, by));
-            _mm256_storeu_ps(w10.as_mut_ptr(), _mm256_mul_ps(bx, ay));
-            _mm256_storeu_ps(w11.as_mut_ptr(), _mm256_mul_ps(ax, ay));
+            _mm256_store_ps(w00.0.as_mut_ptr(), _mm256_mul_ps(bx, by));
+            _mm256_store_ps(w01.0.as_mut_ptr(), _mm256_mul_ps(ax, by));
+            _mm256_store_ps(w10.0.as_mut_ptr(), _mm256_mul_ps(bx, ay));
+            _mm256_store_ps(w11.0.as_mut_ptr(), _mm256_mul_ps(ax, ay));
             let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), _mm256_slli_epi32::<2>(x0));
-            _mm256_storeu_si256(idx.as_mut_ptr() as *mut __m256i, i);
-            let out = row.as_mut_ptr().add(4 * x);
+            _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i);
+            let out = row.as_mut_ptr().wrapping_add(4 * x);
             let mut bad = _mm_setzero_ps();
             for p in 0..8 {
                 // Inside: i00 + stride + 8 <= h * stride.
-                let t = src.add(idx[p] as usize);
+                let t = src.wrapping_add(idx.0[p] as usize);
                 let v = _mm_add_ps(
                     _mm_add_ps(
                         _mm_add_ps(
-                            _mm_mul_ps(_mm_set1_ps(w00[p]), _mm_loadu_ps(t)),
-                            _mm_mul_ps(_mm_set1_ps(w01[p]), _mm_loadu_ps(t.add(4))),
+                            _mm_mul_ps(_mm_set1_ps(w00.0[p]), load4!(t)),
+                            _mm_mul_ps(_mm_set1_ps(w01.0[p]), load4!(t.wrapping_add(4))),
                         ),
-                        _mm_mul_ps(_mm_set1_ps(w10[p]), _mm_loadu_ps(t.add(stride))),
+                        _mm_mul_ps(_mm_set1_ps(w10.0[p]), load4!(t.wrapping_add(stride))),
                     ),
-                    _mm_mul_ps(_mm_set1_ps(w11[p]), _mm_loadu_ps(t.add(stride + 4))),
+                    _mm_mul_ps(_mm_set1_ps(w11.0[p]), load4!(t.wrapping_add(stride + 4))),
                 );
                 bad = _mm_or_ps(bad, _mm_cmpunord_ps(v, v));
-                _mm_storeu_ps(out.add(4 * p), v);
+                _mm_maskstore_ps(out.wrapping_add(4 * p), all, v);
             }
             if _mm_movemask_ps(bad) != 0 {
                 super::backward_pixels(s, 4, y, frow, row, x..x + 8, scratch);
@@ -604,6 +626,46 @@ mod tests {
         }
         for x in 16..20 {
             assert!(out[[2, x, 0]].is_nan());
+        }
+    }
+
+    /// A small deterministic generator (no dependency for the tests).
+    fn noise(seed: &mut u64) -> f32 {
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 7;
+        *seed ^= *seed << 17;
+        (*seed >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    #[test]
+    fn four_channel_fast_path_is_bitwise_the_scalar_path() {
+        let mut seed = 7u64;
+        let (h, w) = (29, 45);
+        let mut img = Array3::from_shape_fn((h, w, 4), |_| noise(&mut seed));
+        img[[4, 5, 1]] = f32::NAN;
+        img[[20, 30, 0]] = f32::NAN;
+        let mut flow = Array3::from_shape_fn((31, 50, 2), |_| (noise(&mut seed) - 0.5) * 14.0);
+        flow[[3, 17, 0]] = f32::NAN;
+        flow[[8, 2, 1]] = f32::INFINITY;
+        for border in [Border::Constant(0.0), Border::Constant(f32::NAN), Border::Replicate] {
+            let fast = backward_warp(img.view(), flow.view(), border, 0.5).unwrap();
+            let s = Source { src: img.as_slice().unwrap(), h, w, c: 4, border, min_weight: 0.5 };
+            let mut slow = Array3::<f32>::zeros(fast.dim());
+            let fl = flow.as_slice().unwrap();
+            let mut scratch = vec![0f32; 8];
+            for (y, row) in slow.as_slice_mut().unwrap().chunks_mut(50 * 4).enumerate() {
+                backward_row(&s, 4, y, &fl[y * 100..(y + 1) * 100], row, &mut scratch);
+            }
+            let same = fast.iter().zip(slow.iter()).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()));
+            assert!(same, "{border:?}");
+            assert!(fast.iter().any(|v| v.is_nan()) && fast.iter().filter(|v| v.is_finite()).count() > 4000);
+        }
+    }
+
+    #[test]
+    fn floor_without_the_library_call() {
+        for v in [-2.5f32, -2.0, -0.25, -0.0, 0.0, 0.75, 3.0, 1e8, -1e8, 2e9, -3e9, 1.5e30] {
+            assert_eq!(floor(v), v.floor(), "{v}");
         }
     }
 

@@ -1,11 +1,20 @@
 //! Bindings for `crate::warp`.
 
-use numpy::{IntoPyArray, PyArray3, PyArrayMethods};
+use numpy::{IntoPyArray, PyArray3, PyArrayMethods, PyReadonlyArray3};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 use super::arrays;
 use crate::warp::{self, Border};
+
+/// `arrays::array` with the common case first: a float32 (., ., .) array is borrowed without
+/// building the error message (a few microseconds of Python attribute look-ups a call).
+fn array3<'py>(obj: &Bound<'py, PyAny>, name: &str, expected: &str) -> PyResult<PyReadonlyArray3<'py, f32>> {
+    match obj.cast::<PyArray3<f32>>() {
+        Ok(a) => a.try_readonly().map_err(|e| PyValueError::new_err(format!("{name}: {e}"))),
+        Err(_) => arrays::array::<f32, numpy::Ix3>(obj, name, expected),
+    }
+}
 
 /// Backward warp: samples `image` at grid + `flow` bilinearly (as `cv2.remap`, INTER_LINEAR).
 ///
@@ -35,8 +44,8 @@ fn backward_warp<'py>(
     min_weight: f32,
     out: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
-    let img = arrays::array::<f32, numpy::Ix3>(image, "image", "(H, W, C)")?;
-    let fl = arrays::array::<f32, numpy::Ix3>(flow, "flow", "(H, W, 2)")?;
+    let img = array3(image, "image", "(H, W, C)")?;
+    let fl = array3(flow, "flow", "(H, W, 2)")?;
     let border = match border {
         "constant" => Border::Constant(cval),
         "replicate" => Border::Replicate,
@@ -99,8 +108,8 @@ fn forward_warp<'py>(
     max_gap: usize,
     cval: f32,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
-    let img = arrays::array::<f32, numpy::Ix3>(image, "image", "(H, W, C)")?;
-    let fl = arrays::array::<f32, numpy::Ix3>(flow, "flow", "(H, W, 2)")?;
+    let img = array3(image, "image", "(H, W, C)")?;
+    let fl = array3(flow, "flow", "(H, W, 2)")?;
     let (img, fl) = (img.as_array(), fl.as_array());
     let out = super::run(py, move || warp::forward_warp(img, fl, min_weight, max_gap, cval))?;
     Ok(out.into_pyarray(py))
