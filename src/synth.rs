@@ -18,8 +18,17 @@
 //! of V_i at output pixel y is taken at y - (F_i - F^t)(y) by bilinear interpolation (the
 //! NaN rule of [`crate::warp`], replicated border). This is the usual first-order inverse of
 //! the paper's forward warp, exact for fields that are constant (or vary slowly) over the
-//! displacement, and it is what makes about a millisecond a frame possible; the paper's
-//! forward warp (splatting with [`crate::warp::forward_warp`]) is [`Warp::Forward`].
+//! displacement, and it is what makes well under a millisecond a frame possible; the
+//! paper's forward warp (splatting with [`crate::warp::forward_warp`]) is [`Warp::Forward`].
+//!
+//! One pass per output row does all of equations 7-9: it reads the fields of the frame's
+//! visemes, writes F^t, samples every viseme's maps at their moved positions and writes the
+//! blend once; no intermediate image exists. On x86-64 with AVX2 (detected at run time) eight
+//! pixels' fields, positions, weights and tap offsets are computed at once and each tap of a
+//! pixel (its C <= 8 channels, interleaved) is one f32x8, so no gathers are needed; the
+//! arithmetic is that of the scalar path in the same order, without fused multiply-adds, so
+//! the output is bitwise the same with or without AVX2 (tested), and pixels with anything
+//! unusual (NaN about, a non-finite field, edge taps holding NaN) take the scalar path.
 //!
 //! Maps are (N, H, W, C) float32, channel 0 the displacement D; NaN means "no data" in any
 //! channel. The blend renormalises over the visemes that have data at a pixel (NaN where
@@ -358,7 +367,8 @@ mod simd {
         let edge = fr.blend.edge;
         let edged = edge.is_finite();
         let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
-        let (wc, normalise) = (_mm256_set1_ps(wclean), !(wclean >= 1.0 - 1e-6));
+        // Weights are finite (checked), so this is the reference path's `!(wsum >= 1 - 1e-6)`.
+        let (wc, normalise) = (_mm256_set1_ps(wclean), wclean < 1.0 - 1e-6);
         let src = fr.src.as_ptr();
         let fl = fr.fl.as_ptr();
         let mut x = 0usize;

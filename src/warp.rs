@@ -7,6 +7,11 @@
 //! NaN rule of both warps: a sample is built from the neighbours that have data, with their
 //! bilinear weights renormalised, provided those weights add up to at least `min_weight`;
 //! otherwise it is NaN. With no NaN about, the result is plain bilinear interpolation.
+//!
+//! Speed of the backward warp: 4-channel images take an AVX2 path where available (eight
+//! pixels' positions and weights at once, each tap one f32x4), bitwise the same as the
+//! scalar path; the output is not zero-filled first; inputs under 32k values run on the
+//! calling thread. `benches/bench_warp.py` times it against `cv2.remap`.
 
 use ndarray::{Array3, ArrayView3, ArrayViewMut3};
 use rayon::prelude::*;
