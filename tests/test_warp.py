@@ -227,3 +227,16 @@ def test_backward_warp_4_channels_at_every_border_and_nan():
         each = np.dstack([fs.backward_warp(np.ascontiguousarray(img[..., k]), flow, border=border, cval=cval)
                           for k in range(4)])  # fmt: skip
         assert np.array_equal(got, each, equal_nan=True), border
+
+
+def test_parallel_backward_warp_same_for_any_thread_count():
+    img = texture((64, 90), channels=4)  # above the size warped on the calling thread alone
+    flow = random_flow(200, 90, amp=6.0)
+    try:
+        fs.set_num_threads(1)
+        one = fs.backward_warp(img, flow, cval=np.nan)
+        fs.set_num_threads(2)
+        two = fs.backward_warp(img, flow, cval=np.nan)
+    finally:
+        fs.set_num_threads(0)
+    assert np.array_equal(one, two, equal_nan=True)
