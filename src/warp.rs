@@ -9,8 +9,8 @@
 //! otherwise it is NaN. With no NaN about, the result is plain bilinear interpolation.
 //!
 //! Speed of the backward warp: 4-channel images take an AVX2 path where available (eight
-//! pixels' positions and weights at once, each tap one f32x4), bitwise the same as the
-//! scalar path; the output is not zero-filled first; inputs under 32k values run on the
+//! pixels' positions and weights at once, each tap one f32x4), 1-channel maps one with
+//! gathers, both bitwise the same as the scalar path; the output is not zero-filled first; inputs under 32k values run on the
 //! calling thread. `benches/bench_warp.py` times it against `cv2.remap`.
 
 use ndarray::{Array3, ArrayView3, ArrayViewMut3};
@@ -294,13 +294,83 @@ mod simd {
         }
         super::backward_pixels(s, 4, y, frow, row, x..wf, scratch);
     }
+
+    /// One channel (displacement maps): as [`backward_row4`], the four taps of eight pixels
+    /// by gathers; a lane with NaN about is redone alone by the scalar path.
+    ///
+    /// # Safety
+    /// AVX2 must be available; `s.c == 1`; `s.h * s.w * 4 < i32::MAX`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn backward_row1(s: &Source, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
+        let wf = frow.len() / 2;
+        debug_assert!(row.len() == wf && s.c == 1);
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let all = _mm256_set1_epi32(-1);
+        let xmax = _mm256_set1_ps((s.w - 1) as f32);
+        let ymax = _mm256_set1_ps((s.h - 1) as f32);
+        let yv = _mm256_set1_ps(y as f32);
+        let stride_v = _mm256_set1_epi32(s.w as i32);
+        let (right, down, diag) = (_mm256_set1_epi32(1), _mm256_set1_epi32(s.w as i32), _mm256_set1_epi32(s.w as i32 + 1));
+        let src = s.src.as_ptr();
+        let fl = frow.as_ptr();
+        let mut x = 0usize;
+        while x + 8 <= wf {
+            let f = fl.wrapping_add(2 * x);
+            let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
+            let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+            let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+            let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
+            let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
+            let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
+            let sy = _mm256_add_ps(yv, fy);
+            let inside = _mm256_and_ps(
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
+            );
+            if _mm256_movemask_ps(inside) != 0xff {
+                super::backward_pixels(s, 1, y, frow, row, x..x + 8, scratch);
+                x += 8;
+                continue;
+            }
+            let (x0, y0) = (_mm256_cvttps_epi32(sx), _mm256_cvttps_epi32(sy));
+            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+            // Inside: every tap index is below h * w.
+            let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), x0);
+            let t00 = _mm256_i32gather_ps::<4>(src, i);
+            let t01 = _mm256_i32gather_ps::<4>(src, _mm256_add_epi32(i, right));
+            let t10 = _mm256_i32gather_ps::<4>(src, _mm256_add_epi32(i, down));
+            let t11 = _mm256_i32gather_ps::<4>(src, _mm256_add_epi32(i, diag));
+            let v = _mm256_add_ps(
+                _mm256_add_ps(
+                    _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(bx, by), t00), _mm256_mul_ps(_mm256_mul_ps(ax, by), t01)),
+                    _mm256_mul_ps(_mm256_mul_ps(bx, ay), t10),
+                ),
+                _mm256_mul_ps(_mm256_mul_ps(ax, ay), t11),
+            );
+            _mm256_maskstore_ps(row.as_mut_ptr().wrapping_add(x), all, v);
+            let bad = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(v, v));
+            if bad != 0 {
+                for q in 0..8 {
+                    if bad & (1 << q) != 0 {
+                        super::backward_pixels(s, 1, y, frow, row, x + q..x + q + 1, scratch);
+                    }
+                }
+            }
+            x += 8;
+        }
+        super::backward_pixels(s, 1, y, frow, row, x..wf, scratch);
+    }
 }
 
-/// Whether the AVX2 4-channel path may run (the scalar path gives the same bits).
-fn simd_row4(s: &Source) -> bool {
+/// Whether the AVX2 path for 1 or 4 channels may run (the scalar path gives the same bits).
+fn simd_rows(s: &Source) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        s.c == 4 && s.h.saturating_mul(s.w).saturating_mul(4) < i32::MAX as usize && simd::available()
+        (s.c == 1 || s.c == 4) && s.h.saturating_mul(s.w).saturating_mul(4) < i32::MAX as usize && simd::available()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -338,15 +408,18 @@ pub fn backward_warp_into(
         return Ok(());
     }
     let s = Source { src: image.as_slice().expect("standard layout"), h, w, c, border, min_weight };
-    let simd = simd_row4(&s);
+    let simd = simd_rows(&s);
     let band = |(b, (band, fband)): (usize, (&mut [f32], &[f32]))| {
         let mut scratch = vec![0f32; 2 * c];
         for (r, (row, frow)) in band.chunks_mut(wf * c).zip(fband.chunks(wf * 2)).enumerate() {
             let y = b * WARP_ROWS + r;
             match c {
                 #[cfg(target_arch = "x86_64")]
-                // SAFETY: `simd_row4` checked AVX2, c == 4 and the index range.
+                // SAFETY: `simd_rows` checked AVX2, c == 4 and the index range.
                 4 if simd => unsafe { simd::backward_row4(&s, y, frow, row, &mut scratch) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `simd_rows` checked AVX2, c == 1 and the index range.
+                1 if simd => unsafe { simd::backward_row1(&s, y, frow, row, &mut scratch) },
                 1 => backward_row(&s, 1, y, frow, row, &mut scratch),
                 2 => backward_row(&s, 2, y, frow, row, &mut scratch),
                 3 => backward_row(&s, 3, y, frow, row, &mut scratch),
@@ -643,27 +716,33 @@ mod tests {
     }
 
     #[test]
-    fn four_channel_fast_path_is_bitwise_the_scalar_path() {
+    fn fast_paths_are_bitwise_the_scalar_path() {
+        for c in [1, 4] {
+            fast_path_is_bitwise_the_scalar_path(c);
+        }
+    }
+
+    fn fast_path_is_bitwise_the_scalar_path(c: usize) {
         let mut seed = 7u64;
         let (h, w) = (29, 45);
-        let mut img = Array3::from_shape_fn((h, w, 4), |_| noise(&mut seed));
-        img[[4, 5, 1]] = f32::NAN;
+        let mut img = Array3::from_shape_fn((h, w, c), |_| noise(&mut seed));
+        img[[4, 5, c - 1]] = f32::NAN;
         img[[20, 30, 0]] = f32::NAN;
         let mut flow = Array3::from_shape_fn((31, 50, 2), |_| (noise(&mut seed) - 0.5) * 14.0);
         flow[[3, 17, 0]] = f32::NAN;
         flow[[8, 2, 1]] = f32::INFINITY;
         for border in [Border::Constant(0.0), Border::Constant(f32::NAN), Border::Replicate] {
             let fast = backward_warp(img.view(), flow.view(), border, 0.5).unwrap();
-            let s = Source { src: img.as_slice().unwrap(), h, w, c: 4, border, min_weight: 0.5 };
+            let s = Source { src: img.as_slice().unwrap(), h, w, c, border, min_weight: 0.5 };
             let mut slow = Array3::<f32>::zeros(fast.dim());
             let fl = flow.as_slice().unwrap();
-            let mut scratch = vec![0f32; 8];
-            for (y, row) in slow.as_slice_mut().unwrap().chunks_mut(50 * 4).enumerate() {
-                backward_row(&s, 4, y, &fl[y * 100..(y + 1) * 100], row, &mut scratch);
+            let mut scratch = vec![0f32; 2 * c];
+            for (y, row) in slow.as_slice_mut().unwrap().chunks_mut(50 * c).enumerate() {
+                backward_row(&s, c, y, &fl[y * 100..(y + 1) * 100], row, &mut scratch);
             }
             let same = fast.iter().zip(slow.iter()).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()));
-            assert!(same, "{border:?}");
-            assert!(fast.iter().any(|v| v.is_nan()) && fast.iter().filter(|v| v.is_finite()).count() > 4000);
+            assert!(same, "{c} channels, {border:?}");
+            assert!(fast.iter().any(|v| v.is_nan()) && fast.iter().filter(|v| v.is_finite()).count() > 1000 * c);
         }
     }
 
