@@ -7,6 +7,11 @@
 //! NaN rule of both warps: a sample is built from the neighbours that have data, with their
 //! bilinear weights renormalised, provided those weights add up to at least `min_weight`;
 //! otherwise it is NaN. With no NaN about, the result is plain bilinear interpolation.
+//!
+//! Speed of the backward warp: 4-channel images take an AVX2 path where available (eight
+//! pixels' positions and weights at once, each tap one f32x4), 1-channel maps one with
+//! gathers, both bitwise the same as the scalar path; the output is not zero-filled first; inputs under 32k values run on the
+//! calling thread. `benches/bench_warp.py` times it against `cv2.remap`.
 
 use ndarray::{Array3, ArrayView3, ArrayViewMut3};
 use rayon::prelude::*;
@@ -36,34 +41,348 @@ fn check_min_weight(min_weight: f32) -> Result<()> {
     Ok(())
 }
 
-/// Bilinear blend of the 2 x 2 neighbourhood (`top`, `bottom`: two pixels of C channels
-/// each) into `d`; false if the result holds NaN. Monomorphised per channel count.
-#[inline(always)]
-fn interior<const C: usize>(top: &[f32], bottom: &[f32], w: [f32; 4], d: &mut [f32]) -> bool {
-    let (top, bottom, d) = (&top[..2 * C], &bottom[..2 * C], &mut d[..C]);
-    let mut clean = true;
-    for k in 0..C {
-        let v = w[0] * top[k] + w[1] * top[C + k] + w[2] * bottom[k] + w[3] * bottom[C + k];
-        clean &= !v.is_nan();
-        d[k] = v;
-    }
-    clean
+/// Rows of the output per parallel task of the backward warp (fixed, so the split does not
+/// depend on the thread count; each value depends only on its own inputs anyway).
+const WARP_ROWS: usize = 16;
+
+/// What one backward warp reads: the source (standard layout) and the rules.
+#[derive(Clone, Copy)]
+struct Source<'a> {
+    src: &'a [f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    border: Border,
+    min_weight: f32,
 }
 
-fn interior_any(top: &[f32], bottom: &[f32], w: [f32; 4], d: &mut [f32]) -> bool {
-    let c = d.len();
-    let mut clean = true;
-    for k in 0..c {
-        let v = w[0] * top[k] + w[1] * top[c + k] + w[2] * bottom[k] + w[3] * bottom[c + k];
-        clean &= !v.is_nan();
-        d[k] = v;
+/// Bilinear weights of the four taps (00, 01, 10, 11) at fractional offsets (ax, ay). The
+/// SIMD path computes the same products in the same order, so both give the same bits.
+#[inline(always)]
+fn bilinear_weights(ax: f32, ay: f32) -> [f32; 4] {
+    let (bx, by) = (1.0 - ax, 1.0 - ay);
+    [bx * by, ax * by, bx * ay, ax * ay]
+}
+
+/// One output pixel at source position (sx, sy) into `d` (`c` values; `c` a literal at the
+/// call sites, so the channel loops unroll). `scratch` holds 2 c floats.
+#[inline(always)]
+fn backward_pixel(s: &Source, c: usize, sx: f32, sy: f32, d: &mut [f32], scratch: &mut [f32]) {
+    let (h, w, src) = (s.h, s.w, s.src);
+    let stride = w * c;
+    // Interior (all four taps inside): floor is truncation there. NaN fails the test.
+    if sx >= 0.0 && sy >= 0.0 && sx < (w - 1) as f32 && sy < (h - 1) as f32 {
+        let (x0, y0) = (sx as usize, sy as usize);
+        let wt = bilinear_weights(sx - x0 as f32, sy - y0 as f32);
+        let i00 = y0 * stride + x0 * c;
+        let (top, bottom) = (&src[i00..i00 + 2 * c], &src[i00 + stride..i00 + stride + 2 * c]);
+        let mut clean = true;
+        for k in 0..c {
+            let v = wt[0] * top[k] + wt[1] * top[c + k] + wt[2] * bottom[k] + wt[3] * bottom[c + k];
+            clean &= !v.is_nan();
+            d[k] = v;
+        }
+        if clean {
+            return;
+        }
+        // NaN about: the taps with data, their weights renormalised.
+        for k in 0..c {
+            let (mut acc, mut wsum) = (0f32, 0f32);
+            for (v, wt) in [(top[k], wt[0]), (top[c + k], wt[1]), (bottom[k], wt[2]), (bottom[c + k], wt[3])] {
+                if wt > 0.0 && !v.is_nan() {
+                    acc += wt * v;
+                    wsum += wt;
+                }
+            }
+            d[k] = renormalised(acc, wsum, s.min_weight);
+        }
+        return;
     }
-    clean
+    if !(sx.is_finite() && sy.is_finite()) {
+        d[..c].fill(f32::NAN);
+        return;
+    }
+    // At the border: neighbour by neighbour.
+    let (x0f, y0f) = (floor(sx), floor(sy));
+    let wts = bilinear_weights(sx - x0f, sy - y0f);
+    let (xi, yi) = (x0f as i64, y0f as i64);
+    let (acc, wsum) = scratch.split_at_mut(c);
+    acc.fill(0.0);
+    wsum.fill(0.0);
+    for (tx, ty, wt) in [(xi, yi, wts[0]), (xi + 1, yi, wts[1]), (xi, yi + 1, wts[2]), (xi + 1, yi + 1, wts[3])] {
+        if wt <= 0.0 {
+            continue;
+        }
+        let inside = tx >= 0 && ty >= 0 && (tx as usize) < w && (ty as usize) < h;
+        let base = if inside {
+            Some(ty as usize * stride + tx as usize * c)
+        } else {
+            match s.border {
+                Border::Constant(_) => None,
+                Border::Replicate => {
+                    let cx = tx.clamp(0, w as i64 - 1) as usize;
+                    let cy = ty.clamp(0, h as i64 - 1) as usize;
+                    Some(cy * stride + cx * c)
+                }
+            }
+        };
+        for k in 0..c {
+            let v = match (base, s.border) {
+                (Some(b), _) => src[b + k],
+                (None, Border::Constant(v)) => v,
+                (None, Border::Replicate) => unreachable!("replicate always has a base"),
+            };
+            if !v.is_nan() {
+                acc[k] += wt * v;
+                wsum[k] += wt;
+            }
+        }
+    }
+    for k in 0..c {
+        d[k] = renormalised(acc[k], wsum[k], s.min_weight);
+    }
+}
+
+/// The NaN rule: `acc` is the weighted sum of the taps with data, `wsum` their weight.
+#[inline(always)]
+fn renormalised(acc: f32, wsum: f32, min_weight: f32) -> f32 {
+    if wsum >= 1.0 - 1e-6 {
+        acc
+    } else if wsum >= min_weight {
+        acc / wsum
+    } else {
+        f32::NAN
+    }
+}
+
+/// `v.floor()` for finite `v`, without the library call that baseline x86-64 (no SSE4.1)
+/// makes of it.
+#[inline(always)]
+fn floor(v: f32) -> f32 {
+    if v.abs() < 1e9 {
+        let t = v as i64 as f32;
+        if t > v {
+            t - 1.0
+        } else {
+            t
+        }
+    } else {
+        v.floor()
+    }
+}
+
+/// Output pixels `from..to` of row `y` one by one.
+#[inline(always)]
+fn backward_pixels(s: &Source, c: usize, y: usize, frow: &[f32], row: &mut [f32], range: std::ops::Range<usize>, scratch: &mut [f32]) {
+    for x in range {
+        let sx = x as f32 + frow[2 * x];
+        let sy = y as f32 + frow[2 * x + 1];
+        backward_pixel(s, c, sx, sy, &mut row[x * c..(x + 1) * c], scratch);
+    }
+}
+
+/// One output row, `c` channels (a literal at the call sites).
+#[inline(always)]
+fn backward_row(s: &Source, c: usize, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
+    backward_pixels(s, c, y, frow, row, 0..frow.len() / 2, scratch);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    //! The 4-channel backward warp with AVX2: positions, weights and tap offsets of eight
+    //! pixels at once, then each pixel's four taps as one f32x4 each (no gathers). Same
+    //! operations in the same order as the scalar path (no fused multiply-add), so the same
+    //! bits; pixels near the border or with NaN about go through the scalar path.
+    //!
+    //! Loads are `lddqu` and stores masked or aligned: `_mm_loadu_ps` and `_mm_storeu_ps`
+    //! are copies that, with debug assertions (the dev profile), carry overlap checks and a
+    //! trip through the stack on every call.
+    use std::arch::x86_64::*;
+
+    use super::Source;
+
+    pub fn available() -> bool {
+        std::is_x86_feature_detected!("avx2")
+    }
+
+    /// Eight lanes on a 32-byte boundary (stored with aligned stores).
+    #[repr(C, align(32))]
+    struct Lanes<T>([T; 8]);
+
+    macro_rules! load4 {
+        ($p:expr) => {
+            _mm_castsi128_ps(_mm_lddqu_si128($p as *const __m128i))
+        };
+    }
+    macro_rules! load8 {
+        ($p:expr) => {
+            _mm256_castsi256_ps(_mm256_lddqu_si256($p as *const __m256i))
+        };
+    }
+
+    /// # Safety
+    /// AVX2 must be available; `s.c == 4`; `s.h * s.w * 4 < i32::MAX`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn backward_row4(s: &Source, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
+        let wf = frow.len() / 2;
+        debug_assert!(row.len() == wf * 4 && s.c == 4);
+        let stride = s.w * 4;
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let all = _mm_set1_epi32(-1);
+        let xmax = _mm256_set1_ps((s.w - 1) as f32);
+        let ymax = _mm256_set1_ps((s.h - 1) as f32);
+        let yv = _mm256_set1_ps(y as f32);
+        let stride_v = _mm256_set1_epi32(stride as i32);
+        let mut idx = Lanes([0i32; 8]);
+        let (mut w00, mut w01, mut w10, mut w11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+        let src = s.src.as_ptr();
+        let fl = frow.as_ptr();
+        let mut x = 0usize;
+        while x + 8 <= wf {
+            let f = fl.wrapping_add(2 * x);
+            let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
+            // (x0 x1 x4 x5 | x2 x3 x6 x7) -> x0..x7, the same for y.
+            let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+            let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+            let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
+            let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
+            let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
+            let sy = _mm256_add_ps(yv, fy);
+            let inside = _mm256_and_ps(
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
+            );
+            if _mm256_movemask_ps(inside) != 0xff {
+                super::backward_pixels(s, 4, y, frow, row, x..x + 8, scratch);
+                x += 8;
+                continue;
+            }
+            let (x0, y0) = (_mm256_cvttps_epi32(sx), _mm256_cvttps_epi32(sy));
+            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+            _mm256_store_ps(w00.0.as_mut_ptr(), _mm256_mul_ps(bx, by));
+            _mm256_store_ps(w01.0.as_mut_ptr(), _mm256_mul_ps(ax, by));
+            _mm256_store_ps(w10.0.as_mut_ptr(), _mm256_mul_ps(bx, ay));
+            _mm256_store_ps(w11.0.as_mut_ptr(), _mm256_mul_ps(ax, ay));
+            let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), _mm256_slli_epi32::<2>(x0));
+            _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i);
+            let out = row.as_mut_ptr().wrapping_add(4 * x);
+            let mut bad = _mm_setzero_ps();
+            for p in 0..8 {
+                // Inside: i00 + stride + 8 <= h * stride.
+                let t = src.wrapping_add(idx.0[p] as usize);
+                let v = _mm_add_ps(
+                    _mm_add_ps(
+                        _mm_add_ps(
+                            _mm_mul_ps(_mm_set1_ps(w00.0[p]), load4!(t)),
+                            _mm_mul_ps(_mm_set1_ps(w01.0[p]), load4!(t.wrapping_add(4))),
+                        ),
+                        _mm_mul_ps(_mm_set1_ps(w10.0[p]), load4!(t.wrapping_add(stride))),
+                    ),
+                    _mm_mul_ps(_mm_set1_ps(w11.0[p]), load4!(t.wrapping_add(stride + 4))),
+                );
+                bad = _mm_or_ps(bad, _mm_cmpunord_ps(v, v));
+                _mm_maskstore_ps(out.wrapping_add(4 * p), all, v);
+            }
+            if _mm_movemask_ps(bad) != 0 {
+                super::backward_pixels(s, 4, y, frow, row, x..x + 8, scratch);
+            }
+            x += 8;
+        }
+        super::backward_pixels(s, 4, y, frow, row, x..wf, scratch);
+    }
+
+    /// One channel (displacement maps): as [`backward_row4`], the four taps of eight pixels
+    /// by gathers; a lane with NaN about is redone alone by the scalar path.
+    ///
+    /// # Safety
+    /// AVX2 must be available; `s.c == 1`; `s.h * s.w * 4 < i32::MAX`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn backward_row1(s: &Source, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
+        let wf = frow.len() / 2;
+        debug_assert!(row.len() == wf && s.c == 1);
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let zero = _mm256_setzero_ps();
+        let one = _mm256_set1_ps(1.0);
+        let all = _mm256_set1_epi32(-1);
+        let xmax = _mm256_set1_ps((s.w - 1) as f32);
+        let ymax = _mm256_set1_ps((s.h - 1) as f32);
+        let yv = _mm256_set1_ps(y as f32);
+        let stride_v = _mm256_set1_epi32(s.w as i32);
+        let (right, down, diag) = (_mm256_set1_epi32(1), _mm256_set1_epi32(s.w as i32), _mm256_set1_epi32(s.w as i32 + 1));
+        let src = s.src.as_ptr();
+        let fl = frow.as_ptr();
+        let mut x = 0usize;
+        while x + 8 <= wf {
+            let f = fl.wrapping_add(2 * x);
+            let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
+            let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+            let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+            let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
+            let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
+            let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
+            let sy = _mm256_add_ps(yv, fy);
+            let inside = _mm256_and_ps(
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
+            );
+            if _mm256_movemask_ps(inside) != 0xff {
+                super::backward_pixels(s, 1, y, frow, row, x..x + 8, scratch);
+                x += 8;
+                continue;
+            }
+            let (x0, y0) = (_mm256_cvttps_epi32(sx), _mm256_cvttps_epi32(sy));
+            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+            // Inside: every tap index is below h * w.
+            let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), x0);
+            let t00 = _mm256_i32gather_ps::<4>(src, i);
+            let t01 = _mm256_i32gather_ps::<4>(src, _mm256_add_epi32(i, right));
+            let t10 = _mm256_i32gather_ps::<4>(src, _mm256_add_epi32(i, down));
+            let t11 = _mm256_i32gather_ps::<4>(src, _mm256_add_epi32(i, diag));
+            let v = _mm256_add_ps(
+                _mm256_add_ps(
+                    _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(bx, by), t00), _mm256_mul_ps(_mm256_mul_ps(ax, by), t01)),
+                    _mm256_mul_ps(_mm256_mul_ps(bx, ay), t10),
+                ),
+                _mm256_mul_ps(_mm256_mul_ps(ax, ay), t11),
+            );
+            _mm256_maskstore_ps(row.as_mut_ptr().wrapping_add(x), all, v);
+            let bad = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(v, v));
+            if bad != 0 {
+                for q in 0..8 {
+                    if bad & (1 << q) != 0 {
+                        super::backward_pixels(s, 1, y, frow, row, x + q..x + q + 1, scratch);
+                    }
+                }
+            }
+            x += 8;
+        }
+        super::backward_pixels(s, 1, y, frow, row, x..wf, scratch);
+    }
+}
+
+/// Whether the AVX2 path for 1 or 4 channels may run (the scalar path gives the same bits).
+fn simd_rows(s: &Source) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        (s.c == 1 || s.c == 4) && s.h.saturating_mul(s.w).saturating_mul(4) < i32::MAX as usize && simd::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = s;
+        false
+    }
 }
 
 /// Samples `image` at `(x + flow_x, y + flow_y)` for every pixel of `flow`'s grid, writing
 /// `out` (standard layout, shape (Hf, Wf, C)). Pixel centres are at integer coordinates, as
-/// in `cv2.remap`. A NaN flow gives a NaN sample.
+/// in `cv2.remap`. A NaN flow gives a NaN sample. Every value of `out` is written, so it may
+/// start uninitialised.
 pub fn backward_warp_into(
     image: ArrayView3<f32>,
     flow: ArrayView3<f32>,
@@ -82,94 +401,49 @@ pub fn backward_warp_into(
         return Err(Error::invalid("image", format!("must not be empty, got shape {:?}", image.dim())));
     }
     let image = image.as_standard_layout();
-    let src = image.as_slice().expect("standard layout");
     let flow = flow.as_standard_layout();
     let fl = flow.as_slice().expect("standard layout");
     let dst = out.as_slice_mut().ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
     if hf == 0 || wf == 0 {
         return Ok(());
     }
-    let stride = w * c;
-    dst.par_chunks_mut(wf * c).enumerate().for_each(|(y, row)| {
-        let mut acc = vec![0f32; c];
-        let mut wsum = vec![0f32; c];
-        let frow = &fl[y * wf * 2..(y + 1) * wf * 2];
-        for (x, (d, f)) in row.chunks_exact_mut(c).zip(frow.chunks_exact(2)).enumerate() {
-            let sx = x as f32 + f[0];
-            let sy = y as f32 + f[1];
-            if !(sx.is_finite() && sy.is_finite()) {
-                d.fill(f32::NAN);
-                continue;
-            }
-            let x0f = sx.floor();
-            let y0f = sy.floor();
-            let ax = sx - x0f;
-            let ay = sy - y0f;
-            let w00 = (1.0 - ax) * (1.0 - ay);
-            let w01 = ax * (1.0 - ay);
-            let w10 = (1.0 - ax) * ay;
-            let w11 = ax * ay;
-            if x0f >= 0.0 && y0f >= 0.0 && x0f + 1.0 < w as f32 && y0f + 1.0 < h as f32 {
-                let i00 = y0f as usize * stride + x0f as usize * c;
-                let i10 = i00 + stride;
-                let top = &src[i00..i00 + 2 * c];
-                let bottom = &src[i10..i10 + 2 * c];
-                let ws = [w00, w01, w10, w11];
-                let clean = match c {
-                    1 => interior::<1>(top, bottom, ws, d),
-                    2 => interior::<2>(top, bottom, ws, d),
-                    3 => interior::<3>(top, bottom, ws, d),
-                    4 => interior::<4>(top, bottom, ws, d),
-                    _ => interior_any(top, bottom, ws, d),
-                };
-                if clean {
-                    continue;
-                }
-            }
-            // At the border or with NaN about: neighbour by neighbour.
-            let xi = x0f as i64;
-            let yi = y0f as i64;
-            acc.fill(0.0);
-            wsum.fill(0.0);
-            for (tx, ty, wt) in [(xi, yi, w00), (xi + 1, yi, w01), (xi, yi + 1, w10), (xi + 1, yi + 1, w11)] {
-                if wt <= 0.0 {
-                    continue;
-                }
-                let inside = tx >= 0 && ty >= 0 && (tx as usize) < w && (ty as usize) < h;
-                let at = |k: usize| -> f32 {
-                    if inside {
-                        src[ty as usize * stride + tx as usize * c + k]
-                    } else {
-                        match border {
-                            Border::Constant(v) => v,
-                            Border::Replicate => {
-                                let cx = tx.clamp(0, w as i64 - 1) as usize;
-                                let cy = ty.clamp(0, h as i64 - 1) as usize;
-                                src[cy * stride + cx * c + k]
-                            }
-                        }
-                    }
-                };
-                for k in 0..c {
-                    let v = at(k);
-                    if !v.is_nan() {
-                        acc[k] += wt * v;
-                        wsum[k] += wt;
-                    }
-                }
-            }
-            for k in 0..c {
-                d[k] = if wsum[k] >= 1.0 - 1e-6 {
-                    acc[k]
-                } else if wsum[k] >= min_weight {
-                    acc[k] / wsum[k]
-                } else {
-                    f32::NAN
-                };
+    let s = Source { src: image.as_slice().expect("standard layout"), h, w, c, border, min_weight };
+    let simd = simd_rows(&s);
+    let band = |(b, (band, fband)): (usize, (&mut [f32], &[f32]))| {
+        let mut scratch = vec![0f32; 2 * c];
+        for (r, (row, frow)) in band.chunks_mut(wf * c).zip(fband.chunks(wf * 2)).enumerate() {
+            let y = b * WARP_ROWS + r;
+            match c {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `simd_rows` checked AVX2, c == 4 and the index range.
+                4 if simd => unsafe { simd::backward_row4(&s, y, frow, row, &mut scratch) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `simd_rows` checked AVX2, c == 1 and the index range.
+                1 if simd => unsafe { simd::backward_row1(&s, y, frow, row, &mut scratch) },
+                1 => backward_row(&s, 1, y, frow, row, &mut scratch),
+                2 => backward_row(&s, 2, y, frow, row, &mut scratch),
+                3 => backward_row(&s, 3, y, frow, row, &mut scratch),
+                4 => backward_row(&s, 4, y, frow, row, &mut scratch),
+                5 => backward_row(&s, 5, y, frow, row, &mut scratch),
+                _ => backward_row(&s, c, y, frow, row, &mut scratch),
             }
         }
-    });
+    };
+    if runs_sequentially(hf, wf, c) {
+        dst.chunks_mut(WARP_ROWS * wf * c).zip(fl.chunks(WARP_ROWS * wf * 2)).enumerate().for_each(band);
+    } else {
+        dst.par_chunks_mut(WARP_ROWS * wf * c).zip(fl.par_chunks(WARP_ROWS * wf * 2)).enumerate().for_each(band);
+    }
     Ok(())
+}
+
+/// Output values below which [`backward_warp_into`] runs on the calling thread alone (waking
+/// workers would cost more than the work) and never touches a thread pool.
+const SEQUENTIAL_BELOW: usize = 1 << 15;
+
+/// Whether [`backward_warp_into`] with output (hf, wf, c) runs sequentially.
+pub fn runs_sequentially(hf: usize, wf: usize, c: usize) -> bool {
+    hf.saturating_mul(wf).saturating_mul(c) < SEQUENTIAL_BELOW
 }
 
 /// [`backward_warp_into`] into a new array of shape (Hf, Wf, C).
@@ -430,6 +704,52 @@ mod tests {
         }
         for x in 16..20 {
             assert!(out[[2, x, 0]].is_nan());
+        }
+    }
+
+    /// A small deterministic generator (no dependency for the tests).
+    fn noise(seed: &mut u64) -> f32 {
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 7;
+        *seed ^= *seed << 17;
+        (*seed >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    #[test]
+    fn fast_paths_are_bitwise_the_scalar_path() {
+        for c in [1, 4] {
+            fast_path_is_bitwise_the_scalar_path(c);
+        }
+    }
+
+    fn fast_path_is_bitwise_the_scalar_path(c: usize) {
+        let mut seed = 7u64;
+        let (h, w) = (29, 45);
+        let mut img = Array3::from_shape_fn((h, w, c), |_| noise(&mut seed));
+        img[[4, 5, c - 1]] = f32::NAN;
+        img[[20, 30, 0]] = f32::NAN;
+        let mut flow = Array3::from_shape_fn((31, 50, 2), |_| (noise(&mut seed) - 0.5) * 14.0);
+        flow[[3, 17, 0]] = f32::NAN;
+        flow[[8, 2, 1]] = f32::INFINITY;
+        for border in [Border::Constant(0.0), Border::Constant(f32::NAN), Border::Replicate] {
+            let fast = backward_warp(img.view(), flow.view(), border, 0.5).unwrap();
+            let s = Source { src: img.as_slice().unwrap(), h, w, c, border, min_weight: 0.5 };
+            let mut slow = Array3::<f32>::zeros(fast.dim());
+            let fl = flow.as_slice().unwrap();
+            let mut scratch = vec![0f32; 2 * c];
+            for (y, row) in slow.as_slice_mut().unwrap().chunks_mut(50 * c).enumerate() {
+                backward_row(&s, c, y, &fl[y * 100..(y + 1) * 100], row, &mut scratch);
+            }
+            let same = fast.iter().zip(slow.iter()).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()));
+            assert!(same, "{c} channels, {border:?}");
+            assert!(fast.iter().any(|v| v.is_nan()) && fast.iter().filter(|v| v.is_finite()).count() > 1000 * c);
+        }
+    }
+
+    #[test]
+    fn floor_without_the_library_call() {
+        for v in [-2.5f32, -2.0, -0.25, -0.0, 0.0, 0.75, 3.0, 1e8, -1e8, 2e9, -3e9, 1.5e30] {
+            assert_eq!(floor(v), v.floor(), "{v}");
         }
     }
 
