@@ -1,6 +1,6 @@
 """Flow and warping benchmark: facesynth against OpenCV, in one run, as ratios.
 
-    python benches/bench_flow.py            # 512x512: time and EPE of every method, warps
+    python benches/bench_flow.py            # 512x512: time and EPE of every method (DualTVL1 too), warps
     python benches/bench_flow.py --quick    # 256x256, one repeat, no DualTVL1
     python benches/bench_flow.py --full 3   # plus neutral vs each of the 16 other visemes, 3 people (256x256)
 
@@ -49,8 +49,9 @@ def rig_pair(seed, vq, shape):
 
 HYBRID = {
     "hybrid (defaults)": {},
-    "hybrid refine_from=1": dict(refine_from=1),
-    "hybrid fast": dict(fraction=0.05, match_from=2, refine_from=1, refine_iterations=4),
+    # The defaults before the speed work: 8 warping iterations, refined at full resolution.
+    "hybrid refine_iterations=8, refine_from=0": dict(refine_iterations=8, refine_from=0),
+    "hybrid refine_iterations=8": dict(refine_iterations=8),
     "hybrid paper (no refine, 5 %)": dict(refine=False),
     "shape only": dict(shape_weight=1.0),
     "colour only": dict(shape_weight=0.0),

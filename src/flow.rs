@@ -304,10 +304,11 @@ pub struct FlowParams {
     /// Edge weakening of the refinement's smoothness (per unit of grey gradient per pixel).
     pub refine_edge: f32,
     /// Sparse matching at the pyramid levels with index >= this (0 = full resolution too);
-    /// without `refine`, matching runs at every level.
-    pub match_from: usize,
+    /// None: one level coarser than `refine_from`. Without `refine`, matching runs at every level.
+    pub match_from: Option<usize>,
     /// Refinement at the levels with index >= this; finer levels take the upsampled field.
-    pub refine_from: usize,
+    /// None: [`auto_refine_from`].
+    pub refine_from: Option<usize>,
 }
 
 impl Default for FlowParams {
@@ -322,12 +323,12 @@ impl Default for FlowParams {
             consistency: true,
             refine: true,
             refine_alpha: 0.05,
-            refine_iterations: 8,
+            refine_iterations: 5,
             refine_gradient: 1.0,
             refine_chroma: 1.0,
             refine_edge: 5.0,
-            match_from: 1,
-            refine_from: 0,
+            match_from: None,
+            refine_from: None,
         }
     }
 }
@@ -385,25 +386,44 @@ impl Field {
     /// The flow of the next finer level of size (w, h): coarse pixel i covers fine pixels
     /// 2i and 2i + 1, so fine x samples coarse (x - 0.5) / 2, and vectors double.
     fn upsample(&self, w: usize, h: usize) -> Field {
-        let mut out = Field::zeros(w, h);
-        let sample = |p: &Plane, fx: f32, fy: f32| -> f32 {
-            let x = fx.clamp(0.0, (p.w - 1) as f32);
-            let y = fy.clamp(0.0, (p.h - 1) as f32);
-            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-            let (x1, y1) = ((x0 + 1).min(p.w - 1), (y0 + 1).min(p.h - 1));
-            let (ax, ay) = (x - x0 as f32, y - y0 as f32);
-            (1.0 - ay) * ((1.0 - ax) * p.at(x0, y0) + ax * p.at(x1, y0))
-                + ay * ((1.0 - ax) * p.at(x0, y1) + ax * p.at(x1, y1))
-        };
-        out.u.data.par_chunks_mut(w).zip(out.v.data.par_chunks_mut(w)).enumerate().for_each(|(y, (ru, rv))| {
-            let cy = (y as f32 - 0.5) / 2.0;
-            for x in 0..w {
-                let cx = (x as f32 - 0.5) / 2.0;
-                ru[x] = 2.0 * sample(&self.u, cx, cy);
-                rv[x] = 2.0 * sample(&self.v, cx, cy);
+        let mut out = vec![0f32; 2 * w * h];
+        self.upsample_into(w, 2, &mut out);
+        let mut f = Field::zeros(w, h);
+        f.u.data.par_iter_mut().zip(f.v.data.par_iter_mut()).zip(out.par_chunks(2)).for_each(|((u, v), o)| {
+            *u = o[0];
+            *v = o[1];
+        });
+        f
+    }
+
+    /// The flow `factor` times finer, w wide, into `out` ((dx, dy) per pixel): fine x
+    /// samples coarse (x + 0.5) / factor - 0.5 (bilinear, replicated border), and vectors
+    /// scale by `factor`.
+    fn upsample_into(&self, w: usize, factor: usize, out: &mut [f32]) {
+        let (cw, ch) = (self.u.w, self.u.h);
+        let f = factor as f32;
+        // Per fine column: the two coarse columns and the weight of the second.
+        let cols: Vec<(usize, usize, f32)> = (0..w)
+            .map(|x| {
+                let c = ((x as f32 + 0.5) / f - 0.5).clamp(0.0, (cw - 1) as f32);
+                let x0 = c as usize;
+                (x0, (x0 + 1).min(cw - 1), c - x0 as f32)
+            })
+            .collect();
+        out.par_chunks_mut(2 * w).enumerate().for_each(|(y, row)| {
+            let c = ((y as f32 + 0.5) / f - 0.5).clamp(0.0, (ch - 1) as f32);
+            let y0 = c as usize;
+            let (y1, ay) = ((y0 + 1).min(ch - 1), c - y0 as f32);
+            let (u0, u1) = (&self.u.data[y0 * cw..][..cw], &self.u.data[y1 * cw..][..cw]);
+            let (v0, v1) = (&self.v.data[y0 * cw..][..cw], &self.v.data[y1 * cw..][..cw]);
+            for (o, &(x0, x1, ax)) in row.chunks_exact_mut(2).zip(&cols) {
+                let lerp = |a: &[f32], b: &[f32]| {
+                    (1.0 - ay) * ((1.0 - ax) * a[x0] + ax * a[x1]) + ay * ((1.0 - ax) * b[x0] + ax * b[x1])
+                };
+                o[0] = f * lerp(u0, u1);
+                o[1] = f * lerp(v0, v1);
             }
         });
-        out
     }
 }
 
@@ -909,7 +929,107 @@ fn check(
     Ok(())
 }
 
+/// The refinement's finest level by default: the finest with at most this many pixels
+/// (256 x 256 maps are refined at full resolution, 512 x 512 maps at 256 x 256).
+pub const REFINE_MAX_PIXELS: usize = 1 << 17;
+
+/// The default `refine_from` for an h x w map: the finest level of at most
+/// [`REFINE_MAX_PIXELS`] pixels.
+pub fn auto_refine_from(h: usize, w: usize) -> usize {
+    let (mut hh, mut ww, mut level) = (h, w, 0);
+    while hh * ww > REFINE_MAX_PIXELS {
+        hh = hh.div_ceil(2);
+        ww = ww.div_ceil(2);
+        level += 1;
+    }
+    level
+}
+
+/// A texture (H, W, C) as planes: its one channel, or its first three (linear R, G, B).
+fn texture_planes(t: &ArrayView3<f32>) -> Vec<Plane> {
+    let (h, w, c) = t.dim();
+    let k = if c == 1 { 1 } else { 3 };
+    let contiguous = t.as_slice();
+    (0..k)
+        .map(|ch| {
+            let mut p = Plane::new(w, h, 0.0);
+            p.data.par_chunks_mut(w).enumerate().for_each(|(y, row)| match contiguous {
+                Some(s) => {
+                    for (o, px) in row.iter_mut().zip(s[y * w * c..(y + 1) * w * c].chunks_exact(c)) {
+                        *o = px[ch];
+                    }
+                }
+                None => {
+                    for (x, o) in row.iter_mut().enumerate() {
+                        *o = t[[y, x, ch]];
+                    }
+                }
+            });
+            p
+        })
+        .collect()
+}
+
+/// Luminance of [`texture_planes`]: the one plane, or Rec. 709 weights of R, G, B.
+fn luminance(planes: &[Plane]) -> Plane {
+    if planes.len() == 1 {
+        return planes[0].clone();
+    }
+    let (r, g, b) = (&planes[0], &planes[1], &planes[2]);
+    let mut out = Plane::new(r.w, r.h, 0.0);
+    out.data.par_chunks_mut(r.w).enumerate().for_each(|(y, row)| {
+        let i = y * r.w;
+        for (x, o) in row.iter_mut().enumerate() {
+            *o = 0.2126 * r.data[i + x] + 0.7152 * g.data[i + x] + 0.0722 * b.data[i + x];
+        }
+    });
+    out
+}
+
+/// Gamma encoding `max(x, 0)^(1/2.2)`, by a table over sqrt(x) (interpolation error below 4e-5
+/// on [0, 1]; `powf` above 1).
+fn gamma(x: f32) -> f32 {
+    const N: usize = 1024;
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    let table = TABLE.get_or_init(|| (0..N + 2).map(|i| (i as f64 / N as f64).powf(2.0 / 2.2) as f32).collect());
+    let x = x.max(0.0);
+    if x > 1.0 {
+        return x.powf(1.0 / 2.2);
+    }
+    if x.is_nan() {
+        return x;
+    }
+    let s = x.sqrt() * N as f32;
+    let i = (s as usize).min(N - 1);
+    let a = s - i as f32;
+    table[i] * (1.0 - a) + table[i + 1] * a
+}
+
+fn encode(p: &Plane) -> Plane {
+    let mut out = Plane::new(p.w, p.h, 0.0);
+    out.data.par_chunks_mut(p.w).zip(p.data.par_chunks(p.w)).for_each(|(o, s)| {
+        for (o, s) in o.iter_mut().zip(s) {
+            *o = gamma(*s);
+        }
+    });
+    out
+}
+
+/// Chroma R' - G' and B' - G' (gamma-encoded) of RGB planes; none for a grey texture.
+fn chroma(planes: &[Plane]) -> Vec<Plane> {
+    if planes.len() < 3 {
+        return Vec::new();
+    }
+    let (r, g, b) = (encode(&planes[0]), encode(&planes[1]), encode(&planes[2]));
+    let minus = |a: &Plane| Plane { w: a.w, h: a.h, data: a.data.par_iter().zip(&g.data).map(|(a, g)| a - g).collect() };
+    vec![minus(&r), minus(&b)]
+}
+
 /// The hybrid shape + colour flow F_pq (H, W, 2) of eq. 2, dense and finite everywhere.
+///
+/// All work happens from the finest pyramid level any stage uses (with the refinement, the
+/// finer of `match_from` and `refine_from`): the maps are reduced to it first, and its field
+/// is upsampled to full resolution at the end.
 pub fn hybrid_flow(
     dp: ArrayView2<f32>,
     tp: ArrayView3<f32>,
@@ -921,15 +1041,16 @@ pub fn hybrid_flow(
     let (h, w) = dp.dim();
     let use_shape = params.shape_weight > 0.0;
     let use_colour = params.shape_weight < 1.0;
-    let radius = params.window / 2;
-    let mut shape = vec![(
-        mask_discontinuities(&Plane::from_view(dp), radius),
-        mask_discontinuities(&Plane::from_view(dq), radius),
-    )];
-    let mut colour = vec![(grey(tp)?, grey(tq)?)];
-    let (raw_p, raw_q) = (Plane::from_view(dp), Plane::from_view(dq));
-    for (name, p) in [("D_p", &raw_p), ("D_q", &raw_q), ("T_p", &colour[0].0), ("T_q", &colour[0].1)] {
-        if p.data.iter().all(|v| v.is_nan()) {
+    let (mut raw_p, mut raw_q) = (Plane::from_view(dp), Plane::from_view(dq));
+    let (mut tex_p, mut tex_q) = (texture_planes(&tp), texture_planes(&tq));
+    let all_nan = |p: &[Plane]| (0..w * h).all(|i| p.iter().any(|c| c.data[i].is_nan()));
+    for (name, nan) in [
+        ("D_p", all_nan(std::slice::from_ref(&raw_p))),
+        ("D_q", all_nan(std::slice::from_ref(&raw_q))),
+        ("T_p", all_nan(&tex_p)),
+        ("T_q", all_nan(&tex_q)),
+    ] {
+        if nan {
             return Err(Error::invalid(name, "is all NaN: nothing to align"));
         }
     }
@@ -948,41 +1069,39 @@ pub fn hybrid_flow(
             all_levels += 1;
         }
     }
+    // Without the refinement nothing else works at the finer levels: match at every one.
+    let refine_from = params.refine_from.unwrap_or_else(|| auto_refine_from(h, w));
+    let match_from = if params.refine { params.match_from.unwrap_or(refine_from + 1) } else { 0 };
+    let first = if params.refine { match_from.min(refine_from).min(all_levels - 1) } else { 0 };
+    let radius = params.window / 2;
+    for _ in 0..first {
+        (raw_p, raw_q) = (downsample(&raw_p), downsample(&raw_q));
+        tex_p = tex_p.iter().map(downsample).collect();
+        tex_q = tex_q.iter().map(downsample).collect();
+    }
+    // Pyramids, index 0 = level `first`.
+    let mut shape = vec![(mask_discontinuities(&raw_p, radius), mask_discontinuities(&raw_q, radius))];
+    let mut colour = vec![(luminance(&tex_p), luminance(&tex_q))];
+    let n_levels = all_levels - first;
     let mut var: Vec<VarLevel> = Vec::new();
     if params.refine {
-        let chroma = |t: &ArrayView3<f32>| -> Vec<Plane> {
-            if t.dim().2 < 3 {
-                return Vec::new();
-            }
-            let (h, w, _) = t.dim();
-            let mut rb = vec![Plane::new(w, h, 0.0), Plane::new(w, h, 0.0)];
-            for y in 0..h {
-                for x in 0..w {
-                    let g = t[[y, x, 1]].max(0.0).powf(1.0 / 2.2);
-                    rb[0].data[y * w + x] = t[[y, x, 0]].max(0.0).powf(1.0 / 2.2) - g;
-                    rb[1].data[y * w + x] = t[[y, x, 2]].max(0.0).powf(1.0 / 2.2) - g;
-                }
-            }
-            rb
-        };
-        let (cp, cq) = (chroma(&tp), chroma(&tq));
         let mut level = VarLevel {
             grey: (encode(&colour[0].0), encode(&colour[0].1)),
-            chroma: cp.into_iter().zip(cq).collect(),
+            chroma: chroma(&tex_p).into_iter().zip(chroma(&tex_q)).collect(),
         };
         loop {
-            let next = VarLevel {
+            let next = (var.len() + 1 < n_levels).then(|| VarLevel {
                 grey: (downsample(&level.grey.0), downsample(&level.grey.1)),
                 chroma: level.chroma.iter().map(|(a, b)| (downsample(a), downsample(b))).collect(),
-            };
+            });
             var.push(level);
-            if var.len() == all_levels {
-                break;
+            match next {
+                Some(next) => level = next,
+                None => break,
             }
-            level = next;
         }
     }
-    for _ in 1..all_levels {
+    for _ in 1..n_levels {
         let (a, b) = shape.last().expect("level");
         let next = (downsample(a), downsample(b));
         shape.push(next);
@@ -994,73 +1113,64 @@ pub fn hybrid_flow(
     for pair in shape.iter_mut() {
         *pair = (detail(&pair.0, detail_sigma), detail(&pair.1, detail_sigma));
     }
-    let profile = std::env::var_os("FACESYNTH_FLOW_PROFILE").is_some();
     let mut field: Option<Field> = None;
-    for level in (0..all_levels).rev() {
-        let (lw, lh) = (shape[level].0.w, shape[level].0.h);
+    for level in (first..all_levels).rev() {
+        let li = level - first;
+        let (lw, lh) = (shape[li].0.w, shape[li].0.h);
         let pred = match &field {
             None => Field::zeros(lw, lh),
             Some(f) => f.upsample(lw, lh),
         };
         let mut matches = Vec::new();
         let fits = params.window + 2 <= lw && params.window + 2 <= lh;
-        // Without the refinement nothing else works at the finer levels: match at every one.
-        let match_from = if params.refine { params.match_from } else { 0 };
         if fits && level < levels && level >= match_from {
             for (on, lambda, (p, q)) in [
-                (use_shape, params.shape_weight, &shape[level]),
-                (use_colour, 1.0 - params.shape_weight, &colour[level]),
+                (use_shape, params.shape_weight, &shape[li]),
+                (use_colour, 1.0 - params.shape_weight, &colour[li]),
             ] {
                 if !on {
                     continue;
                 }
-                let t0 = std::time::Instant::now();
                 let quality = matching_quality_raw(p, params.window);
-                let t1 = t0.elapsed();
                 let m = Modality::new(p.clone(), q.clone());
                 // The coarsest level searches twice as far: there is no prediction yet.
                 let search = if level + 1 == levels { 2 * params.search } else { params.search };
                 let found = match_modality(&m, &quality, &pred, params, search, lambda);
-                if profile {
-                    eprintln!(
-                        "level {level} {lw}x{lh} lambda {lambda}: quality {t1:?}, matching {:?}, {} matches",
-                        t0.elapsed() - t1,
-                        found.len()
-                    );
-                }
                 matches.extend(found);
             }
         }
-        let t0 = std::time::Instant::now();
-        let mut dense = if matches.is_empty() { pred.clone() } else { densify(&matches, &pred, params.sigma) };
-        // Drop the matches that disagree with the field of all the others, then again.
-        for _ in 0..2 {
-            if matches.is_empty() {
-                break;
+        let mut dense = if matches.is_empty() {
+            pred
+        } else {
+            let mut dense = densify(&matches, &pred, params.sigma);
+            // Drop the matches that disagree with the field of all the others, then again.
+            for _ in 0..2 {
+                let before = matches.len();
+                matches = reject_outliers(matches, &dense);
+                if matches.is_empty() || matches.len() == before {
+                    break;
+                }
+                dense = densify(&matches, &pred, params.sigma);
             }
-            let before = matches.len();
-            matches = reject_outliers(matches, &dense);
-            if matches.len() == before {
-                break;
-            }
-            dense = densify(&matches, &pred, params.sigma);
-        }
-        let t1 = t0.elapsed();
-        if params.refine && level >= params.refine_from {
-            refine(&shape[level], &var[level], &mut dense, params);
-        }
-        if profile {
-            eprintln!("level {level} {lw}x{lh}: densify {t1:?}, refine {:?}", t0.elapsed() - t1);
+            dense
+        };
+        if params.refine && level >= refine_from {
+            refine(&shape[li], &var[li], &mut dense, params);
         }
         field = Some(dense);
     }
     let f = field.expect("at least one level");
     let mut out = Array3::<f32>::zeros((h, w, 2));
-    for y in 0..h {
-        for x in 0..w {
-            out[[y, x, 0]] = f.u.at(x, y);
-            out[[y, x, 1]] = f.v.at(x, y);
-        }
+    let slice = out.as_slice_mut().expect("standard layout");
+    if first == 0 {
+        slice.par_chunks_mut(2 * w).enumerate().for_each(|(y, row)| {
+            for (x, o) in row.chunks_exact_mut(2).enumerate() {
+                o[0] = f.u.at(x, y);
+                o[1] = f.v.at(x, y);
+            }
+        });
+    } else {
+        f.upsample_into(w, 1 << first, slice);
     }
     Ok(out)
 }
@@ -1126,9 +1236,6 @@ struct VarLevel {
     chroma: Vec<(Plane, Plane)>,
 }
 
-fn encode(p: &Plane) -> Plane {
-    Plane { w: p.w, h: p.h, data: p.data.iter().map(|v| v.max(0.0).powf(1.0 / 2.2)).collect() }
-}
 
 /// Variational refinement of a dense field at one level ([`crate::variational`]): Charbonnier
 /// data terms on the grey texture (brightness and gradient constancy), its chroma and the

@@ -184,8 +184,8 @@ def hybrid_flow(
     refine_gradient: float = ...,
     refine_chroma: float = ...,
     refine_edge: float = ...,
-    match_from: int = ...,
-    refine_from: int = ...,
+    match_from: int | None = ...,
+    refine_from: int | None = ...,
 ) -> NDArray[np.float32]: ...
 # --- warp ---
 def backward_warp(

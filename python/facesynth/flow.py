@@ -93,12 +93,12 @@ def hybrid_flow(
     consistency: bool = True,
     refine: bool = True,
     refine_alpha: float = 0.05,
-    refine_iterations: int = 8,
+    refine_iterations: int = 5,
     refine_gradient: float = 1.0,
     refine_chroma: float = 1.0,
     refine_edge: float = 5.0,
-    match_from: int = 1,
-    refine_from: int = 0,
+    match_from: int | None = None,
+    refine_from: int | None = None,
 ) -> NDArray[np.float32]:
     """Dense flow F_pq aligning frame p (D_p, T_p) to frame q (D_q, T_q), equation 2.
 
@@ -226,7 +226,7 @@ def hybrid_flow(
         if not (np.isfinite(value) and value >= 0):
             raise ValueError(f"{name}: must be finite and >= 0, got {value}")
     for name, level in (("match_from", match_from), ("refine_from", refine_from)):
-        if level < 0:
+        if level is not None and level < 0:
             raise ValueError(f"{name}: must be >= 0, got {level}")
     return _core.hybrid_flow(
         D_p,
@@ -246,6 +246,6 @@ def hybrid_flow(
         refine_gradient=float(refine_gradient),
         refine_chroma=float(refine_chroma),
         refine_edge=float(refine_edge),
-        match_from=int(match_from),
-        refine_from=int(refine_from),
+        match_from=None if match_from is None else int(match_from),
+        refine_from=None if refine_from is None else int(refine_from),
     )

@@ -52,7 +52,7 @@ fn matching_quality<'py>(
 #[allow(non_snake_case, clippy::too_many_arguments)]
 #[pyo3(signature = (D_p, T_p, D_q, T_q, *, window, fraction, shape_weight, search, levels, sigma,
                     consistency, refine, refine_alpha, refine_iterations, refine_gradient=1.0,
-                    refine_chroma=1.0, refine_edge=5.0, match_from=1, refine_from=0))]
+                    refine_chroma=1.0, refine_edge=5.0, match_from=None, refine_from=None))]
 fn hybrid_flow<'py>(
     py: Python<'py>,
     D_p: &Bound<'py, PyAny>,
@@ -72,8 +72,8 @@ fn hybrid_flow<'py>(
     refine_gradient: f32,
     refine_chroma: f32,
     refine_edge: f32,
-    match_from: usize,
-    refine_from: usize,
+    match_from: Option<usize>,
+    refine_from: Option<usize>,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
     let dp = arrays::array::<f32, numpy::Ix2>(D_p, "D_p", "(H, W)")?;
     let tp = arrays::array::<f32, numpy::Ix3>(T_p, "T_p", "(H, W, C)")?;
