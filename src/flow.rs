@@ -11,9 +11,11 @@
 //! with a small search range), matches are refined to sub-pixel precision by Lucas-Kanade
 //! steps, a forward-backward check drops matches whose q -> p match does not return, and a
 //! variational refinement ([`crate::variational`]; on by default) polishes the dense field at
-//! every level, continuing on levels coarser than the matching reaches: Charbonnier data terms
-//! on the grey texture, its gradients and chroma and, gated by a per-pixel confidence and a
-//! redescending penalty, on the displacement map's detail.
+//! every level from `refine_from` (by default the finest of at most 2^17 pixels), continuing on
+//! levels coarser than the matching reaches: Charbonnier data terms on the grey texture, its
+//! gradients and chroma and, gated by a per-pixel confidence and a redescending penalty, on the
+//! displacement map's detail. With the refinement, all work starts at the finest level used
+//! (the maps are reduced to it first) and the field is upsampled to full resolution at the end.
 
 use ndarray::{Array2, Array3, ArrayView2, ArrayView3};
 use rayon::prelude::*;

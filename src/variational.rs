@@ -313,10 +313,10 @@ pub fn refine_level(channels: &[Channel], guide: Option<&[f32]>, u: &mut [f32], 
                 checker.split_padded(&dv, c, &mut dvs[c]);
             }
             for _ in 0..prm.sweeps {
-                for c in 0..2 {
+                for (c, cf) in coef.iter().enumerate() {
                     let (mine_u, other_u) = pick(&mut dus, c);
                     let (mine_v, other_v) = pick(&mut dvs, c);
-                    sor_colour(&checker, mine_u, mine_v, other_u, other_v, &coef[c], c, prm.omega);
+                    sor_colour(&checker, mine_u, mine_v, other_u, other_v, cf, c, prm.omega);
                 }
             }
             for c in 0..2 {

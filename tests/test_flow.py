@@ -82,6 +82,33 @@ def test_translation_recovered(shift):
     assert epe(flow, truth, region) < 0.05
 
 
+def test_large_maps_refined_at_reduced_resolution_and_upsampled():
+    # 384 x 384 has more than 2**17 pixels: by default the work starts at 192 x 192 and the
+    # field is upsampled, the same for any thread count. That costs precision on a texture
+    # with pixel-scale detail (measured 0.079 px, against 0.024 refined at full resolution).
+    h = w = 384
+    shift = (5.3, -3.7)
+    t = rich((h + 2 * PAD, w + 2 * PAD), 3)
+    d = shape_map((h + 2 * PAD, w + 2 * PAD), 4)
+    back = np.empty((h, w, 2), np.float32)
+    back[..., 0], back[..., 1] = -shift[0], -shift[1]
+    tq, dq = remap(t, back), remap(d, back)
+    try:
+        fs.set_num_threads(1)
+        one = fs.hybrid_flow(crop(d), crop(t), dq, tq)
+        fs.set_num_threads(2)
+        two = fs.hybrid_flow(crop(d), crop(t), dq, tq)
+    finally:
+        fs.set_num_threads(0)
+    assert np.array_equal(one, two)
+    truth = np.empty_like(one)
+    truth[..., 0], truth[..., 1] = shift
+    region = inner(h, w, 24)
+    full = fs.hybrid_flow(crop(d), crop(t), dq, tq, refine_from=0)
+    assert epe(one, truth, region) < 0.1
+    assert epe(full, truth, region) < 0.05
+
+
 def smooth_back_field(h, w, amp, seed):
     rng = np.random.default_rng(seed)
     f = np.stack([gaussian_filter(rng.standard_normal((h, w)), 14) for _ in range(2)], -1)
@@ -292,9 +319,8 @@ def rig_results():
 
 
 def test_rig_hybrid_mouth_epe_at_most_0_7_of_best_opencv(rig_results):
-    # Issue 6's target. Measured: hybrid 0.44 px in the mouth against DIS medium 1.09 and
-    # DeepFlow 1.36 (0.41x); over 3 people x 16 visemes 0.58 against DeepFlow 1.21 (0.48x;
-    # benches/bench_flow.py --full 3).
+    # Issue 6's target. Measured: hybrid 0.49 px in the mouth against DIS medium 1.09 and
+    # DeepFlow 1.36 (0.45x; 0.44 px with refine_iterations=8, the default before).
     best = min(rig_results[k][1] for k in PEERS)
     assert rig_results["hybrid"][1] <= 0.7 * best
     assert rig_results["hybrid"][0] <= 0.7 * min(rig_results[k][0] for k in PEERS)

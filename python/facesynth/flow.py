@@ -144,16 +144,24 @@ def hybrid_flow(
     disagree with the field of the others (over max(1 px, 3x the median deviation)) are
     dropped before G.
 
-    Accuracy and speed, measured on the virtual rig (tests/test_flow.py, benches/bench_flow.py):
-    at 256 x 256 the defaults give a mouth endpoint error of 0.45 px against 1.09 for
-    OpenCV's best (DIS medium) on the test's pairs, 0.5x the best over 3 people x 16
-    visemes; the paper's configuration (``refine=False``) gives 2.6 px. The refinement at
-    full resolution is the costly part: at 512 x 512 the defaults take about 2.3 s of CPU
-    (one thread), ``refine_from=1`` (the finest level takes the upsampled field, as DIS
-    does) 0.65 s for 0.76 px, and ``fraction=0.05, match_from=2, refine_from=1,
-    refine_iterations=4`` 0.35 s for 0.9 px (DIS medium: 1.1 px). On the rig the shape
-    adds little beside colour (``shape_weight=0`` is as accurate) and alone is weak: its
-    detail is faint and changes where the mouth opens.
+    Work starts at the finest pyramid level any stage uses: with the refinement, the maps are
+    first reduced (2 x 2 means) to the finer of ``match_from`` and ``refine_from``, and that
+    level's field is upsampled (bilinear) to full resolution at the end.
+
+    Accuracy and speed, measured on the virtual rig (tests/test_flow.py, benches/bench_flow.py;
+    CPU of one thread, machine shared):
+
+    - 256 x 256 (refined at full resolution): mouth endpoint error 0.49 px on the test's pairs
+      against 1.09 for OpenCV's best (DIS medium), 0.45x; about 140 ms of CPU.
+      ``refine_iterations=8`` (the default before) gives 0.43 px for 1.25x the time.
+    - 512 x 512 (refined at 256 x 256, matched at 128 x 128): about 140 ms of CPU, mean mouth
+      error 0.77 px over 5 rig pairs against DeepFlow's 1.92 (the best peer's mean, 0.40x).
+      On the easier pairs DIS medium is as good (benchmark pair: 0.96 against 0.90 px);
+      ``refine_from=0, refine_iterations=8`` (full resolution) gives 0.46 px there for about
+      5x the time.
+    - The paper's configuration (``refine=False``) gives 2.6 px at 256. On the rig the shape
+      adds little beside colour (``shape_weight=0`` is as accurate) and alone is weak: its
+      detail is faint and changes where the mouth opens.
 
     Parameters
     ----------
@@ -183,15 +191,19 @@ def hybrid_flow(
     refine_alpha : float
         Smoothness weight of the refinement (> 0).
     refine_iterations : int
-        Warping iterations of the refinement per level.
+        Warping iterations of the refinement per level (default 5; 8 before the speed work,
+        for about 10 % less error at 1.25x the time).
     refine_gradient, refine_chroma : float
         Weights (>= 0) of the gradient-constancy and chroma terms, relative to the grey's.
     refine_edge : float
         How much texture edges weaken the smoothness (>= 0).
-    match_from : int
-        Finest pyramid level (0 = full resolution) of the sparse matching when refining.
-    refine_from : int
-        Finest pyramid level that is refined; finer ones take the upsampled field.
+    match_from : int or None
+        Finest pyramid level (0 = full resolution) of the sparse matching when refining; None:
+        one level coarser than ``refine_from``.
+    refine_from : int or None
+        Finest pyramid level that is refined; finer ones take the upsampled field. None: the
+        finest level of at most 2**17 pixels (256 x 256 maps are refined at full resolution,
+        512 x 512 maps at 256 x 256).
 
     Returns
     -------

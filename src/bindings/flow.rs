@@ -43,7 +43,7 @@ fn matching_quality<'py>(
 /// T_p, T_q : ndarray, float32, shape (H, W, C)
 /// window, fraction, shape_weight, search, levels, sigma, consistency, refine,
 /// refine_alpha, refine_iterations, refine_gradient, refine_chroma, refine_edge, match_from, refine_from
-///     As `facesynth.hybrid_flow`; `levels=0` chooses.
+///     As `facesynth.hybrid_flow`; `levels=0` chooses, and so do `match_from=None`, `refine_from=None`.
 ///
 /// Returns
 /// -------
