@@ -316,11 +316,11 @@ pub fn pixel_rays(camera: &Camera) -> Array3<f32> {
     out.as_slice_mut()
         .expect("fresh array is contiguous")
         .par_chunks_mut(2 * camera.width)
-        .zip(table.rays.par_chunks(camera.width))
-        .for_each(|(row, src)| {
-            for (o, s) in row.chunks_exact_mut(2).zip(src) {
-                o[0] = s[0];
-                o[1] = s[1];
+        .zip(table.rx.par_chunks(camera.width).zip(table.ry.par_chunks(camera.width)))
+        .for_each(|(row, (xs, ys))| {
+            for ((o, &x), &y) in row.chunks_exact_mut(2).zip(xs).zip(ys) {
+                o[0] = x;
+                o[1] = y;
             }
         });
     out
@@ -328,11 +328,17 @@ pub fn pixel_rays(camera: &Camera) -> Array3<f32> {
 
 type RayKey = [u64; 16];
 
+/// Padding after the ray arrays of a [`RayTable`].
+const RAY_PAD: usize = 8;
+
 /// A camera's pixel rays (undistorted normalised points, row-major) with the bounding box
 /// of the field of view on the normalised plane and the radius within which distortion is
 /// monotonic.
 struct RayTable {
-    rays: Vec<[f32; 2]>,
+    /// x and y of each pixel's ray, row-major, followed by [`RAY_PAD`] NaNs (so that a
+    /// vector of lanes starting at any pixel can be loaded).
+    rx: Vec<f32>,
+    ry: Vec<f32>,
     fov: [f64; 4],
     trust_radius: f64,
     /// The field of view widened by a quarter on each side, where `curvature` holds.
@@ -394,7 +400,13 @@ fn ray_table(camera: &Camera) -> Arc<RayTable> {
     let (mx, my) = (0.25 * (fov[1] - fov[0]), 0.25 * (fov[3] - fov[2]));
     let region = [fov[0] - mx, fov[1] + mx, fov[2] - my, fov[3] + my];
     let curvature = camera.curvature_bound(region, trust_radius);
-    let table = Arc::new(RayTable { rays: table, fov, trust_radius, region, curvature });
+    let mut rx = Vec::with_capacity(h * w + RAY_PAD);
+    let mut ry = Vec::with_capacity(h * w + RAY_PAD);
+    rx.extend(table.iter().map(|r| r[0]));
+    ry.extend(table.iter().map(|r| r[1]));
+    rx.resize(h * w + RAY_PAD, f32::NAN);
+    ry.resize(h * w + RAY_PAD, f32::NAN);
+    let table = Arc::new(RayTable { rx, ry, fov, trust_radius, region, curvature });
     if let Ok(mut cache) = RAY_CACHE.lock() {
         if cache.len() >= RAY_CACHE_SIZE {
             cache.remove(0);
@@ -427,8 +439,8 @@ pub struct Raster {
 }
 
 /// Per-triangle set-up for the raster pass: its projection on the normalised plane as three
-/// edge functions `e(x, y) = a x + b y + c` (positive inside, `owns` saying whether the
-/// triangle owns pixel centres exactly on the edge), 1 / z at its vertices divided by twice
+/// edge functions `e(x, y) = a x + b y + c` (positive inside; bit k of `owns` saying whether
+/// the triangle owns pixel centres exactly on edge k), 1 / z at its vertices divided by twice
 /// its area (so that `sum e_k wz_k` is 1 / z at a point), and its pixel box.
 #[derive(Clone, Copy, Debug)]
 struct Setup {
@@ -436,7 +448,7 @@ struct Setup {
     wz: [f64; 3],
     bbox: [u16; 4], // c0, c1, r0, r1 inclusive
     id: u32,
-    owns: [bool; 3],
+    owns: u8,
 }
 
 /// One edge from `p` to `q` as coefficients computed in a canonical order of the endpoints,
@@ -476,8 +488,10 @@ fn max3(a: f64, b: f64, c: f64) -> f64 {
     max2(max2(a, b), c)
 }
 
-fn setup_triangle(tri: [usize; 3], verts: &[Projected], camera: &Camera, options: &Options, table: &RayTable) -> Option<Setup> {
-    let vp = [verts[tri[0]], verts[tri[1]], verts[tri[2]]];
+/// The pixel box (c0, c1, r0, r1 inclusive) a triangle can cover, or `None` when it has none
+/// or is culled (a vertex nearer than `near`, outside the field of view, facing away).
+#[inline]
+fn triangle_box(vp: &[Projected; 3], camera: &Camera, options: &Options, table: &RayTable) -> Option<[u16; 4]> {
     if !(vp[0].z > options.near && vp[1].z > options.near && vp[2].z > options.near) {
         return None;
     }
@@ -564,6 +578,13 @@ fn setup_triangle(tri: [usize; 3], verts: &[Projected], camera: &Camera, options
     if c0 > c1 || r0 > r1 {
         return None;
     }
+    Some([c0 as u16, c1 as u16, r0 as u16, r1 as u16])
+}
+
+/// The edge functions of a triangle with normalised image points `q` and depths `z`, oriented
+/// positive inside (`None` for a degenerate one).
+#[inline]
+fn triangle_edges(q: [[f64; 2]; 3], z: [f64; 3], bbox: [u16; 4], id: u32) -> Option<Setup> {
     let mut edges = [[0.0; 3]; 3];
     let mut owns = [false; 3];
     let mut signs = [0.0; 3];
@@ -580,19 +601,16 @@ fn setup_triangle(tri: [usize; 3], verts: &[Projected], camera: &Camera, options
     }
     // Orient every edge function positive inside.
     let orient = area.signum();
+    let mut own_bits = 0u8;
     for k in 0..3 {
         let s = signs[k] * orient;
         edges[k] = [edges[k][0] * s, edges[k][1] * s, edges[k][2] * s];
-        owns[k] = if s > 0.0 { owns[k] } else { !owns[k] };
+        if (s > 0.0) == owns[k] {
+            own_bits |= 1 << k;
+        }
     }
     let inv_area = 1.0 / area.abs();
-    Some(Setup {
-        edges,
-        wz: [inv_area / vp[0].z, inv_area / vp[1].z, inv_area / vp[2].z],
-        bbox: [c0 as u16, c1 as u16, r0 as u16, r1 as u16],
-        id: 0,
-        owns,
-    })
+    Some(Setup { edges, wz: [inv_area / z[0], inv_area / z[1], inv_area / z[2]], bbox, id, owns: own_bits })
 }
 
 /// Checks vertices (N, 3) finite and faces (M, 3) within range.
@@ -603,83 +621,123 @@ fn check_mesh(vertices: ArrayView2<f64>, faces: ArrayView2<i32>) -> Result<()> {
     if faces.ncols() != 3 {
         return Err(Error::invalid("faces", format!("expected shape (M, 3), got {:?}", faces.shape())));
     }
-    require_finite("vertices", vertices.iter())?;
+    let finite = match vertices.as_slice() {
+        // A fold without an early exit vectorises; the error path below finds the culprit.
+        Some(s) => s.par_chunks(1 << 14).all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite())),
+        None => false,
+    };
+    if !finite {
+        require_finite("vertices", vertices.iter())?;
+    }
     let n = vertices.nrows() as i64;
-    if let Some(bad) = faces.iter().find(|&&f| (f as i64) < 0 || (f as i64) >= n) {
-        return Err(Error::invalid("faces", format!("vertex index {bad} out of range for {n} vertices")));
+    let in_range = match faces.as_slice() {
+        Some(s) => s.par_chunks(1 << 14).all(|c| {
+            let (lo, hi) = c.iter().fold((i32::MAX, i32::MIN), |(lo, hi), &f| (lo.min(f), hi.max(f)));
+            lo >= 0 && (hi as i64) < n
+        }),
+        None => false,
+    };
+    if !in_range {
+        if let Some(bad) = faces.iter().find(|&&f| (f as i64) < 0 || (f as i64) >= n) {
+            return Err(Error::invalid("faces", format!("vertex index {bad} out of range for {n} vertices")));
+        }
     }
     Ok(())
 }
 
-/// The triangles left to draw, set up in chunks of consecutive indices, with each chunk's
-/// list of its triangles per band of rows.
-struct Prepared {
-    chunks: Vec<(Vec<Setup>, Vec<Vec<u32>>)>,
+/// A triangle that may cover pixels: its index and pixel box.
+#[derive(Clone, Copy, Debug)]
+struct Boxed {
+    id: u32,
+    bbox: [u16; 4],
 }
 
-fn prepare(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options, table: &RayTable) -> Prepared {
+/// One chunk of consecutive triangles binned by bands of rows: band `b` draws
+/// `boxes[start[b]..start[b + 1]]`.
+struct Bins {
+    boxes: Vec<Boxed>,
+    start: Vec<u32>,
+}
+
+/// Every vertex in the camera.
+fn project_vertices(vertices: &[f64], camera: &Camera, options: &Options, table: &RayTable) -> Vec<Projected> {
     let trust2 = table.trust_radius * table.trust_radius;
     let region = table.region;
-    let verts: Vec<Projected> = vertices
-        .axis_iter(Axis(0))
-        .into_par_iter()
-        .map(|v| {
+    let mut verts = vec![Projected { q: [0.0; 2], z: 0.0, pix: (0.0, 0.0), trusted: false, regular: false }; vertices.len() / 3];
+    verts.par_chunks_mut(4096).zip(vertices.par_chunks(3 * 4096)).for_each(|(out, v)| {
+        for (o, v) in out.iter_mut().zip(v.chunks_exact(3)) {
             let p = camera.to_camera([v[0], v[1], v[2]]);
-            if p[2] > options.near {
+            *o = if p[2] > options.near {
                 let q = [p[0] / p[2], p[1] / p[2]];
                 let trusted = q[0] * q[0] + q[1] * q[1] < trust2;
                 let regular = trusted && q[0] >= region[0] && q[0] <= region[1] && q[1] >= region[2] && q[1] <= region[3];
                 Projected { q, z: p[2], pix: camera.pixel_of(q[0], q[1]), trusted, regular }
             } else {
                 Projected { q: [f64::NAN; 2], z: p[2], pix: (f64::NAN, f64::NAN), trusted: false, regular: false }
-            }
-        })
-        .collect();
-    let bands = camera.height.div_ceil(BAND);
-    let m = faces.nrows();
-    let chunks = (0..m.div_ceil(CHUNK))
-        .into_par_iter()
-        .map(|ci| {
-            let rows = faces.slice(ndarray::s![ci * CHUNK..(ci * CHUNK + CHUNK).min(m), ..]);
-            let mut setups = Vec::new();
-            let mut bins: Vec<Vec<u32>> = vec![Vec::new(); bands];
-            for (k, f) in rows.outer_iter().enumerate() {
-                let tri = [f[0] as usize, f[1] as usize, f[2] as usize];
-                if let Some(mut s) = setup_triangle(tri, &verts, camera, options, table) {
-                    s.id = (ci * CHUNK + k) as u32;
-                    let index = setups.len() as u32;
-                    for list in &mut bins[s.bbox[2] as usize / BAND..=s.bbox[3] as usize / BAND] {
-                        list.push(index);
-                    }
-                    setups.push(s);
-                }
-            }
-            (setups, bins)
-        })
-        .collect();
-    Prepared { chunks }
+            };
+        }
+    });
+    verts
 }
 
-/// Draws one triangle's pixels within rows `row0..row0 + rows` into `keys` (those rows).
+/// The pixel boxes of the triangles, in chunks of consecutive indices, binned by bands.
+fn bin_triangles(faces: &[i32], verts: &[Projected], camera: &Camera, options: &Options, table: &RayTable) -> Vec<Bins> {
+    let bands = camera.height.div_ceil(BAND);
+    faces
+        .par_chunks(3 * CHUNK)
+        .enumerate()
+        .map(|(ci, tris)| {
+            let mut found = Vec::with_capacity(tris.len() / 3);
+            let mut count = vec![0u32; bands + 1];
+            for (k, f) in tris.chunks_exact(3).enumerate() {
+                let vp = [verts[f[0] as usize], verts[f[1] as usize], verts[f[2] as usize]];
+                if let Some(bbox) = triangle_box(&vp, camera, options, table) {
+                    for c in &mut count[bbox[2] as usize / BAND..=bbox[3] as usize / BAND] {
+                        *c += 1;
+                    }
+                    found.push(Boxed { id: (ci * CHUNK + k) as u32, bbox });
+                }
+            }
+            // Counting sort by band, keeping index order within a band.
+            let mut start = vec![0u32; bands + 1];
+            let mut total = 0;
+            for (s, c) in start.iter_mut().zip(&count) {
+                *s = total;
+                total += c;
+            }
+            let mut next = start.clone();
+            let mut boxes = vec![Boxed { id: 0, bbox: [0; 4] }; total as usize];
+            for b in &found {
+                for n in &mut next[b.bbox[2] as usize / BAND..=b.bbox[3] as usize / BAND] {
+                    boxes[*n as usize] = *b;
+                    *n += 1;
+                }
+            }
+            Bins { boxes, start }
+        })
+        .collect()
+}
+
+/// Draws rows `r0..=r1` of a triangle into `keys` (whose first row is image row `row0`):
+/// per pixel inside it, `(depth as f32 bits) << 32 | id` if smaller than the key there.
 #[inline]
-fn draw_setup(s: &Setup, rays: &[[f32; 2]], keys: &mut [u64], w: usize, row0: usize, rows: usize) {
-    let r0 = (s.bbox[2] as usize).max(row0);
-    let r1 = (s.bbox[3] as usize).min(row0 + rows - 1);
+fn draw_scalar(s: &Setup, table: &RayTable, keys: &mut [u64], w: usize, row0: usize, r0: usize, r1: usize) {
     let (c0, c1) = (s.bbox[0] as usize, s.bbox[1] as usize);
     let e = &s.edges;
     let id = s.id as u64;
+    let owns = [s.owns & 1 != 0, s.owns & 2 != 0, s.owns & 4 != 0];
     for r in r0..=r1 {
-        let ray_row = &rays[r * w + c0..=r * w + c1];
+        let (rx, ry) = (&table.rx[r * w + c0..=r * w + c1], &table.ry[r * w + c0..=r * w + c1]);
         let key_row = &mut keys[(r - row0) * w + c0..=(r - row0) * w + c1];
-        for (ray, key) in ray_row.iter().zip(key_row.iter_mut()) {
-            let (x, y) = (ray[0] as f64, ray[1] as f64);
+        for ((&x, &y), key) in rx.iter().zip(ry).zip(key_row.iter_mut()) {
+            let (x, y) = (x as f64, y as f64);
             let e0 = e[0][0] * x + e[0][1] * y + e[0][2];
             let e1 = e[1][0] * x + e[1][1] * y + e[1][2];
             let e2 = e[2][0] * x + e[2][1] * y + e[2][2];
             // NaN rays (beyond the fold of the model) fail every comparison.
-            let inside = (e0 > 0.0 || (e0 == 0.0 && s.owns[0]))
-                & (e1 > 0.0 || (e1 == 0.0 && s.owns[1]))
-                & (e2 > 0.0 || (e2 == 0.0 && s.owns[2]));
+            let inside = (e0 > 0.0 || (e0 == 0.0 && owns[0]))
+                & (e1 > 0.0 || (e1 == 0.0 && owns[1]))
+                & (e2 > 0.0 || (e2 == 0.0 && owns[2]));
             if inside {
                 let z = 1.0 / (e0 * s.wz[0] + e1 * s.wz[1] + e2 * s.wz[2]);
                 let k = ((z as f32).to_bits() as u64) << 32 | id;
@@ -689,6 +747,100 @@ fn draw_setup(s: &Setup, rays: &[[f32; 2]], keys: &mut [u64], w: usize, row0: us
             }
         }
     }
+}
+
+/// [`draw_scalar`] four pixels at a time, with the same operations in the same order (no
+/// FMA), so bitwise the same keys. `O` is the triangle's `owns` bits: an owned edge takes
+/// `e >= 0`, another `e > 0` (both false for NaN).
+///
+/// # Safety
+/// AVX2 must be present, and the table's ray arrays padded by at least 3 values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn draw_avx2<const O: u8>(s: &Setup, table: &RayTable, keys: &mut [u64], w: usize, row0: usize, r0: usize, r1: usize) {
+    use std::arch::x86_64::*;
+    let (c0, c1) = (s.bbox[0] as usize, s.bbox[1] as usize);
+    let e = &s.edges;
+    let id = s.id as u64;
+    let (a0, b0, k0) = (_mm256_set1_pd(e[0][0]), _mm256_set1_pd(e[0][1]), _mm256_set1_pd(e[0][2]));
+    let (a1, b1, k1) = (_mm256_set1_pd(e[1][0]), _mm256_set1_pd(e[1][1]), _mm256_set1_pd(e[1][2]));
+    let (a2, b2, k2) = (_mm256_set1_pd(e[2][0]), _mm256_set1_pd(e[2][1]), _mm256_set1_pd(e[2][2]));
+    let (w0, w1, w2) = (_mm256_set1_pd(s.wz[0]), _mm256_set1_pd(s.wz[1]), _mm256_set1_pd(s.wz[2]));
+    let zero = _mm256_setzero_pd();
+    let one = _mm256_set1_pd(1.0);
+    #[inline(always)]
+    unsafe fn test(e: __m256d, zero: __m256d, own: bool) -> __m256d {
+        if own {
+            _mm256_cmp_pd::<_CMP_GE_OQ>(e, zero)
+        } else {
+            _mm256_cmp_pd::<_CMP_GT_OQ>(e, zero)
+        }
+    }
+    let (rx, ry) = (table.rx.as_ptr(), table.ry.as_ptr());
+    for r in r0..=r1 {
+        let base = r * w;
+        let krow = (r - row0) * w;
+        let mut c = c0;
+        while c <= c1 {
+            // Lanes past c1 read the padding or the next row and are masked off below.
+            let x = _mm256_cvtps_pd(_mm_loadu_ps(rx.add(base + c)));
+            let y = _mm256_cvtps_pd(_mm_loadu_ps(ry.add(base + c)));
+            let e0 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a0, x), _mm256_mul_pd(b0, y)), k0);
+            let e1 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a1, x), _mm256_mul_pd(b1, y)), k1);
+            let e2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a2, x), _mm256_mul_pd(b2, y)), k2);
+            let inside = _mm256_and_pd(
+                _mm256_and_pd(test(e0, zero, O & 1 != 0), test(e1, zero, O & 2 != 0)),
+                test(e2, zero, O & 4 != 0),
+            );
+            let lanes = (1u32 << (c1 + 1 - c).min(4)) - 1;
+            let mut bits = _mm256_movemask_pd(inside) as u32 & lanes;
+            if bits != 0 {
+                let denom = _mm256_add_pd(
+                    _mm256_add_pd(_mm256_mul_pd(e0, w0), _mm256_mul_pd(e1, w1)),
+                    _mm256_mul_pd(e2, w2),
+                );
+                let z = _mm256_cvtpd_ps(_mm256_div_pd(one, denom));
+                let mut zs = [0u32; 4];
+                _mm_storeu_si128(zs.as_mut_ptr() as *mut __m128i, _mm_castps_si128(z));
+                while bits != 0 {
+                    let i = bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    let k = (zs[i] as u64) << 32 | id;
+                    let key = keys.get_unchecked_mut(krow + c + i);
+                    if k < *key {
+                        *key = k;
+                    }
+                }
+            }
+            c += 4;
+        }
+    }
+}
+
+/// Draws one triangle's rows `r0..=r1` (within the band starting at `row0`).
+#[inline]
+fn draw(s: &Setup, table: &RayTable, keys: &mut [u64], w: usize, row0: usize, r0: usize, r1: usize, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: AVX2 was detected; the ray arrays carry RAY_PAD values of padding; every
+        // key written is at a column within the box, which lies inside the image, and a row
+        // of this band.
+        unsafe {
+            match s.owns {
+                0 => draw_avx2::<0>(s, table, keys, w, row0, r0, r1),
+                1 => draw_avx2::<1>(s, table, keys, w, row0, r0, r1),
+                2 => draw_avx2::<2>(s, table, keys, w, row0, r0, r1),
+                3 => draw_avx2::<3>(s, table, keys, w, row0, r0, r1),
+                4 => draw_avx2::<4>(s, table, keys, w, row0, r0, r1),
+                5 => draw_avx2::<5>(s, table, keys, w, row0, r0, r1),
+                6 => draw_avx2::<6>(s, table, keys, w, row0, r0, r1),
+                _ => draw_avx2::<7>(s, table, keys, w, row0, r0, r1),
+            }
+        }
+        return;
+    }
+    let _ = avx2;
+    draw_scalar(s, table, keys, w, row0, r0, r1);
 }
 
 /// Draws the mesh's triangles: per pixel the nearest surface's camera depth z (NaN where
@@ -704,11 +856,18 @@ pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Cam
         return Err(Error::invalid("faces", "more than 2^31 - 1 triangles"));
     }
     let table = ray_table(camera);
-    let prepared = prepare(vertices, faces, camera, options, &table);
-    let rays = &table.rays;
+    let vertices = vertices.as_standard_layout();
+    let faces = faces.as_standard_layout();
+    let faces = faces.as_slice().expect("standard layout");
+    let verts = project_vertices(vertices.as_slice().expect("standard layout"), camera, options, &table);
+    let bins = bin_triangles(faces, &verts, camera, options, &table);
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
     let (h, w) = (camera.height, camera.width);
-    let mut depth = Array2::<f32>::from_elem((h, w), f32::NAN);
-    let mut triangle = Array2::<i32>::from_elem((h, w), -1);
+    let mut depth = Array2::<f32>::uninit((h, w));
+    let mut triangle = Array2::<i32>::uninit((h, w));
     let depth_slice = depth.as_slice_mut().expect("fresh array is contiguous");
     let tri_slice = triangle.as_slice_mut().expect("fresh array is contiguous");
     depth_slice
@@ -720,18 +879,32 @@ pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Cam
             let rows = dbuf.len() / w;
             keys.clear();
             keys.resize(rows * w, u64::MAX);
-            for (setups, bins) in &prepared.chunks {
-                for &index in &bins[band] {
-                    draw_setup(&setups[index as usize], rays, keys, w, row0, rows);
+            for chunk in &bins {
+                let list = &chunk.boxes[chunk.start[band] as usize..chunk.start[band + 1] as usize];
+                for b in list {
+                    let f = &faces[3 * b.id as usize..3 * b.id as usize + 3];
+                    let vp = [verts[f[0] as usize], verts[f[1] as usize], verts[f[2] as usize]];
+                    let Some(s) = triangle_edges([vp[0].q, vp[1].q, vp[2].q], [vp[0].z, vp[1].z, vp[2].z], b.bbox, b.id)
+                    else {
+                        continue;
+                    };
+                    let r0 = (b.bbox[2] as usize).max(row0);
+                    let r1 = (b.bbox[3] as usize).min(row0 + rows - 1);
+                    draw(&s, &table, keys, w, row0, r0, r1, avx2);
                 }
             }
             for ((d, t), &k) in dbuf.iter_mut().zip(tbuf.iter_mut()).zip(keys.iter()) {
                 if k != u64::MAX {
-                    *d = f32::from_bits((k >> 32) as u32);
-                    *t = k as u32 as i32;
+                    d.write(f32::from_bits((k >> 32) as u32));
+                    t.write(k as u32 as i32);
+                } else {
+                    d.write(f32::NAN);
+                    t.write(-1);
                 }
             }
         });
+    // SAFETY: the bands cover the image, and every pixel of a band was written above.
+    let (depth, triangle) = unsafe { (depth.assume_init(), triangle.assume_init()) };
     Ok(Raster { depth, triangle })
 }
 
@@ -763,8 +936,7 @@ pub fn barycentrics(
             }
             let f = faces.row(id as usize);
             let p = [cam_pts[f[0] as usize], cam_pts[f[1] as usize], cam_pts[f[2] as usize]];
-            let ray = table.rays[r * w + c];
-            let b = ray_barycentrics(&p, ray[0] as f64, ray[1] as f64);
+            let b = ray_barycentrics(&p, table.rx[r * w + c] as f64, table.ry[r * w + c] as f64);
             for k in 0..3 {
                 row[[c, k]] = b[k] as f32;
             }
@@ -874,8 +1046,7 @@ pub fn texture_image(
             let f = faces.row(id as usize);
             let (f0, f1, f2) = (f[0] as usize, f[1] as usize, f[2] as usize);
             let p = [cam_pts[f0], cam_pts[f1], cam_pts[f2]];
-            let ray = table.rays[r * w + c];
-            let b = ray_barycentrics(&p, ray[0] as f64, ray[1] as f64);
+            let b = ray_barycentrics(&p, table.rx[r * w + c] as f64, table.ry[r * w + c] as f64);
             let b = [b[0] as f32, b[1] as f32, b[2] as f32];
             let u = b[0] * uvs[f0][0] + b[1] * uvs[f1][0] + b[2] * uvs[f2][0];
             let v = b[0] * uvs[f0][1] + b[1] * uvs[f1][1] + b[2] * uvs[f2][1];
@@ -1026,7 +1197,49 @@ mod tests {
 
 #[cfg(test)]
 mod timing {
+    //! `cargo test --lib render::timing -- --ignored --nocapture` times the rasteriser on a
+    //! curved grid at PAL (`FS_LOOPS` calls, `FS_THREADS` threads); with `FS_MESH=/dir`, also
+    //! on a mesh dumped there as `verts.bin` (f64 N x 3), `faces.bin` (i32 M x 3) and
+    //! `cam.bin` (K 9, dist 8, R 9, t 3, H, W as f64).
     use super::*;
+
+    fn env(name: &str, default: usize) -> usize {
+        std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+    }
+
+    fn report(name: &str, verts: ArrayView2<f64>, faces: ArrayView2<i32>, cam: &Camera) {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(env("FS_THREADS", 1)).build().unwrap();
+        pool.install(|| {
+            let opts = Options::default();
+            let mut r = rasterize(verts, faces, cam, &opts).unwrap();
+            let mut best = f64::INFINITY;
+            for _ in 0..env("FS_LOOPS", 20) {
+                let t = std::time::Instant::now();
+                r = rasterize(verts, faces, cam, &opts).unwrap();
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            let table = ray_table(cam);
+            let vs = project_vertices(verts.as_standard_layout().as_slice().unwrap(), cam, &opts, &table);
+            let bins = bin_triangles(faces.as_standard_layout().as_slice().unwrap(), &vs, cam, &opts, &table);
+            let (mut boxes, mut rows, mut tests) = (0u64, 0u64, 0u64);
+            for chunk in &bins {
+                for (band, pair) in chunk.start.windows(2).enumerate() {
+                    for b in &chunk.boxes[pair[0] as usize..pair[1] as usize] {
+                        let (r0, r1) = ((b.bbox[2] as usize).max(band * BAND), (b.bbox[3] as usize).min(band * BAND + BAND - 1));
+                        boxes += u64::from(b.bbox[2] as usize >= band * BAND);
+                        rows += (r1 + 1 - r0) as u64;
+                        tests += (r1 + 1 - r0) as u64 * (b.bbox[1] - b.bbox[0] + 1) as u64;
+                    }
+                }
+            }
+            let entries: usize = bins.iter().map(|c| c.boxes.len()).sum();
+            let drawn = r.triangle.iter().filter(|&&t| t >= 0).count();
+            eprintln!(
+                "{name}: {} faces, rasterize {:.2} ms; boxes {boxes} (band entries {entries}) rows {rows} tests {tests} drawn {drawn} curvature {:.1}",
+                faces.nrows(), best * 1e3, table.curvature
+            );
+        });
+    }
 
     #[test]
     #[ignore]
@@ -1057,33 +1270,20 @@ mod timing {
         }
         let verts = Array2::from_shape_vec((n * n, 3), v).unwrap();
         let faces = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        pool.install(|| {
-            let _ = rasterize(verts.view(), faces.view(), &cam, &Options::default()).unwrap();
-            let table = ray_table(&cam);
-            let mut best = (f64::INFINITY, f64::INFINITY);
-            let mut p = prepare(verts.view(), faces.view(), &cam, &Options::default(), &table);
-            let mut r = rasterize(verts.view(), faces.view(), &cam, &Options::default()).unwrap();
-            let loops: usize = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(30);
-            for _ in 0..loops {
-                let t1 = std::time::Instant::now();
-                p = prepare(verts.view(), faces.view(), &cam, &Options::default(), &table);
-                let t2 = std::time::Instant::now();
-                r = rasterize(verts.view(), faces.view(), &cam, &Options::default()).unwrap();
-                let t3 = std::time::Instant::now();
-                best = (best.0.min((t2 - t1).as_secs_f64()), best.1.min((t3 - t2).as_secs_f64()));
-            }
-            let tests: u64 = p
-                .chunks
-                .iter()
-                .flat_map(|c| c.0.iter())
-                .map(|s| (s.bbox[1] - s.bbox[0] + 1) as u64 * (s.bbox[3] - s.bbox[2] + 1) as u64)
-                .sum();
-            let drawn = r.triangle.iter().filter(|&&t| t >= 0).count();
-            eprintln!(
-                "faces {} prepare {:.2} ms rasterize {:.2} ms tests {} drawn {} curvature {:.1}",
-                faces.nrows(), best.0 * 1e3, best.1 * 1e3, tests, drawn, table.curvature
-            );
-        });
+        if std::env::var("FS_MESH_ONLY").is_err() {
+            report("grid", verts.view(), faces.view(), &cam);
+        }
+        let Ok(dir) = std::env::var("FS_MESH") else { return };
+        let read = |name: &str| std::fs::read(format!("{dir}/{name}")).unwrap();
+        let f64s = |b: Vec<u8>| b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
+        let v = f64s(read("verts.bin"));
+        let f: Vec<i32> = read("faces.bin").chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect();
+        let c = f64s(read("cam.bin"));
+        let k = [[c[0], c[1], c[2]], [c[3], c[4], c[5]], [c[6], c[7], c[8]]];
+        let r = [[c[17], c[18], c[19]], [c[20], c[21], c[22]], [c[23], c[24], c[25]]];
+        let cam = Camera::new(k, &c[9..17], r, [c[26], c[27], c[28]], (c[29] as usize, c[30] as usize)).unwrap();
+        let verts = Array2::from_shape_vec((v.len() / 3, 3), v).unwrap();
+        let faces = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
+        report(&dir, verts.view(), faces.view(), &cam);
     }
 }
