@@ -272,11 +272,38 @@ fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<Array
 /// A vertex in a view: pixel position and 1 / z (0 when it cannot be drawn).
 type Projected = [f32; 3];
 
-fn project(s: &Surface, cam: &Camera, near: f64) -> Vec<Projected> {
+/// A vertex's pixel position rounded both ways: floor(u), ceil(u), floor(v), ceil(v), with u
+/// and v clamped to [-1, 32768] first (which keeps every comparison with a pixel index of
+/// the image). A vertex that cannot be drawn has floors of [`FAR`] and ceilings of -[`FAR`],
+/// so that no box made with it is ever empty.
+type Bounds = [i32; 4];
+const FAR: i32 = 1 << 20;
+
+#[inline(always)]
+fn floor_ceil(x: f32) -> (i32, i32) {
+    let x = x.clamp(-1.0, 32768.0);
+    let t = x as i32;
+    let tf = t as f32;
+    (t - i32::from(tf > x), t + i32::from(tf < x))
+}
+
+#[inline(always)]
+fn bounds_of(p: Projected) -> Bounds {
+    if p[2] > 0.0 {
+        let (fu, cu) = floor_ceil(p[0]);
+        let (fv, cv) = floor_ceil(p[1]);
+        [fu, cu, fv, cv]
+    } else {
+        [FAR, -FAR, FAR, -FAR]
+    }
+}
+
+fn project(s: &Surface, cam: &Camera, near: f64) -> (Vec<Projected>, Vec<Bounds>) {
     let mut out = vec![[0f32; 3]; s.h * s.w];
+    let mut bounds = vec![[0i32; 4]; s.h * s.w];
     let (r, t) = (cam.rotation, cam.translation);
-    out.par_chunks_mut(4096).zip(s.position.par_chunks(4096)).for_each(|(o, p)| {
-        for (o, p) in o.iter_mut().zip(p) {
+    out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| {
+        for ((o, b), p) in o.iter_mut().zip(b.iter_mut()).zip(p) {
             let z = r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2];
             if z > near {
                 let x = (r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0]) / z;
@@ -285,9 +312,10 @@ fn project(s: &Surface, cam: &Camera, near: f64) -> Vec<Projected> {
             } else {
                 *o = [0.0, 0.0, 0.0];
             }
+            *b = bounds_of(*o);
         }
     });
-    out
+    (out, bounds)
 }
 
 #[inline(always)]
@@ -352,24 +380,22 @@ impl GridEdge {
 }
 
 /// Draws triangle kind `K` of a cell (corners `q` in TL, TR, BL, BR order: increasing map
-/// index) into `keys` (H x W).
+/// index, `b` their [`Bounds`]) into `keys` (the image rows `rows` of width `w`): the pixel
+/// centres of its box within the image (columns up to `w - 1`) and within `rows`.
 #[inline(always)]
-fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize, wf: f32, hf: f32) {
+fn draw_band<const K: usize>(q: &[Projected; 4], b: &[Bounds; 4], id: u64, keys: &mut [u64], w: usize, rows: (i32, i32)) {
     let [i0, i1, i2] = KINDS[K];
     let (v0, v1, v2) = (q[i0 as usize], q[i1 as usize], q[i2 as usize]);
-    let u0 = maxf(minf(minf(v0[0], v1[0]), v2[0]), 0.0);
-    let u1 = minf(maxf(maxf(v0[0], v1[0]), v2[0]), wf);
-    let t0 = maxf(minf(minf(v0[1], v1[1]), v2[1]), 0.0);
-    let t1 = minf(maxf(maxf(v0[1], v1[1]), v2[1]), hf);
-    if !(u0 <= u1 && t0 <= t1) {
-        return;
-    }
-    // Non-negative here, so truncation is the floor.
-    let (c1, r1) = (u1 as i32, t1 as i32);
-    let (c0, r0) = (u0 as i32 + i32::from((u0 as i32 as f32) < u0), t0 as i32 + i32::from((t0 as i32 as f32) < t0));
+    let (b0, b1, b2) = (&b[i0 as usize], &b[i1 as usize], &b[i2 as usize]);
+    // The pixel centres in [min u, max u] x [min v, max v] clipped to the image and the rows.
+    let c0 = b0[1].min(b1[1]).min(b2[1]).max(0);
+    let c1 = b0[0].max(b1[0]).max(b2[0]).min(w as i32 - 1);
+    let r0 = b0[3].min(b1[3]).min(b2[3]).max(rows.0);
+    let r1 = b0[2].max(b1[2]).max(b2[2]).min(rows.1);
     if c0 > c1 || r0 > r1 {
         return;
     }
+    let row0 = rows.0 as usize;
     let p = [[v0[0] as f64, v0[1] as f64], [v1[0] as f64, v1[1] as f64], [v2[0] as f64, v2[1] as f64]];
     let corner = [i0, i1, i2];
     // Edge k joins vertices k+1 and k+2 and starts at the one of lower map index (corners
@@ -393,7 +419,7 @@ fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize,
     let wz = [v0[2] as f64 * inv_area, v1[2] as f64 * inv_area, v2[2] as f64 * inv_area];
     for r in r0 as usize..=r1 as usize {
         let y = r as f64;
-        let row = &mut keys[r * w + c0 as usize..=r * w + c1 as usize];
+        let row = &mut keys[(r - row0) * w + c0 as usize..=(r - row0) * w + c1 as usize];
         for (c, key) in (c0 as usize..).zip(row.iter_mut()) {
             let x = c as f64;
             let (in0, e0) = edges[0].inside(x, y);
@@ -410,75 +436,102 @@ fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize,
     }
 }
 
-#[inline(always)]
-fn has_pixel_centre(q: &[Projected; 4], wf: f32, hf: f32) -> bool {
-    let u0 = maxf(minf(minf(q[0][0], q[1][0]), minf(q[2][0], q[3][0])), 0.0);
-    let u1 = minf(maxf(maxf(q[0][0], q[1][0]), maxf(q[2][0], q[3][0])), wf);
-    let v0 = maxf(minf(minf(q[0][1], q[1][1]), minf(q[2][1], q[3][1])), 0.0);
-    let v1 = minf(maxf(maxf(q[0][1], q[1][1]), maxf(q[2][1], q[3][1])), hf);
-    // Non-negative, so truncation is the floor: is there an integer in [u0, u1]?
-    u0 <= u1 && v0 <= v1 && (u1 as i32 as f32) >= u0 && (v1 as i32 as f32) >= v0
+/// [`draw_band`] over the whole image (`wf`, `hf`: its last column and row).
+#[cfg(test)]
+fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize, wf: f32, hf: f32) {
+    debug_assert_eq!(wf, (w - 1) as f32);
+    let b = q.map(bounds_of);
+    draw_band::<K>(q, &b, id, keys, w, (0, hf as i32));
 }
 
-/// The z-buffer of one view: per pixel `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
-fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
-    let (h, w) = (cam.height, cam.width);
+/// Columns of a cell row per block of [`row_spans`].
+const BLOCK: usize = 32;
+/// Image rows per task of a view: drawn into its own z-buffer, then shaded.
+const VIEW_BAND: usize = 16;
+
+/// Per map row and block of [`BLOCK`] cells: the image rows `[min v, max v]` of the block's
+/// drawable vertices in that map row (empty: min > max).
+fn row_spans(s: &Surface, proj: &[Projected]) -> Vec<[f32; 2]> {
+    let cw = s.w - 1;
+    let blocks = cw.div_ceil(BLOCK);
+    let mut spans = vec![[f32::INFINITY, f32::NEG_INFINITY]; s.h * blocks];
+    spans.par_chunks_mut(blocks).zip(proj.par_chunks(s.w)).for_each(|(out, row)| {
+        for (j, span) in out.iter_mut().enumerate() {
+            // Cells j*BLOCK .. use vertices up to one past the last cell.
+            for p in &row[j * BLOCK..((j + 1) * BLOCK + 1).min(s.w)] {
+                if p[2] > 0.0 {
+                    span[0] = minf(span[0], p[1]);
+                    span[1] = maxf(span[1], p[1]);
+                }
+            }
+        }
+    });
+    spans
+}
+
+/// Draws every triangle that may cover image rows `rows` (inclusive) into `keys` (those rows):
+/// per pixel `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
+fn visibility_band(s: &Surface, proj: &[Projected], bounds: &[Bounds], spans: &[[f32; 2]], w: usize, rows: (i32, i32), keys: &mut [u64]) {
     let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
-    let parts = rayon::current_num_threads().clamp(1, 8).min(ch.div_ceil(16));
-    let (wf, hf) = ((w - 1) as f32, (h - 1) as f32);
-    let draw_rows = |rows: std::ops::Range<usize>, keys: &mut [u64]| {
-        for cy in rows {
-            let cells = &s.cells[cy * cw..(cy + 1) * cw];
-            let top = &proj[cy * mw..(cy + 1) * mw];
-            let bottom = &proj[(cy + 1) * mw..(cy + 2) * mw];
-            for (cx, &m) in cells.iter().enumerate() {
+    let blocks = cw.div_ceil(BLOCK);
+    let (lo, hi) = (rows.0 as f32, rows.1 as f32);
+    let last = w as i32 - 1;
+    for cy in 0..ch {
+        let (above, below) = (&spans[cy * blocks..(cy + 1) * blocks], &spans[(cy + 1) * blocks..(cy + 2) * blocks]);
+        let cells = &s.cells[cy * cw..(cy + 1) * cw];
+        let (top, bottom) = (&proj[cy * mw..(cy + 1) * mw], &proj[(cy + 1) * mw..(cy + 2) * mw]);
+        let (btop, bbottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
+        for j in 0..blocks {
+            if maxf(above[j][1], below[j][1]) < lo || minf(above[j][0], below[j][0]) > hi {
+                continue;
+            }
+            for cx in j * BLOCK..((j + 1) * BLOCK).min(cw) {
+                let m = cells[cx];
                 if m == 0 {
+                    continue;
+                }
+                let b = [btop[cx], btop[cx + 1], bbottom[cx], bbottom[cx + 1]];
+                // No pixel centre in the cell's box (within the image and these rows): none in
+                // its triangles'. A corner that cannot be drawn keeps the box open.
+                let c0 = b[0][1].min(b[1][1]).min(b[2][1]).min(b[3][1]).max(0);
+                let c1 = b[0][0].max(b[1][0]).max(b[2][0]).max(b[3][0]).min(last);
+                let r0 = b[0][3].min(b[1][3]).min(b[2][3]).min(b[3][3]).max(rows.0);
+                let r1 = b[0][2].max(b[1][2]).max(b[2][2]).max(b[3][2]).min(rows.1);
+                if c0 > c1 || r0 > r1 {
                     continue;
                 }
                 let q = [top[cx], top[cx + 1], bottom[cx], bottom[cx + 1]];
                 let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
-                if front == [true; 4] && !has_pixel_centre(&q, wf, hf) {
-                    continue;
-                }
                 let id = ((cy * cw + cx) * 4) as u64;
                 if m & 1 != 0 && front[0] && front[2] && front[3] {
-                    draw::<0>(&q, id, keys, w, wf, hf);
+                    draw_band::<0>(&q, &b, id, keys, w, rows);
                 }
                 if m & 2 != 0 && front[0] && front[3] && front[1] {
-                    draw::<1>(&q, id + 1, keys, w, wf, hf);
+                    draw_band::<1>(&q, &b, id + 1, keys, w, rows);
                 }
                 if m & 4 != 0 && front[0] && front[2] && front[1] {
-                    draw::<2>(&q, id + 2, keys, w, wf, hf);
+                    draw_band::<2>(&q, &b, id + 2, keys, w, rows);
                 }
                 if m & 8 != 0 && front[1] && front[2] && front[3] {
-                    draw::<3>(&q, id + 3, keys, w, wf, hf);
+                    draw_band::<3>(&q, &b, id + 3, keys, w, rows);
                 }
             }
         }
-    };
-    if parts == 1 {
-        let mut keys = vec![EMPTY; h * w];
-        draw_rows(0..ch, &mut keys);
-        return keys;
     }
-    let buffers: Vec<Vec<u64>> = (0..parts)
-        .into_par_iter()
-        .map(|k| {
-            let mut keys = vec![EMPTY; h * w];
-            draw_rows(k * ch / parts..(k + 1) * ch / parts, &mut keys);
-            keys
-        })
-        .collect();
-    let mut buffers = buffers.into_iter();
-    let mut keys = buffers.next().expect("at least one part");
-    let rest: Vec<Vec<u64>> = buffers.collect();
-    keys.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
-        for other in &rest {
-            for (k, o) in row.iter_mut().zip(&other[r * w..(r + 1) * w]) {
-                *k = (*k).min(*o);
-            }
-        }
-    });
+}
+
+/// The z-buffer of one whole view.
+#[cfg(test)]
+fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
+    let (h, w) = (cam.height, cam.width);
+    let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
+    let spans = row_spans(s, proj);
+    let mut keys = vec![EMPTY; h * w];
+    for (band, k) in keys.chunks_mut(VIEW_BAND * w).enumerate() {
+        let r0 = band * VIEW_BAND;
+        let rows = (r0 as i32, (r0 + k.len() / w) as i32 - 1);
+        visibility_band(s, proj, &bounds, &spans, w, rows, k);
+    }
     keys
 }
 
@@ -561,8 +614,8 @@ pub fn srgb8(v: f32) -> u8 {
     k as u8
 }
 
-/// Shades the drawn pixels of one view into `out` (rows of `stride` values, this view's
-/// columns starting at `col0`).
+/// Shades the drawn pixels of image rows `row0..` of one view (`keys` holds those rows) into
+/// `out` (the same rows, of `stride` values; this view's columns start at `col0`).
 #[allow(clippy::too_many_arguments)]
 fn shade<P: Pixel>(
     s: &Surface,
@@ -574,19 +627,22 @@ fn shade<P: Pixel>(
     out: &mut [P],
     stride: usize,
     col0: usize,
+    row0: usize,
 ) {
-    let (h, w) = (cam.height, cam.width);
+    let w = cam.width;
     let cw = s.w - 1;
+    // cell / cw as a multiply: exact for cell < 2^32 and cw < 2^16 (the error of the
+    // reciprocal, under cw / 2^64 per unit, stays below 1 / cw over that range).
+    let inv_cw = (u64::MAX / cw as u64) as u128 + 1;
     let (tw, th) = (s.w, s.h);
     let (twf, thf) = ((tw - 1) as f32, (th - 1) as f32);
     let light = shading.light.map(|l| [l[0] as f32, l[1] as f32, l[2] as f32]);
     let ambient = shading.ambient;
     // Per kind: the (dy, dx) of its three corners.
     let offsets: [[(usize, usize); 3]; 4] = [0, 1, 2, 3].map(|k| KINDS[k].map(|c| CORNERS[c as usize]));
-    out.par_chunks_mut(stride).take(h).enumerate().for_each(|(r, row)| {
+    for (i, (row, keys)) in out.chunks_mut(stride).zip(keys.chunks(w)).enumerate() {
         let row = &mut row[col0 * 3..(col0 + w) * 3];
-        let keys = &keys[r * w..(r + 1) * w];
-        let y = r as f64;
+        let y = (row0 + i) as f64;
         for (c, (&key, px)) in keys.iter().zip(row.chunks_exact_mut(3)).enumerate() {
             if key == EMPTY {
                 px[0] = P::BACKGROUND;
@@ -596,7 +652,8 @@ fn shade<P: Pixel>(
             }
             let id = key as u32 as usize;
             let (cell, kind) = (id / 4, id % 4);
-            let (cy, cx) = (cell / cw, cell % cw);
+            let cy = ((cell as u128 * inv_cw) >> 64) as usize;
+            let cx = cell - cy * cw;
             let o = &offsets[kind];
             let i0 = (cy + o[0].0) * s.w + cx + o[0].1;
             let i1 = (cy + o[1].0) * s.w + cx + o[1].1;
@@ -647,7 +704,7 @@ fn shade<P: Pixel>(
                 *o = P::from_linear(if light.is_some() { albedo * shade } else { albedo });
             }
         }
-    });
+    }
 }
 
 /// Renders a map's textured surface from each camera, the views side by side:
@@ -714,9 +771,18 @@ pub fn render_map<P: Pixel>(
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
     for (v, cam) in cameras.iter().enumerate() {
-        let proj = project(&s, cam, options.near);
-        let keys = visibility(&s, &proj, cam);
-        shade(&s, &proj, &keys, cam, tex, shading, out_slice, stride, v * w);
+        let (proj, bounds) = project(&s, cam, options.near);
+        let spans = row_spans(&s, &proj);
+        // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
+        // the bands are disjoint, so the image does not depend on the number of threads.
+        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each_init(Vec::new, |keys, (band, out)| {
+            let row0 = band * VIEW_BAND;
+            let n = out.len() / stride;
+            keys.clear();
+            keys.resize(n * w, EMPTY);
+            visibility_band(&s, &proj, &bounds, &spans, w, (row0 as i32, (row0 + n) as i32 - 1), keys);
+            shade(&s, &proj, keys, cam, tex, shading, out, stride, v * w, row0);
+        });
     }
     Ok(out)
 }
@@ -806,7 +872,7 @@ mod tests {
             }
         }
         assert_eq!(ids.len(), faces.nrows());
-        let proj = project(&s, &cam, 1.0);
+        let (proj, _) = project(&s, &cam, 1.0);
         let keys = visibility(&s, &proj, &cam);
         let mut drawn = 0;
         let mut same = 0;
@@ -876,5 +942,63 @@ mod tests {
                 assert_eq!(counts[r * w + c], 1, "pixel ({r}, {c})");
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    //! `FS_MAP=/dir cargo test --lib raster_grid::timing -- --ignored --nocapture` times each
+    //! pass of [`render_map`] on a map dumped there (`map_hdr.bin`: ellipsoid 15, extent 4, K 9,
+    //! R 9, t 3, light 3, H, W, Hm, Wm as f64; `map_d.bin` f32 (Hm, Wm); `map_tex.bin` f32
+    //! (Hm, Wm, 3)), with `FS_THREADS` threads.
+    use super::*;
+    use crate::ellipsoid::Extent;
+
+    #[test]
+    #[ignore]
+    fn time_render_map() {
+        let Ok(dir) = std::env::var("FS_MAP") else { return };
+        let read = |name: &str| std::fs::read(format!("{dir}/{name}")).unwrap();
+        let h: Vec<f64> = read("map_hdr.bin").chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+        let f32s = |b: Vec<u8>| b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
+        let (hm, wm) = (h[45] as usize, h[46] as usize);
+        let d = ndarray::Array2::from_shape_vec((hm, wm), f32s(read("map_d.bin"))).unwrap();
+        let tex = Array3::from_shape_vec((hm, wm, 3), f32s(read("map_tex.bin"))).unwrap();
+        let e = Ellipsoid::from_packed(&h[..15]).unwrap();
+        let g = Grid::new(Extent::new(h[15], h[16], h[17], h[18]).unwrap(), hm, wm).unwrap();
+        let m = |o: usize| [[h[o], h[o + 1], h[o + 2]], [h[o + 3], h[o + 4], h[o + 5]], [h[o + 6], h[o + 7], h[o + 8]]];
+        let cam = Camera::new(m(19), &[], m(28), [h[37], h[38], h[39]], (h[43] as usize, h[44] as usize)).unwrap();
+        let shading = Shading { light: Some([h[40], h[41], h[42]]), ambient: 0.25 };
+        let opts = MapOptions::default();
+        let threads = std::env::var("FS_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let loops = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let texs = tex.as_slice().unwrap();
+            let mut best = [f64::INFINITY; 5];
+            let mut drawn = 0;
+            for _ in 0..loops {
+                let t0 = std::time::Instant::now();
+                let s = surface(&e, &g, d.view(), None, &opts);
+                let t1 = std::time::Instant::now();
+                let (proj, _) = project(&s, &cam, opts.near);
+                let t2 = std::time::Instant::now();
+                let keys = visibility(&s, &proj, &cam);
+                let t3 = std::time::Instant::now();
+                let mut out = vec![0u8; cam.height * cam.width * 3];
+                shade::<u8>(&s, &proj, &keys, &cam, texs, &shading, &mut out, cam.width * 3, 0, 0);
+                let t4 = std::time::Instant::now();
+                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let t5 = std::time::Instant::now();
+                for (b, t) in best.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4]) {
+                    *b = b.min(t.as_secs_f64() * 1e3);
+                }
+                drawn = keys.iter().filter(|&&k| k != EMPTY).count();
+            }
+            eprintln!(
+                "threads {threads}: surface {:.2} project {:.2} visibility {:.2} shade {:.2} ms; render_map {:.2} ms; drawn {drawn}",
+                best[0], best[1], best[2], best[3], best[4]
+            );
+        });
     }
 }
