@@ -488,16 +488,43 @@ fn max3(a: f64, b: f64, c: f64) -> f64 {
     max2(max2(a, b), c)
 }
 
+/// What [`triangle_box`] needs of the camera and options, computed once.
+struct BoxFrame {
+    near: f64,
+    cull_backfaces: bool,
+    fov: [f64; 4],
+    distorted: bool,
+    margin: f64,
+    curvature: f64,
+    last_column: f64,
+    last_row: f64,
+}
+
+impl BoxFrame {
+    fn new(camera: &Camera, options: &Options, table: &RayTable) -> Self {
+        BoxFrame {
+            near: options.near,
+            cull_backfaces: options.cull_backfaces,
+            fov: table.fov,
+            distorted: camera.has_distortion(),
+            margin: if camera.has_distortion() { 0.02 } else { 1e-3 },
+            curvature: table.curvature,
+            last_column: camera.width as f64 - 1.0,
+            last_row: camera.height as f64 - 1.0,
+        }
+    }
+}
+
 /// The pixel box (c0, c1, r0, r1 inclusive) a triangle can cover, or `None` when it has none
 /// or is culled (a vertex nearer than `near`, outside the field of view, facing away).
 #[inline]
-fn triangle_box(vp: &[Projected; 3], camera: &Camera, options: &Options, table: &RayTable) -> Option<[u16; 4]> {
-    if !(vp[0].z > options.near && vp[1].z > options.near && vp[2].z > options.near) {
+fn triangle_box(vp: &[Projected; 3], camera: &Camera, frame: &BoxFrame) -> Option<[u16; 4]> {
+    if !(vp[0].z > frame.near && vp[1].z > frame.near && vp[2].z > frame.near) {
         return None;
     }
     let q: [[f64; 2]; 3] = [vp[0].q, vp[1].q, vp[2].q];
     // Outside the field of view on the normalised plane: nothing to draw.
-    let fov = table.fov;
+    let fov = frame.fov;
     if max3(q[0][0], q[1][0], q[2][0]) < fov[0]
         || min3(q[0][0], q[1][0], q[2][0]) > fov[1]
         || max3(q[0][1], q[1][1], q[2][1]) < fov[2]
@@ -505,7 +532,7 @@ fn triangle_box(vp: &[Projected; 3], camera: &Camera, options: &Options, table: 
     {
         return None;
     }
-    if options.cull_backfaces {
+    if frame.cull_backfaces {
         let p: [[f64; 3]; 3] = vp.map(|v| [v.q[0] * v.z, v.q[1] * v.z, v.z]);
         let e1 = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
         let e2 = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
@@ -518,16 +545,16 @@ fn triangle_box(vp: &[Projected; 3], camera: &Camera, options: &Options, table: 
     // (curvature L^2 / 8) plus a margin for the float32 rays; where that bound does not hold
     // or is loose, the distorted boundary sampled at most 4 px apart; beyond the radius where
     // the model is monotonic, the whole image.
-    let (w, h) = (camera.width as f64, camera.height as f64);
+    let (w1, h1) = (frame.last_column, frame.last_row);
     let pv = [vp[0].pix, vp[1].pix, vp[2].pix];
-    let margin = if camera.has_distortion() { 0.02 } else { 1e-3 };
+    let margin = frame.margin;
     let mut pad = f64::INFINITY;
-    if !camera.has_distortion() {
+    if !frame.distorted {
         pad = margin;
     } else if vp[0].regular && vp[1].regular && vp[2].regular {
         let l2 = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]);
         let longest = max3(l2(q[0], q[1]), l2(q[1], q[2]), l2(q[2], q[0]));
-        pad = margin + table.curvature * longest / 8.0;
+        pad = margin + frame.curvature * longest / 8.0;
     }
     let (mut u0, mut u1, mut v0, mut v1);
     if pad <= 0.25 {
@@ -563,13 +590,13 @@ fn triangle_box(vp: &[Projected; 3], camera: &Camera, options: &Options, table: 
     } else {
         u0 = 0.0;
         v0 = 0.0;
-        u1 = w - 1.0;
-        v1 = h - 1.0;
+        u1 = w1;
+        v1 = h1;
     }
     if !(u0.is_finite() && u1.is_finite() && v0.is_finite() && v1.is_finite()) {
         return None;
     }
-    let (u0, u1, v0, v1) = (max2(u0, 0.0), min2(u1, w - 1.0), max2(v0, 0.0), min2(v1, h - 1.0));
+    let (u0, u1, v0, v1) = (max2(u0, 0.0), min2(u1, w1), max2(v0, 0.0), min2(v1, h1));
     if !(u0 <= u1 && v0 <= v1) {
         return None;
     }
@@ -683,6 +710,7 @@ fn project_vertices(vertices: &[f64], camera: &Camera, options: &Options, table:
 /// The pixel boxes of the triangles, in chunks of consecutive indices, binned by bands.
 fn bin_triangles(faces: &[i32], verts: &[Projected], camera: &Camera, options: &Options, table: &RayTable) -> Vec<Bins> {
     let bands = camera.height.div_ceil(BAND);
+    let frame = BoxFrame::new(camera, options, table);
     faces
         .par_chunks(3 * CHUNK)
         .enumerate()
@@ -691,7 +719,7 @@ fn bin_triangles(faces: &[i32], verts: &[Projected], camera: &Camera, options: &
             let mut count = vec![0u32; bands + 1];
             for (k, f) in tris.chunks_exact(3).enumerate() {
                 let vp = [verts[f[0] as usize], verts[f[1] as usize], verts[f[2] as usize]];
-                if let Some(bbox) = triangle_box(&vp, camera, options, table) {
+                if let Some(bbox) = triangle_box(&vp, camera, &frame) {
                     for c in &mut count[bbox[2] as usize / BAND..=bbox[3] as usize / BAND] {
                         *c += 1;
                     }
@@ -819,6 +847,7 @@ unsafe fn draw_avx2<const O: u8>(s: &Setup, table: &RayTable, keys: &mut [u64], 
 
 /// Draws one triangle's rows `r0..=r1` (within the band starting at `row0`).
 #[inline]
+#[allow(clippy::too_many_arguments)]
 fn draw(s: &Setup, table: &RayTable, keys: &mut [u64], w: usize, row0: usize, r0: usize, r1: usize, avx2: bool) {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
