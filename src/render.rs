@@ -877,6 +877,15 @@ fn draw(s: &Setup, table: &RayTable, keys: &mut [u64], w: usize, row0: usize, r0
 ///
 /// `vertices` (N, 3) in world coordinates (mm), `faces` (M, 3) vertex indices.
 pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options) -> Result<Raster> {
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    rasterize_with(vertices, faces, camera, options, avx2)
+}
+
+/// [`rasterize`], drawing four pixels at a time when `avx2` (which must then be present).
+fn rasterize_with(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options, avx2: bool) -> Result<Raster> {
     check_mesh(vertices, faces)?;
     if !(options.near > 0.0 && options.near.is_finite()) {
         return Err(Error::invalid("near", format!("must be > 0, got {}", options.near)));
@@ -890,10 +899,6 @@ pub fn rasterize(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Cam
     let faces = faces.as_slice().expect("standard layout");
     let verts = project_vertices(vertices.as_slice().expect("standard layout"), camera, options, &table);
     let bins = bin_triangles(faces, &verts, camera, options, &table);
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
     let (h, w) = (camera.height, camera.width);
     let mut depth = Array2::<f32>::uninit((h, w));
     let mut triangle = Array2::<i32>::uninit((h, w));
@@ -1212,6 +1217,40 @@ mod tests {
         let f = array![[2, 1, 0], [0, 1, 2]];
         let r = rasterize(v.view(), f.view(), &cam, &Options::default()).unwrap();
         assert_eq!(r.triangle[[60, 80]], 0);
+    }
+
+    #[test]
+    fn vector_and_scalar_drawing_agree_bitwise() {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // A curved, folded grid seen through a strong lens, with ties and shared edges.
+            let n = 40;
+            let mut v = Vec::new();
+            for i in 0..n {
+                for j in 0..n {
+                    let (x, y) = (-90.0 + 180.0 * j as f64 / (n - 1) as f64, -70.0 + 140.0 * i as f64 / (n - 1) as f64);
+                    v.extend_from_slice(&[x, y, 300.0 + 30.0 * (x / 40.0).sin() * (y / 30.0).cos()]);
+                }
+            }
+            let mut f = Vec::new();
+            for i in 0..n - 1 {
+                for j in 0..n - 1 {
+                    let a = (i * n + j) as i32;
+                    let n = n as i32;
+                    f.extend_from_slice(&[a, a + n, a + 1, a + 1, a + n, a + n + 1, a + n + 1, a, a + 1]);
+                }
+            }
+            let verts = Array2::from_shape_vec((n * n, 3), v).unwrap();
+            let faces = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
+            for dist in [&[][..], &[-0.2, 0.05, 0.001, -0.002, 0.01][..]] {
+                let cam = camera(dist);
+                let a = rasterize_with(verts.view(), faces.view(), &cam, &Options::default(), true).unwrap();
+                let b = rasterize_with(verts.view(), faces.view(), &cam, &Options::default(), false).unwrap();
+                assert!(a.triangle.iter().filter(|&&t| t >= 0).count() > 5000);
+                assert_eq!(a.triangle, b.triangle);
+                assert!(a.depth.iter().zip(b.depth.iter()).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+        }
     }
 
     #[test]
