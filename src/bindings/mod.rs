@@ -90,6 +90,21 @@ where
     let outcome = py.detach(move || {
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pool.install(kernel)))
     });
+    to_py_result(outcome)
+}
+
+/// [`run`] on the calling thread, for kernels too small to be worth waking the pool; a panic
+/// is still a `RuntimeError`.
+pub(crate) fn run_here<T, F>(py: Python<'_>, kernel: F) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce() -> crate::Result<T> + Send,
+{
+    let outcome = py.detach(move || std::panic::catch_unwind(std::panic::AssertUnwindSafe(kernel)));
+    to_py_result(outcome)
+}
+
+fn to_py_result<T>(outcome: std::thread::Result<crate::Result<T>>) -> PyResult<T> {
     match outcome {
         Ok(result) => result.map_err(PyErr::from),
         Err(payload) => {

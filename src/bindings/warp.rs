@@ -74,7 +74,7 @@ fn backward_warp<'py>(
         let view = rw.as_array_mut();
         if warp::runs_sequentially(hf, wf, img.dim().2) {
             // Small: no worker wake-up; the kernel does not touch the thread pool.
-            py.detach(move || warp::backward_warp_into(img, fl, border, min_weight, view))?;
+            super::run_here(py, move || warp::backward_warp_into(img, fl, border, min_weight, view))?;
         } else {
             super::run(py, move || warp::backward_warp_into(img, fl, border, min_weight, view))?;
         }
