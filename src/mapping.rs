@@ -363,6 +363,8 @@ struct Raster<'a> {
     /// Widening of every footprint, in pixels, for the approximate angles and rounding.
     margin: f64,
     scale: PixelScale,
+    rad_per_row: f64,
+    rad_per_col: f64,
 }
 
 impl<'a> Raster<'a> {
@@ -375,6 +377,8 @@ impl<'a> Raster<'a> {
             height: g.height,
             turn: 2.0 * std::f64::consts::PI * scale.col_per_rad,
             margin: 1e-7 + 2.0 * ATAN_ERROR * px_per_rad,
+            rad_per_row: 1.0 / scale.row_per_rad,
+            rad_per_col: 1.0 / scale.col_per_rad,
             scale,
         }
     }
@@ -390,6 +394,18 @@ impl<'a> Raster<'a> {
     /// an edge's great circle bulges past both of its ends.
     #[inline]
     fn triangle(&self, f: u32, v: [&Projected; 3], frame: &mut Frame) {
+        // Columns of the vertices off the poles (NaN is passed over).
+        let lo = lesser(lesser(lesser(f64::INFINITY, v[0].col), v[1].col), v[2].col);
+        let hi = greater(greater(greater(f64::NEG_INFINITY, v[0].col), v[1].col), v[2].col);
+        let mut row_lo = lesser(lesser(v[0].row, v[1].row), v[2].row);
+        let mut row_hi = greater(greater(v[0].row, v[1].row), v[2].row);
+        let narrow = hi - lo <= 0.5 * self.turn;
+        // Most triangles are about a pixel across and a third of them hold no pixel centre:
+        // those are dropped before any plane is built.
+        let poles = v[0].col.is_nan() || v[1].col.is_nan() || v[2].col.is_nan();
+        if narrow && self.holds_no_centre((lo, hi), (row_lo, row_hi), poles) {
+            return;
+        }
         let (s0, s1, s2) = (v[0].s, v[1].s, v[2].s);
         // The planes through the centre and each edge: a ray u hits the triangle where the
         // u . e_i all have the sign of the volume, at t = volume / sum(u . e_i). A shared
@@ -402,9 +418,7 @@ impl<'a> Raster<'a> {
             return;
         }
 
-        let mut row_lo = lesser(lesser(v[0].row, v[1].row), v[2].row);
-        let mut row_hi = greater(greater(v[0].row, v[1].row), v[2].row);
-        for (a, b, n) in [(s0, s1, e2), (s1, s2, e0), (s2, s0, e1)] {
+        let mut bulge = |a: [f64; 3], b: [f64; 3], n: [f64; 3]| {
             // The y component of the arc's tangent at a and at b (n = a x b): (n x a)_y and
             // (b x n)_y. Of one sign, the arc passes its great circle's top (or bottom).
             let start = n[2] * a[0] - n[0] * a[2];
@@ -415,19 +429,56 @@ impl<'a> Raster<'a> {
                 row_lo = lesser(row_lo, row);
                 row_hi = greater(row_hi, row);
             }
-        }
-        // Columns of the vertices off the poles (NaN is passed over).
-        let lo = lesser(lesser(lesser(f64::INFINITY, v[0].col), v[1].col), v[2].col);
-        let hi = greater(greater(greater(f64::NEG_INFINITY, v[0].col), v[1].col), v[2].col);
+        };
+        bulge(s0, s1, e2);
+        bulge(s1, s2, e0);
+        bulge(s2, s0, e1);
         // Only rays on the side of the volume's sign can hit at t > 0: flip to make it
         // positive (exact, so shared edges still agree).
         let sign = if volume < 0.0 { -1.0 } else { 1.0 };
-        let planes = Planes { e: [e0, e1, e2].map(|e| e.map(|x| sign * x)), volume: sign * volume, f };
-        if hi - lo <= 0.5 * self.turn {
+        let flip = |e: [f64; 3]| [sign * e[0], sign * e[1], sign * e[2]];
+        let planes = Planes { e: [flip(e0), flip(e1), flip(e2)], volume: sign * volume, f };
+        if narrow {
             self.scan(&planes, (lo, hi), (row_lo, row_hi), frame);
         } else {
             self.wide(&planes, v, normal[1] * volume, (row_lo, row_hi), frame);
         }
+    }
+
+    /// Whether a footprint less than half a turn wide holds no pixel centre, from its
+    /// vertices' columns and rows alone (`poles`: a vertex has no column).
+    ///
+    /// Its columns are those of the vertices. Its rows may go past the vertices' where an
+    /// edge bulges: an edge spans at most `theta` radians (a path along a meridian, then a
+    /// parallel), its latitude stays within `theta / 2` of an end's, and along a great
+    /// circle `|lat''| <= |tan lat|` per unit arc length, so it rises at most
+    /// `tan(lat) theta^2 / 8` above the line between its ends.
+    #[inline]
+    fn holds_no_centre(&self, cols: (f64, f64), rows: (f64, f64), poles: bool) -> bool {
+        let m = self.margin;
+        let (x0, x1) = pixel_span(cols.0 - m, cols.1 + m, self.width);
+        if x0 > x1 {
+            return true;
+        }
+        let (y0, y1) = pixel_span(rows.0 - m, rows.1 + m, self.height);
+        if y0 <= y1 || poles {
+            return false;
+        }
+        let sc = &self.scale;
+        let theta = (rows.1 - rows.0) * self.rad_per_row + (cols.1 - cols.0) * self.rad_per_col;
+        let lat_top = (sc.row_at_zero - rows.0) * self.rad_per_row;
+        let lat_bottom = (sc.row_at_zero - rows.1) * self.rad_per_row;
+        let reach = greater(lat_top.abs(), lat_bottom.abs()) + 0.5 * theta;
+        if !(reach < 1.5) {
+            return false;
+        }
+        // tan x < pi^2 x / (pi^2 - 4 x^2) on (0, pi/2) (Becker and Stark).
+        const PI2: f64 = std::f64::consts::PI * std::f64::consts::PI;
+        let tan = PI2 * reach / (PI2 - 4.0 * reach * reach);
+        // Widened further by the margin, for the approximate angles of the exact bulge.
+        let widen = 2.0 * m + 1e-9 + 1.01 * 0.125 * tan * theta * theta * sc.row_per_rad;
+        let (y0, y1) = pixel_span(rows.0 - widen, rows.1 + widen, self.height);
+        y0 > y1
     }
 
     /// A footprint more than half a turn wide between its vertices: across the seam (a
