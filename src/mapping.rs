@@ -1124,6 +1124,55 @@ mod tests {
         assert!(worst < ATAN_ERROR / 2.0, "{worst}");
     }
 
+    /// Small triangles and long slivers everywhere up to 80 degrees of latitude, whose
+    /// edges bulge past their vertices' rows: every pixel whose ray is well inside one is
+    /// hit, so the early rejection of empty footprints drops nothing it should keep.
+    #[test]
+    fn every_pixel_inside_a_small_or_sliver_triangle_is_hit() {
+        let e = Ellipsoid::new([0.0; 3], ID, [100.0; 3]).unwrap();
+        let g = Grid::new(Extent::new(-3.1, 3.1, -1.45, 1.45).unwrap(), 90, 64).unwrap();
+        let px = 2.9 / 64.0;
+        let mut seed = 12345u64;
+        let mut uniform = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let at = |lon: f64, lat: f64, r: f64| [r * lat.cos() * lon.sin(), r * lat.sin(), r * lat.cos() * lon.cos()];
+        let (mut inside_total, mut kept) = (0, 0);
+        for i in 0..3000 {
+            let lon = -3.0 + 6.0 * uniform();
+            let lat = (-80.0 + 160.0 * uniform()).to_radians();
+            // A third are slivers along a parallel: the widest bulge for their length.
+            let size = px * if i % 3 == 0 { 2.0 + 8.0 * uniform() } else { 0.3 + 1.5 * uniform() };
+            let wide = size / lat.cos().max(0.2);
+            let corners = if i % 3 == 0 {
+                [at(lon - wide, lat, 100.0), at(lon + wide, lat, 100.0), at(lon, lat - 0.05 * size * uniform(), 100.0)]
+            } else {
+                [0, 1, 2].map(|_| at(lon + wide * (uniform() - 0.5), lat + size * (uniform() - 0.5), 90.0 + 20.0 * uniform()))
+            };
+            let v = Array2::from_shape_vec((3, 3), corners.concat()).unwrap();
+            let f = arr2(&[[0i64, 1, 2]]);
+            let (d, _) = mesh_displacement(&e, &g, v.view(), f.view(), None).unwrap();
+            let [a, b, c] = corners;
+            let planes = [cross(b, c), cross(c, a), cross(a, b)];
+            let volume = dot(a, planes[0]);
+            let rays = RayTable::new(&e, &g);
+            for y in 0..g.height {
+                for x in 0..g.width {
+                    let u = rays.scaled(x, y);
+                    let well_inside = planes.iter().all(|p| volume.signum() * dot(u, *p) > 1e-9 * dot(*p, *p).sqrt());
+                    if well_inside {
+                        inside_total += 1;
+                        assert!(d[[y, x]].is_finite(), "triangle {i}: pixel ({y}, {x}) inside but not hit");
+                    }
+                }
+            }
+            kept += d.iter().any(|d| d.is_finite()) as usize;
+        }
+        // Enough of both kinds to mean something.
+        assert!(inside_total > 2000 && kept < 2900, "{inside_total} pixels inside, {kept} triangles hit");
+    }
+
     #[test]
     fn pixel_span_matches_ceil_and_floor() {
         for &(lo, hi) in &[(-3.0, 2.5), (0.0, 0.0), (0.2, 0.8), (1.0, 4.0), (3.5, 20.0), (-0.5, -0.1), (f64::NEG_INFINITY, f64::INFINITY)] {
