@@ -649,6 +649,9 @@ pub fn mesh_displacement_into(
     };
 
     let width = g.width;
+    // As a slice: ndarray's indexing costs a few instructions a hit.
+    let confidence: Option<std::borrow::Cow<[f32]>> =
+        confidence.as_ref().map(|c| c.as_slice().map_or_else(|| c.iter().copied().collect::<Vec<_>>().into(), Into::into));
     let finish = |y: usize, t_row: &[f64], tri_row: &[u32], d_row: &mut [f32], w_row: &mut [f32]| {
         let (cos2, up2) = (rays.cos2_lat[y], rays.up2_lat[y]);
         for ((d, &t), &across2) in d_row.iter_mut().zip(t_row).zip(&rays.across2_lon) {
