@@ -469,7 +469,7 @@ impl<'a> Raster<'a> {
         let lat_top = (sc.row_at_zero - rows.0) * self.rad_per_row;
         let lat_bottom = (sc.row_at_zero - rows.1) * self.rad_per_row;
         let reach = greater(lat_top.abs(), lat_bottom.abs()) + 0.5 * theta;
-        if !(reach < 1.5) {
+        if reach.is_nan() || reach >= 1.5 {
             return false;
         }
         // tan x < pi^2 x / (pi^2 - 4 x^2) on (0, pi/2) (Becker and Stark).
