@@ -5,9 +5,11 @@
 //! footprint there is a spherical triangle (central projection of a plane triangle onto the
 //! scaled unit sphere), whose bounding box is found exactly from its vertices and the
 //! latitude extremes of its great-circle edges. Every pixel centre in that box is then tested
-//! against the triangle with its exact ray, in f64. Edge tests use the same cross products
-//! (negated) on both triangles of a shared edge, so a closed mesh leaves no pixel
-//! unhit between its triangles.
+//! against the triangle with its exact ray, in f64. A triangle whose vertices' box (widened by
+//! a bound on how far its edges can bulge in latitude) holds no pixel centre is dropped
+//! before its planes are built: a third of a face mesh's triangles at 512x512. Edge tests
+//! use the same cross products (negated) on both triangles of a shared edge, so a closed
+//! mesh leaves no pixel unhit between its triangles.
 //!
 //! Triangles are processed in parallel blocks, footprint and ray tests together, with no
 //! binning pass: each worker keeps its own frame of farthest hits, and the frames are
