@@ -191,7 +191,7 @@ impl PixelScale {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn project(e: &Ellipsoid, axes: &[[f64; 3]; 3], scale: &PixelScale, p: [f64; 3]) -> Projected {
     // The scaled frame, with the radii folded into the axes (no divisions).
     let d = [p[0] - e.centre[0], p[1] - e.centre[1], p[2] - e.centre[2]];
