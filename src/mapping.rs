@@ -5,9 +5,11 @@
 //! footprint there is a spherical triangle (central projection of a plane triangle onto the
 //! scaled unit sphere), whose bounding box is found exactly from its vertices and the
 //! latitude extremes of its great-circle edges. Every pixel centre in that box is then tested
-//! against the triangle with its exact ray, in f64. Edge tests use the same cross products
-//! (negated) on both triangles of a shared edge, so a closed mesh leaves no pixel
-//! unhit between its triangles.
+//! against the triangle with its exact ray, in f64. A triangle whose vertices' box (widened by
+//! a bound on how far its edges can bulge in latitude) holds no pixel centre is dropped
+//! before its planes are built: a third of a face mesh's triangles at 512x512. Edge tests
+//! use the same cross products (negated) on both triangles of a shared edge, so a closed
+//! mesh leaves no pixel unhit between its triangles.
 //!
 //! Triangles are processed in parallel blocks, footprint and ray tests together, with no
 //! binning pass: each worker keeps its own frame of farthest hits, and the frames are
@@ -189,7 +191,7 @@ impl PixelScale {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn project(e: &Ellipsoid, axes: &[[f64; 3]; 3], scale: &PixelScale, p: [f64; 3]) -> Projected {
     // The scaled frame, with the radii folded into the axes (no divisions).
     let d = [p[0] - e.centre[0], p[1] - e.centre[1], p[2] - e.centre[2]];
@@ -363,6 +365,8 @@ struct Raster<'a> {
     /// Widening of every footprint, in pixels, for the approximate angles and rounding.
     margin: f64,
     scale: PixelScale,
+    rad_per_row: f64,
+    rad_per_col: f64,
 }
 
 impl<'a> Raster<'a> {
@@ -375,6 +379,8 @@ impl<'a> Raster<'a> {
             height: g.height,
             turn: 2.0 * std::f64::consts::PI * scale.col_per_rad,
             margin: 1e-7 + 2.0 * ATAN_ERROR * px_per_rad,
+            rad_per_row: 1.0 / scale.row_per_rad,
+            rad_per_col: 1.0 / scale.col_per_rad,
             scale,
         }
     }
@@ -390,6 +396,18 @@ impl<'a> Raster<'a> {
     /// an edge's great circle bulges past both of its ends.
     #[inline]
     fn triangle(&self, f: u32, v: [&Projected; 3], frame: &mut Frame) {
+        // Columns of the vertices off the poles (NaN is passed over).
+        let lo = lesser(lesser(lesser(f64::INFINITY, v[0].col), v[1].col), v[2].col);
+        let hi = greater(greater(greater(f64::NEG_INFINITY, v[0].col), v[1].col), v[2].col);
+        let mut row_lo = lesser(lesser(v[0].row, v[1].row), v[2].row);
+        let mut row_hi = greater(greater(v[0].row, v[1].row), v[2].row);
+        let narrow = hi - lo <= 0.5 * self.turn;
+        // Most triangles are about a pixel across and a third of them hold no pixel centre:
+        // those are dropped before any plane is built.
+        let poles = v[0].col.is_nan() || v[1].col.is_nan() || v[2].col.is_nan();
+        if narrow && self.holds_no_centre((lo, hi), (row_lo, row_hi), poles) {
+            return;
+        }
         let (s0, s1, s2) = (v[0].s, v[1].s, v[2].s);
         // The planes through the centre and each edge: a ray u hits the triangle where the
         // u . e_i all have the sign of the volume, at t = volume / sum(u . e_i). A shared
@@ -402,9 +420,7 @@ impl<'a> Raster<'a> {
             return;
         }
 
-        let mut row_lo = lesser(lesser(v[0].row, v[1].row), v[2].row);
-        let mut row_hi = greater(greater(v[0].row, v[1].row), v[2].row);
-        for (a, b, n) in [(s0, s1, e2), (s1, s2, e0), (s2, s0, e1)] {
+        let mut bulge = |a: [f64; 3], b: [f64; 3], n: [f64; 3]| {
             // The y component of the arc's tangent at a and at b (n = a x b): (n x a)_y and
             // (b x n)_y. Of one sign, the arc passes its great circle's top (or bottom).
             let start = n[2] * a[0] - n[0] * a[2];
@@ -415,19 +431,56 @@ impl<'a> Raster<'a> {
                 row_lo = lesser(row_lo, row);
                 row_hi = greater(row_hi, row);
             }
-        }
-        // Columns of the vertices off the poles (NaN is passed over).
-        let lo = lesser(lesser(lesser(f64::INFINITY, v[0].col), v[1].col), v[2].col);
-        let hi = greater(greater(greater(f64::NEG_INFINITY, v[0].col), v[1].col), v[2].col);
+        };
+        bulge(s0, s1, e2);
+        bulge(s1, s2, e0);
+        bulge(s2, s0, e1);
         // Only rays on the side of the volume's sign can hit at t > 0: flip to make it
         // positive (exact, so shared edges still agree).
         let sign = if volume < 0.0 { -1.0 } else { 1.0 };
-        let planes = Planes { e: [e0, e1, e2].map(|e| e.map(|x| sign * x)), volume: sign * volume, f };
-        if hi - lo <= 0.5 * self.turn {
+        let flip = |e: [f64; 3]| [sign * e[0], sign * e[1], sign * e[2]];
+        let planes = Planes { e: [flip(e0), flip(e1), flip(e2)], volume: sign * volume, f };
+        if narrow {
             self.scan(&planes, (lo, hi), (row_lo, row_hi), frame);
         } else {
             self.wide(&planes, v, normal[1] * volume, (row_lo, row_hi), frame);
         }
+    }
+
+    /// Whether a footprint less than half a turn wide holds no pixel centre, from its
+    /// vertices' columns and rows alone (`poles`: a vertex has no column).
+    ///
+    /// Its columns are those of the vertices. Its rows may go past the vertices' where an
+    /// edge bulges: an edge spans at most `theta` radians (a path along a meridian, then a
+    /// parallel), its latitude stays within `theta / 2` of an end's, and along a great
+    /// circle `|lat''| <= |tan lat|` per unit arc length, so it rises at most
+    /// `tan(lat) theta^2 / 8` above the line between its ends.
+    #[inline]
+    fn holds_no_centre(&self, cols: (f64, f64), rows: (f64, f64), poles: bool) -> bool {
+        let m = self.margin;
+        let (x0, x1) = pixel_span(cols.0 - m, cols.1 + m, self.width);
+        if x0 > x1 {
+            return true;
+        }
+        let (y0, y1) = pixel_span(rows.0 - m, rows.1 + m, self.height);
+        if y0 <= y1 || poles {
+            return false;
+        }
+        let sc = &self.scale;
+        let theta = (rows.1 - rows.0) * self.rad_per_row + (cols.1 - cols.0) * self.rad_per_col;
+        let lat_top = (sc.row_at_zero - rows.0) * self.rad_per_row;
+        let lat_bottom = (sc.row_at_zero - rows.1) * self.rad_per_row;
+        let reach = greater(lat_top.abs(), lat_bottom.abs()) + 0.5 * theta;
+        if reach.is_nan() || reach >= 1.5 {
+            return false;
+        }
+        // tan x < pi^2 x / (pi^2 - 4 x^2) on (0, pi/2) (Becker and Stark).
+        const PI2: f64 = std::f64::consts::PI * std::f64::consts::PI;
+        let tan = PI2 * reach / (PI2 - 4.0 * reach * reach);
+        // Widened further by the margin, for the approximate angles of the exact bulge.
+        let widen = 2.0 * m + 1e-9 + 1.01 * 0.125 * tan * theta * theta * sc.row_per_rad;
+        let (y0, y1) = pixel_span(rows.0 - widen, rows.1 + widen, self.height);
+        y0 > y1
     }
 
     /// A footprint more than half a turn wide between its vertices: across the seam (a
@@ -598,6 +651,9 @@ pub fn mesh_displacement_into(
     };
 
     let width = g.width;
+    // As a slice: ndarray's indexing costs a few instructions a hit.
+    let confidence: Option<std::borrow::Cow<[f32]>> =
+        confidence.as_ref().map(|c| c.as_slice().map_or_else(|| c.iter().copied().collect::<Vec<_>>().into(), Into::into));
     let finish = |y: usize, t_row: &[f64], tri_row: &[u32], d_row: &mut [f32], w_row: &mut [f32]| {
         let (cos2, up2) = (rays.cos2_lat[y], rays.up2_lat[y]);
         for ((d, &t), &across2) in d_row.iter_mut().zip(t_row).zip(&rays.across2_lon) {
@@ -1071,6 +1127,55 @@ mod tests {
         }
         assert!(atan2(0.0, 0.0) == 0.0 && atan2(0.0, -1.0) == std::f64::consts::PI);
         assert!(worst < ATAN_ERROR / 2.0, "{worst}");
+    }
+
+    /// Small triangles and long slivers everywhere up to 80 degrees of latitude, whose
+    /// edges bulge past their vertices' rows: every pixel whose ray is well inside one is
+    /// hit, so the early rejection of empty footprints drops nothing it should keep.
+    #[test]
+    fn every_pixel_inside_a_small_or_sliver_triangle_is_hit() {
+        let e = Ellipsoid::new([0.0; 3], ID, [100.0; 3]).unwrap();
+        let g = Grid::new(Extent::new(-3.1, 3.1, -1.45, 1.45).unwrap(), 90, 64).unwrap();
+        let px = 2.9 / 64.0;
+        let mut seed = 12345u64;
+        let mut uniform = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let at = |lon: f64, lat: f64, r: f64| [r * lat.cos() * lon.sin(), r * lat.sin(), r * lat.cos() * lon.cos()];
+        let (mut inside_total, mut kept) = (0, 0);
+        for i in 0..3000 {
+            let lon = -3.0 + 6.0 * uniform();
+            let lat = (-80.0 + 160.0 * uniform()).to_radians();
+            // A third are slivers along a parallel: the widest bulge for their length.
+            let size = px * if i % 3 == 0 { 2.0 + 8.0 * uniform() } else { 0.3 + 1.5 * uniform() };
+            let wide = size / lat.cos().max(0.2);
+            let corners = if i % 3 == 0 {
+                [at(lon - wide, lat, 100.0), at(lon + wide, lat, 100.0), at(lon, lat - 0.05 * size * uniform(), 100.0)]
+            } else {
+                [0, 1, 2].map(|_| at(lon + wide * (uniform() - 0.5), lat + size * (uniform() - 0.5), 90.0 + 20.0 * uniform()))
+            };
+            let v = Array2::from_shape_vec((3, 3), corners.concat()).unwrap();
+            let f = arr2(&[[0i64, 1, 2]]);
+            let (d, _) = mesh_displacement(&e, &g, v.view(), f.view(), None).unwrap();
+            let [a, b, c] = corners;
+            let planes = [cross(b, c), cross(c, a), cross(a, b)];
+            let volume = dot(a, planes[0]);
+            let rays = RayTable::new(&e, &g);
+            for y in 0..g.height {
+                for x in 0..g.width {
+                    let u = rays.scaled(x, y);
+                    let well_inside = planes.iter().all(|p| volume.signum() * dot(u, *p) > 1e-9 * dot(*p, *p).sqrt());
+                    if well_inside {
+                        inside_total += 1;
+                        assert!(d[[y, x]].is_finite(), "triangle {i}: pixel ({y}, {x}) inside but not hit");
+                    }
+                }
+            }
+            kept += d.iter().any(|d| d.is_finite()) as usize;
+        }
+        // Enough of both kinds to mean something.
+        assert!(inside_total > 2000 && kept < 2900, "{inside_total} pixels inside, {kept} triangles hit");
     }
 
     #[test]
