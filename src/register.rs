@@ -717,6 +717,7 @@ macro_rules! dispatch {
                 if std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("avx512dq")
                     && std::is_x86_feature_detected!("avx512vl")
+                    && std::is_x86_feature_detected!("avx2")
                 {
                     // SAFETY: the features `wide` is compiled for are present.
                     return unsafe { wide($($arg),*) };

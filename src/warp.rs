@@ -109,7 +109,8 @@ fn backward_pixel(s: &Source, c: usize, sx: f32, sy: f32, d: &mut [f32], scratch
     let (acc, wsum) = scratch.split_at_mut(c);
     acc.fill(0.0);
     wsum.fill(0.0);
-    for (tx, ty, wt) in [(xi, yi, wts[0]), (xi + 1, yi, wts[1]), (xi, yi + 1, wts[2]), (xi + 1, yi + 1, wts[3])] {
+    let (xn, yn) = (xi.saturating_add(1), yi.saturating_add(1));
+    for (tx, ty, wt) in [(xi, yi, wts[0]), (xn, yi, wts[1]), (xi, yn, wts[2]), (xn, yn, wts[3])] {
         if wt <= 0.0 {
             continue;
         }
@@ -641,6 +642,17 @@ mod tests {
             (h, w, 2),
             |(y, x, k)| if k == 0 { x as f32 * 0.5 + y as f32 } else { (x * y) as f32 * 0.01 },
         )
+    }
+
+    #[test]
+    fn backward_huge_finite_flow_reads_the_border() {
+        // 1e19 saturates the float-to-int cast at i64::MAX: the next tap must not overflow.
+        let img = ramp(3, 17);
+        for v in [1e19_f32, -1e19, f32::MAX, f32::MIN] {
+            let flow = Array3::from_elem((3, 17, 2), v);
+            let out = backward_warp(img.view(), flow.view(), Border::Constant(-1.0), 0.5).unwrap();
+            assert!(out.iter().all(|&x| x == -1.0), "flow {v}");
+        }
     }
 
     #[test]
