@@ -221,6 +221,34 @@ mod simd {
         };
     }
 
+    /// The sample positions (x + i + dx_i, y + dy_i) of the eight pixels `x..x + 8` from
+    /// their interleaved flow at `fl`, and whether all eight have their four taps inside the
+    /// image (NaN and infinite positions are not).
+    ///
+    /// # Safety
+    /// AVX2 must be available; `fl` must hold 16 floats from `2 * x`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn positions(s: &Source, y: usize, fl: *const f32, x: usize) -> (__m256, __m256, bool) {
+        let f = fl.wrapping_add(2 * x);
+        let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
+        // (x0 x1 x4 x5 | x2 x3 x6 x7) -> x0..x7, the same for y.
+        let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+        let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+        let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
+        let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
+        let sy = _mm256_add_ps(_mm256_set1_ps(y as f32), fy);
+        let zero = _mm256_setzero_ps();
+        let (xmax, ymax) = (_mm256_set1_ps((s.w - 1) as f32), _mm256_set1_ps((s.h - 1) as f32));
+        let inside = _mm256_and_ps(
+            _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
+            _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
+        );
+        (sx, sy, _mm256_movemask_ps(inside) == 0xff)
+    }
+
     /// # Safety
     /// AVX2 must be available; `s.c == 4`; `s.h * s.w * 4 < i32::MAX`.
     #[target_feature(enable = "avx2")]
@@ -228,13 +256,8 @@ mod simd {
         let wf = frow.len() / 2;
         debug_assert!(row.len() == wf * 4 && s.c == 4);
         let stride = s.w * 4;
-        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
-        let zero = _mm256_setzero_ps();
         let one = _mm256_set1_ps(1.0);
         let all = _mm_set1_epi32(-1);
-        let xmax = _mm256_set1_ps((s.w - 1) as f32);
-        let ymax = _mm256_set1_ps((s.h - 1) as f32);
-        let yv = _mm256_set1_ps(y as f32);
         let stride_v = _mm256_set1_epi32(stride as i32);
         let mut idx = Lanes([0i32; 8]);
         let (mut w00, mut w01, mut w10, mut w11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
@@ -242,20 +265,8 @@ mod simd {
         let fl = frow.as_ptr();
         let mut x = 0usize;
         while x + 8 <= wf {
-            let f = fl.wrapping_add(2 * x);
-            let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
-            // (x0 x1 x4 x5 | x2 x3 x6 x7) -> x0..x7, the same for y.
-            let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
-            let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
-            let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
-            let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
-            let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
-            let sy = _mm256_add_ps(yv, fy);
-            let inside = _mm256_and_ps(
-                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
-                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
-            );
-            if _mm256_movemask_ps(inside) != 0xff {
+            let (sx, sy, inside) = positions(s, y, fl, x);
+            if !inside {
                 super::backward_pixels(s, 4, y, frow, row, x..x + 8, scratch);
                 x += 8;
                 continue;
@@ -305,32 +316,16 @@ mod simd {
     pub unsafe fn backward_row1(s: &Source, y: usize, frow: &[f32], row: &mut [f32], scratch: &mut [f32]) {
         let wf = frow.len() / 2;
         debug_assert!(row.len() == wf && s.c == 1);
-        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
-        let zero = _mm256_setzero_ps();
         let one = _mm256_set1_ps(1.0);
         let all = _mm256_set1_epi32(-1);
-        let xmax = _mm256_set1_ps((s.w - 1) as f32);
-        let ymax = _mm256_set1_ps((s.h - 1) as f32);
-        let yv = _mm256_set1_ps(y as f32);
         let stride_v = _mm256_set1_epi32(s.w as i32);
         let (right, down, diag) = (_mm256_set1_epi32(1), _mm256_set1_epi32(s.w as i32), _mm256_set1_epi32(s.w as i32 + 1));
         let src = s.src.as_ptr();
         let fl = frow.as_ptr();
         let mut x = 0usize;
         while x + 8 <= wf {
-            let f = fl.wrapping_add(2 * x);
-            let (a, b) = (load8!(f), load8!(f.wrapping_add(8)));
-            let fx = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
-            let fy = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
-            let fx = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fx)));
-            let fy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(fy)));
-            let sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), fx);
-            let sy = _mm256_add_ps(yv, fy);
-            let inside = _mm256_and_ps(
-                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(sx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(sy, zero)),
-                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(sx, xmax), _mm256_cmp_ps::<_CMP_LT_OQ>(sy, ymax)),
-            );
-            if _mm256_movemask_ps(inside) != 0xff {
+            let (sx, sy, inside) = positions(s, y, fl, x);
+            if !inside {
                 super::backward_pixels(s, 1, y, frow, row, x..x + 8, scratch);
                 x += 8;
                 continue;
