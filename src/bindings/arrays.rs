@@ -24,18 +24,21 @@ pub fn array<'py, T: Element, D: Dimension>(
     name: &str,
     expected: &str,
 ) -> PyResult<PyReadonlyArray<'py, T, D>> {
-    let wanted = format!(
-        "{name}: expected a {} numpy array of shape {expected}, got {}",
-        numpy::dtype::<T>(obj.py()).str().map(|s| s.to_string()).unwrap_or_default(),
-        describe(obj)
-    );
-    let untyped = obj.cast::<PyUntypedArray>().map_err(|_| PyTypeError::new_err(wanted.clone()))?;
+    // The message is built only on failure: this check runs on every binding call.
+    let wanted = || {
+        format!(
+            "{name}: expected a {} numpy array of shape {expected}, got {}",
+            numpy::dtype::<T>(obj.py()).str().map(|s| s.to_string()).unwrap_or_default(),
+            describe(obj)
+        )
+    };
+    let untyped = obj.cast::<PyUntypedArray>().map_err(|_| PyTypeError::new_err(wanted()))?;
     if let Some(ndim) = D::NDIM {
         if untyped.ndim() != ndim {
-            return Err(PyValueError::new_err(wanted));
+            return Err(PyValueError::new_err(wanted()));
         }
     }
-    let typed = obj.cast::<PyArray<T, D>>().map_err(|_| PyTypeError::new_err(wanted.clone()))?;
+    let typed = obj.cast::<PyArray<T, D>>().map_err(|_| PyTypeError::new_err(wanted()))?;
     typed.try_readonly().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
 }
 
