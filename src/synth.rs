@@ -63,8 +63,10 @@ pub struct Blend {
     /// and the teeth. `f32::INFINITY`: always bilinear.
     pub edge: f32,
     /// Where the moved visemes' displacements at a pixel span more than `occlusion` mm they
-    /// show different surfaces, and the pixel takes the most weighted viseme's values instead
-    /// of a blend (beyond the paper). `f32::INFINITY`: equation 9's blend everywhere.
+    /// show different surfaces (no correspondence, e.g. the lips in one and the mouth's
+    /// inside in the other), and the pixel takes one viseme's values instead of a blend, as
+    /// chosen by [`occluder`] (beyond the paper). `f32::INFINITY`: equation 9's blend
+    /// everywhere.
     pub occlusion: f32,
 }
 
@@ -177,6 +179,19 @@ fn sample<const C: usize>(src: &[f32], h: usize, w: usize, sx: f32, sy: f32, edg
     all
 }
 
+/// The occlusion rule's choice where the moved visemes show different surfaces: the most
+/// weighted viseme (the frame's interpolation position is nearest it, so its surface is the
+/// one that shows; a region without correspondence stays as in one viseme, as the dark
+/// region of the paper's Fig. 5 does), and among equally weighted ones the front surface,
+/// the largest displacement (it hides the other; the first of equals in viseme order), so
+/// the choice does not depend on the order of the visemes. `is_top`: the candidate has the
+/// frame's largest weight; returns whether its displacement `d` replaces the choice so far
+/// `best_d` (NaN: none yet).
+#[inline(always)]
+fn occluder(is_top: bool, d: f32, best_d: f32) -> bool {
+    is_top && (best_d.is_nan() || d > best_d)
+}
+
 /// What every pixel of one output frame reads: the library and the frame's weights.
 #[derive(Clone, Copy)]
 struct Frame<'a> {
@@ -191,15 +206,21 @@ struct Frame<'a> {
     blend: Blend,
     /// The occlusion rule applies (finite, more than one viseme).
     layered: bool,
-    /// The most weighted viseme (the first of equals), its place in `act`.
-    top: usize,
+    /// The visemes of the largest weight (bit n: `act[n]`), the candidates of [`occluder`].
+    tops: u64,
 }
 
 impl<'a> Frame<'a> {
     fn new(src: &'a [f32], fl: &'a [f32], h: usize, w: usize, act: &'a [(usize, f32)], warping: bool, blend: Blend) -> Self {
         let act = &act[..act.len().min(MAX_ACTIVE)];
-        let top = act.iter().enumerate().fold(0usize, |b, (n, &(_, wt))| if wt > act[b].1 { n } else { b });
-        Frame { src, fl, h, w, act, warping, blend, layered: blend.occlusion.is_finite() && act.len() > 1, top }
+        let most = act.iter().fold(0f32, |m, &(_, wt)| m.max(wt));
+        let tops = act.iter().enumerate().filter(|(_, &(_, wt))| wt == most).fold(0u64, |b, (n, _)| b | 1 << n);
+        Frame { src, fl, h, w, act, warping, blend, layered: blend.occlusion.is_finite() && act.len() > 1, tops }
+    }
+
+    #[inline(always)]
+    fn is_top(&self, n: usize) -> bool {
+        self.tops >> n & 1 != 0
     }
 }
 
@@ -219,7 +240,7 @@ fn pixel_kernel<const C: usize>(fr: &Frame, x: usize, y: usize, d: &mut [f32; C]
     }
     *fd = [ftx, fty];
     let mut v = [0f32; C];
-    let mut best = [0f32; C];
+    let mut best = [f32::NAN; C];
     let mut acc = [0f32; C];
     let mut wclean = 0f32;
     let mut dirty = false;
@@ -241,7 +262,7 @@ fn pixel_kernel<const C: usize>(fr: &Frame, x: usize, y: usize, d: &mut [f32; C]
         if fr.layered {
             lo = lo.min(v[0]);
             hi = hi.max(v[0]);
-            if n == fr.top {
+            if occluder(fr.is_top(n), v[0], best[0]) {
                 best = v;
             }
         }
@@ -387,7 +408,7 @@ mod simd {
             let mut acc = [zero; 8];
             let mut dirty = 0u32;
             let (mut lo, mut hi) = ([f32::INFINITY; 8], [f32::NEG_INFINITY; 8]);
-            let mut best = [zero; 8];
+            let (mut best, mut best_d) = ([zero; 8], [f32::NAN; 8]);
             for (n, &(i, wt)) in act.iter().enumerate() {
                 let f = fl.wrapping_add((i * plane + p) * 2);
                 let (dx, dy) = split(_mm256_sub_ps(load8!(f), fa), _mm256_sub_ps(load8!(f.wrapping_add(8)), fb));
@@ -489,8 +510,9 @@ mod simd {
                         let v0 = _mm256_cvtss_f32(v);
                         lo[q] = lo[q].min(v0);
                         hi[q] = hi[q].max(v0);
-                        if n == fr.top {
+                        if super::occluder(fr.is_top(n), v0, best_d[q]) {
                             best[q] = v;
+                            best_d[q] = v0;
                         }
                     }
                 }
@@ -561,7 +583,7 @@ pub fn synthesize_into(
     let frames: Vec<Vec<(usize, f32)>> = weights.outer_iter().map(active).collect();
 
     if let Warp::Forward { max_gap } = warp_mode {
-        return forward_frames(&maps.view(), &flows.view(), &frames, max_gap, out, out_flow);
+        return forward_frames(&maps.view(), &flows.view(), &frames, max_gap, blend, out, out_flow);
     }
 
     let dst = out.as_slice_mut().ok_or_else(|| Error::invalid("out", "must be C-contiguous"))?;
@@ -595,12 +617,15 @@ pub fn synthesize_into(
 /// Rows per parallel task of a frame (fixed; every value depends only on its inputs).
 const SYNTH_ROWS: usize = 8;
 
-/// The paper's forward warp: each viseme is splatted by F_i - F^t (at its own pixels).
+/// The paper's forward warp: each viseme is splatted by F_i - F^t (at its own pixels). The
+/// occlusion rule of `blend` applies as in the backward warp (the edge rule does not: the
+/// splat has no bilinear taps).
 fn forward_frames(
     maps: &ArrayView4<f32>,
     flows: &ArrayView4<f32>,
     frames: &[Vec<(usize, f32)>],
     max_gap: usize,
+    blend: Blend,
     mut out: ArrayViewMut4<f32>,
     mut out_flow: ArrayViewMut4<f32>,
 ) -> Result<()> {
@@ -614,6 +639,7 @@ fn forward_frames(
             }
             let mut acc = Array3::<f32>::zeros((h, w, c));
             let mut wsum = Array3::<f32>::zeros((h, w, c));
+            let mut all_moved = Vec::with_capacity(act.len());
             for &(i, wt) in act {
                 let shift = &flows.index_axis(Axis(0), i) - &ft;
                 let moved = if shift.iter().all(|&v| v == 0.0) {
@@ -627,9 +653,31 @@ fn forward_frames(
                         *s += wt;
                     }
                 });
+                all_moved.push(moved);
             }
-            ndarray::Zip::from(&mut acc).and(&wsum).for_each(|a, &s| {
-                *a = if s >= 1.0 - 1e-6 {
+            let fr = Frame::new(&[], &[], h, w, act, true, blend);
+            let mut chosen = vec![None; h * w];
+            if fr.layered {
+                for (p, choice) in chosen.iter_mut().enumerate() {
+                    let (y, x) = (p / w, p % w);
+                    let (mut lo, mut hi, mut best, mut best_d) = (f32::INFINITY, f32::NEG_INFINITY, 0usize, f32::NAN);
+                    for (n, m) in all_moved.iter().enumerate() {
+                        let d = m[[y, x, 0]];
+                        lo = lo.min(d);
+                        hi = hi.max(d);
+                        if occluder(fr.is_top(n), d, best_d) {
+                            (best, best_d) = (n, d);
+                        }
+                    }
+                    if hi - lo > blend.occlusion && !best_d.is_nan() {
+                        *choice = Some(best);
+                    }
+                }
+            }
+            ndarray::Zip::indexed(&mut acc).and(&wsum).for_each(|(y, x, k), a, &s| {
+                *a = if let Some(n) = chosen[y * w + x] {
+                    all_moved[n][[y, x, k]]
+                } else if s >= 1.0 - 1e-6 {
                     *a
                 } else if s > 0.0 {
                     *a / s
@@ -792,14 +840,38 @@ mod tests {
         assert_eq!(out[[0, 1, 1, 1]], 0.8);
         // Elsewhere the surfaces agree: equation 9's blend.
         assert!((out[[0, 0, 0, 1]] - (0.4 * 0.2 + 0.6 * 0.8)).abs() < 1e-6);
+        let fwd = synthesize(maps.view(), flows.view(), wts.view(), Warp::Forward { max_gap: 2 }, blend).unwrap().0;
+        assert_eq!(fwd, out);
         let bad = Blend { edge: 0.0, ..Blend::default() };
         assert!(synthesize(maps.view(), flows.view(), wts.view(), Warp::None, bad).is_err());
     }
 
     #[test]
+    fn occlusion_rule_at_equal_weights_takes_the_front_surface_whatever_the_order() {
+        // Lips (100 mm) in one viseme, the mouth's inside (70 mm) in the other, at one pixel;
+        // weighed alike, the front surface shows, whichever viseme comes first.
+        let (h, w) = (4, 4);
+        let blend = Blend { occlusion: 10.0, ..Blend::default() };
+        let wts = Array2::from_shape_vec((1, 2), vec![0.5, 0.5]).unwrap();
+        let flows = Array4::<f32>::zeros((2, h, w, 2));
+        for (inside, lips) in [(0usize, 1usize), (1, 0)] {
+            let mut maps = Array4::<f32>::zeros((2, h, w, 2));
+            maps.slice_mut(s![.., .., .., 0]).fill(100.0);
+            maps[[inside, 2, 1, 0]] = 70.0;
+            maps.slice_mut(s![inside, .., .., 1]).fill(0.1);
+            maps.slice_mut(s![lips, .., .., 1]).fill(0.9);
+            for mode in [Warp::None, Warp::Backward, Warp::Forward { max_gap: 2 }] {
+                let out = synthesize(maps.view(), flows.view(), wts.view(), mode, blend).unwrap().0;
+                assert_eq!((out[[0, 2, 1, 0]], out[[0, 2, 1, 1]]), (100.0, 0.9), "{mode:?} inside {inside}");
+                assert!((out[[0, 0, 0, 1]] - 0.5).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
     fn simd_rows_are_bitwise_the_reference_path() {
         // Fields that vary per pixel, a hole of no data, NaN fields, depth steps for the edge
-        // rule, frames of one, two and four visemes, for 1 to 8 channels.
+        // rule, frames of one, two and four visemes (some weighed alike), for 1 to 8 channels.
         let (h, w) = (13, 37);
         for c in 1..=MAX_CHANNELS {
             let n = 5;
@@ -814,8 +886,11 @@ mod tests {
             });
             flows[[3, 5, 9, 0]] = f32::NAN;
             let wts = Array2::from_shape_vec(
-                (4, n),
-                vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 0.7, 0.0, 0.0, 0.1, 0.2, 0.3, 0.25, 0.15, 0.0, 0.0, 0.0, 0.6, 0.4],
+                (6, n),
+                vec![
+                    0.0, 1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 0.7, 0.0, 0.0, 0.1, 0.2, 0.3, 0.25, 0.15, 0.0, 0.0, 0.0, 0.6, 0.4,
+                    0.0, 0.5, 0.0, 0.0, 0.5, 0.25, 0.25, 0.0, 0.25, 0.25, // equal weights: the occlusion rule's ties
+                ],
             )
             .unwrap();
             for mode in [Warp::Backward, Warp::None] {

@@ -28,6 +28,6 @@ def test_pipeline_demo_on_the_rig(tmp_path):
     assert r.rotation_error_deg < 0.5 and r.translation_error_mm < 0.5
     assert r.boundaries_within_40ms >= 0.5
     scores = r.heldout
-    assert set(scores) == {"paper", "paper, occlusion 5 mm", "crossfade", "nearest"}
+    assert set(scores) == {"paper", "paper, literal eqs. 6-9", "crossfade", "nearest"}
     assert all(np.isfinite(s["lve"]) and 0 < s["lve"] < 40 for s in scores.values())
     assert "| paper |" in r.heldout_table

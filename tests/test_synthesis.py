@@ -336,16 +336,33 @@ def test_edge_rule_makes_no_surface_between_lips_and_inside():
     lib = _step_library()
     w = np.zeros((1, 17), np.float32)
     w[0, 0], w[0, 1] = 0.5, 0.5
-    plain = synthesize_maps(lib, w, edge=None)["D"][0]
-    edged = synthesize_maps(lib, w)["D"][0]  # edge 5 mm by default
+    plain = synthesize_maps(lib, w, edge=None, occlusion=None)["D"][0]
+    edged = synthesize_maps(lib, w, occlusion=None)["D"][0]  # edge 5 mm by default
     between = lambda d: (d > 71) & (d < 99)  # noqa: E731
     assert between(plain).any()  # bilinear across the step: a surface that is not there
     # With the edge rule each moved viseme is 100 or 70 mm; only their blend (85) remains.
     assert np.all(np.isclose(edged, 100) | np.isclose(edged, 70) | np.isclose(edged, 85))
-    occl = synthesize_maps(lib, w, occlusion=5.0)["D"][0]
+    occl = synthesize_maps(lib, w)["D"][0]  # occlusion 5 mm by default
     assert np.all(np.isclose(occl, 100) | np.isclose(occl, 70))
+    # Unmoved, the visemes disagree at the step; weighed alike, the front surface (the lips)
+    # shows there, not their blend.
+    fade = synthesize_maps(lib, w, warp="none", occlusion=None)["D"][0]
+    layered = synthesize_maps(lib, w, warp="none")["D"][0]
+    assert np.isclose(fade, 85).any() and np.all(layered[np.isclose(fade, 85)] == 100)
     # Away from the step all three agree with equation 9's plain blend.
     assert np.allclose(plain[:, :15], edged[:, :15]) and np.allclose(plain[:, 25:], occl[:, 25:])
+
+
+def test_crossfade_baseline_blends_everywhere(tmp_path):
+    """The cross-dissolve baseline is the plain blend without flow (no occlusion rule)."""
+    lib = _step_library()
+    seg = [{"viseme": 0, "start": 0.0, "end": 0.2}, {"viseme": 1, "start": 0.2, "end": 0.4}]
+    v = synthesize(lib, np.zeros(6400, np.float32), rate=16000, segments=seg, method="crossfade", out=tmp_path / "x",
+                   half=False)  # fmt: skip
+    expect = synthesize_maps(lib, frame_weights(viseme_timeline(seg), "crossfade"), warp="none", occlusion=None)
+    for f in range(len(v)):
+        assert np.array_equal(v.displacement(f), expect["D"][f], equal_nan=True)
+    assert np.isclose(expect["D"], 85).any()
 
 
 def test_buffers_give_the_same_frames(lib):

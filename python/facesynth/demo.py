@@ -394,7 +394,7 @@ def run_pipeline_demo(
     meshes = timed("meshes", lambda: export_meshes(synthesised["sentence"], root / "meshes"))
     report = timed("evaluate", lambda: evaluate_heldout(
         library, heldout, to_reference=capture,
-        methods={"paper": {"method": "paper"}, "paper, occlusion 5 mm": {"method": "paper", "occlusion": 5.0},
+        methods={"paper": {"method": "paper"}, "paper, literal eqs. 6-9": {"method": "paper", "occlusion": None},
                  "crossfade": {"method": "crossfade"}, "nearest": {"method": "nearest"}}))  # fmt: skip
 
     # Registration against the true poses: relative motion from frame 0, both ways expressed.

@@ -14,8 +14,11 @@ in the person's reference frame, on the truth ellipsoid's grid):
   the mouth is open it sees the teeth and the cavity, and the synthesised-to-true half counts
   any surface made up between the lips, which a vertex error over true lip vertices would
   not see. On the rig's held-out sentence (library from the truth, 128 x 128) that half sets
-  the largest error of the blends in 55 of 71 frames; the true-to-synthesised half alone
-  gives 6.1 mm (paper), 6.0 mm (cross-dissolve) and 3.8 mm (nearest viseme).
+  the largest error of the blends (the literal equations 6-9 and the cross-dissolve) in 55 of
+  71 frames; the true-to-synthesised half alone gives 6.1 mm (literal), 6.0 mm
+  (cross-dissolve) and 3.8 mm (nearest viseme). The default synthesis does not blend
+  surfaces that do not correspond (see :mod:`facesynth.synthesis`), so it makes up no such
+  surface.
 - ``lve_squared`` (CodeTalker, FaceDiffuser): the same with squared distances, mm².
 - ``lve_centred``: each frame's synthesised surface is first translated by the mean offset
   of its lip points to the true surface (a translation-only ICP of the lips), so an offset
@@ -601,8 +604,10 @@ def evaluate_heldout(
         The held-out capture (its ``audio.wav``, ``transcript.txt`` and ``truth/``).
     methods : sequence of str, or mapping name -> options
         Methods of :func:`facesynth.synthesize` to compare (same timeline, same frames), or
-        named variants: ``{"paper, occlusion 5": {"method": "paper", "occlusion": 5.0}}``
-        (options ``method``, ``edge``, ``occlusion`` of :func:`facesynth.synthesis.synthesize_maps`).
+        named variants: ``{"paper, literal": {"method": "paper", "occlusion": None}}``
+        (options ``method``, ``edge``, ``occlusion`` of :func:`facesynth.synthesis.synthesize_maps`;
+        unset options take the defaults of :func:`facesynth.synthesize`, so "crossfade" is the
+        plain cross-dissolve unless given an ``occlusion``).
     segments : "align", "truth" or Segments
         The new sentence's viseme timing: aligned from its audio and transcript (what a user
         gets), the rig's true phone timeline, or given.
@@ -669,6 +674,8 @@ def evaluate_heldout(
             raise ValueError(f"methods[{name!r}]: unknown options {sorted(unknown)}")
         w = frame_weights(timeline, m)
         mode = "none" if m in ("nearest", "crossfade") else warp
+        if mode == "none":
+            opts.setdefault("occlusion", None)
         maps = synthesize_maps(library, w, warp=mode, **opts)
         scores[name] = score_frames(maps["D"], maps["T"], timeline.times, ellipsoid=library.ellipsoid, truth=truth,
                                     to_reference=None if to_reference is None else np.asarray(to_reference),

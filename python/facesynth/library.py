@@ -18,9 +18,9 @@ segmented 3D video:
   by ``flow_options``. On the rig's held-out sentence (:mod:`facesynth.evaluate`, library
   from the truth at 128 x 128) the rig's true flow instead of this one lowers the synthesis's
   mean lip error (1.32 against 1.45 mm) and sharpens the lips' features (``sharpness_log``
-  0.87 against 0.80), but not its largest lip error (11.5 mm either way): that comes from
-  equation 9 averaging the lips with the mouth's inside and from the timing of equation 6
-  (see :mod:`facesynth.synthesis`). The refined flow (``refine=True, fraction=0.5``) gives a
+  0.87 against 0.80), but not the literal equations' largest lip error (11.5 mm either way):
+  that comes from equation 9 averaging the lips with the mouth's inside (which the default
+  synthesis does not do) and from the timing of equation 6 (see :mod:`facesynth.synthesis`). The refined flow (``refine=True, fraction=0.5``) gives a
   blurrier mouth. ``choice="strongest"`` scores worse than the middle frame there (largest
   lip error 11.7 against 11.5 mm, mean 1.79 against 1.45 mm).
 

@@ -18,17 +18,45 @@ the field at the output pixel by default (``warp="backward"``; the paper's forwa
 is ``warp="forward"``, much slower); see :mod:`facesynth._core` ``synthesize_frames``.
 
 **Depth discontinuities.** At the lips' edges the displacement jumps from the lips to the
-mouth's inside (teeth, tongue, cavity, 20-50 mm deeper). A bilinear sample across such a jump
+mouth's inside (teeth, tongue, cavity, 8-50 mm deeper). A bilinear sample across such a jump
 makes up a surface that is not there, so by default a sample whose taps span more than
-``edge = 5`` mm takes the nearest tap (all channels alike). Beyond the paper, ``occlusion=``
-(mm) also stops equation 9 from averaging two visemes that show different surfaces at a pixel
-(one the lip, the other the inside): the most weighted one is taken there.
+``edge = 5`` mm takes the nearest tap (all channels alike).
 
-**How it compares** (:mod:`facesynth.evaluate`; the rig's person, a library from the true maps
-of the paper's sentence at 128 x 128, the held-out "The birch canoe slid on the smooth
-planks."). The paper's method does *not* beat the cross-dissolve in the largest lip error
-(11.5 mm both) and only ties it in sharpness; the nearest viseme (6.2 mm) and ``occlusion=5``
-(6.5 mm) do better. Measured causes:
+**Regions without correspondence** (default ``occlusion = 5`` mm, :data:`OCCLUSION_MM`).
+Where one viseme shows the lips and the other the inside of the mouth, no flow can align
+them: the paper's Fig. 5 shows such a region (the dark centre of the mouth, "where there is
+no correspondence") staying as it is in one viseme. Equation 9 would average the two
+surfaces there into one 4-20 mm from anything real. So where the two moved visemes'
+displacements differ by more than ``occlusion`` mm at a pixel, the frame takes one of them
+whole (all channels) instead of the blend: the most weighted one, i.e. the viseme whose
+surface the interpolation position (alpha below or above 1/2) says is visible; at equal
+weights (alpha = 1/2 exactly) the front surface (the larger displacement, which hides the
+other), so the rule does not depend on which viseme is j and which k. Elsewhere the frame is
+equation 9's blend. 5 mm is about half the depth from the lips' front to the upper incisors
+(8.5 mm on the rig; the nearest inner surface) and above the residual of surfaces that do
+correspond after the warps; on the rig's held-out sentences every threshold from 2.5 to 20 mm
+scores within 0.2 mm of the 5 mm one in the largest lip error. ``occlusion=None`` is the
+literal equations 6-9 (the blend everywhere).
+
+**How it compares** (:mod:`facesynth.evaluate`, ``tests/test_heldout.py``: a person of the
+rig, a library from the true maps of the paper's sentence at 96 x 96 with the hybrid flow,
+the held-out sentence aligned from its audio). The default (equations 6-9 with the rule
+above) beats the cross-dissolve in the largest lip error and in both sharpness ratios on
+both held-out pairs tested; the literal equations 6-9 tie it:
+
+==================================  ======================  =======================
+LVE mm / sharpness / sharpness LoG  seed 3, "The birch..."  seed 11, "Glue the..."
+==================================  ======================  =======================
+default (occlusion 5 mm)            7.12 / 1.143 / 1.091    7.68 / 0.819 / 0.867
+literal eqs. 6-9 (occlusion=None)   11.50 / 0.915 / 0.883   12.25 / 0.637 / 0.687
+cross-dissolve                      11.38 / 0.901 / 0.861   11.85 / 0.620 / 0.630
+nearest viseme                      6.85 / 1.084 / 1.042    7.54 / 0.661 / 0.644
+==================================  ======================  =======================
+
+The default's largest lip error is still that of the nearest viseme (within 0.3 mm): the
+rig holds each mouth shape and moves fast between them, so a frame's largest error is set by
+whether it shows the right layer (the lips or the inside), not by the blend. Why the literal
+equations tie the cross-dissolve (measured at 128 x 128 on the first pair):
 
 - *Eq. 9 averages surfaces that do not correspond.* Where one viseme shows the lips and the
   other the inside of the mouth (the teeth are hidden behind closed lips: no flow can align
@@ -57,7 +85,8 @@ so the face starts from and returns to V_0 by equation 6.
 
 Methods (``method=``):
 
-- ``"paper"``: equations 6-9.
+- ``"paper"``: equations 6-9 (with the rule for regions without correspondence unless
+  ``occlusion=None``).
 - ``"dominance"`` (beyond the paper): coarticulation over more than two visemes with
   Cohen-Massaro dominance functions ``exp(-theta_i |t - t_i|)``, ``theta_i = ln 2 /
   (d_i / 2 + 0.04 s)`` (the dominance halves 40 ms beyond the segment's edge), normalised;
@@ -91,6 +120,9 @@ __all__ = ["Timeline", "blend_weight", "frame_weights", "synthesize", "synthesiz
 METHODS = ("paper", "dominance", "nearest", "crossfade")
 #: Default ``edge`` (mm): bilinear taps spanning more take the nearest tap.
 EDGE_MM = 5.0
+#: Default ``occlusion`` (mm): moved visemes whose displacements differ by more show
+#: different surfaces (no correspondence) and are not blended (see the module notes).
+OCCLUSION_MM = 5.0
 #: Largest number of visemes blended in a frame by the dominance model.
 DOMINANCE_KEEP = 4
 
@@ -287,7 +319,7 @@ def synthesize_maps(
     warp: str = "backward",
     max_gap: int = 2,
     edge: float | None = EDGE_MM,
-    occlusion: float | None = None,
+    occlusion: float | None = OCCLUSION_MM,
     buffers: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None,
 ) -> dict[str, NDArray[np.float32]]:
     """Frames from per-frame viseme weights (equations 7-9), in memory.
@@ -304,8 +336,11 @@ def synthesize_maps(
     edge : float or None, optional
         Bilinear taps spanning more than this (mm) take the nearest tap (see the module notes).
     occlusion : float or None, optional
-        Visemes whose moved displacements differ by more than this (mm) are not blended: the
-        most weighted one is taken (beyond the paper; None: equation 9 everywhere).
+        Visemes whose moved displacements differ by more than this (mm) show surfaces that do
+        not correspond and are not blended: the most weighted one is taken, at equal weights
+        the front surface (see the module notes; None: the literal equation 9 everywhere).
+        It applies with any ``warp``: the plain cross-dissolve baseline is ``warp="none",
+        occlusion=None``.
     buffers : tuple of 2 ndarray, optional
         C-contiguous float32 (T', H, W, 5) and (T', H, W, 2) arrays with T' >= T to make the
         frames in (reused across calls; the returned arrays are views of them).
@@ -365,7 +400,7 @@ def synthesize(
     lead: str = "hold",
     lead_time: float = 0.1,
     edge: float | None = EDGE_MM,
-    occlusion: float | None = None,
+    occlusion: float | None = OCCLUSION_MM,
     out: str | os.PathLike[str] | None = None,
     overwrite: bool = False,
     chunk: int = 8,
@@ -398,7 +433,9 @@ def synthesize(
     lead, lead_time : optional
         Before the first and after the last viseme centre (see :func:`viseme_timeline`).
     edge, occlusion : float or None, optional
-        Depth-discontinuity rules in mm (see the module notes and :func:`synthesize_maps`).
+        Depth-discontinuity rules in mm (see the module notes and :func:`synthesize_maps`);
+        ``occlusion=None`` gives the literal equations 6-9. The baselines "nearest" and
+        "crossfade" never use ``occlusion`` (the cross-dissolve blends everywhere).
     out : str or os.PathLike, optional
         The new 3D video folder; default a new temporary folder.
     overwrite : bool, optional
@@ -445,7 +482,10 @@ def synthesize(
         raise ValueError(f'warp: expected "backward" or "forward", got {warp!r}')
     if not (isinstance(chunk, int) and chunk > 0):
         raise ValueError(f"chunk: expected a positive int, got {chunk!r}")
-    mode = "none" if method in ("nearest", "crossfade") else warp
+    baseline = method in ("nearest", "crossfade")
+    mode = "none" if baseline else warp
+    if baseline:
+        occlusion = None
     clock = {"align": 0.0, "synthesis": 0.0, "write": 0.0}
     started = time.perf_counter()
     samples, sr = _audio(audio, rate)

@@ -41,9 +41,11 @@ fn warp_mode(warp: &str, max_gap: usize) -> PyResult<Warp> {
 ///     the nearest tap (no surface made up between the lips and the mouth's inside); None:
 ///     always bilinear. Backward warp only.
 /// occlusion : float or None
-///     Where the moved visemes' displacements differ by more than ``occlusion`` mm, the
-///     pixel takes the most weighted viseme's values instead of the blend (beyond the
-///     paper); None: equation 9's blend everywhere. Backward warp and none.
+///     Where the moved visemes' displacements differ by more than ``occlusion`` mm (surfaces
+///     that do not correspond), the pixel takes the most weighted viseme's values instead of
+///     the blend, at equal weights the one with the largest displacement (the front
+///     surface), whatever the visemes' order (beyond the paper); None: equation 9's blend
+///     everywhere. Any warp.
 /// out, out_flow : ndarray, float32, shapes (T, H, W, C) and (T, H, W, 2), optional
 ///     C-contiguous buffers to write into (both or neither).
 ///

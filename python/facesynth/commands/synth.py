@@ -15,8 +15,8 @@ def add_parser(subparsers: Any) -> None:
         description=(
             "Aligns AUDIO (with --text: forced alignment; otherwise phone recognition), maps it "
             "to visemes, samples the timeline at --fps and makes every frame by equations 6-9: "
-            "W(t), the aligning fields, warps of the two visemes and their blend. Writes a 3D "
-            "video with the audio."
+            "W(t), the aligning fields, warps of the two visemes and their blend, except where the "
+            "two show surfaces that do not correspond (--occlusion). Writes a 3D video with the audio."
         ),
     )
     p.add_argument("library", type=Path, help="library folder (or a 3D video folder with library/)")
@@ -29,8 +29,12 @@ def add_parser(subparsers: Any) -> None:
                    help="backward warping at the output pixel (fast) or the paper's forward splat")  # fmt: skip
     p.add_argument("--lead", choices=("hold", "neutral"), default="hold",
                    help="before/after the first/last viseme: hold it, or blend from/to neutral")  # fmt: skip
-    p.add_argument("--occlusion", type=float, metavar="MM",
-                   help="do not blend visemes whose displacements differ by more than MM (beyond the paper; e.g. 5)")  # fmt: skip
+    occl = p.add_mutually_exclusive_group()
+    occl.add_argument("--occlusion", type=float, metavar="MM", default=5.0,
+                      help="where the moved visemes' displacements differ by more than MM they show surfaces that do "
+                           "not correspond (lips against the mouth's inside): take one, not their blend (default 5)")  # fmt: skip
+    occl.add_argument("--literal", dest="occlusion", action="store_const", const=None,
+                      help="the literal equations 6-9: blend everywhere (no --occlusion rule)")  # fmt: skip
     p.add_argument("--float32", action="store_true",
                    help="store the confidence and texture as float32 (default float16, D is always float32)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="replace an existing 3D video at OUT")
