@@ -314,6 +314,9 @@ def test_cli_synth_with_rig_speech(tmp_path, capsys):
     assert main(["synth", str(folder), str(wav), str(tmp_path / "f32"), "--text", "hello mama", "--no-progress", "--float32"]) == 0
     v32 = facesynth.Video3D.load(tmp_path / "f32")
     assert np.array_equal(v32.texture(5), expect["T"][5], equal_nan=True)
+    assert v32.provenance[-1]["settings"]["occlusion_mm"] == 5.0  # the default rule
+    assert main(["synth", str(folder), str(wav), str(tmp_path / "lit"), "--text", "hello mama", "--no-progress", "--literal"]) == 0
+    assert facesynth.Video3D.load(tmp_path / "lit").provenance[-1]["settings"]["occlusion_mm"] is None
     assert main(["synth", str(folder), str(tmp_path / "none.wav"), str(tmp_path / "o2")]) == 2
 
 

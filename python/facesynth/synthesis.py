@@ -537,7 +537,9 @@ def synthesize(
             {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
              "edge_mm": edge, "occlusion_mm": occlusion, "half": half, "compression": compression,
              "convention": "alpha = W(t) (eq. 6) weighs V_k; D^t = (1-alpha) D~_j + alpha D~_k; "
-                           "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j)"},
+                           "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j); where the moved "
+                           "displacements differ by more than occlusion_mm, the most weighted viseme (equal "
+                           "weights: the front surface) instead of the blend"},
             inputs={"library": library.provenance[0].get("inputs") if library.provenance else None,
                     "audio": str(audio) if isinstance(audio, (str, os.PathLike)) else "array"},
             frames=len(weights), visemes=len(timeline.visemes),
