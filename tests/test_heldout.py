@@ -246,3 +246,25 @@ def test_pixel_sharpness_charges_resampling_and_the_log_sharpness_ghosts(rig):
           f"ghost 3 px: {g.sharpness:.3f}, LoG {g.sharpness_log:.3f}")
     assert s.sharpness < 0.4 and s.sharpness_log > 0.7
     assert g.sharpness > s.sharpness and g.sharpness_log < 0.5 * s.sharpness_log
+
+
+def test_the_default_is_the_same_for_any_thread_count(rig):
+    """On the rig's library, where the occlusion rule does act (lips against the inside)."""
+    from facesynth.synthesis import synthesize_maps
+
+    lib = rig[2]
+    w = np.zeros((12, 17), np.float32)
+    for n, ((j, k), a) in enumerate([(p, a) for p in ((1, 10), (10, 0), (16, 8), (12, 1)) for a in (0.25, 0.5, 0.75)]):
+        w[n, j], w[n, k] = 1 - a, a
+    out = {}
+    try:
+        for threads in (1, 2):
+            facesynth.set_num_threads(threads)
+            out[threads] = {warp: synthesize_maps(lib, w, warp=warp) for warp in ("backward", "forward", "none")}
+    finally:
+        facesynth.set_num_threads(0)
+    for warp in out[1]:
+        for key in out[1][warp]:
+            assert np.array_equal(out[1][warp][key], out[2][warp][key], equal_nan=True), (warp, key)
+    literal = synthesize_maps(lib, w, occlusion=None)["D"]
+    assert not np.array_equal(out[1]["backward"]["D"], literal, equal_nan=True)  # the rule acted
