@@ -660,6 +660,22 @@ def _packed(cam: Camera) -> F64:
     return _cached("packed", cam, make)  # type: ignore[no-any-return]
 
 
+def warm_caches(rig: Rig) -> None:
+    """Makes every per-camera table the units' kernels use (the renderer's inverted lens
+    model, the viewing rays, the colour response) for all of ``rig``'s cameras, so that
+    processes forked afterwards inherit them instead of each making its own."""
+    # one triangle in front of the camera is enough for the renderer to make its table
+    tri_cam = np.array([[0.0, 0.0, 600.0], [1.0, 0.0, 600.0], [0.0, 1.0, 600.0]])
+    faces = np.array([[0, 1, 2]], dtype=np.int32)
+    for unit in rig.units:
+        for cam in (*unit.ir, unit.projector, unit.colour):
+            _packed(cam)
+            cam.render((tri_cam - cam.t) @ cam.R, faces, barycentric=False)
+        _ray3(unit.ir[0])
+        _unit_rays_rig(unit.colour)
+        _response(unit.colour, unit.colour_faults)
+
+
 def _visible_from(cam: Camera, depth_image: F32, points_rig: F64, tolerance: float) -> NDArray[np.bool_]:
     """Whether rig points are the nearest surface seen by ``cam`` (to ``tolerance`` mm): the
     surface seen at the nearest pixel, one pixel being what block matching resolves."""

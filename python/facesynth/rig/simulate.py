@@ -19,9 +19,9 @@
         rig_faults.json          the hidden camera responses and stereo faults
 
 The whole folder is built beside ``OUT`` and renamed into place at the end, so an
-interrupted run leaves nothing half-written. Frames are rendered in parallel threads (the
-Rust kernels release the GIL); everything is seeded, so the same arguments give the same
-files.
+interrupted run leaves nothing half-written. The frames' scans and images are made in
+forked worker processes while the main process makes the truth; everything is seeded by
+(seed, frame, unit), so the same arguments give the same files for any number of workers.
 """
 
 from __future__ import annotations
@@ -30,11 +30,11 @@ import contextlib
 import json
 import math
 import os
-import time
 import shutil
 import tempfile
+import time
+import warnings
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _atomic
-from .capture import PAL_SIZE, Rig, SceneMesh, affine, colour_image, measure_unit, write_json_atomic
+from .capture import PAL_SIZE, Rig, SceneMesh, affine, colour_image, measure_unit, warm_caches, write_json_atomic
 from .ply import write_ply
 
 F64 = NDArray[np.float64]
@@ -168,7 +168,8 @@ def simulate(
     mesh_resolution : float
         Scale of the person's mesh density (1.0: about 100k triangles).
     workers : int, optional
-        Frames rendered at once (default: the number of CPUs).
+        Worker processes capturing frames while this one makes the truth (default: the
+        number of CPUs, at most 4); the files are the same for any number.
     progress : bool
         Show a tqdm progress bar.
     overwrite : bool
@@ -220,13 +221,18 @@ def simulate(
 
     person = cached_person(seed)
     voice = voice or default_voice(seed, person.sex)
-    utterance = speak(text, voice=voice)
+    count = workers or min(os.cpu_count() or 1, 4)
+    rig = Rig.random(seed, fps=float(fps), size=size)
+    # The speech, the skin texture and the cameras' tables do not depend on each other:
+    # with workers to spare they are made at once, and before the capture workers fork.
+    with _Beside(count > 1, speak, text, voice=voice) as speech:
+        with _Beside(count > 1, warm_caches, rig, thread=True):
+            person.texture
+        utterance = speech.result()
     perf = performance(utterance.phones, utterance.duration, fps=float(fps), seed=seed)
     n = len(perf) if frames is None else min(int(frames), len(perf))
-    rig = Rig.random(seed, fps=float(fps), size=size)
     placement = _placement(seed)
     ellipsoid = reference_ellipsoid(person)
-    person.texture  # made once, before the threads share it
 
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
     try:
@@ -269,17 +275,9 @@ def simulate(
             seed=seed,
             frames_dir=staging / "frames",
         )
-        count = workers or min(os.cpu_count() or 1, 4)
-        with video.batch(), ThreadPoolExecutor(max_workers=count) as pool:
-            for i, truth in enumerate(_progress(pool.map(job, range(n)), n, progress, out.name)):
-                video.write_frame(
-                    i,
-                    truth.displacement,
-                    truth.confidence,
-                    truth.texture,
-                    time=float(perf.times[i]),
-                    pose=rig_to_reference[i],
-                )
+        with video.frame_writer(workers=1) as writer:
+            _run_frames(job, n, count, progress, out.name, lambda i, truth: writer.write(
+                i, truth.displacement, truth.confidence, truth.texture, time=float(perf.times[i]), pose=rig_to_reference[i]))
         _atomic.replace_folder(staging, out, replace=out.exists())
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -292,6 +290,49 @@ def simulate(
         voice=voice,
         seconds=time.perf_counter() - started,
     )
+
+
+class _Beside:
+    """``with _Beside(on, f, *args) as job:`` runs ``f(*args)`` in a forked process (or a
+    thread if ``thread``) while the block runs; ``job.result()`` is its value. Off (or no
+    ``fork``), ``f`` runs at once, here. A thread is joined when the block ends."""
+
+    def __init__(self, on: bool, f: Any, *args: Any, thread: bool = False, **kwargs: Any) -> None:
+        import multiprocessing
+
+        self.call = (f, args, kwargs)
+        self.thread = thread
+        self.on = on and (thread or "fork" in multiprocessing.get_all_start_methods())
+        self.future: Any = None
+        self.pool: Any = None
+
+    def __enter__(self) -> _Beside:
+        f, args, kwargs = self.call
+        if not self.on:
+            self.value = f(*args, **kwargs)
+            return self
+        if self.thread:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(max_workers=1)
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r".*use of fork\(\) may lead to deadlocks", category=DeprecationWarning)
+            self.future = self.pool.submit(f, *args, **kwargs)
+        return self
+
+    def result(self) -> Any:
+        return self.value if self.future is None else self.future.result()
+
+    def __exit__(self, kind: Any, *_: Any) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=kind is not None)
+            if kind is None:
+                self.future.result()  # a thread's error
 
 
 #: Scale of the coarse mesh the occlusion passes (right IR camera, projector) render.
@@ -315,7 +356,13 @@ class FrameJob:
     frames_dir: Path
 
     def __call__(self, i: int, times: dict[str, list[float]] | None = None) -> Any:
-        """Frame ``i``; ``times`` (stage -> [cpu s, wall s]) accumulates the stages' cost."""
+        """Frame ``i``: :meth:`capture` then :meth:`truth` (returned); ``times`` (stage ->
+        [cpu s, wall s]) accumulates the stages' cost."""
+        self.capture(i, times)
+        return self.truth(i, times)
+
+    def capture(self, i: int, times: dict[str, list[float]] | None = None) -> None:
+        """Writes frame ``i``'s scans and images (frames/NNNNNN/unitK.{ply,png})."""
         clock = _Clock(times)
         state = self.perf.state(i)
         m = self.head_to_rig[i]
@@ -343,8 +390,112 @@ class FrameJob:
                 image = colour_image(unit, scene, noise)
             with clock("png"):
                 _write_png(folder / f"unit{k}.png", image)
-        with clock("truth"):
-            return self.person.truth(state, self.ellipsoid, self.map_shape)
+
+    def truth(self, i: int, times: dict[str, list[float]] | None = None) -> Any:
+        """Frame ``i``'s true maps (a :class:`facesynth.rig.TruthMaps`)."""
+        with _Clock(times)("truth"):
+            return self.person.truth(self.perf.state(i), self.ellipsoid, self.map_shape)
+
+
+def _run_frames(job: FrameJob, n: int, workers: int, progress: bool, name: str, emit: Any) -> None:
+    """Makes frames 0..n-1 of ``job``: the captures in ``workers`` forked processes (each
+    frame's files depend on (seed, frame, unit) only, so any split gives the same bytes)
+    while this process makes the truth and hands frame i's to ``emit(i, truth)`` in order.
+
+    Processes rather than threads: the frame job runs a good deal of numpy and Python
+    between its kernels, and threads sharing the GIL used about a fifth more CPU per frame.
+    The truth stays here because its per-person tables (the neutral hits, a few seconds to
+    make) are then made once, while the workers already capture. One worker, one frame, or
+    no ``fork`` (the person would have to be pickled): everything on this thread.
+    """
+    import multiprocessing
+
+    if workers <= 1 or n <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        bar = _Bar(n, progress, name)
+        try:
+            for i in range(n):
+                job.capture(i)
+                emit(i, job.truth(i))
+                bar.update(i + 1)
+        finally:
+            bar.close()
+        return
+
+    from concurrent.futures import ProcessPoolExecutor, wait
+
+    global _WORKER_JOB
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    bar = _Bar(0, False, name)
+    _WORKER_JOB = job
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("fork"),
+        initializer=_worker_init,
+        initargs=(threads,),
+    )
+    try:
+        with warnings.catch_warnings():
+            # Python >= 3.12 warns about forking a process with threads (tqdm's monitor,
+            # a finished executor's); the children only run the frame job.
+            warnings.filterwarnings("ignore", message=r".*use of fork\(\) may lead to deadlocks", category=DeprecationWarning)
+            captures = [pool.submit(_capture_in_worker, i) for i in range(n)]
+        _WORKER_JOB = None
+        bar = _Bar(n, progress, name)  # after the fork: tqdm starts a monitor thread
+        for i in range(n):
+            emit(i, job.truth(i))
+            bar.update(min(i + 1, sum(f.done() for f in captures)))
+            failed = next((f for f in captures if f.done() and f.exception() is not None), None)
+            if failed is not None:
+                failed.result()
+        for k, f in enumerate(captures):
+            f.result()
+            bar.update(min(n, max(k + 1, sum(g.done() for g in captures))))
+        wait(captures)
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        _WORKER_JOB = None
+        bar.close()
+    pool.shutdown(wait=True)
+
+
+#: The frame job the forked capture workers inherit (set only while their pool starts).
+_WORKER_JOB: FrameJob | None = None
+_INHERITED: FrameJob | None = None
+
+
+def _worker_init(threads: int) -> None:
+    global _INHERITED
+    from .. import set_num_threads
+
+    _INHERITED = _WORKER_JOB
+    set_num_threads(threads)
+
+
+def _capture_in_worker(i: int) -> None:
+    if _INHERITED is None:
+        raise RuntimeError("simulate: a capture worker started without its frame job")
+    _INHERITED.capture(i)
+
+
+class _Bar:
+    """A tqdm bar over frames, or nothing."""
+
+    def __init__(self, total: int, show: bool, name: str) -> None:
+        self.bar = None
+        if show:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, desc=f"simulate {name}", unit="frame")
+
+    def update(self, done: int) -> None:
+        if self.bar is not None and done > self.bar.n:
+            self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 class _Clock:
@@ -365,14 +516,6 @@ class _Clock:
             entry = self.times.setdefault(name, [0.0, 0.0])
             entry[0] += time.process_time() - cpu
             entry[1] += time.perf_counter() - wall
-
-
-def _progress(items: Iterator[Any], total: int, show: bool, name: str) -> Iterator[Any]:
-    if not show:
-        return items
-    from tqdm.auto import tqdm
-
-    return iter(tqdm(items, total=total, desc=f"simulate {name}", unit="frame"))
 
 
 def _write_png(path: Path, rgb: NDArray[np.uint8]) -> None:
