@@ -5,7 +5,12 @@ one frame at a time), so each stage's CPU time is its own, then extrapolates the
 sentence (about 200 frames, 3 units) to 2 cores: per-frame CPU x frames / 2, plus the
 once-per-person costs. The target (issue 3) is <= 60 s on 2 cores at default settings.
 
-    python benches/bench_simulate.py [--quick] [--frames N]
+    python benches/bench_simulate.py [--quick] [--frames N] [--end-to-end N]
+
+``--end-to-end N`` also runs :func:`facesynth.rig.simulate` itself on the first N frames
+with the default workers (processes) and reports its wall time and the CPU (user + sys)
+of the process and its workers, against the same frames with ``workers=1`` when
+``--serial`` is given as well.
 """
 
 from __future__ import annotations
@@ -22,8 +27,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="6 frames instead of 24")
     ap.add_argument("--frames", type=int, help="frames to time (from frame 40, mid-sentence)")
+    ap.add_argument("--end-to-end", type=int, metavar="N", help="also time simulate() on N frames")
+    ap.add_argument("--serial", action="store_true", help="with --end-to-end: also workers=1")
     args = ap.parse_args()
     n = args.frames or (6 if args.quick else 24)
+    if args.end_to_end:
+        end_to_end(args.end_to_end, args.serial)
 
     import facesynth
     from facesynth import _core
@@ -74,7 +83,7 @@ def main() -> None:
             for j, i in enumerate(range(start, start + n)):
                 truth = job(i, stages)
                 c, w = time.process_time(), time.perf_counter()
-                video.write_frame(j, truth.displacement, truth.confidence, truth.texture)
+                video.write_frame(j, truth.displacement, truth.confidence, truth.texture, compression="rle")
                 e = stages.setdefault("truth EXR (Video3D)", [0.0, 0.0])
                 e[0] += time.process_time() - c
                 e[1] += time.perf_counter() - w
@@ -101,6 +110,31 @@ def main() -> None:
     print(f"\nextrapolated to {total_frames} frames on 2 cores (frame CPU / 2 + once): "
           f"**{est:.0f} s** (target 60 s, ratio {est / 60:.2f})")
     kernels_side_by_side(person, perf, ellipsoid)
+
+
+def end_to_end(frames: int, serial: bool) -> None:
+    """simulate() itself on ``frames`` frames: wall, and CPU of this process and its children."""
+    import resource
+
+    from facesynth.rig import simulate
+
+    rows = []
+    for workers in ([None, 1] if serial else [None]):
+        with tempfile.TemporaryDirectory() as tmp:
+            before = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+            wall = time.perf_counter()
+            simulate(Path(tmp) / "cap", frames=frames, workers=workers, progress=False)
+            wall = time.perf_counter() - wall
+            after = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+            user = sum(a.ru_utime - b.ru_utime for a, b in zip(after, before))
+            sys_ = sum(a.ru_stime - b.ru_stime for a, b in zip(after, before))
+            rows.append(("default (processes)" if workers is None else "workers=1", wall, user, sys_))
+    print(f"\n## simulate() end to end, paper's sentence, first {frames} frames")
+    print("| workers | wall s | user s | sys s | CPU / wall |")
+    print("|---|---|---|---|---|")
+    for name, wall, user, sys_ in rows:
+        print(f"| {name} | {wall:.1f} | {user:.1f} | {sys_:.1f} | {(user + sys_) / wall:.2f} |")
+    print()
 
 
 def kernels_side_by_side(person, perf, ellipsoid) -> None:  # type: ignore[no-untyped-def]

@@ -275,7 +275,7 @@ def simulate(
             seed=seed,
             frames_dir=staging / "frames",
         )
-        with video.frame_writer(workers=1) as writer:
+        with video.frame_writer(workers=1, compression="rle") as writer:
             _run_frames(job, n, count, progress, out.name, lambda i, truth: writer.write(
                 i, truth.displacement, truth.confidence, truth.texture, time=float(perf.times[i]), pose=rig_to_reference[i]))
         _atomic.replace_folder(staging, out, replace=out.exists())
