@@ -113,23 +113,26 @@ def main() -> None:
 
 
 def end_to_end(frames: int, serial: bool) -> None:
-    """simulate() itself on ``frames`` frames: wall, and CPU of this process and its children."""
+    """simulate() itself on ``frames`` frames, each configuration in a fresh Python (no
+    cached person): wall, and the CPU of that process and its workers."""
+    import os
     import resource
-
-    from facesynth.rig import simulate
+    import subprocess
+    import sys
 
     rows = []
     for workers in ([None, 1] if serial else [None]):
         with tempfile.TemporaryDirectory() as tmp:
-            before = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+            code = (f"from facesynth.rig import simulate; simulate({str(Path(tmp) / 'cap')!r}, frames={frames}, "
+                    f"workers={workers}, progress=False)")
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
             wall = time.perf_counter()
-            simulate(Path(tmp) / "cap", frames=frames, workers=workers, progress=False)
+            subprocess.run([sys.executable, "-c", code], check=True, env=dict(os.environ))
             wall = time.perf_counter() - wall
-            after = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-            user = sum(a.ru_utime - b.ru_utime for a, b in zip(after, before))
-            sys_ = sum(a.ru_stime - b.ru_stime for a, b in zip(after, before))
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            user, sys_ = after.ru_utime - before.ru_utime, after.ru_stime - before.ru_stime
             rows.append(("default (processes)" if workers is None else "workers=1", wall, user, sys_))
-    print(f"\n## simulate() end to end, paper's sentence, first {frames} frames")
+    print(f"\n## simulate() end to end, paper's sentence, first {frames} frames, fresh process each")
     print("| workers | wall s | user s | sys s | CPU / wall |")
     print("|---|---|---|---|---|")
     for name, wall, user, sys_ in rows:
