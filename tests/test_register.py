@@ -352,7 +352,8 @@ def built_registration(built_capture):
     (x_ref = P_i x_rig(i), so frame i registered to frame 0 is P_0^-1 P_i)."""
     video, P = built_capture
     maps = [video.displacement(i) for i in range(len(video))]
-    poses, results = facesynth.register_sequence(maps, ellipsoid=video.ellipsoid)
+    confidence = [video.confidence(i) for i in range(len(video))]
+    poses, results = facesynth.register_sequence(maps, ellipsoid=video.ellipsoid, confidence=confidence)
     truth = [np.linalg.inv(P[0]) @ P[i] for i in range(len(maps))]
     return poses, results, truth
 
@@ -371,13 +372,14 @@ def test_registers_maps_built_from_a_capture(built_registration):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "median rotation error 0.0565 deg against 0.05 on this capture since the rig's noise "
-    "streams changed (0.035 on the previous draw, 0.052 unweighted then): the stability "
-    "weighting helps, but the built maps' per-frame distortion still decides the bound"))
+    "median rotation error 0.053 deg against 0.05 on this 10-frame capture (0.0565 with the "
+    "former stability default, 0.046 unweighted with the old mask): the error is set by frame "
+    "0's own distortion, common to all 9 pairs; on four 40-frame captures the default reaches "
+    "0.025-0.043 deg"))
 def test_rotation_of_maps_built_from_a_capture(built_registration):
     """The issue's rotation bound on maps BUILT from a rig capture. The default sequence
-    registration weights each pixel by its steadiness over the sequence (the noisy rims at
-    grazing angles pull less)."""
+    registration weights each frame's points by the built confidence W (the noisy rims at
+    grazing angles pull less) and takes the nose down to its tip."""
     poses, _results, truth = built_registration
     rot = [tt.rotation_error_deg(T, G) for T, G in zip(poses[1:], truth[1:])]
     assert np.median(rot) <= 0.05, f"median rotation error {np.median(rot):.4f} deg: {np.round(rot, 3)}"
@@ -460,3 +462,54 @@ def test_icp_weights():
         facesynth.icp(D0, D1, ellipsoid=e, weights=np.where(w > 0, np.nan, 0).astype(np.float32))
     with pytest.raises(ValueError, match="normal_sigma"):
         facesynth.icp(D0, D1, ellipsoid=e, normal_sigma=-1.0)
+
+
+def test_confidence_weighting_registers_better_than_none():
+    """A band of the face measured badly in every frame (low confidence there, as the build
+    stage gives grazing rims): weighting by the confidence registers better than not."""
+    e = tt.ellipsoid()
+    shape = (96, 128)
+    rng = np.random.default_rng(11)
+    motions = [np.eye(4)] + [tt.pose(rng.uniform(0.5, 2), rng.normal(size=3), rng.uniform(-1.5, 1.5, 3)) for _ in range(4)]
+    maps, conf = [], []
+    for M in motions:
+        D = tt.noisy(tt.cast(M, shape), rng, sigma=0.1, holes=0)
+        # A smooth, frame-specific warp of the right third (correlated, like stereo error).
+        k = shape[1] // 3
+        bump = rng.normal(0, 1.5) * np.sin(np.linspace(0, np.pi, shape[0]))[:, None] * np.ones((1, k))
+        D[:, -k:] += bump.astype(np.float32)
+        W = np.isfinite(D).astype(np.float32)
+        W[:, -k:] *= 0.05
+        maps.append(D)
+        conf.append(W)
+    mask = facesynth.upper_face_mask(maps[0], e)
+    truth = [np.linalg.inv(M) for M in motions]
+    err = lambda poses: np.median([tt.rotation_error_deg(P, T) for P, T in zip(poses[1:], truth[1:])])  # noqa: E731
+    plain, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask, weighting=None)
+    weighted, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask, confidence=conf)
+    assert err(weighted) < 0.5 * err(plain), (err(weighted), err(plain))
+    # Without confidence maps the default is the unweighted registration.
+    same, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask)
+    assert np.array_equal(same, plain)
+    with pytest.raises(ValueError, match="confidence"):
+        facesynth.register_sequence(maps, ellipsoid=e, mask=mask, confidence=conf[:3])
+    with pytest.raises(ValueError, match=r"confidence\[1\]"):
+        facesynth.register_sequence(maps, ellipsoid=e, mask=mask, confidence=[conf[0], conf[1][:5]] + conf[2:])
+    with pytest.raises(ValueError, match=r"confidence\[2\]"):
+        facesynth.register_sequence(maps, ellipsoid=e, mask=mask, confidence=conf[:2] + [-conf[2]] + conf[3:])
+
+
+def test_mask_below_the_nose_tip():
+    """``below_tip_mm`` extends the mask that many mm (at the nose's row pitch) below the tip."""
+    e = tt.ellipsoid()
+    D = tt.cast(np.eye(4), SHAPE)
+    row, col = facesynth.nose_tip(D, e)
+    rays = e.rays(SHAPE).astype(np.float64)
+    pitch = np.linalg.norm(rays[row, col] * D[row, col] - rays[row - 1, col] * D[row - 1, col])
+    mask = facesynth.upper_face_mask(D, e, below_tip_mm=8.0)
+    last = np.flatnonzero(mask.any(axis=1))[-1]
+    # The mask's last row is 8 mm below the tip, to a row (the pitch varies along the ridge).
+    assert abs((last + 1 - row) * pitch - 8.0) <= 1.5 * pitch, (last, row, pitch)
+    assert (mask <= np.isfinite(D)).all() and (mask >= facesynth.upper_face_mask(D, e)).all()
+    with pytest.raises(ValueError, match="below_tip_mm"):
+        facesynth.upper_face_mask(D, e, below_tip_mm=-1.0)

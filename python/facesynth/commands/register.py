@@ -24,9 +24,11 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--trim", type=float, default=1.0, help="fraction of pairs kept (default 1)")
     p.add_argument("--loss", choices=["huber", "l2", "tukey"], default="huber")
     p.add_argument("--max-distance", type=float, default=10.0, help="pair gate, mm (default 10)")
-    p.add_argument("--mask", help="a .npy boolean (H, W) mask of the pixels to register (default: above the nose tip)")
-    p.add_argument("--weighting", choices=["stability", "none"], default="stability",
-                   help="second pass weighted by each pixel's steadiness over the video (default), or none")
+    p.add_argument("--mask", help="a .npy boolean (H, W) mask of the pixels to register "
+                   "(default: the upper face and the nose down to its tip)")
+    p.add_argument("--weighting", choices=["confidence", "stability", "none"], default="confidence",
+                   help="weight each frame's points by its confidence W (default), by each pixel's steadiness "
+                   "over the video (a second pass, twice the time), or not at all")
     p.add_argument("--no-resample", action="store_true", help="only write the poses")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     results = register_video(
         video,
         mask=mask,
-        weighting=None if args.weighting == "none" else "stability",
+        weighting=None if args.weighting == "none" else args.weighting,
         resample=not args.no_resample,
         progress=not args.quiet,
         method=args.method,
