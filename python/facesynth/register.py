@@ -168,8 +168,9 @@ def upper_face_mask(
 
     The nose tip is found by :func:`nose_tip`. The mask keeps the rows at least ``margin``
     rows above it. The lower face (mouth, jaw) moves non-rigidly in speech and is left out,
-    as in the paper. The eyes stay in: over a sequence, :func:`stability_weights` lowers the
-    pull of blinking lids (and of noisy rims) from the data.
+    as in the paper. The eyes stay in: the built confidence W (or :func:`stability_weights`)
+    lowers the pull of noisy rims and blinking lids. With ``below_tip_mm`` the nose below the
+    row of the tip takes part too (:func:`register_sequence`'s default).
 
     Parameters
     ----------
