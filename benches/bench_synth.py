@@ -63,6 +63,28 @@ def remap_frames(maps: np.ndarray, flows: np.ndarray, weights: np.ndarray) -> np
     return out
 
 
+def errors(maps, flows, weights, depth, rest16, flows16, ref) -> None:
+    """What the half library and float16 outputs change, against the float32 kernel."""
+    f = slice(0, 5)
+    w = weights[f]
+    for edge in (None, 5.0):
+        full, _ = _core.synthesize_frames(maps, flows, w, edge=edge)
+        d16, r16, _ = _core.synthesize_frames_half(depth, rest16, flows16, w, edge=edge)
+        stored = full[..., 1:].astype(np.float16).astype(np.float32)  # what a float16 frame stores today
+        r = r16.astype(np.float32)
+        dd = np.abs(d16 - full[..., 0])
+        dr = np.abs(r - full[..., 1:])
+        ds = np.abs(r - stored)
+        print(f"half path vs float32 path (edge {edge}): D max {np.nanmax(dd):.2e} mm, rms {np.sqrt(np.nanmean(dd ** 2)):.2e}; "
+              f"W/T max {np.nanmax(dr):.2e}, rms {np.sqrt(np.nanmean(dr ** 2)):.2e} (8-bit step {1 / 255:.2e}); "
+              f"vs the float16 frame stored today: max {np.nanmax(ds):.2e}, "
+              f"{np.mean(ds > 0) * 100:.1f} % of values differ; float16 storage alone: max "
+              f"{np.nanmax(np.abs(stored - full[..., 1:])):.2e}")  # fmt: skip
+    d16, r16, _ = _core.synthesize_frames_half(depth, rest16, flows16, weights[:3])
+    diff = max(float(np.max(np.abs(ref[..., 0] - d16))), float(np.max(np.abs(ref[..., 1:] - r16.astype(np.float32)))))
+    print(f"max |half path - cv2| = {diff:.2e} (no edge rule)")
+
+
 def best_of(fn, repeat: int, clock=time.perf_counter) -> float:
     best = float("inf")
     for _ in range(repeat):
@@ -153,6 +175,28 @@ def main() -> None:
     fw = best_of(lambda: _core.synthesize_frames(maps, flows, few, warp="forward"), 2) / 5
     fw_cpu = single_thread_cpu(lambda: _core.synthesize_frames(maps, flows, few, warp="forward"), 1, args.threads) / 5
     rows.append(("paper, forward warp (splatting)", fw, fw_cpu))
+    # The half library: D float32, W and texture float16, fields float16 (16 bytes a pixel of
+    # a viseme against 28); frames written as D float32 and W, T float16 (12 bytes a pixel).
+    depth = np.ascontiguousarray(maps[..., 0])
+    rest16 = np.ascontiguousarray(maps[..., 1:]).astype(np.float16)
+    flows16 = flows.astype(np.float16)
+    out_d = np.empty((n_frames, size, size), np.float32)
+    out_r16 = np.empty((n_frames, size, size, 4), np.float16)
+    out_r32 = np.empty((n_frames, size, size, 4), np.float32)
+
+    def half_fn(out_rest=out_r16, **kw):
+        return lambda: _core.synthesize_frames_half(depth, rest16, flows16, weights, out_depth=out_d, out_rest=out_rest, **kw)
+
+    half_rows = [
+        ("half library, backward warp, f16 out", half_fn()),
+        ("**half library, edge 5 mm, f16 out + W rule (default)**", half_fn(edge=5.0, confidence=True)),
+        ("half library, edge + occlusion 5 mm, f16 out", half_fn(edge=5.0, occlusion=5.0, confidence=True)),
+        ("half library, edge 5 mm, f32 out", half_fn(out_r32, edge=5.0, confidence=True)),
+        ("half library, edge 5 mm, f16 out + F^t", half_fn(edge=5.0, confidence=True, out_flow=out_flow)),
+        ("half library, crossfade (no warp), f16 out", half_fn(warp="none", confidence=True)),
+    ]
+    for name, fn in half_rows:
+        rows.append((name, *both(fn, repeat)))
     theirs = both(lambda: remap_frames(maps, flows, weights), 2)
     rows.append(("numpy + cv2.remap, same equations", *theirs))
 
@@ -162,12 +206,15 @@ def main() -> None:
 
     print(f"synthesis at {size}x{size}, {n_frames} frames, 5 channels, {args.threads} threads "
           f"(facesynth pool {facesynth.get_num_threads()}, cv2 {cv2.getNumThreads()})\n")  # fmt: skip
-    print(f"| kernel | ms/frame ({args.threads} threads) | frames/s | CPU ms/frame (1 thread) | cv2.remap / this (CPU) |")
-    print("|---|---|---|---|---|")
+    print(f"| kernel | ms/frame ({args.threads} threads) | frames/s | CPU ms/frame (1 thread) | "
+          f"cv2.remap / this (CPU) | CPU 1 thread / wall {args.threads} threads |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for name, t, cpu in rows:
-        print(f"| {name} | {t * 1e3:.3f} | {1 / t:.0f} | {cpu * 1e3:.3f} | {theirs[1] / cpu:.2f} |")
+        print(f"| {name} | {t * 1e3:.3f} | {1 / t:.0f} | {cpu * 1e3:.3f} | {theirs[1] / cpu:.2f} | {cpu / t:.2f} |")
     print(f"\nmax |facesynth - cv2| = {diff:.2e} (no edge rule)")
-    for name, (t, _) in (("paper, backward", ours), ("default (edge 5 mm)", edged)):
+    errors(maps, flows, weights, depth, rest16, flows16, ref)
+    half_default = rows[[r[0] for r in rows].index(half_rows[1][0])][1:]
+    for name, (t, _) in (("paper, backward", ours), ("default (edge 5 mm)", edged), ("half library, default", half_default)):
         print(f"target <= 1 ms a frame on {args.threads} threads, {name}: {'met' if t <= 1e-3 else 'NOT met'} ({t * 1e3:.3f} ms)")
     if not args.no_path:
         seconds, cpu, audio, frames = whole_path(size, maps, flows)

@@ -40,6 +40,9 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::warp;
 
+pub mod half;
+pub use half::{half_library, synthesize_half_into, HalfLibrary, RestOut};
+
 /// How visemes are moved onto the frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Warp {
@@ -85,6 +88,11 @@ fn check(maps: &ArrayView4<f32>, flows: &ArrayView4<f32>, weights: &ArrayView2<f
     if flows.dim() != (n, h, w, 2) {
         return Err(Error::invalid("flows", format!("expected shape {:?}, got {:?}", (n, h, w, 2), flows.dim())));
     }
+    check_weights(weights, n)
+}
+
+/// Weights (T, N): finite, >= 0, each row summing to 1 with at most [`MAX_ACTIVE`] nonzero.
+fn check_weights(weights: &ArrayView2<f32>, n: usize) -> Result<()> {
     if weights.dim().1 != n {
         return Err(Error::invalid("weights", format!("expected shape (T, {n}), got {:?}", weights.dim())));
     }

@@ -240,6 +240,25 @@ def synthesize_frames(
     out: NDArray[np.float32] | None = None,
     out_flow: NDArray[np.float32] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def synthesis_half_library(
+    maps: NDArray[np.float32], flows: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float16], NDArray[np.float16]]: ...
+def synthesize_frames_half(
+    depth: NDArray[np.float32],
+    rest: NDArray[np.float16],
+    flows: NDArray[np.float16],
+    weights: NDArray[np.float32],
+    *,
+    warp: str = "backward",
+    edge: float | None = None,
+    occlusion: float | None = None,
+    confidence: bool = False,
+    fields: bool = False,
+    out_depth: NDArray[np.float32] | None = None,
+    out_rest: NDArray[np.float16] | NDArray[np.float32] | None = None,
+    out_flow: NDArray[np.float32] | None = None,
+    simd: bool = True,
+) -> tuple[NDArray[np.float32], NDArray[np.float16] | NDArray[np.float32], NDArray[np.float32] | None]: ...
 
 # --- rig kernels ---
 def rig_skin_points(

@@ -1,0 +1,851 @@
+//! Equations 7-9 from a library held in memory mostly as float16, moving fewer bytes.
+//!
+//! The f32 kernel ([`super::synthesize_into`]) reads 28 bytes a pixel of each viseme (five
+//! float32 channels and a float32 field) and writes 28 (five channels and F^t); at 512x512
+//! it is limited by memory traffic more than by arithmetic. Here the library is the
+//! displacement D as float32 (N, H, W), the other four channels (confidence W and texture R,
+//! G, B) as float16 (N, H, W, 4) and the fields F_i0 as float16 (N, H, W, 2): 16 bytes a
+//! pixel of a viseme. The frame is written as D float32 (T, H, W) and the four channels as
+//! float16 or float32 (T, H, W, 4), and F^t only when asked for: 12 bytes a pixel.
+//!
+//! Every value is converted to f32 on reading (exactly) and all arithmetic is that of the
+//! f32 kernel, in the same order; float16 outputs are rounded to nearest even once, at the
+//! end. So the only differences from the f32 kernel fed the same library are the library's
+//! own rounding to float16 (W and texture: at most 2^-12 relative; fields: 2^-11 relative,
+//! 0.002 px for fields below 8 px, finer than cv2.remap's 1/32 px) and the output rounding.
+//!
+//! With AVX2 and F16C (detected at run time) eight pixels' fields, positions and weights are
+//! computed at once; each pixel's D taps are scalars and its four other channels one f32x4
+//! per tap (two taps from one 128-bit load of eight halves). The same operations in the same
+//! order as [`pixel`], so the output is bitwise the scalar path's (tested); pixels with
+//! anything unusual (NaN about, non-finite fields, edge taps holding NaN) take [`pixel`].
+//!
+//! With `confidence`, channel 1 (the first float16 channel) is made what a frame stores: 0
+//! where it or D is NaN, else clamped to [0, 1].
+
+use half::f16;
+use ndarray::{ArrayView2, ArrayView3, ArrayView4, ArrayViewMut3, ArrayViewMut4};
+use rayon::prelude::*;
+
+use super::{active, check_weights, Blend, MAX_ACTIVE, MIN_WEIGHT, SYNTH_ROWS};
+use crate::error::{Error, Result};
+
+/// Channels of the float16 part of a pixel (confidence and texture).
+pub const REST: usize = 4;
+
+/// A viseme library in memory: D float32 (N, H, W), W and texture float16 (N, H, W, 4),
+/// the fields F_i0 float16 (N, H, W, 2, OpenCV's convention).
+#[derive(Clone, Copy)]
+pub struct HalfLibrary<'a> {
+    pub depth: ArrayView3<'a, f32>,
+    pub rest: ArrayView4<'a, f16>,
+    pub flows: ArrayView4<'a, f16>,
+}
+
+/// Where the four float16 channels of the frames go: (T, H, W, 4) as float16 or float32.
+pub enum RestOut<'a> {
+    Half(ArrayViewMut4<'a, f16>),
+    Single(ArrayViewMut4<'a, f32>),
+}
+
+/// An output element of the four channels.
+pub trait RestElem: Copy + Send + Sync {
+    fn from_f32(v: f32) -> Self;
+    /// Stores four lanes at `p`.
+    ///
+    /// # Safety
+    /// AVX2 and F16C available; `p` valid for four elements.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn store4(p: *mut Self, v: std::arch::x86_64::__m128);
+}
+
+impl RestElem for f32 {
+    #[inline(always)]
+    fn from_f32(v: f32) -> Self {
+        v
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store4(p: *mut Self, v: std::arch::x86_64::__m128) {
+        use std::arch::x86_64::*;
+        _mm_maskstore_ps(p, _mm_set1_epi32(-1), v);
+    }
+}
+
+impl RestElem for f16 {
+    #[inline(always)]
+    fn from_f32(v: f32) -> Self {
+        f16::from_f32(v)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store4(p: *mut Self, v: std::arch::x86_64::__m128) {
+        use std::arch::x86_64::*;
+        _mm_storel_epi64(p as *mut __m128i, _mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v));
+    }
+}
+
+/// What every pixel of one output frame reads.
+#[derive(Clone, Copy)]
+struct Frame<'a> {
+    depth: &'a [f32],
+    rest: &'a [f16],
+    fl: &'a [f16],
+    h: usize,
+    w: usize,
+    act: &'a [(usize, f32)],
+    warping: bool,
+    blend: Blend,
+    layered: bool,
+    top: usize,
+    confidence: bool,
+}
+
+impl<'a> Frame<'a> {
+    /// This frame with the nonzero weights `act` (at most [`MAX_ACTIVE`]).
+    fn with(self, act: &'a [(usize, f32)]) -> Self {
+        let act = &act[..act.len().min(MAX_ACTIVE)];
+        let top = act.iter().enumerate().fold(0usize, |b, (n, &(_, wt))| if wt > act[b].1 { n } else { b });
+        Frame { act, top, layered: self.blend.occlusion.is_finite() && act.len() > 1, ..self }
+    }
+}
+
+/// The occlusion rule of the half path: whether the pixel takes the most weighted viseme
+/// (its moved displacement `top_d`) rather than the blend, given the moved displacements'
+/// range [lo, hi]. The same rule as the f32 kernel's.
+#[inline(always)]
+fn takes_top(blend: &Blend, lo: f32, hi: f32, top_d: f32) -> bool {
+    hi - lo > blend.occlusion && !top_d.is_nan()
+}
+
+/// The five values (D, then the four channels) of pixel `q` (its index in the library).
+#[inline(always)]
+fn taps(fr: &Frame, q: usize) -> [f32; 5] {
+    let r = &fr.rest[q * REST..q * REST + REST];
+    [fr.depth[q], r[0].to_f32(), r[1].to_f32(), r[2].to_f32(), r[3].to_f32()]
+}
+
+/// [`super::sample`] for the half library: bilinear at (sx, sy) in viseme plane `base`.
+#[inline(always)]
+fn sample(fr: &Frame, base: usize, sx: f32, sy: f32, edge: f32, out: &mut [f32; 5]) -> bool {
+    let (h, w) = (fr.h, fr.w);
+    let sx = sx.clamp(0.0, (w - 1) as f32);
+    let sy = sy.clamp(0.0, (h - 1) as f32);
+    let x0 = (sx as usize).min(w.saturating_sub(2));
+    let y0 = (sy as usize).min(h.saturating_sub(2));
+    let ax = sx - x0 as f32;
+    let ay = sy - y0 as f32;
+    let x1 = (x0 + 1).min(w - 1);
+    let y1 = (y0 + 1).min(h - 1);
+    let t00 = taps(fr, base + y0 * w + x0);
+    let t01 = taps(fr, base + y0 * w + x1);
+    let t10 = taps(fr, base + y1 * w + x0);
+    let t11 = taps(fr, base + y1 * w + x1);
+    if edge.is_finite() {
+        let lo = t00[0].min(t01[0]).min(t10[0]).min(t11[0]);
+        let hi = t00[0].max(t01[0]).max(t10[0]).max(t11[0]);
+        if hi - lo > edge {
+            let near = if ay < 0.5 { if ax < 0.5 { t00 } else { t01 } } else if ax < 0.5 { t10 } else { t11 };
+            *out = near;
+            return !out.iter().any(|v| v.is_nan());
+        }
+    }
+    let (w00, w01, w10, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+    let mut clean = true;
+    for k in 0..5 {
+        let v = w00 * t00[k] + w01 * t01[k] + w10 * t10[k] + w11 * t11[k];
+        clean &= !v.is_nan();
+        out[k] = v;
+    }
+    if clean {
+        return true;
+    }
+    let all4 = [(t00, w00), (t01, w01), (t10, w10), (t11, w11)];
+    let mut all = true;
+    for k in 0..5 {
+        let mut acc = 0f32;
+        let mut wsum = 0f32;
+        for &(t, wt) in &all4 {
+            if wt > 0.0 && !t[k].is_nan() {
+                acc += wt * t[k];
+                wsum += wt;
+            }
+        }
+        out[k] = if wsum >= 1.0 - 1e-6 {
+            acc
+        } else if wsum >= MIN_WEIGHT {
+            acc / wsum
+        } else {
+            all = false;
+            f32::NAN
+        };
+    }
+    all
+}
+
+/// The field of viseme `i` at pixel `p`.
+#[inline(always)]
+fn field(fr: &Frame, i: usize, p: usize) -> [f32; 2] {
+    let q = (i * fr.h * fr.w + p) * 2;
+    [fr.fl[q].to_f32(), fr.fl[q + 1].to_f32()]
+}
+
+/// Pixel (x, y): its five values and F^t, the reference path (that of `super::pixel_kernel`).
+fn pixel(fr: &Frame, x: usize, y: usize) -> ([f32; 5], [f32; 2]) {
+    let plane = fr.h * fr.w;
+    let p = y * fr.w + x;
+    let (mut ftx, mut fty) = (0f32, 0f32);
+    for &(i, wt) in fr.act {
+        let f = field(fr, i, p);
+        ftx += wt * f[0];
+        fty += wt * f[1];
+    }
+    let mut v = [0f32; 5];
+    let mut best = [0f32; 5];
+    let mut acc = [0f32; 5];
+    let mut wclean = 0f32;
+    let mut dirty = false;
+    let mut wsum = [0f32; 5];
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for (n, &(i, wt)) in fr.act.iter().enumerate() {
+        let f = field(fr, i, p);
+        let (dx, dy) = (f[0] - ftx, f[1] - fty);
+        let clean = if !fr.warping || (dx == 0.0 && dy == 0.0) {
+            v = taps(fr, i * plane + p);
+            !v.iter().any(|a| a.is_nan())
+        } else if dx.is_finite() && dy.is_finite() {
+            sample(fr, i * plane, x as f32 - dx, y as f32 - dy, fr.blend.edge, &mut v)
+        } else {
+            v = [f32::NAN; 5];
+            false
+        };
+        if fr.layered {
+            lo = lo.min(v[0]);
+            hi = hi.max(v[0]);
+            if n == fr.top {
+                best = v;
+            }
+        }
+        if clean && !dirty {
+            for k in 0..5 {
+                acc[k] += wt * v[k];
+            }
+            wclean += wt;
+        } else {
+            if !dirty {
+                dirty = true;
+                wsum = [wclean; 5];
+            }
+            for k in 0..5 {
+                if !v[k].is_nan() {
+                    acc[k] += wt * v[k];
+                    wsum[k] += wt;
+                }
+            }
+        }
+    }
+    let mut d = if fr.layered && takes_top(&fr.blend, lo, hi, best[0]) {
+        best
+    } else {
+        if !dirty {
+            wsum = [wclean; 5];
+        }
+        let mut d = [0f32; 5];
+        for k in 0..5 {
+            d[k] = if wsum[k] >= 1.0 - 1e-6 {
+                acc[k]
+            } else if wsum[k] > 0.0 {
+                acc[k] / wsum[k]
+            } else {
+                f32::NAN
+            };
+        }
+        d
+    };
+    if fr.confidence {
+        d[1] = if d[1].is_nan() || d[0].is_nan() { 0.0 } else { d[1].clamp(0.0, 1.0) };
+    }
+    (d, [ftx, fty])
+}
+
+/// Pixels `range` of row `y` through [`pixel`].
+#[inline(always)]
+fn pixels<T: RestElem>(fr: &Frame, y: usize, range: std::ops::Range<usize>, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
+    for x in range {
+        let (v, f) = pixel(fr, x, y);
+        drow[x] = v[0];
+        for k in 0..REST {
+            rrow[x * REST + k] = T::from_f32(v[1 + k]);
+        }
+        if let Some(fo) = frow.as_deref_mut() {
+            fo[2 * x] = f[0];
+            fo[2 * x + 1] = f[1];
+        }
+    }
+}
+
+/// One output row.
+fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow: Option<&mut [f32]>, fast: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if fast && simd::usable(fr) {
+        // SAFETY: `usable` checked AVX2, F16C, H, W >= 2 and the index range.
+        unsafe { simd::row::<T>(fr, y, drow, rrow, frow) };
+        return;
+    }
+    let _ = fast;
+    pixels(fr, y, 0..fr.w, drow, rrow, frow);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use std::arch::x86_64::*;
+
+    use super::{pixels, Frame, RestElem, REST};
+
+    #[repr(C, align(32))]
+    struct Lanes<T>([T; 8]);
+
+    pub fn usable(fr: &Frame) -> bool {
+        let total = fr.rest.len().max(fr.fl.len());
+        fr.h >= 2
+            && fr.w >= 2
+            && total < i32::MAX as usize - 64
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("f16c")
+    }
+
+    /// Eight float16 at `p` as f32x8.
+    #[inline(always)]
+    unsafe fn load_ph8(p: *const half::f16) -> __m256 {
+        _mm256_cvtph_ps(_mm_lddqu_si128(p as *const __m128i))
+    }
+
+    /// Four float16 at `p` as f32x4.
+    #[inline(always)]
+    unsafe fn load_ph4(p: *const half::f16) -> __m128 {
+        _mm_cvtph_ps(_mm_loadl_epi64(p as *const __m128i))
+    }
+
+    /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
+    #[inline(always)]
+    unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
+        let xs = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+        let ys = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+        (
+            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(xs))),
+            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(ys))),
+        )
+    }
+
+    /// # Safety
+    /// AVX2 and F16C available, `fr.h, fr.w >= 2`, the library shorter than `i32::MAX - 64`
+    /// values; `drow` is row `y` (W values), `rrow` its four channels (4 W), `frow` its
+    /// field (2 W).
+    #[target_feature(enable = "avx2,f16c")]
+    pub unsafe fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
+        let (h, w) = (fr.h, fr.w);
+        let plane = h * w;
+        let npix = fr.depth.len();
+        let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        let (zero4, one4) = (_mm_setzero_ps(), _mm_set1_ps(1.0));
+        let (xmax, ymax) = (_mm256_set1_ps((w - 1) as f32), _mm256_set1_ps((h - 1) as f32));
+        let (x0max, y0max) = (_mm256_set1_epi32(w as i32 - 2), _mm256_set1_epi32(h as i32 - 2));
+        let yv = _mm256_set1_ps(y as f32);
+        let wv_i = _mm256_set1_epi32(w as i32);
+        let all = _mm256_set1_epi32(-1);
+        let act = fr.act;
+        let edge = fr.blend.edge;
+        let edged = edge.is_finite();
+        let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
+        let normalise = wclean < 1.0 - 1e-6;
+        let wc4 = _mm_set1_ps(wclean);
+        let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
+        let mut x = 0usize;
+        while x + 8 <= w {
+            let p = y * w + x;
+            let (mut fa, mut fb) = (zero, zero);
+            for &(i, wt) in act {
+                let f = fl.add((i * plane + p) * 2);
+                let wv = _mm256_set1_ps(wt);
+                fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, load_ph8(f)));
+                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load_ph8(f.add(8))));
+            }
+            if let Some(fo) = frow.as_deref_mut() {
+                _mm256_maskstore_ps(fo.as_mut_ptr().add(2 * x), all, fa);
+                _mm256_maskstore_ps(fo.as_mut_ptr().add(2 * x + 8), all, fb);
+            }
+            let mut acc_d = [0f32; 8];
+            let mut acc_r = [_mm_setzero_ps(); 8];
+            let mut dirty = 0u32;
+            let (mut lo, mut hi) = ([f32::INFINITY; 8], [f32::NEG_INFINITY; 8]);
+            let mut best_d = [0f32; 8];
+            let mut best_r = [_mm_setzero_ps(); 8];
+            for (n, &(i, wt)) in act.iter().enumerate() {
+                let f = fl.add((i * plane + p) * 2);
+                let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.add(8)), fb));
+                let base = i * plane;
+                let still = if fr.warping {
+                    _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)))
+                } else {
+                    0xff
+                };
+                let mut idx = Lanes([0i32; 8]);
+                let (mut w00, mut w01, mut w10, mut w11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+                let (mut axs, mut ays) = (Lanes([0f32; 8]), Lanes([0f32; 8]));
+                if still != 0xff {
+                    let inf = _mm256_set1_ps(f32::INFINITY);
+                    let finite = _mm256_and_ps(
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
+                    );
+                    dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
+                    let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
+                    let sy = _mm256_sub_ps(yv, dy);
+                    let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
+                    let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
+                    let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
+                    let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
+                    let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+                    let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+                    let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+                    _mm256_store_ps(w00.0.as_mut_ptr(), _mm256_mul_ps(bx, by));
+                    _mm256_store_ps(w01.0.as_mut_ptr(), _mm256_mul_ps(ax, by));
+                    _mm256_store_ps(w10.0.as_mut_ptr(), _mm256_mul_ps(bx, ay));
+                    _mm256_store_ps(w11.0.as_mut_ptr(), _mm256_mul_ps(ax, ay));
+                    _mm256_store_ps(axs.0.as_mut_ptr(), ax);
+                    _mm256_store_ps(ays.0.as_mut_ptr(), ay);
+                    let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wv_i), x0);
+                    _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
+                }
+                let wt4 = _mm_set1_ps(wt);
+                for q in 0..8 {
+                    if dirty & (1 << q) != 0 {
+                        continue;
+                    }
+                    let (d, r) = if still & (1 << q) != 0 {
+                        let at = base + p + q;
+                        (*depth.add(at), load_ph4(rest.add(at * REST)))
+                    } else {
+                        let t = base + idx.0[q] as usize;
+                        if t + w + 1 >= npix {
+                            dirty |= 1 << q;
+                            continue;
+                        }
+                        let (d00, d01, d10, d11) = (*depth.add(t), *depth.add(t + 1), *depth.add(t + w), *depth.add(t + w + 1));
+                        let near = if edged {
+                            if (d00 + d01 + d10 + d11).is_nan() {
+                                dirty |= 1 << q;
+                                continue;
+                            }
+                            let (mx, mn) = (|a: f32, b: f32| if a > b { a } else { b }, |a: f32, b: f32| if a < b { a } else { b });
+                            let span = mx(mx(d00, d01), mx(d10, d11)) - mn(mn(d00, d01), mn(d10, d11));
+                            if span > edge {
+                                let (ax, ay) = (axs.0[q], ays.0[q]);
+                                Some(if ay < 0.5 { if ax < 0.5 { (t, d00) } else { (t + 1, d01) } } else if ax < 0.5 { (t + w, d10) } else { (t + w + 1, d11) })
+                            } else {
+                                None
+                            }
+                        } else {
+                            None
+                        };
+                        match near {
+                            Some((nt, nd)) => (nd, load_ph4(rest.add(nt * REST))),
+                            None => {
+                                let (a00, a01, a10, a11) = (w00.0[q], w01.0[q], w10.0[q], w11.0[q]);
+                                let d = a00 * d00 + a01 * d01 + a10 * d10 + a11 * d11;
+                                let top = _mm256_mul_ps(load_ph8(rest.add(t * REST)), _mm256_setr_m128(_mm_set1_ps(a00), _mm_set1_ps(a01)));
+                                let bot = _mm256_mul_ps(load_ph8(rest.add((t + w) * REST)), _mm256_setr_m128(_mm_set1_ps(a10), _mm_set1_ps(a11)));
+                                let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
+                                let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
+                                (d, _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot)))
+                            }
+                        }
+                    };
+                    if d.is_nan() || _mm_movemask_ps(_mm_cmpunord_ps(r, r)) != 0 {
+                        dirty |= 1 << q;
+                        continue;
+                    }
+                    acc_d[q] += wt * d;
+                    acc_r[q] = _mm_add_ps(acc_r[q], _mm_mul_ps(wt4, r));
+                    if fr.layered {
+                        lo[q] = lo[q].min(d);
+                        hi[q] = hi[q].max(d);
+                        if n == fr.top {
+                            best_d[q] = d;
+                            best_r[q] = r;
+                        }
+                    }
+                }
+            }
+            let mut out_d = Lanes([0f32; 8]);
+            for q in 0..8 {
+                if dirty & (1 << q) != 0 {
+                    continue;
+                }
+                let (d, mut r) = if fr.layered && super::takes_top(&fr.blend, lo[q], hi[q], best_d[q]) {
+                    (best_d[q], best_r[q])
+                } else if normalise {
+                    (acc_d[q] / wclean, _mm_div_ps(acc_r[q], wc4))
+                } else {
+                    (acc_d[q], acc_r[q])
+                };
+                if fr.confidence {
+                    // f32::clamp of lane 0 (maxps returns its second operand on ties).
+                    r = _mm_blend_ps::<1>(r, _mm_min_ps(one4, _mm_max_ps(zero4, r)));
+                }
+                out_d.0[q] = d;
+                T::store4(rrow.as_mut_ptr().add((x + q) * REST), r);
+            }
+            _mm256_maskstore_ps(drow.as_mut_ptr().add(x), all, _mm256_load_ps(out_d.0.as_ptr()));
+            for q in 0..8 {
+                if dirty & (1 << q) != 0 {
+                    pixels(fr, y, x + q..x + q + 1, drow, rrow, frow.as_deref_mut());
+                }
+            }
+            x += 8;
+        }
+        pixels(fr, y, x..w, drow, rrow, frow);
+    }
+}
+
+/// Synthesises T frames from the half library `lib`, frame f from `weights[f]` (T, N):
+/// D into `out_depth` (T, H, W), the four other channels into `out_rest` (T, H, W, 4) and,
+/// if given, F^t into `out_flow` (T, H, W, 2). `warping`: backward warp (else a plain
+/// cross-dissolve). `confidence`: channel 1 made 0 where it or D is NaN, else clamped to
+/// [0, 1]. `fast`: the AVX2 + F16C rows where available (false: the reference path only,
+/// for tests). Rows are made in parallel, each value from its inputs alone.
+#[allow(clippy::too_many_arguments)]
+pub fn synthesize_half_into(
+    lib: &HalfLibrary,
+    weights: ArrayView2<f32>,
+    warping: bool,
+    blend: Blend,
+    confidence: bool,
+    out_depth: ArrayViewMut3<f32>,
+    out_rest: RestOut,
+    out_flow: Option<ArrayViewMut4<f32>>,
+    fast: bool,
+) -> Result<()> {
+    let (n, h, w) = lib.depth.dim();
+    if n == 0 || h == 0 || w == 0 {
+        return Err(Error::invalid("depth", format!("must not be empty, got shape {:?}", lib.depth.dim())));
+    }
+    if lib.rest.dim() != (n, h, w, REST) {
+        return Err(Error::invalid("rest", format!("expected shape {:?}, got {:?}", (n, h, w, REST), lib.rest.dim())));
+    }
+    if lib.flows.dim() != (n, h, w, 2) {
+        return Err(Error::invalid("flows", format!("expected shape {:?}, got {:?}", (n, h, w, 2), lib.flows.dim())));
+    }
+    check_weights(&weights, n)?;
+    for (name, v) in [("edge", blend.edge), ("occlusion", blend.occlusion)] {
+        if v.is_nan() || v <= 0.0 {
+            return Err(Error::invalid(name, format!("must be a positive number of mm (or infinite), got {v}")));
+        }
+    }
+    let t = weights.dim().0;
+    if out_depth.dim() != (t, h, w) {
+        return Err(Error::invalid("out_depth", format!("expected shape {:?}, got {:?}", (t, h, w), out_depth.dim())));
+    }
+    let rest_dim = match &out_rest {
+        RestOut::Half(a) => a.dim(),
+        RestOut::Single(a) => a.dim(),
+    };
+    if rest_dim != (t, h, w, REST) {
+        return Err(Error::invalid("out_rest", format!("expected shape {:?}, got {:?}", (t, h, w, REST), rest_dim)));
+    }
+    if let Some(f) = &out_flow {
+        if f.dim() != (t, h, w, 2) {
+            return Err(Error::invalid("out_flow", format!("expected shape {:?}, got {:?}", (t, h, w, 2), f.dim())));
+        }
+    }
+    if t == 0 {
+        return Ok(());
+    }
+    let (depth, rest, flows) = (lib.depth.as_standard_layout(), lib.rest.as_standard_layout(), lib.flows.as_standard_layout());
+    let frames: Vec<Vec<(usize, f32)>> = weights.outer_iter().map(active).collect();
+    let proto = Frame {
+        depth: depth.as_slice().expect("standard layout"),
+        rest: rest.as_slice().expect("standard layout"),
+        fl: flows.as_slice().expect("standard layout"),
+        h,
+        w,
+        act: &[],
+        warping,
+        blend,
+        layered: false,
+        top: 0,
+        confidence,
+    };
+    let mut out_depth = out_depth;
+    let dst = out_depth.as_slice_mut().ok_or_else(|| Error::invalid("out_depth", "must be C-contiguous"))?;
+    let mut out_flow = out_flow;
+    let dflow = match out_flow.as_mut() {
+        Some(f) => Some(f.as_slice_mut().ok_or_else(|| Error::invalid("out_flow", "must be C-contiguous"))?),
+        None => None,
+    };
+    match out_rest {
+        RestOut::Half(mut a) => {
+            let r = a.as_slice_mut().ok_or_else(|| Error::invalid("out_rest", "must be C-contiguous"))?;
+            run(&frames, proto, dst, r, dflow, fast);
+        }
+        RestOut::Single(mut a) => {
+            let r = a.as_slice_mut().ok_or_else(|| Error::invalid("out_rest", "must be C-contiguous"))?;
+            run(&frames, proto, dst, r, dflow, fast);
+        }
+    }
+    Ok(())
+}
+
+/// Frames in parallel, and bands of [`SYNTH_ROWS`] rows of each frame in parallel.
+fn run<T: RestElem>(frames: &[Vec<(usize, f32)>], proto: Frame, dst: &mut [f32], rest: &mut [T], flow: Option<&mut [f32]>, fast: bool) {
+    let (h, w) = (proto.h, proto.w);
+    let flows: Vec<Option<&mut [f32]>> = match flow {
+        Some(f) => f.chunks_mut(h * w * 2).map(Some).collect(),
+        None => (0..frames.len()).map(|_| None).collect(),
+    };
+    dst.par_chunks_mut(h * w).zip(rest.par_chunks_mut(h * w * REST)).zip(flows).zip(frames.par_iter()).for_each(
+        |(((frame, rframe), fframe), act)| {
+            let fr = proto.with(act);
+            let bands: Vec<Option<&mut [f32]>> = match fframe {
+                Some(f) => f.chunks_mut(SYNTH_ROWS * w * 2).map(Some).collect(),
+                None => (0..h.div_ceil(SYNTH_ROWS)).map(|_| None).collect(),
+            };
+            frame.par_chunks_mut(SYNTH_ROWS * w).zip(rframe.par_chunks_mut(SYNTH_ROWS * w * REST)).zip(bands).enumerate().for_each(
+                |(b, ((band, rband), fband))| {
+                    let mut fband = fband;
+                    for (r, (drow, rrow)) in band.chunks_mut(w).zip(rband.chunks_mut(w * REST)).enumerate() {
+                        let y = b * SYNTH_ROWS + r;
+                        let frow = fband.as_deref_mut().map(|f| &mut f[r * w * 2..(r + 1) * w * 2]);
+                        row(&fr, y, drow, rrow, frow, fast);
+                    }
+                },
+            );
+        },
+    );
+}
+
+/// Rounds `src` to float16 into `dst` (nearest even, as [`f16::from_f32`]); with F16C eight
+/// at a time.
+pub fn round_to_half(src: &[f32], dst: &mut [f16]) {
+    assert_eq!(src.len(), dst.len(), "round_to_half: lengths");
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("f16c") {
+        // SAFETY: F16C detected; the lengths are equal.
+        unsafe { round_to_half_f16c(src, dst) };
+        return;
+    }
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = f16::from_f32(s);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,f16c")]
+unsafe fn round_to_half_f16c(src: &[f32], dst: &mut [f16]) {
+    use std::arch::x86_64::*;
+    let n = src.len() / 8 * 8;
+    for i in (0..n).step_by(8) {
+        let v = _mm256_castsi256_ps(_mm256_lddqu_si256(src.as_ptr().add(i) as *const __m256i));
+        let h = _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v);
+        _mm_storel_epi64(dst.as_mut_ptr().add(i) as *mut __m128i, h);
+        _mm_storel_epi64(dst.as_mut_ptr().add(i + 4) as *mut __m128i, _mm_unpackhi_epi64(h, h));
+    }
+    for i in n..src.len() {
+        dst[i] = f16::from_f32(src[i]);
+    }
+}
+
+/// The half library of float32 maps (N, H, W, 1 + 4: D then W, R, G, B) and fields (N, H,
+/// W, 2): (D float32 (N, H, W), the four channels float16 (N, H, W, 4), fields float16).
+/// In parallel over visemes.
+pub fn half_library(maps: ArrayView4<f32>, flows: ArrayView4<f32>) -> Result<(ndarray::Array3<f32>, ndarray::Array4<f16>, ndarray::Array4<f16>)> {
+    let (n, h, w, c) = maps.dim();
+    if c != 1 + REST {
+        return Err(Error::invalid("maps", format!("expected {} channels (D, W, R, G, B), got shape {:?}", 1 + REST, maps.dim())));
+    }
+    if flows.dim() != (n, h, w, 2) {
+        return Err(Error::invalid("flows", format!("expected shape {:?}, got {:?}", (n, h, w, 2), flows.dim())));
+    }
+    let maps = maps.as_standard_layout();
+    let flows = flows.as_standard_layout();
+    let (src, fl) = (maps.as_slice().expect("standard layout"), flows.as_slice().expect("standard layout"));
+    let plane = h * w;
+    let mut depth = ndarray::Array3::<f32>::zeros((n, h, w));
+    let mut rest = ndarray::Array4::<f16>::from_elem((n, h, w, REST), f16::ZERO);
+    let mut fl16 = ndarray::Array4::<f16>::from_elem((n, h, w, 2), f16::ZERO);
+    let rows = 64usize;
+    let d = depth.as_slice_mut().expect("new");
+    let r = rest.as_slice_mut().expect("new");
+    let f = fl16.as_slice_mut().expect("new");
+    let step = rows * w.max(1);
+    let total = n * plane;
+    d.par_chunks_mut(step).zip(r.par_chunks_mut(step * REST)).zip(f.par_chunks_mut(step * 2)).enumerate().for_each(
+        |(b, ((d, r), f))| {
+            let p0 = b * step;
+            let len = d.len().min(total - p0);
+            let mut tmp = vec![0f32; len * REST];
+            for q in 0..len {
+                let at = (p0 + q) * (1 + REST);
+                d[q] = src[at];
+                tmp[q * REST..(q + 1) * REST].copy_from_slice(&src[at + 1..at + 1 + REST]);
+            }
+            round_to_half(&tmp, r);
+            round_to_half(&fl[p0 * 2..(p0 + len) * 2], f);
+        },
+    );
+    Ok((depth, rest, fl16))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{synthesize, Warp};
+    use ndarray::{s, Array2, Array3, Array4, Axis};
+
+    /// A library with per-pixel fields, depth steps, NaN holes and a NaN field; its f32
+    /// form (maps with the float16 channels rounded, so both kernels see the same values).
+    fn library(n: usize, h: usize, w: usize) -> (Array3<f32>, Array4<f16>, Array4<f16>, Array4<f32>, Array4<f32>) {
+        let mut depth = Array3::from_shape_fn((n, h, w), |(i, y, x)| {
+            (if (x + 2 * i) % 9 < 3 { 130.0 } else { 100.0 }) + ((x * 7 + y * 3 + i) % 17) as f32 * 0.13
+        });
+        depth[[1, 4, 6]] = f32::NAN;
+        let mut rest = Array4::from_shape_fn((n, h, w, REST), |(i, y, x, k)| {
+            f16::from_f32(((x * 7 + y * 3 + k * 5 + i) % 17) as f32 / 16.0 * 1.1 - 0.05)
+        });
+        rest[[2, 7, 20, 3]] = f16::NAN;
+        let mut flows = Array4::from_shape_fn((n, h, w, 2), |(i, y, x, k)| {
+            f16::from_f32(if i == 0 { 0.0 } else { ((x * (3 + k) + y * 5 + i * 11) % 13) as f32 * 0.37 - 2.2 })
+        });
+        flows[[3, 5, 9, 0]] = f16::NAN;
+        let mut maps = Array4::<f32>::zeros((n, h, w, 5));
+        maps.slice_mut(s![.., .., .., 0]).assign(&depth);
+        maps.slice_mut(s![.., .., .., 1..]).assign(&rest.mapv(|v| v.to_f32()));
+        (depth, rest, flows.clone(), maps, flows.mapv(|v| v.to_f32()))
+    }
+
+    fn same(a: f32, b: f32) -> bool {
+        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())
+    }
+
+    #[test]
+    fn half_path_is_the_f32_kernel_on_the_same_values() {
+        let (n, h, w) = (5, 13, 37);
+        let (depth, rest, flows, maps, flows32) = library(n, h, w);
+        let wts = Array2::from_shape_vec(
+            (4, n),
+            vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 0.7, 0.0, 0.0, 0.1, 0.2, 0.3, 0.25, 0.15, 0.0, 0.0, 0.0, 0.6, 0.4],
+        )
+        .unwrap();
+        let lib = HalfLibrary { depth: depth.view(), rest: rest.view(), flows: flows.view() };
+        for mode in [Warp::Backward, Warp::None] {
+            for blend in [Blend::default(), Blend { edge: 5.0, occlusion: f32::INFINITY }, Blend { edge: 5.0, occlusion: 8.0 }] {
+                let (want, want_f) = synthesize(maps.view(), flows32.view(), wts.view(), mode, blend).unwrap();
+                for fast in [true, false] {
+                    let mut d = Array3::<f32>::zeros((4, h, w));
+                    let mut r = Array4::<f32>::zeros((4, h, w, REST));
+                    let mut f = Array4::<f32>::zeros((4, h, w, 2));
+                    let mut r16 = Array4::<f16>::from_elem((4, h, w, REST), f16::ZERO);
+                    let mut d2 = Array3::<f32>::zeros((4, h, w));
+                    let warping = mode == Warp::Backward;
+                    synthesize_half_into(&lib, wts.view(), warping, blend, false, d.view_mut(), RestOut::Single(r.view_mut()), Some(f.view_mut()), fast).unwrap();
+                    synthesize_half_into(&lib, wts.view(), warping, blend, false, d2.view_mut(), RestOut::Half(r16.view_mut()), None, fast).unwrap();
+                    let tag = format!("{mode:?} {blend:?} fast {fast}");
+                    assert!(d.iter().zip(want.slice(s![.., .., .., 0]).iter()).all(|(&a, &b)| same(a, b)), "D {tag}");
+                    assert!(r.iter().zip(want.slice(s![.., .., .., 1..]).iter()).all(|(&a, &b)| same(a, b)), "rest {tag}");
+                    assert!(f.iter().zip(want_f.iter()).all(|(&a, &b)| same(a, b)), "F^t {tag}");
+                    assert!(d2.iter().zip(d.iter()).all(|(&a, &b)| same(a, b)), "D (half out) {tag}");
+                    let rounded = r.mapv(f16::from_f32);
+                    assert!(r16.iter().zip(rounded.iter()).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())), "f16 out {tag}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn confidence_is_made_storable() {
+        let (n, h, w) = (5, 13, 37);
+        let (depth, rest, flows, _, _) = library(n, h, w);
+        let wts = Array2::from_shape_vec((2, n), vec![0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.6, 0.4]).unwrap();
+        let lib = HalfLibrary { depth: depth.view(), rest: rest.view(), flows: flows.view() };
+        let blend = Blend { edge: 5.0, occlusion: f32::INFINITY };
+        let run = |confidence: bool, fast: bool| {
+            let mut d = Array3::<f32>::zeros((2, h, w));
+            let mut r = Array4::<f32>::zeros((2, h, w, REST));
+            synthesize_half_into(&lib, wts.view(), true, blend, confidence, d.view_mut(), RestOut::Single(r.view_mut()), None, fast).unwrap();
+            (d, r)
+        };
+        let (d, raw) = run(false, true);
+        let (d2, conf) = run(true, true);
+        let (_, slow) = run(true, false);
+        assert!(d.iter().zip(d2.iter()).all(|(&a, &b)| same(a, b)));
+        assert!(conf.iter().zip(slow.iter()).all(|(&a, &b)| same(a, b)));
+        let mut clipped = 0;
+        for ((f, y, x), &dv) in d.indexed_iter() {
+            let (c, rv) = (conf[[f, y, x, 0]], raw[[f, y, x, 0]]);
+            let want = if rv.is_nan() || dv.is_nan() { 0.0 } else { rv.clamp(0.0, 1.0) };
+            assert_eq!(c.to_bits(), want.to_bits());
+            clipped += (rv > 1.0 || rv < 0.0) as usize;
+            for k in 1..REST {
+                assert!(same(conf[[f, y, x, k]], raw[[f, y, x, k]]));
+            }
+        }
+        assert!(clipped > 0, "the library has confidences outside [0, 1] to clamp");
+        assert!(conf.index_axis(Axis(3), 0).iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn f16_rounding_matches_f16c() {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("f16c") {
+            use std::arch::x86_64::*;
+            let mut vals: Vec<f32> = (0..200_000u32).map(|i| f32::from_bits(i.wrapping_mul(2_654_435_761))).filter(|v| !v.is_nan()).collect();
+            vals.extend([0.0, -0.0, 65504.0, 65520.0, 1e-8, 5.96e-8, 2.98e-8, 1.0 + 1.0 / 2048.0, 1.0 + 3.0 / 2048.0]);
+            for chunk in vals.chunks(4) {
+                let mut a = [0f32; 4];
+                a[..chunk.len()].copy_from_slice(chunk);
+                let mut hw = [f16::ZERO; 4];
+                // SAFETY: F16C detected; four values.
+                unsafe {
+                    <f16 as RestElem>::store4(hw.as_mut_ptr(), _mm_loadu_ps(a.as_ptr()));
+                }
+                for k in 0..4 {
+                    assert_eq!(hw[k].to_bits(), f16::from_f32(a[k]).to_bits(), "{}", a[k]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn half_library_rounds_like_from_f32() {
+        let (n, h, w) = (3, 70, 29);
+        let maps = Array4::from_shape_fn((n, h, w, 5), |(i, y, x, k)| ((i * 31 + y * 17 + x * 7 + k) as f32 * 0.0137).sin() * 3.0);
+        let flows = Array4::from_shape_fn((n, h, w, 2), |(i, y, x, k)| ((i + y * 3 + x * 5 + k) as f32 * 0.011).cos() * 7.3);
+        let (d, r, f) = half_library(maps.view(), flows.view()).unwrap();
+        assert_eq!(d, maps.slice(s![.., .., .., 0]));
+        for ((i, y, x, k), v) in r.indexed_iter() {
+            assert_eq!(v.to_bits(), f16::from_f32(maps[[i, y, x, k + 1]]).to_bits());
+        }
+        for ((i, y, x, k), v) in f.indexed_iter() {
+            assert_eq!(v.to_bits(), f16::from_f32(flows[[i, y, x, k]]).to_bits());
+        }
+        assert!(half_library(maps.slice(s![.., .., .., ..4]), flows.view()).is_err());
+    }
+
+    #[test]
+    fn bad_input_is_refused() {
+        let (depth, rest, flows, _, _) = library(5, 13, 37);
+        let lib = HalfLibrary { depth: depth.view(), rest: rest.view(), flows: flows.view() };
+        let ok = Array2::from_shape_vec((1, 5), vec![1.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
+        let mut d = Array3::<f32>::zeros((1, 13, 37));
+        let mut r = Array4::<f32>::zeros((1, 13, 37, REST));
+        let bad = Array2::from_shape_vec((1, 5), vec![0.5, 0.6, 0.0, 0.0, 0.0]).unwrap();
+        assert!(synthesize_half_into(&lib, bad.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, true).is_err());
+        let mut wrong = Array4::<f32>::zeros((1, 13, 36, REST));
+        assert!(synthesize_half_into(&lib, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(wrong.view_mut()), None, true).is_err());
+        let short = rest.slice(s![.., .., .., ..3]);
+        let lib2 = HalfLibrary { rest: short, ..lib };
+        assert!(synthesize_half_into(&lib2, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, true).is_err());
+        assert!(synthesize_half_into(&lib, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, true).is_ok());
+    }
+}
