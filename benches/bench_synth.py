@@ -177,9 +177,10 @@ def main() -> None:
     rows.append(("paper, forward warp (splatting)", fw, fw_cpu))
     # The half library: D float32, W and texture float16, fields float16 (16 bytes a pixel of
     # a viseme against 28); frames written as D float32 and W, T float16 (12 bytes a pixel).
-    depth = np.ascontiguousarray(maps[..., 0])
-    rest16 = np.ascontiguousarray(maps[..., 1:]).astype(np.float16)
-    flows16 = flows.astype(np.float16)
+    t0 = time.process_time()
+    depth, rest16, flows16 = _core.synthesis_half_library(maps, flows)
+    pack_cpu = time.process_time() - t0
+    assert np.array_equal(rest16, maps[..., 1:].astype(np.float16)) and np.array_equal(flows16, flows.astype(np.float16))
     out_d = np.empty((n_frames, size, size), np.float32)
     out_r16 = np.empty((n_frames, size, size, 4), np.float16)
     out_r32 = np.empty((n_frames, size, size, 4), np.float32)
@@ -213,6 +214,7 @@ def main() -> None:
         print(f"| {name} | {t * 1e3:.3f} | {1 / t:.0f} | {cpu * 1e3:.3f} | {theirs[1] / cpu:.2f} | {cpu / t:.2f} |")
     print(f"\nmax |facesynth - cv2| = {diff:.2e} (no edge rule)")
     errors(maps, flows, weights, depth, rest16, flows16, ref)
+    print(f"half library made once by _core.synthesis_half_library: {pack_cpu * 1e3:.1f} CPU ms ({len(maps)} visemes)")
     half_default = rows[[r[0] for r in rows].index(half_rows[1][0])][1:]
     for name, (t, _) in (("paper, backward", ours), ("default (edge 5 mm)", edged), ("half library, default", half_default)):
         print(f"target <= 1 ms a frame on {args.threads} threads, {name}: {'met' if t <= 1e-3 else 'NOT met'} ({t * 1e3:.3f} ms)")

@@ -408,9 +408,7 @@ def synthesize(
         per frame).
     half : bool, optional
         Store the confidence and texture as float16 (D stays float32; see
-        :meth:`Video3D.write_frame`): frames half the size, written in half the time. The
-        kernel then also reads the library's confidence, texture and fields as float16
-        (``_core.synthesize_frames_half``; not with ``warp="forward"``).
+        :meth:`Video3D.write_frame`): frames half the size, written in half the time.
     compression : str, optional
         The frames' EXR compression (:meth:`Video3D.write_frame`); "rle" (default) takes
         about 0.4 of the CPU time of "zip" for files about 12 % larger.
@@ -470,15 +468,11 @@ def synthesize(
         from tqdm import tqdm  # type: ignore[import-untyped]
 
         bar = tqdm(starts, desc="synth", unit="chunk", total=len(starts))
-    packed = library.packed()
+    packed = library.packed()[0]
     size = min(chunk, len(weights))
-    # float16 frames: the kernel reads W, texture and fields as float16 too (half the bytes;
-    # the fields' rounding moves samples < 0.002 px) and applies the confidence rule itself.
-    fast = half and mode != "forward"
-    lib16 = _core.synthesis_half_library(*packed) if fast else None
     # Two sets of buffers: the writers read one while the kernel fills the other.
-    shapes = [(size, h, w), (size, h, w, 4)] if fast else [(size,) + packed[0].shape[1:], (size, h, w, 2)]
-    buffers = [tuple(np.empty(shape, np.float32) for shape in shapes) for _ in range(2)]
+    buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
+               for _ in range(2)]  # fmt: skip
     pending: list[list[Any]] = [[], []]
     with video.frame_writer(workers=workers, half=half, compression=compression) as writer:
         for c, s in enumerate(bar):
@@ -488,17 +482,11 @@ def synthesize(
                 fut.result()
             t1 = time.perf_counter()
             n = min(chunk, len(weights) - s)
-            if lib16 is not None:
-                d, r = buffers[b][0][:n], buffers[b][1][:n]
-                _core.synthesize_frames_half(*lib16, weights[s : s + n], warp=mode, edge=edge, occlusion=occlusion,
-                                             confidence=True, out_depth=d, out_rest=r)  # fmt: skip
-                planes = [(d[m], r[m, ..., 0], r[m, ..., 1:4]) for m in range(n)]
-            else:
-                frames, _ = _frames(library, weights[s : s + n], warp=mode, max_gap=2, edge=edge, occlusion=occlusion,
-                                    out=(buffers[b][0][:n], buffers[b][1][:n]))  # fmt: skip
-                planes = [(frames[m, ..., 0], frames[m, ..., 1], frames[m, ..., 2:5]) for m in range(n)]
+            frames, _ = _frames(library, weights[s : s + n], warp=mode, max_gap=2, edge=edge, occlusion=occlusion,
+                                out=(buffers[b][0][:n], buffers[b][1][:n]))  # fmt: skip
             t2 = time.perf_counter()
-            pending[b] = [writer.write(s + m, *planes[m], time=float(timeline.times[s + m])) for m in range(n)]
+            pending[b] = [writer.write(s + m, frames[m, ..., 0], frames[m, ..., 1], frames[m, ..., 2:5],
+                                       time=float(timeline.times[s + m])) for m in range(n)]  # fmt: skip
             clock["write"] += t1 - t0
             clock["synthesis"] += t2 - t1
         t0 = time.perf_counter()

@@ -51,12 +51,12 @@ pub enum RestOut<'a> {
 /// An output element of the four channels.
 pub trait RestElem: Copy + Send + Sync {
     fn from_f32(v: f32) -> Self;
-    /// Stores four lanes at `p`.
+    /// Stores eight lanes at `p`.
     ///
     /// # Safety
-    /// AVX2 and F16C available; `p` valid for four elements.
+    /// AVX2 and F16C available; `p` valid for eight elements.
     #[cfg(target_arch = "x86_64")]
-    unsafe fn store4(p: *mut Self, v: std::arch::x86_64::__m128);
+    unsafe fn store8(p: *mut Self, v: std::arch::x86_64::__m256);
 }
 
 impl RestElem for f32 {
@@ -66,9 +66,9 @@ impl RestElem for f32 {
     }
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    unsafe fn store4(p: *mut Self, v: std::arch::x86_64::__m128) {
+    unsafe fn store8(p: *mut Self, v: std::arch::x86_64::__m256) {
         use std::arch::x86_64::*;
-        _mm_maskstore_ps(p, _mm_set1_epi32(-1), v);
+        _mm256_maskstore_ps(p, _mm256_set1_epi32(-1), v);
     }
 }
 
@@ -79,9 +79,9 @@ impl RestElem for f16 {
     }
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    unsafe fn store4(p: *mut Self, v: std::arch::x86_64::__m128) {
+    unsafe fn store8(p: *mut Self, v: std::arch::x86_64::__m256) {
         use std::arch::x86_64::*;
-        _mm_storel_epi64(p as *mut __m128i, _mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v));
+        _mm_storeu_si128(p as *mut __m128i, _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v));
     }
 }
 
@@ -298,6 +298,10 @@ fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow
 
 #[cfg(target_arch = "x86_64")]
 mod simd {
+    //! Eight pixels at once. D, its taps (gathered), the edge rule, F^t and the sampling
+    //! positions and weights are f32x8 across the pixels; the four float16 channels are
+    //! kept per pixel pair (an f32x8 of two pixels' four channels, as stored), each pixel's
+    //! bilinear taps from two 128-bit loads of eight halves.
     use std::arch::x86_64::*;
 
     use super::{pixels, Frame, RestElem, REST};
@@ -326,6 +330,11 @@ mod simd {
         _mm_cvtph_ps(_mm_loadl_epi64(p as *const __m128i))
     }
 
+    #[inline(always)]
+    unsafe fn load8(p: *const f32) -> __m256 {
+        _mm256_castsi256_ps(_mm256_lddqu_si256(p as *const __m256i))
+    }
+
     /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
     #[inline(always)]
     unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
@@ -345,21 +354,20 @@ mod simd {
     pub unsafe fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
         let (h, w) = (fr.h, fr.w);
         let plane = h * w;
-        let npix = fr.depth.len();
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
-        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
-        let (zero4, one4) = (_mm_setzero_ps(), _mm_set1_ps(1.0));
+        let (zero, one, half) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0), _mm256_set1_ps(0.5));
         let (xmax, ymax) = (_mm256_set1_ps((w - 1) as f32), _mm256_set1_ps((h - 1) as f32));
         let (x0max, y0max) = (_mm256_set1_epi32(w as i32 - 2), _mm256_set1_epi32(h as i32 - 2));
         let yv = _mm256_set1_ps(y as f32);
-        let wv_i = _mm256_set1_epi32(w as i32);
+        let (wi, onei) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(1));
         let all = _mm256_set1_epi32(-1);
         let act = fr.act;
         let edge = fr.blend.edge;
         let edged = edge.is_finite();
+        let edgev = _mm256_set1_ps(edge);
         let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
         let normalise = wclean < 1.0 - 1e-6;
-        let wc4 = _mm_set1_ps(wclean);
+        let wc = _mm256_set1_ps(wclean);
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
         let mut x = 0usize;
         while x + 8 <= w {
@@ -375,132 +383,183 @@ mod simd {
                 _mm256_maskstore_ps(fo.as_mut_ptr().add(2 * x), all, fa);
                 _mm256_maskstore_ps(fo.as_mut_ptr().add(2 * x + 8), all, fb);
             }
-            let mut acc_d = [0f32; 8];
-            let mut acc_r = [_mm_setzero_ps(); 8];
+            let mut acc_d = zero;
+            let mut acc = [zero; 4];
             let mut dirty = 0u32;
-            let (mut lo, mut hi) = ([f32::INFINITY; 8], [f32::NEG_INFINITY; 8]);
-            let mut best_d = [0f32; 8];
-            let mut best_r = [_mm_setzero_ps(); 8];
+            let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
+            let (mut best_d, mut best) = (zero, [zero; 4]);
             for (n, &(i, wt)) in act.iter().enumerate() {
-                let f = fl.add((i * plane + p) * 2);
-                let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.add(8)), fb));
                 let base = i * plane;
-                let still = if fr.warping {
-                    _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)))
-                } else {
-                    0xff
-                };
-                let mut idx = Lanes([0i32; 8]);
-                let (mut w00, mut w01, mut w10, mut w11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
-                let (mut axs, mut ays) = (Lanes([0f32; 8]), Lanes([0f32; 8]));
-                if still != 0xff {
-                    let inf = _mm256_set1_ps(f32::INFINITY);
-                    let finite = _mm256_and_ps(
-                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
-                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
-                    );
-                    dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                    let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
-                    let sy = _mm256_sub_ps(yv, dy);
-                    let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
-                    let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
-                    let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                    let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                    let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                    let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                    let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                    _mm256_store_ps(w00.0.as_mut_ptr(), _mm256_mul_ps(bx, by));
-                    _mm256_store_ps(w01.0.as_mut_ptr(), _mm256_mul_ps(ax, by));
-                    _mm256_store_ps(w10.0.as_mut_ptr(), _mm256_mul_ps(bx, ay));
-                    _mm256_store_ps(w11.0.as_mut_ptr(), _mm256_mul_ps(ax, ay));
-                    _mm256_store_ps(axs.0.as_mut_ptr(), ax);
-                    _mm256_store_ps(ays.0.as_mut_ptr(), ay);
-                    let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wv_i), x0);
-                    _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
-                }
-                let wt4 = _mm_set1_ps(wt);
-                for q in 0..8 {
-                    if dirty & (1 << q) != 0 {
-                        continue;
-                    }
-                    let (d, r) = if still & (1 << q) != 0 {
-                        let at = base + p + q;
-                        (*depth.add(at), load_ph4(rest.add(at * REST)))
-                    } else {
-                        let t = base + idx.0[q] as usize;
-                        if t + w + 1 >= npix {
-                            dirty |= 1 << q;
-                            continue;
-                        }
-                        let (d00, d01, d10, d11) = (*depth.add(t), *depth.add(t + 1), *depth.add(t + w), *depth.add(t + w + 1));
-                        let near = if edged {
-                            if (d00 + d01 + d10 + d11).is_nan() {
-                                dirty |= 1 << q;
-                                continue;
-                            }
-                            let (mx, mn) = (|a: f32, b: f32| if a > b { a } else { b }, |a: f32, b: f32| if a < b { a } else { b });
-                            let span = mx(mx(d00, d01), mx(d10, d11)) - mn(mn(d00, d01), mn(d10, d11));
-                            if span > edge {
-                                let (ax, ay) = (axs.0[q], ays.0[q]);
-                                Some(if ay < 0.5 { if ax < 0.5 { (t, d00) } else { (t + 1, d01) } } else if ax < 0.5 { (t + w, d10) } else { (t + w + 1, d11) })
-                            } else {
-                                None
-                            }
+                let own = base + p;
+                let own_d = load8(depth.add(own));
+                let mut pairs = [zero; 4];
+                let d = {
+                    let still = if fr.warping {
+                        let f = fl.add(own * 2);
+                        let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.add(8)), fb));
+                        let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
+                        if s != 0xff {
+                            Some((dx, dy, s))
                         } else {
                             None
-                        };
-                        match near {
-                            Some((nt, nd)) => (nd, load_ph4(rest.add(nt * REST))),
-                            None => {
-                                let (a00, a01, a10, a11) = (w00.0[q], w01.0[q], w10.0[q], w11.0[q]);
-                                let d = a00 * d00 + a01 * d01 + a10 * d10 + a11 * d11;
-                                let top = _mm256_mul_ps(load_ph8(rest.add(t * REST)), _mm256_setr_m128(_mm_set1_ps(a00), _mm_set1_ps(a01)));
-                                let bot = _mm256_mul_ps(load_ph8(rest.add((t + w) * REST)), _mm256_setr_m128(_mm_set1_ps(a10), _mm_set1_ps(a11)));
-                                let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
-                                let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
-                                (d, _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot)))
-                            }
                         }
+                    } else {
+                        None
                     };
-                    if d.is_nan() || _mm_movemask_ps(_mm_cmpunord_ps(r, r)) != 0 {
-                        dirty |= 1 << q;
-                        continue;
-                    }
-                    acc_d[q] += wt * d;
-                    acc_r[q] = _mm_add_ps(acc_r[q], _mm_mul_ps(wt4, r));
-                    if fr.layered {
-                        lo[q] = lo[q].min(d);
-                        hi[q] = hi[q].max(d);
-                        if n == fr.top {
-                            best_d[q] = d;
-                            best_r[q] = r;
+                    match still {
+                        None => {
+                            for (j, pr) in pairs.iter_mut().enumerate() {
+                                *pr = load_ph8(rest.add((own + 2 * j) * REST));
+                            }
+                            own_d
+                        }
+                        Some((dx, dy, still)) => {
+                            let inf = _mm256_set1_ps(f32::INFINITY);
+                            let finite = _mm256_and_ps(
+                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
+                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
+                            );
+                            dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
+                            let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
+                            let sy = _mm256_sub_ps(yv, dy);
+                            // f32::clamp (a NaN position becomes the far edge: a valid index).
+                            let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
+                            let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
+                            let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
+                            let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
+                            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+                            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+                            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+                            let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
+                            // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
+                            let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
+                            let g = depth.add(base);
+                            let d00 = _mm256_i32gather_ps::<4>(g, i00);
+                            let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
+                            let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
+                            let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
+                            let bil = _mm256_add_ps(
+                                _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
+                                _mm256_mul_ps(w11, d11),
+                            );
+                            let mut d = bil;
+                            let mut near = 0i32;
+                            let mut inear = Lanes([0i32; 8]);
+                            if edged {
+                                let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
+                                // The scalar rule leaves NaN taps out of the span: those lanes go there.
+                                dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
+                                let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
+                                let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
+                                let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
+                                near = _mm256_movemask_ps(far) & !still & 0xff;
+                                if near != 0 {
+                                    let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
+                                    let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
+                                    let up = _mm256_blendv_ps(d01, d00, lx);
+                                    let down = _mm256_blendv_ps(d11, d10, lx);
+                                    d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
+                                    let off = _mm256_add_epi32(
+                                        _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
+                                        _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
+                                    );
+                                    _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
+                                }
+                            }
+                            let mut idx = Lanes([0i32; 8]);
+                            _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
+                            let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+                            _mm256_store_ps(a00.0.as_mut_ptr(), w00);
+                            _mm256_store_ps(a01.0.as_mut_ptr(), w01);
+                            _mm256_store_ps(a10.0.as_mut_ptr(), w10);
+                            _mm256_store_ps(a11.0.as_mut_ptr(), w11);
+                            let mut rq = [_mm_setzero_ps(); 8];
+                            for (q, r) in rq.iter_mut().enumerate() {
+                                *r = if still & (1 << q) != 0 {
+                                    load_ph4(rest.add((own + q) * REST))
+                                } else if near & (1 << q) != 0 {
+                                    load_ph4(rest.add((base + inear.0[q] as usize) * REST))
+                                } else {
+                                    let t = base + idx.0[q] as usize;
+                                    let top = _mm256_mul_ps(load_ph8(rest.add(t * REST)), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
+                                    let bot = _mm256_mul_ps(load_ph8(rest.add((t + w) * REST)), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
+                                    let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
+                                    let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
+                                    _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
+                                };
+                            }
+                            for (j, pr) in pairs.iter_mut().enumerate() {
+                                *pr = _mm256_setr_m128(rq[2 * j], rq[2 * j + 1]);
+                            }
+                            let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(
+                                _mm256_and_si256(_mm256_set1_epi32(still), _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128)),
+                                _mm256_setzero_si256(),
+                            ));
+                            _mm256_blendv_ps(d, own_d, sv)
                         }
                     }
-                }
-            }
-            let mut out_d = Lanes([0f32; 8]);
-            for q in 0..8 {
-                if dirty & (1 << q) != 0 {
-                    continue;
-                }
-                let (d, mut r) = if fr.layered && super::takes_top(&fr.blend, lo[q], hi[q], best_d[q]) {
-                    (best_d[q], best_r[q])
-                } else if normalise {
-                    (acc_d[q] / wclean, _mm_div_ps(acc_r[q], wc4))
-                } else {
-                    (acc_d[q], acc_r[q])
                 };
-                if fr.confidence {
-                    // f32::clamp of lane 0 (maxps returns its second operand on ties).
-                    r = _mm_blend_ps::<1>(r, _mm_min_ps(one4, _mm_max_ps(zero4, r)));
+                dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d, d)) & 0xff) as u32;
+                for (j, pr) in pairs.iter().enumerate() {
+                    let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*pr, *pr));
+                    dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
                 }
-                out_d.0[q] = d;
-                T::store4(rrow.as_mut_ptr().add((x + q) * REST), r);
+                let wv = _mm256_set1_ps(wt);
+                acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
+                for j in 0..4 {
+                    acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
+                }
+                if fr.layered {
+                    lo = _mm256_min_ps(lo, d);
+                    hi = _mm256_max_ps(hi, d);
+                    if n == fr.top {
+                        best_d = d;
+                        best = pairs;
+                    }
+                }
             }
-            _mm256_maskstore_ps(drow.as_mut_ptr().add(x), all, _mm256_load_ps(out_d.0.as_ptr()));
-            for q in 0..8 {
-                if dirty & (1 << q) != 0 {
-                    pixels(fr, y, x + q..x + q + 1, drow, rrow, frow.as_deref_mut());
+            if dirty == 0xff {
+                pixels(fr, y, x..x + 8, drow, rrow, frow.as_deref_mut());
+                x += 8;
+                continue;
+            }
+            let (mut d, mut out) = (acc_d, acc);
+            if normalise {
+                d = _mm256_div_ps(d, wc);
+                for o in out.iter_mut() {
+                    *o = _mm256_div_ps(*o, wc);
+                }
+            }
+            if fr.layered {
+                let (mut l, mut u, mut b) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+                _mm256_store_ps(l.0.as_mut_ptr(), lo);
+                _mm256_store_ps(u.0.as_mut_ptr(), hi);
+                _mm256_store_ps(b.0.as_mut_ptr(), best_d);
+                let mut take = [0i32; 8];
+                for q in 0..8 {
+                    take[q] = if super::takes_top(&fr.blend, l.0[q], u.0[q], b.0[q]) { -1 } else { 0 };
+                }
+                let tv = _mm256_castsi256_ps(_mm256_loadu_si256(take.as_ptr() as *const __m256i));
+                d = _mm256_blendv_ps(d, best_d, tv);
+                for j in 0..4 {
+                    let m = _mm256_setr_m128(_mm_set1_ps(f32::from_bits(take[2 * j] as u32)), _mm_set1_ps(f32::from_bits(take[2 * j + 1] as u32)));
+                    out[j] = _mm256_blendv_ps(out[j], best[j], m);
+                }
+            }
+            _mm256_maskstore_ps(drow.as_mut_ptr().add(x), all, d);
+            for (j, o) in out.iter().enumerate() {
+                let mut o = *o;
+                if fr.confidence {
+                    // f32::clamp of each pixel's channel 0 (maxps returns its second operand on ties).
+                    o = _mm256_blend_ps::<0x11>(o, _mm256_min_ps(one, _mm256_max_ps(zero, o)));
+                }
+                T::store8(rrow.as_mut_ptr().add((x + 2 * j) * REST), o);
+            }
+            if dirty != 0 {
+                for q in 0..8 {
+                    if dirty & (1 << q) != 0 {
+                        pixels(fr, y, x + q..x + q + 1, drow, rrow, frow.as_deref_mut());
+                    }
                 }
             }
             x += 8;
@@ -797,22 +856,25 @@ mod tests {
     #[test]
     fn f16_rounding_matches_f16c() {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("f16c") {
+        if std::is_x86_feature_detected!("f16c") && std::is_x86_feature_detected!("avx2") {
             use std::arch::x86_64::*;
             let mut vals: Vec<f32> = (0..200_000u32).map(|i| f32::from_bits(i.wrapping_mul(2_654_435_761))).filter(|v| !v.is_nan()).collect();
             vals.extend([0.0, -0.0, 65504.0, 65520.0, 1e-8, 5.96e-8, 2.98e-8, 1.0 + 1.0 / 2048.0, 1.0 + 3.0 / 2048.0]);
-            for chunk in vals.chunks(4) {
-                let mut a = [0f32; 4];
+            for chunk in vals.chunks(8) {
+                let mut a = [0f32; 8];
                 a[..chunk.len()].copy_from_slice(chunk);
-                let mut hw = [f16::ZERO; 4];
-                // SAFETY: F16C detected; four values.
+                let mut hw = [f16::ZERO; 8];
+                // SAFETY: AVX2 and F16C detected; eight values.
                 unsafe {
-                    <f16 as RestElem>::store4(hw.as_mut_ptr(), _mm_loadu_ps(a.as_ptr()));
+                    <f16 as RestElem>::store8(hw.as_mut_ptr(), _mm256_loadu_ps(a.as_ptr()));
                 }
-                for k in 0..4 {
+                for k in 0..8 {
                     assert_eq!(hw[k].to_bits(), f16::from_f32(a[k]).to_bits(), "{}", a[k]);
                 }
             }
+            let mut h = vec![f16::ZERO; vals.len()];
+            round_to_half(&vals, &mut h);
+            assert!(h.iter().zip(&vals).all(|(a, &b)| a.to_bits() == f16::from_f32(b).to_bits()));
         }
     }
 
