@@ -536,8 +536,8 @@ mod simd {
                 _mm256_store_ps(u.0.as_mut_ptr(), hi);
                 _mm256_store_ps(b.0.as_mut_ptr(), best_d);
                 let mut take = [0i32; 8];
-                for q in 0..8 {
-                    take[q] = if super::takes_top(&fr.blend, l.0[q], u.0[q], b.0[q]) { -1 } else { 0 };
+                for (q, t) in take.iter_mut().enumerate() {
+                    *t = if super::takes_top(&fr.blend, l.0[q], u.0[q], b.0[q]) { -1 } else { 0 };
                 }
                 let tv = _mm256_castsi256_ps(_mm256_loadu_si256(take.as_ptr() as *const __m256i));
                 d = _mm256_blendv_ps(d, best_d, tv);
@@ -764,7 +764,9 @@ mod tests {
 
     /// A library with per-pixel fields, depth steps, NaN holes and a NaN field; its f32
     /// form (maps with the float16 channels rounded, so both kernels see the same values).
-    fn library(n: usize, h: usize, w: usize) -> (Array3<f32>, Array4<f16>, Array4<f16>, Array4<f32>, Array4<f32>) {
+    type Library = (Array3<f32>, Array4<f16>, Array4<f16>, Array4<f32>, Array4<f32>);
+
+    fn library(n: usize, h: usize, w: usize) -> Library {
         let mut depth = Array3::from_shape_fn((n, h, w), |(i, y, x)| {
             (if (x + 2 * i) % 9 < 3 { 130.0 } else { 100.0 }) + ((x * 7 + y * 3 + i) % 17) as f32 * 0.13
         });
@@ -844,7 +846,7 @@ mod tests {
             let (c, rv) = (conf[[f, y, x, 0]], raw[[f, y, x, 0]]);
             let want = if rv.is_nan() || dv.is_nan() { 0.0 } else { rv.clamp(0.0, 1.0) };
             assert_eq!(c.to_bits(), want.to_bits());
-            clipped += (rv > 1.0 || rv < 0.0) as usize;
+            clipped += !(0.0..=1.0).contains(&rv) as usize;
             for k in 1..REST {
                 assert!(same(conf[[f, y, x, k]], raw[[f, y, x, k]]));
             }
