@@ -473,8 +473,13 @@ mod simd {
                             _mm256_store_ps(a01.0.as_mut_ptr(), w01);
                             _mm256_store_ps(a10.0.as_mut_ptr(), w10);
                             _mm256_store_ps(a11.0.as_mut_ptr(), w11);
+                            // Pairs of pixels that both sample bilinearly are done as pairs below.
+                            let special = still | near;
                             let mut rq = [_mm_setzero_ps(); 8];
                             for (q, r) in rq.iter_mut().enumerate() {
+                                if (special >> (q & !1)) & 3 == 0 {
+                                    continue;
+                                }
                                 *r = if still & (1 << q) != 0 {
                                     load_ph4(rest.add((own + q) * REST))
                                 } else if near & (1 << q) != 0 {
@@ -489,7 +494,24 @@ mod simd {
                                 };
                             }
                             for (j, pr) in pairs.iter_mut().enumerate() {
-                                *pr = _mm256_setr_m128(rq[2 * j], rq[2 * j + 1]);
+                                let (qa, qb) = (2 * j, 2 * j + 1);
+                                if (special >> qa) & 3 != 0 {
+                                    *pr = _mm256_setr_m128(rq[qa], rq[qb]);
+                                    continue;
+                                }
+                                // Tap k of both pixels as [a | b], times the weights permuted to
+                                // match: the per-pixel sums above, in the same order.
+                                let (ta, tb) = (base + idx.0[qa] as usize, base + idx.0[qb] as usize);
+                                let (a0, b0) = (load_ph8(rest.add(ta * REST)), load_ph8(rest.add(tb * REST)));
+                                let (a1, b1) = (load_ph8(rest.add((ta + w) * REST)), load_ph8(rest.add((tb + w) * REST)));
+                                let (ia, ib) = (qa as i32, qb as i32);
+                                let sel = _mm256_setr_epi32(ia, ia, ia, ia, ib, ib, ib, ib);
+                                let s = _mm256_add_ps(
+                                    _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                    _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                                );
+                                let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
+                                *pr = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)));
                             }
                             let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(
                                 _mm256_and_si256(_mm256_set1_epi32(still), _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128)),
