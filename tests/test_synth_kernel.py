@@ -36,7 +36,9 @@ def _packed(depth, rest, flows):
     return np.ascontiguousarray(maps), flows.astype(np.float32)
 
 
-WEIGHTS = np.array([[0, 1, 0, 0, 0], [0.3, 0, 0.7, 0, 0], [0.1, 0.2, 0.3, 0.25, 0.15], [0, 0, 0, 0.6, 0.4]], np.float32)
+# The last two frames tie: the occlusion rule takes the front surface of the equal weights.
+WEIGHTS = np.array([[0, 1, 0, 0, 0], [0.3, 0, 0.7, 0, 0], [0.1, 0.2, 0.3, 0.25, 0.15], [0, 0, 0, 0.6, 0.4],
+                    [0, 0.5, 0, 0.5, 0], [0.4, 0, 0.2, 0, 0.4]], np.float32)  # fmt: skip
 BLENDS = [{}, {"edge": 5.0}, {"edge": 5.0, "occlusion": 8.0}]
 
 

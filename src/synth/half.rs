@@ -97,7 +97,8 @@ struct Frame<'a> {
     warping: bool,
     blend: Blend,
     layered: bool,
-    top: usize,
+    /// The visemes of the largest weight (bit n: `act[n]`), as in the f32 kernel.
+    tops: u64,
     confidence: bool,
 }
 
@@ -105,14 +106,19 @@ impl<'a> Frame<'a> {
     /// This frame with the nonzero weights `act` (at most [`MAX_ACTIVE`]).
     fn with(self, act: &'a [(usize, f32)]) -> Self {
         let act = &act[..act.len().min(MAX_ACTIVE)];
-        let top = act.iter().enumerate().fold(0usize, |b, (n, &(_, wt))| if wt > act[b].1 { n } else { b });
-        Frame { act, top, layered: self.blend.occlusion.is_finite() && act.len() > 1, ..self }
+        let most = act.iter().fold(0f32, |m, &(_, wt)| m.max(wt));
+        let tops = act.iter().enumerate().filter(|(_, &(_, wt))| wt == most).fold(0u64, |b, (n, _)| b | 1 << n);
+        Frame { act, tops, layered: self.blend.occlusion.is_finite() && act.len() > 1, ..self }
+    }
+
+    fn is_top(&self, n: usize) -> bool {
+        self.tops >> n & 1 != 0
     }
 }
 
-/// The occlusion rule of the half path: whether the pixel takes the most weighted viseme
-/// (its moved displacement `top_d`) rather than the blend, given the moved displacements'
-/// range [lo, hi]. The same rule as the f32 kernel's.
+/// The occlusion rule of the half path: whether the pixel takes the chosen viseme (its moved
+/// displacement `top_d`, chosen by [`super::occluder`]) rather than the blend, given the
+/// moved displacements' range [lo, hi]. The same rule as the f32 kernel's.
 #[inline(always)]
 fn takes_top(blend: &Blend, lo: f32, hi: f32, top_d: f32) -> bool {
     hi - lo > blend.occlusion && !top_d.is_nan()
@@ -201,7 +207,7 @@ fn pixel(fr: &Frame, x: usize, y: usize) -> ([f32; 5], [f32; 2]) {
         fty += wt * f[1];
     }
     let mut v = [0f32; 5];
-    let mut best = [0f32; 5];
+    let mut best = [f32::NAN; 5];
     let mut acc = [0f32; 5];
     let mut wclean = 0f32;
     let mut dirty = false;
@@ -222,7 +228,7 @@ fn pixel(fr: &Frame, x: usize, y: usize) -> ([f32; 5], [f32; 2]) {
         if fr.layered {
             lo = lo.min(v[0]);
             hi = hi.max(v[0]);
-            if n == fr.top {
+            if super::occluder(fr.is_top(n), v[0], best[0]) {
                 best = v;
             }
         }
@@ -387,7 +393,7 @@ mod simd {
             let mut acc = [zero; 4];
             let mut dirty = 0u32;
             let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
-            let (mut best_d, mut best) = (zero, [zero; 4]);
+            let (mut best_d, mut best) = (_mm256_set1_ps(f32::NAN), [zero; 4]);
             for (n, &(i, wt)) in act.iter().enumerate() {
                 let base = i * plane;
                 let own = base + p;
@@ -534,9 +540,16 @@ mod simd {
                 if fr.layered {
                     lo = _mm256_min_ps(lo, d);
                     hi = _mm256_max_ps(hi, d);
-                    if n == fr.top {
-                        best_d = d;
-                        best = pairs;
+                    if fr.is_top(n) {
+                        // super::occluder per lane: no choice yet, or a front surface.
+                        let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
+                        best_d = _mm256_blendv_ps(best_d, d, m);
+                        let mut lanes = Lanes([0f32; 8]);
+                        _mm256_store_ps(lanes.0.as_mut_ptr(), m);
+                        for j in 0..4 {
+                            let mj = _mm256_setr_m128(_mm_set1_ps(lanes.0[2 * j]), _mm_set1_ps(lanes.0[2 * j + 1]));
+                            best[j] = _mm256_blendv_ps(best[j], pairs[j], mj);
+                        }
                     }
                 }
             }
@@ -655,7 +668,7 @@ pub fn synthesize_half_into(
         warping,
         blend,
         layered: false,
-        top: 0,
+        tops: 0,
         confidence,
     };
     let mut out_depth = out_depth;
