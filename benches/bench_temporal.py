@@ -8,6 +8,13 @@ threads summed; facesynth run on 1 thread, so this is its single-thread time) an
 time with 2 threads (facesynth ``set_num_threads(2)``, OpenCV ``setNumThreads(2)``, Open3D
 and scipy as they come), each with the ratio theirs / ours (> 1: facesynth is faster). On a
 shared machine the wall column is inflated by the load; the CPU column much less.
+
+Both columns are the best of several runs. ``process_time`` counts the kernel's time too,
+and a call that returns a fresh 50 MB array pays for its first-touch page faults (the kernel
+zeroes every page, and on this VM the host may have to back it first): that cost is
+usually 3-5 ms but was seen at 180 ms in single runs, which made a lone sample of the
+smoothing's "CPU" read 4-5 times its wall time. The "into a reused out=" row shows the
+smoothing without that cost.
 """
 
 from __future__ import annotations
@@ -121,7 +128,7 @@ def bench_smooth(table, quick):
     """The issue's size, (50, 512, 512), always (once with --quick, after a small warm-up
     size); and the memory floor: copying the same bytes (the stack read once, the output
     written once) into a fresh array, as the smoothing must at least do."""
-    sizes = [((10, 256, 256), 3), ((50, 512, 512), 1)] if quick else [((50, 512, 512), 5)]
+    sizes = [((10, 256, 256), 3), ((50, 512, 512), 3)] if quick else [((50, 512, 512), 5)]
     for shape, repeat in sizes:
         _smooth_rows(table, shape, repeat)
 
@@ -139,6 +146,8 @@ def _smooth_rows(table, shape, repeat):
     facesynth.smooth(holed[:2], sigma=sigma)  # first-call costs (pool, pages) out of the timing
     t_nan, _ = timed(lambda: facesynth.smooth(holed, sigma=sigma), repeat)
     t_clean, _ = timed(lambda: facesynth.smooth(stack, sigma=sigma), repeat)
+    reused = np.empty_like(holed)
+    t_reused, _ = timed(lambda: facesynth.smooth(holed, sigma=sigma, out=reused), repeat)
     t_scipy, _ = timed(lambda: ndimage.gaussian_filter(stack, sigma, truncate=4.0), min(repeat, 2))
     t_copy, _ = timed(lambda: stack.copy(), max(repeat, 3))
 
@@ -167,6 +176,7 @@ def _smooth_rows(table, shape, repeat):
             ("scipy.ndimage.gaussian_filter (no NaN)", t_scipy),
             ("OpenCV sepFilter2D + temporal pass (no NaN)", t_cv),
             ("memory floor: copy of the stack (same bytes)", t_copy),
+            ("facesynth.smooth, NaN-aware, into a reused out= (no page faults)", t_reused),
         ],
     )
     row(table, task, "facesynth.smooth, input without NaN", t_clean, [("scipy.ndimage.gaussian_filter", t_scipy), ("OpenCV separable", t_cv)])

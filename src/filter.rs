@@ -38,7 +38,7 @@ pub enum Border {
 }
 
 impl Border {
-    #[inline]
+    #[inline(always)]
     fn index(self, i: isize, n: usize) -> usize {
         let n_i = n as isize;
         match self {

@@ -153,6 +153,26 @@ def test_bad_input():
         facesynth.smooth(s, sigma=1.0, weights=np.full_like(s, np.nan))
 
 
+def test_out_buffer():
+    _, noisy, _ = _talking(t_len=5, h=40, w=48)
+    fresh = facesynth.smooth(noisy, sigma=(1.0, 1.5, 1.5))
+    buf = np.full_like(noisy, 7.0)
+    got = facesynth.smooth(noisy, sigma=(1.0, 1.5, 1.5), out=buf)
+    assert got is buf and np.array_equal(buf, fresh, equal_nan=True)
+    single = np.empty(noisy.shape[1:], np.float32)
+    assert facesynth.smooth(noisy[2], sigma=1.0, out=single) is single
+    assert np.array_equal(single, facesynth.smooth(noisy[2], sigma=1.0), equal_nan=True)
+    with pytest.raises(ValueError, match="out"):
+        facesynth.smooth(noisy, sigma=1.0, out=np.empty(noisy.shape, np.float64))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="out"):
+        facesynth.smooth(noisy, sigma=1.0, out=np.empty((5, 40, 47), np.float32))
+    with pytest.raises(ValueError, match="out"):
+        facesynth.smooth(noisy, sigma=1.0, out=noisy)
+    w = np.ones_like(noisy)
+    with pytest.raises(ValueError, match="out"):
+        facesynth.smooth(noisy, sigma=1.0, weights=w, out=w)
+
+
 def test_bitwise_identical_for_any_thread_count():
     _, noisy, _ = _talking(t_len=9)
     outs = []

@@ -155,6 +155,7 @@ def smooth_stack(
     truncate: float = 4.0,
     mode: str = "reflect",
     min_weight: float = 0.5,
+    out: NDArray[np.float32] | None = None,
 ) -> NDArray[np.float32]: ...
 def fill_holes_mls(
     values: NDArray[np.float32],

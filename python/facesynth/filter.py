@@ -62,6 +62,7 @@ def smooth(
     truncate: float = 4.0,
     mode: Mode = "reflect",
     min_weight: float = 0.5,
+    out: NDArray[np.float32] | None = None,
 ) -> NDArray[np.float32]:
     """NaN-aware spatio-temporal Gaussian smoothing of a stack of registered maps.
 
@@ -83,16 +84,20 @@ def smooth(
     min_weight : float, optional
         Output is NaN where the kernel-weighted share of valid data is below this (so holes
         shrink only where enough data surrounds them).
+    out : ndarray, float32, same shape as ``stack``, optional
+        An array to write the result into (returned), e.g. to reuse one buffer over many
+        stacks; it must not share memory with ``stack`` or ``weights``.
 
     Returns
     -------
-    ndarray, float32, same shape as ``stack``
+    ndarray, float32, same shape as ``stack`` (``out`` if given)
 
     Raises
     ------
     ValueError
         If the stack is empty, all NaN, contains inf, not 2-D/3-D, if a weight is negative
-        or not finite, or an option is invalid.
+        or not finite, an option is invalid, or ``out`` is not a float32 array of the
+        stack's shape or overlaps the input.
 
     Examples
     --------
@@ -123,11 +128,23 @@ def smooth(
             raise ValueError(f"weights: expected the shape of stack {arr.shape}, got {w.shape}")
     if not (math.isfinite(min_weight) and min_weight > 0):
         raise ValueError(f"min_weight: expected a number > 0, got {min_weight!r}")
-    out = _core.smooth_stack(
+    target = None
+    if out is not None:
+        if not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != np.shape(stack):
+            raise ValueError(
+                f"out: expected a float32 array of shape {np.shape(stack)}, got "
+                f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}"
+            )
+        if np.may_share_memory(out, arr) or (w is not None and np.may_share_memory(out, w)):
+            raise ValueError("out: must not share memory with stack or weights")
+        target = out[None] if single else out
+    result = _core.smooth_stack(
         arr, sig, weights=w, truncate=float(trunc if trunc is not None else truncate), mode=mode,
-        min_weight=float(min_weight),
+        min_weight=float(min_weight), out=target,
     )
-    return out[0] if single else out
+    if out is not None:
+        return out
+    return result[0] if single else result
 
 
 @overload

@@ -2,7 +2,7 @@
 
 use numpy::ndarray::Array3;
 use numpy::{IntoPyArray, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
-use pyo3::exceptions::PyValueError;
+use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 use super::arrays;
@@ -36,12 +36,15 @@ fn border(mode: &str) -> PyResult<Border> {
 /// mode : {"reflect", "mirror", "nearest", "wrap"}
 /// min_weight : float
 ///     NaN where the smoothed weight falls below it.
+/// out : ndarray, float32, shape (T, H, W), optional
+///     A buffer to write into (not the stack or the weights); returned.
 ///
 /// Returns
 /// -------
 /// ndarray, float32, shape (T, H, W)
 #[pyfunction]
-#[pyo3(signature = (stack, sigma, *, weights=None, truncate=4.0, mode="reflect", min_weight=0.5))]
+#[pyo3(signature = (stack, sigma, *, weights=None, truncate=4.0, mode="reflect", min_weight=0.5, out=None))]
+#[allow(clippy::too_many_arguments)]
 fn smooth_stack<'py>(
     py: Python<'py>,
     stack: &Bound<'py, PyAny>,
@@ -50,6 +53,7 @@ fn smooth_stack<'py>(
     truncate: f64,
     mode: &str,
     min_weight: f64,
+    out: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
     let s = arrays::array::<f32, numpy::Ix3>(stack, "stack", "(T, H, W)")?;
     let w = match weights {
@@ -69,12 +73,29 @@ fn smooth_stack<'py>(
     let params = SmoothParams { sigma: [sigma.0, sigma.1, sigma.2], truncate, border: border(mode)?, min_weight };
     let sv = s.as_array();
     let wv = w.as_ref().map(|a| a.as_array());
-    // numpy's own allocation: it asks the kernel for huge pages on large arrays, which makes
-    // the first writes into a (50, 512, 512) output several milliseconds cheaper.
-    // SAFETY: every element is written by the kernel before the array is returned; on an
-    // error the array is dropped unread.
-    let out = unsafe { PyArray3::<f32>::new(py, sv.dim(), false) };
+    let out = match out {
+        Some(o) => {
+            let o = o
+                .cast::<PyArray3<f32>>()
+                .map_err(|_| PyTypeError::new_err("out: expected a float32 array of shape (T, H, W)"))?
+                .clone();
+            if o.shape() != s.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "out: expected the shape of stack {:?}, got {:?}",
+                    s.shape(),
+                    o.shape()
+                )));
+            }
+            o
+        }
+        // numpy's own allocation: it asks the kernel for huge pages on large arrays, which
+        // makes the first writes into a (50, 512, 512) output several milliseconds cheaper.
+        // SAFETY: every element is written by the kernel before the array is returned; on an
+        // error the array is dropped unread.
+        None => unsafe { PyArray3::<f32>::new(py, sv.dim(), false) },
+    };
     {
+        // Fails (as a borrow conflict) if `out` shares memory with the stack or the weights.
         let mut guard = out.try_readwrite().map_err(|e| PyValueError::new_err(format!("out: {e}")))?;
         let ov = guard.as_array_mut();
         super::run(py, move || crate::filter::smooth(sv, wv, &params, ov))?;

@@ -17,6 +17,8 @@ pub(super) trait Lanes {
     const N: usize;
     /// Accumulators a loop may keep in registers (about half the vector registers).
     const ACC: usize;
+    /// Whether [`Lanes::window`] is a single cheap instruction (worth it over a load).
+    const WINDOW: bool;
     unsafe fn splat(x: f32) -> Self::V;
     unsafe fn load(p: *const f32) -> Self::V;
     unsafe fn store(p: *mut f32, v: Self::V);
@@ -49,6 +51,8 @@ pub(super) trait Lanes {
     unsafe fn keep(m: Self::M, v: Self::V) -> Self::V;
     /// `a` where `m`, else `b`.
     unsafe fn select(m: Self::M, a: Self::V, b: Self::V) -> Self::V;
+    /// Lanes `j .. j + N` of `a` followed by `b` (`j < N`).
+    unsafe fn window(a: Self::V, b: Self::V, j: usize) -> Self::V;
 }
 
 /// One lane: the fallback for CPUs without AVX2 and FMA, and other architectures.
@@ -59,6 +63,7 @@ impl Lanes for Scalar {
     type M = bool;
     const N: usize = 1;
     const ACC: usize = 4;
+    const WINDOW: bool = false;
     #[inline(always)]
     unsafe fn splat(x: f32) -> f32 {
         x
@@ -155,6 +160,14 @@ impl Lanes for Scalar {
             b
         }
     }
+    #[inline(always)]
+    unsafe fn window(a: f32, b: f32, j: usize) -> f32 {
+        if j == 0 {
+            a
+        } else {
+            b
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -183,6 +196,7 @@ mod x86 {
         type M = __mmask16;
         const N: usize = 16;
         const ACC: usize = 16;
+        const WINDOW: bool = true;
         #[inline(always)]
         unsafe fn splat(x: f32) -> __m512 {
             _mm512_set1_ps(x)
@@ -275,6 +289,11 @@ mod x86 {
         unsafe fn select(m: __mmask16, a: __m512, b: __m512) -> __m512 {
             _mm512_mask_blend_ps(m, b, a)
         }
+        #[inline(always)]
+        unsafe fn window(a: __m512, b: __m512, j: usize) -> __m512 {
+            let idx = _mm512_add_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), _mm512_set1_epi32(j as i32));
+            _mm512_permutex2var_ps(a, idx, b)
+        }
     }
 
     /// 8 lanes in a ymm register, masks as all-ones lanes (AVX2 and FMA).
@@ -291,6 +310,7 @@ mod x86 {
         type M = __m256;
         const N: usize = 8;
         const ACC: usize = 8;
+        const WINDOW: bool = false;
         #[inline(always)]
         unsafe fn splat(x: f32) -> __m256 {
             _mm256_set1_ps(x)
@@ -383,6 +403,13 @@ mod x86 {
         #[inline(always)]
         unsafe fn select(m: __m256, a: __m256, b: __m256) -> __m256 {
             _mm256_blendv_ps(b, a, m)
+        }
+        #[inline(always)]
+        unsafe fn window(a: __m256, b: __m256, j: usize) -> __m256 {
+            let idx = _mm256_add_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(j as i32));
+            let low = _mm256_permutevar8x32_ps(a, idx);
+            let high = _mm256_permutevar8x32_ps(b, idx);
+            _mm256_blendv_ps(low, high, _mm256_castsi256_ps(_mm256_cmpgt_epi32(idx, _mm256_set1_epi32(7))))
         }
     }
 }

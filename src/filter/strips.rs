@@ -227,6 +227,80 @@ unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>
     }
 }
 
+/// The first index of `v` at a 64-byte boundary (`v` has 16 values of room for it).
+fn aligned_start(v: &[f32]) -> usize {
+    (64 - v.as_ptr() as usize % 64) % 64 / 4
+}
+
+/// The x pass: `dst[ch][c] = sum_j k[j] src[ch][c + j]` for `c < n`, taps in order (so
+/// bitwise what [`weighted_sums`] gives). On backends with [`Lanes::WINDOW`], every tap of a
+/// vector is taken from the two vectors loaded at `c` and `c + N` rather than by a load of
+/// its own: unaligned loads of a whole cache line, one per tap and channel, are what limit
+/// the plain form.
+#[inline(always)]
+fn x_pass<B: Lanes, const C: usize>(k: &[f32], src: [&[f32]; C], offs: &[usize], n: usize, dst: [&mut [f32]; C]) {
+    let lanes = B::N;
+    if !(B::WINDOW && k.len() <= lanes + 1) {
+        return weighted_sums::<B, C, 1>(k, src, offs, n, dst, 0);
+    }
+    assert!(n.is_multiple_of(lanes) && C <= 2);
+    assert!(src.iter().all(|s| n + lanes <= s.len()) && dst.iter().all(|d| n <= d.len()));
+    let sp = src.map(|s| s.as_ptr());
+    let dp = dst.map(|d| d.as_mut_ptr());
+    let mut c = 0;
+    // SAFETY: loads at src[ch][c + i N .. + N] with c + i N <= n (asserted in bounds), stores
+    // at dst[ch][c + i N .. + N] with c + i N < n; the backend's features were checked by the
+    // caller.
+    unsafe {
+        while c + WINDOW_PER * lanes <= n {
+            window_block::<B, C, WINDOW_PER>(k, sp, c, dp);
+            c += WINDOW_PER * lanes;
+        }
+        while c < n {
+            window_block::<B, C, 1>(k, sp, c, dp);
+            c += lanes;
+        }
+    }
+}
+
+/// Output vectors per channel that [`x_pass`] makes at once.
+const WINDOW_PER: usize = 4;
+
+/// # Safety
+/// As in [`x_pass`], which checks the bounds.
+#[inline(always)]
+unsafe fn window_block<B: Lanes, const C: usize, const P: usize>(k: &[f32], sp: [*const f32; C], c: usize, dp: [*mut f32; C]) {
+    let lanes = B::N;
+    let zero = B::splat(0.0);
+    let mut v = [[zero; WINDOW_PER + 1]; C];
+    for ch in 0..C {
+        for i in 0..=P {
+            v[ch][i] = B::load(sp[ch].wrapping_add(c + i * lanes));
+        }
+    }
+    let mut a = [[zero; WINDOW_PER]; C];
+    for (j, &kj) in k.iter().enumerate() {
+        let w = B::splat(kj);
+        for ch in 0..C {
+            for i in 0..P {
+                let x = if j == 0 {
+                    v[ch][i]
+                } else if j == lanes {
+                    v[ch][i + 1]
+                } else {
+                    B::window(v[ch][i], v[ch][i + 1], j)
+                };
+                a[ch][i] = B::fma(w, x, a[ch][i]);
+            }
+        }
+    }
+    for ch in 0..C {
+        for i in 0..P {
+            B::store(dp[ch].wrapping_add(c + i * lanes), a[ch][i]);
+        }
+    }
+}
+
 /// Masks of what a row conversion saw: every sample ordered (not NaN), any inf, every weight
 /// >= 0, any infinite weight.
 struct RowSeen<B: Lanes> {
@@ -347,7 +421,7 @@ fn extend_line(line: &mut [f32], r: usize, w: usize, border: Border) {
 }
 
 /// Output rows the y pass makes at once.
-const Y_BLOCK: usize = 4;
+const Y_BLOCK: usize = 8;
 
 #[inline(always)]
 fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &mut Scratch) -> Seen {
@@ -359,12 +433,16 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     let slot_len = rows * st;
     // Output frames t and t + 1 are made together, from 2 rt + 2 source frames.
     let n_slots = (2 * rt + 2).min(t_len);
-    let line_len = st + 2 * rx;
+    // Each line: its samples at a 64-byte boundary (`pad` floats in), the border rule's rx
+    // extra samples on either side, room for one vector more at the end.
+    let pad = rx.div_ceil(16).max(1) * 16;
+    let line_len = st + 2 * pad;
     let row_len = st + 16;
     sc.conv_num.resize(halo * st, 0.0);
     sc.conv_den.resize(halo * st, 0.0);
-    sc.line_num.resize(Y_BLOCK * line_len, 0.0);
-    sc.line_den.resize(Y_BLOCK * line_len, 0.0);
+    sc.line_num.resize(Y_BLOCK * line_len + 16, 0.0);
+    sc.line_den.resize(Y_BLOCK * line_len + 16, 0.0);
+    let (base_num, base_den) = (aligned_start(&sc.line_num), aligned_start(&sc.line_den));
     sc.slot_num.resize(n_slots * slot_len, 0.0);
     sc.slot_den.resize(n_slots * slot_len, 0.0);
     sc.slot_frame.clear();
@@ -420,7 +498,7 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
             while r < rows {
                 let block = if r + Y_BLOCK <= rows { Y_BLOCK } else { 1 };
                 let (num, den) = (&sc.conv_num[r * st..], &sc.conv_den[r * st..]);
-                let (ln, ld) = (&mut sc.line_num[rx..], &mut sc.line_den[rx..]);
+                let (ln, ld) = (&mut sc.line_num[base_num + pad..], &mut sc.line_den[base_den + pad..]);
                 match (block, clean) {
                     (Y_BLOCK, true) => weighted_sums::<B, 1, Y_BLOCK>(ky, [num], &sc.offs_y, st, [ln], line_len),
                     (Y_BLOCK, false) => weighted_sums::<B, 2, Y_BLOCK>(ky, [num, den], &sc.offs_y, st, [ln, ld], line_len),
@@ -429,19 +507,20 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
                 }
                 for b in 0..block {
                     let at = k * slot_len + (r + b) * st;
-                    let line = b * line_len..(b + 1) * line_len;
-                    extend_line(&mut sc.line_num[line.clone()], rx, w, job.border);
+                    // From the first border sample to the end of the line's room.
+                    let (ln0, ld0) = (base_num + b * line_len + pad - rx, base_den + b * line_len + pad - rx);
+                    let span = line_len - pad + rx;
+                    extend_line(&mut sc.line_num[ln0..ln0 + span], rx, w, job.border);
                     if clean {
-                        weighted_sums::<B, 1, 1>(&job.kx, [&sc.line_num[line]], &sc.offs_x, st, [&mut sc.slot_num[at..at + st]], 0);
+                        x_pass::<B, 1>(&job.kx, [&sc.line_num[ln0..ln0 + span]], &sc.offs_x, st, [&mut sc.slot_num[at..at + st]]);
                     } else {
-                        extend_line(&mut sc.line_den[line.clone()], rx, w, job.border);
-                        weighted_sums::<B, 2, 1>(
+                        extend_line(&mut sc.line_den[ld0..ld0 + span], rx, w, job.border);
+                        x_pass::<B, 2>(
                             &job.kx,
-                            [&sc.line_num[line.clone()], &sc.line_den[line]],
+                            [&sc.line_num[ln0..ln0 + span], &sc.line_den[ld0..ld0 + span]],
                             &sc.offs_x,
                             st,
                             [&mut sc.slot_num[at..at + st], &mut sc.slot_den[at..at + st]],
-                            0,
                         );
                     }
                 }
