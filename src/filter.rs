@@ -457,8 +457,15 @@ mod tests {
 
     #[test]
     fn every_backend_gives_bitwise_the_same() {
-        // Odd widths (vector tails), NaN, weights, every border mode, clean and holed strips.
-        let (t, h, w) = (6, 37, 45);
+        // Odd widths (vector tails), NaN, weights, every border mode, clean and holed strips;
+        // and a width of whole vectors, where the y pass reads the input directly.
+        for w in [45, 48] {
+            backends_agree(w);
+        }
+    }
+
+    fn backends_agree(w: usize) {
+        let (t, h) = (6, 37);
         let stack = Array3::<f32>::from_shape_fn((t, h, w), |(k, y, x)| {
             let i = (k * h + y) * w + x;
             if x > 20 && i % 13 == 0 {
@@ -493,6 +500,12 @@ mod tests {
                 }
                 assert!(outs[0].iter().any(|v| v.is_finite()));
             }
+            // Weights of 1 go through the converted channels: bitwise the same as none.
+            let (mut plain, mut ones) = (Array3::<f32>::zeros((t, h, w)), Array3::<f32>::zeros((t, h, w)));
+            smooth(stack.view(), None, &p, plain.view_mut()).unwrap();
+            let unit = Array3::<f32>::ones((t, h, w));
+            smooth(stack.view(), Some(unit.view()), &p, ones.view_mut()).unwrap();
+            assert!(plain.iter().zip(&ones).all(|(a, c)| a.to_bits() == c.to_bits()), "weights of 1 differ ({border:?})");
         }
     }
 

@@ -53,6 +53,10 @@ pub(super) trait Lanes {
     unsafe fn select(m: Self::M, a: Self::V, b: Self::V) -> Self::V;
     /// Lanes `j .. j + N` of `a` followed by `b` (`j < N`).
     unsafe fn window(a: Self::V, b: Self::V, j: usize) -> Self::V;
+    /// `a * b + c` with one rounding where `m`, else `c`.
+    unsafe fn fma_where(m: Self::M, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    /// `a + b` where `m`, else `a`.
+    unsafe fn add_where(m: Self::M, a: Self::V, b: Self::V) -> Self::V;
 }
 
 /// One lane: the fallback for CPUs without AVX2 and FMA, and other architectures.
@@ -166,6 +170,22 @@ impl Lanes for Scalar {
             a
         } else {
             b
+        }
+    }
+    #[inline(always)]
+    unsafe fn fma_where(m: bool, a: f32, b: f32, c: f32) -> f32 {
+        if m {
+            a.mul_add(b, c)
+        } else {
+            c
+        }
+    }
+    #[inline(always)]
+    unsafe fn add_where(m: bool, a: f32, b: f32) -> f32 {
+        if m {
+            a + b
+        } else {
+            a
         }
     }
 }
@@ -294,6 +314,14 @@ mod x86 {
             let idx = _mm512_add_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), _mm512_set1_epi32(j as i32));
             _mm512_permutex2var_ps(a, idx, b)
         }
+        #[inline(always)]
+        unsafe fn fma_where(m: __mmask16, a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_mask3_fmadd_ps(a, b, c, m)
+        }
+        #[inline(always)]
+        unsafe fn add_where(m: __mmask16, a: __m512, b: __m512) -> __m512 {
+            _mm512_mask_add_ps(a, m, a, b)
+        }
     }
 
     /// 8 lanes in a ymm register, masks as all-ones lanes (AVX2 and FMA).
@@ -410,6 +438,14 @@ mod x86 {
             let low = _mm256_permutevar8x32_ps(a, idx);
             let high = _mm256_permutevar8x32_ps(b, idx);
             _mm256_blendv_ps(low, high, _mm256_castsi256_ps(_mm256_cmpgt_epi32(idx, _mm256_set1_epi32(7))))
+        }
+        #[inline(always)]
+        unsafe fn fma_where(m: __m256, a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_blendv_ps(c, _mm256_fmadd_ps(a, b, c), m)
+        }
+        #[inline(always)]
+        unsafe fn add_where(m: __m256, a: __m256, b: __m256) -> __m256 {
+            _mm256_blendv_ps(a, _mm256_add_ps(a, b), m)
         }
     }
 }

@@ -2,12 +2,14 @@
 //!
 //! Per strip, each source frame's rows (with the y halo) become value and weight channels,
 //! are convolved down the columns and along the rows into one slot of a ring of
-//! `min(2 rt + 1, T)` spatially smoothed frames; as soon as the ring holds the frames an
+//! `min(2 rt + 2, T)` spatially smoothed frames; as soon as the ring holds the frames an
 //! output frame needs, the temporal pass sums them, divides and writes the output rows. So
 //! the input is read about once, the output written once, and all else stays in the core's
 //! cache (the strip height is chosen for that). The weight channel is not convolved for
 //! frames whose strip has no NaN and no weights (it is 1 there), and an output frame whose
-//! every source frame is like that skips the division.
+//! every source frame is like that skips the division. Without weights and with rows a
+//! whole number of vectors long, the channels are not written out at all: the y pass reads
+//! the input rows and leaves NaN samples out with lane masks.
 
 use ndarray::{ArrayViewMut3, Axis};
 
@@ -78,6 +80,8 @@ pub(super) struct Scratch {
     /// ... and has since been filled with 1.
     slot_ones: Vec<bool>,
     offs_y: Vec<usize>,
+    /// Where each row of the strip and halo starts in the input (the y pass reads it there).
+    offs_raw: Vec<usize>,
     offs_x: Vec<usize>,
     offs_t: Vec<usize>,
     frames_t: Vec<usize>,
@@ -301,6 +305,121 @@ unsafe fn window_block<B: Lanes, const C: usize, const P: usize>(k: &[f32], sp: 
     }
 }
 
+/// The y pass straight from the input (no weights, rows a whole number of vectors long):
+/// as [`weighted_sums`] with one source, of `src[offs[j] + c] - offset`, into `dst[0]`;
+/// with `MASKED`, NaN samples are left out of it and the sum of the weights of the others
+/// goes to `dst[1]` (bitwise the sums of the converted value and weight channels).
+#[inline(always)]
+fn raw_sums<B: Lanes, const O: usize, const MASKED: bool>(
+    k: &[f32],
+    src: &[f32],
+    offs: &[usize],
+    n: usize,
+    offset: f32,
+    dst: [&mut [f32]; 2],
+    dst_stride: usize,
+) {
+    let lanes = B::N;
+    let channels = 1 + MASKED as usize;
+    let per = (B::ACC / (channels * O)).max(1);
+    assert!(channels * O <= 16 && offs.len() == k.len() + O - 1 && n.is_multiple_of(lanes));
+    assert!(dst.iter().take(channels).all(|d| (O - 1) * dst_stride + n <= d.len()));
+    assert!(offs.iter().all(|&o| o + n <= src.len()));
+    let sp = src.as_ptr();
+    let dp = dst.map(|d| d.as_mut_ptr());
+    let mut c = 0;
+    // SAFETY: loads at src[offs[j] + c + i] with c + i < n (asserted in bounds), stores at
+    // dst[ch][o * dst_stride + c + i] for the channels used, c + i < n (asserted); features
+    // checked by the caller.
+    unsafe {
+        let off = B::splat(offset);
+        while c + per * lanes <= n {
+            match per {
+                16 => raw_block::<B, O, MASKED, 16>(k, sp, offs, c, off, dp, dst_stride),
+                8 => raw_block::<B, O, MASKED, 8>(k, sp, offs, c, off, dp, dst_stride),
+                4 => raw_block::<B, O, MASKED, 4>(k, sp, offs, c, off, dp, dst_stride),
+                2 => raw_block::<B, O, MASKED, 2>(k, sp, offs, c, off, dp, dst_stride),
+                _ => raw_block::<B, O, MASKED, 1>(k, sp, offs, c, off, dp, dst_stride),
+            }
+            c += per * lanes;
+        }
+        while c < n {
+            raw_block::<B, O, MASKED, 1>(k, sp, offs, c, off, dp, dst_stride);
+            c += lanes;
+        }
+    }
+}
+
+/// # Safety
+/// As in [`raw_sums`], which checks the bounds.
+#[inline(always)]
+unsafe fn raw_block<B: Lanes, const O: usize, const MASKED: bool, const PER: usize>(
+    k: &[f32],
+    sp: *const f32,
+    offs: &[usize],
+    c: usize,
+    off: B::V,
+    dp: [*mut f32; 2],
+    dst_stride: usize,
+) {
+    let lanes = B::N;
+    let zero = B::splat(0.0);
+    let mut a = [zero; 16];
+    let mut d = [zero; 16];
+    let mut weight = [zero; O];
+    for (j, &o_j) in offs.iter().enumerate() {
+        for o in (1..O).rev() {
+            weight[o] = weight[o - 1];
+        }
+        weight[0] = B::splat(k.get(j).copied().unwrap_or(0.0));
+        let p = sp.wrapping_add(o_j + c);
+        for i in 0..PER {
+            let x = B::load(p.wrapping_add(i * lanes));
+            let v = B::sub(x, off);
+            if MASKED {
+                let m = B::ordered(x);
+                for o in 0..O {
+                    a[o * PER + i] = B::fma_where(m, weight[o], v, a[o * PER + i]);
+                    d[o * PER + i] = B::add_where(m, d[o * PER + i], weight[o]);
+                }
+            } else {
+                for o in 0..O {
+                    a[o * PER + i] = B::fma(weight[o], v, a[o * PER + i]);
+                }
+            }
+        }
+    }
+    for o in 0..O {
+        for i in 0..PER {
+            B::store(dp[0].wrapping_add(o * dst_stride + c + i * lanes), a[o * PER + i]);
+            if MASKED {
+                B::store(dp[1].wrapping_add(o * dst_stride + c + i * lanes), d[o * PER + i]);
+            }
+        }
+    }
+}
+
+/// Notes in `seen` whether the input row `src` has NaN or inf (as [`convert_row`] does).
+#[inline(always)]
+fn scan_row<B: Lanes>(src: &[f32], seen: &mut RowSeen<B>) {
+    let (w, lanes) = (src.len(), B::N);
+    // SAFETY: full vectors while c + lanes <= w, then the first w - c lanes; features
+    // checked by the caller.
+    unsafe {
+        let (mut ordered, mut inf) = (seen.ordered, seen.inf);
+        let mut c = 0;
+        while c < w {
+            let part = (w - c < lanes).then_some(w - c);
+            let v = load_upto::<B>(src.as_ptr().wrapping_add(c), part);
+            ordered = B::and(ordered, B::ordered(v));
+            inf = B::or(inf, B::infinite(v));
+            c += lanes;
+        }
+        seen.ordered = ordered;
+        seen.inf = inf;
+    }
+}
+
 /// Masks of what a row conversion saw: every sample ordered (not NaN), any inf, every weight
 /// >= 0, any infinite weight.
 struct RowSeen<B: Lanes> {
@@ -456,6 +575,10 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.offs_y.extend((0..job.ky.len() + Y_BLOCK - 1).map(|j| j * st));
     sc.offs_x.clear();
     sc.offs_x.extend(0..job.kx.len());
+    // Without weights and with rows a whole number of vectors long, the y pass reads the
+    // input itself: no converted copy of the strip is written and read back.
+    let direct = job.weights.is_none() && st == w;
+    sc.offs_raw.resize(halo, 0);
     // SAFETY of the mask constructors: features checked by the caller.
     let mut seen = unsafe { RowSeen::<B> { ordered: B::yes(), inf: B::no(), weight_ok: B::yes(), weight_inf: B::no() } };
 
@@ -481,6 +604,11 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
             for i in 0..halo {
                 let sy = job.border.index(y0 as isize + i as isize - ry as isize, h);
                 let at = (f * h + sy) * w;
+                if direct {
+                    sc.offs_raw[i] = at;
+                    scan_row::<B>(&job.stack[at..at + w], &mut seen);
+                    continue;
+                }
                 convert_row::<B>(
                     &job.stack[at..at + w],
                     job.weights.map(|wt| &wt[at..at + w]),
@@ -497,13 +625,23 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
             let mut r = 0;
             while r < rows {
                 let block = if r + Y_BLOCK <= rows { Y_BLOCK } else { 1 };
-                let (num, den) = (&sc.conv_num[r * st..], &sc.conv_den[r * st..]);
                 let (ln, ld) = (&mut sc.line_num[base_num + pad..], &mut sc.line_den[base_den + pad..]);
-                match (block, clean) {
-                    (Y_BLOCK, true) => weighted_sums::<B, 1, Y_BLOCK>(ky, [num], &sc.offs_y, st, [ln], line_len),
-                    (Y_BLOCK, false) => weighted_sums::<B, 2, Y_BLOCK>(ky, [num, den], &sc.offs_y, st, [ln, ld], line_len),
-                    (_, true) => weighted_sums::<B, 1, 1>(ky, [num], &sc.offs_y[..ky.len()], st, [ln], line_len),
-                    (_, false) => weighted_sums::<B, 2, 1>(ky, [num, den], &sc.offs_y[..ky.len()], st, [ln, ld], line_len),
+                if direct {
+                    let (raw, stack, off) = (&sc.offs_raw[r..r + ky.len() + block - 1], job.stack, job.offset);
+                    match (block, clean) {
+                        (Y_BLOCK, true) => raw_sums::<B, Y_BLOCK, false>(ky, stack, raw, st, off, [ln, ld], line_len),
+                        (Y_BLOCK, false) => raw_sums::<B, Y_BLOCK, true>(ky, stack, raw, st, off, [ln, ld], line_len),
+                        (_, true) => raw_sums::<B, 1, false>(ky, stack, raw, st, off, [ln, ld], line_len),
+                        (_, false) => raw_sums::<B, 1, true>(ky, stack, raw, st, off, [ln, ld], line_len),
+                    }
+                } else {
+                    let (num, den) = (&sc.conv_num[r * st..], &sc.conv_den[r * st..]);
+                    match (block, clean) {
+                        (Y_BLOCK, true) => weighted_sums::<B, 1, Y_BLOCK>(ky, [num], &sc.offs_y, st, [ln], line_len),
+                        (Y_BLOCK, false) => weighted_sums::<B, 2, Y_BLOCK>(ky, [num, den], &sc.offs_y, st, [ln, ld], line_len),
+                        (_, true) => weighted_sums::<B, 1, 1>(ky, [num], &sc.offs_y[..ky.len()], st, [ln], line_len),
+                        (_, false) => weighted_sums::<B, 2, 1>(ky, [num, den], &sc.offs_y[..ky.len()], st, [ln, ld], line_len),
+                    }
                 }
                 for b in 0..block {
                     let at = k * slot_len + (r + b) * st;
