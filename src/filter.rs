@@ -468,7 +468,7 @@ mod tests {
         let (t, h) = (6, 37);
         let stack = Array3::<f32>::from_shape_fn((t, h, w), |(k, y, x)| {
             let i = (k * h + y) * w + x;
-            if x > 20 && i % 13 == 0 {
+            if x > 20 && i.is_multiple_of(13) {
                 f32::NAN
             } else {
                 100.0 + ((i * 7919) % 1000) as f32 * 1e-3
