@@ -38,13 +38,14 @@ pub(super) struct Job<'a> {
     pub min_weight: f32,
 }
 
-/// Rows per strip: the ring and the converted rows of a strip fill about 1 MiB, and
-/// strips are of even height. Chosen from the shape and kernel only, so that results never
-/// depend on the thread count.
+/// Rows per strip: the ring and the converted rows of a strip fill about 1.5 MiB (of a
+/// core's 2 MiB of L2 on the machines this was tuned on: 1 MiB made 21 strips of a 512-row
+/// stack, more halo rows to read and an uneven split over 2 threads), and strips are of even
+/// height. Chosen from the shape and kernel only; the results do not depend on it at all.
 pub(super) fn strip_rows(dim: (usize, usize, usize), rt: usize, ry: usize) -> usize {
     let (t_len, h, w) = dim;
     let per_row = ((2 * rt + 1).min(t_len) + 1) * stride(w) * 2 * std::mem::size_of::<f32>();
-    let s = ((1 << 20) / per_row).max(2 * ry).clamp(4, 64).min(h);
+    let s = ((3 << 19) / per_row).max(2 * ry).clamp(4, 64).min(h);
     h.div_ceil(h.div_ceil(s))
 }
 
