@@ -45,6 +45,14 @@ def test_equals_scipy_over_many_strips_and_frames(mode):
     assert np.abs(strided - exact).max() <= 1e-5
 
 
+@pytest.mark.parametrize("mode", ["reflect", "nearest"])
+def test_equals_scipy_with_rows_of_whole_vectors(mode):
+    # A width of 64: the y pass reads the input rows directly (no converted copy).
+    s = _stack(np.random.default_rng(6), shape=(9, 70, 64))
+    exact = ndimage.gaussian_filter(s.astype(np.float64), (1.0, 1.5, 1.5), mode=mode, truncate=4.0)
+    assert np.abs(facesynth.smooth(s, sigma=(1.0, 1.5, 1.5), mode=mode) - exact).max() <= 1e-5
+
+
 def test_single_map_and_window_equal_scipy():
     s = _stack(np.random.default_rng(1))
     ours = facesynth.smooth(s[3], sigma=(0.0, 1.2, 1.2))
