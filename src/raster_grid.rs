@@ -14,9 +14,12 @@
 //! tested there, at pixel centres `(c, r)` (OpenCV's convention), with the same canonical
 //! edge functions and top-left rule as [`crate::render`]: shared edges are drawn once.
 //! Visibility keeps per pixel the smallest `(depth as f32, triangle)` pair, which does not
-//! depend on the order triangles are visited in; the map is split into bands of cell rows,
-//! each drawn into its own z-buffer, and the buffers are merged by that minimum: the same
-//! image for any number of threads.
+//! depend on the order triangles are visited in. One pass lists, per band of image rows, the
+//! cells whose box holds a pixel centre of that band; each band is then drawn into its own
+//! z-buffer and shaded, so the image is the same for any number of threads. The normal and
+//! projection passes are written without branches over structure-of-arrays rows and also
+//! built for AVX2, chosen at run time; both builds do the same IEEE operations in the same
+//! order (no fused multiply-add), so they give the same bits (tested).
 
 use std::sync::OnceLock;
 
@@ -125,37 +128,6 @@ fn cell_mask(ok: [bool; 4], dz: [f64; 4], max_jump: f64) -> u8 {
 /// Rows of the map per task of the surface pass.
 const SURFACE_BAND: usize = 16;
 
-/// The cross products of every triangle kind of one cell row (zero where a kind is absent).
-fn cross_row(position: &[[f64; 3]], cells: &[u8], w: usize, cy: usize, out: &mut [[[f64; 3]; 4]]) {
-    let cw = w - 1;
-    for (cx, c) in out.iter_mut().enumerate().take(cw) {
-        let m = cells[cy * cw + cx];
-        *c = [[0.0; 3]; 4];
-        if m == 0 {
-            continue;
-        }
-        let i = cy * w + cx;
-        let (tl, tr, bl, br) = (position[i], position[i + 1], position[i + w], position[i + w + 1]);
-        if m & 1 != 0 {
-            c[0] = cross(sub(bl, tl), sub(br, tl));
-        }
-        if m & 2 != 0 {
-            c[1] = cross(sub(br, tl), sub(tr, tl));
-        }
-        if m & 4 != 0 {
-            c[2] = cross(sub(bl, tl), sub(tr, tl));
-        }
-        if m & 8 != 0 {
-            c[3] = cross(sub(bl, tr), sub(br, tr));
-        }
-    }
-}
-
-#[inline(always)]
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
 fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions) -> Surface {
     let (h, w) = d.dim();
     let (cw, ch) = (w - 1, h - 1);
@@ -219,63 +191,205 @@ fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<Array
     // increasing order; absent kinds add an exact zero), so the normals agree bitwise. A band
     // of rows computes each cell row's cross products once.
     let mut normal = vec![[0f32; 3]; h * w];
+    let avx2 = simd_available();
     normal.par_chunks_mut(SURFACE_BAND * w).enumerate().for_each(|(band, nrows)| {
         let y0 = band * SURFACE_BAND;
-        let mut above = vec![[[0.0; 3]; 4]; w];
-        let mut below = vec![[[0.0; 3]; 4]; w];
-        if y0 >= 1 {
-            cross_row(&position, &cells, w, y0 - 1, &mut above);
-        }
-        for (dy, nrow) in nrows.chunks_mut(w).enumerate() {
-            let y = y0 + dy;
-            if y < ch {
-                cross_row(&position, &cells, w, y, &mut below);
-            } else {
-                below.iter_mut().for_each(|c| *c = [[0.0; 3]; 4]);
-            }
-            for (x, out) in nrow.iter_mut().enumerate() {
-                if !valid[y * w + x] {
-                    continue;
-                }
-                let mut n = [0.0; 3];
-                if x >= 1 {
-                    let c = &above[x - 1]; // this vertex is its bottom-right corner
-                    n = add(add(add(n, c[0]), c[1]), c[3]);
-                }
-                if x < cw {
-                    let c = &above[x]; // bottom-left
-                    n = add(add(add(n, c[0]), c[2]), c[3]);
-                }
-                if x >= 1 {
-                    let c = &below[x - 1]; // top-right
-                    n = add(add(add(n, c[1]), c[2]), c[3]);
-                }
-                if x < cw {
-                    let c = &below[x]; // top-left
-                    n = add(add(add(n, c[0]), c[1]), c[2]);
-                }
-                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-                *out = if len > 0.0 {
-                    [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32]
-                } else {
-                    let p = sub(position[y * w + x], centre);
-                    let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-                    [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32]
-                };
-            }
-            std::mem::swap(&mut above, &mut below);
-        }
+        normal_band(&position, &cells, &valid, w, h, centre, y0, nrows, avx2);
     });
     Surface { h, w, position, cells, normal }
+}
+
+/// Whether the AVX2 build of the surface pass can run (bitwise the same numbers).
+fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
+/// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
+/// addition, so a vertex on the border sums nothing for it) at index 0 and `w`, the cells
+/// beyond the border.
+struct CrossRow {
+    c: Vec<Vec<f64>>,
+}
+
+impl CrossRow {
+    fn new(w: usize) -> Self {
+        let mut c = vec![vec![0.0; w + 1]; 12];
+        for k in &mut c {
+            k[0] = -0.0;
+            k[w] = -0.0;
+        }
+        CrossRow { c }
+    }
+
+    fn clear(&mut self) {
+        for k in &mut self.c {
+            let n = k.len();
+            k[1..n - 1].iter_mut().for_each(|v| *v = 0.0);
+        }
+    }
+}
+
+/// Positions of one map row as structure of arrays.
+#[inline(always)]
+fn split_row(position: &[[f64; 3]], out: &mut [Vec<f64>; 3]) {
+    for (i, p) in position.iter().enumerate() {
+        out[0][i] = p[0];
+        out[1][i] = p[1];
+        out[2][i] = p[2];
+    }
+}
+
+fn left(v: &[f64], n: usize) -> &[f64] {
+    &v[..n]
+}
+
+fn right(v: &[f64], n: usize) -> &[f64] {
+    &v[1..=n]
+}
+
+/// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
+#[inline(always)]
+fn cross_row_soa(top: &[Vec<f64>; 3], bottom: &[Vec<f64>; 3], cells: &[u8], out: &mut CrossRow) {
+    let cw = cells.len();
+    let (tlx, tly, tlz) = (left(&top[0], cw), left(&top[1], cw), left(&top[2], cw));
+    let (trx, try_, trz) = (right(&top[0], cw), right(&top[1], cw), right(&top[2], cw));
+    let (blx, bly, blz) = (left(&bottom[0], cw), left(&bottom[1], cw), left(&bottom[2], cw));
+    let (brx, bry, brz) = (right(&bottom[0], cw), right(&bottom[1], cw), right(&bottom[2], cw));
+    for (kind, rows) in out.c.chunks_mut(3).enumerate() {
+        let [ox, oy, oz] = rows else { unreachable!() };
+        let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
+        for x in 0..cw {
+            let tl = [tlx[x], tly[x], tlz[x]];
+            let tr = [trx[x], try_[x], trz[x]];
+            let bl = [blx[x], bly[x], blz[x]];
+            let br = [brx[x], bry[x], brz[x]];
+            let k = match kind {
+                0 => cross(sub(bl, tl), sub(br, tl)),
+                1 => cross(sub(br, tl), sub(tr, tl)),
+                2 => cross(sub(bl, tl), sub(tr, tl)),
+                _ => cross(sub(bl, tr), sub(br, tr)),
+            };
+            let present = cells[x] & (1 << kind) != 0;
+            ox[x] = if present { k[0] } else { 0.0 };
+            oy[x] = if present { k[1] } else { 0.0 };
+            oz[x] = if present { k[2] } else { 0.0 };
+        }
+    }
+}
+
+/// The unit normals of one map row from the cross products of the cell rows above and
+/// below it, summed in `map_to_mesh`'s order (see [`surface`]), `sum` scratch of three rows.
+/// Returns whether a valid vertex summed to zero (its normal is then left for the caller).
+#[inline(always)]
+fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec<f64>; 3], out: &mut [[f32; 3]]) -> bool {
+    let w = out.len();
+    let (a, b) = (&above.c, &below.c);
+    // Cell x - 1 is at index x (`l`), cell x at index x + 1 (`r`).
+    let l = |v| left(v, w);
+    let r = |v| right(v, w);
+    for (axis, s) in sum.iter_mut().enumerate() {
+        let s = &mut s[..w];
+        let (a0l, a1l, a3l) = (l(&a[axis]), l(&a[3 + axis]), l(&a[9 + axis]));
+        let (a0r, a2r, a3r) = (r(&a[axis]), r(&a[6 + axis]), r(&a[9 + axis]));
+        let (b1l, b2l, b3l) = (l(&b[3 + axis]), l(&b[6 + axis]), l(&b[9 + axis]));
+        let (b0r, b1r, b2r) = (r(&b[axis]), r(&b[3 + axis]), r(&b[6 + axis]));
+        for x in 0..w {
+            // bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2, 3;
+            // top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
+            let t = 0.0 + a0l[x] + a1l[x] + a3l[x] + a0r[x] + a2r[x] + a3r[x];
+            s[x] = t + b1l[x] + b2l[x] + b3l[x] + b0r[x] + b1r[x] + b2r[x];
+        }
+    }
+    let (sx, sy, sz) = (&sum[0][..w], &sum[1][..w], &sum[2][..w]);
+    let valid = &valid[..w];
+    let mut degenerate = false;
+    for x in 0..w {
+        let n = [sx[x], sy[x], sz[x]];
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        let ok = valid[x];
+        degenerate |= ok & !(len > 0.0);
+        out[x] = if ok & (len > 0.0) { [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32] } else { [0.0; 3] };
+    }
+    degenerate
+}
+
+/// Normals of map rows `y0..` (`nrows`, whole rows of width `w`); `avx2` picks the AVX2
+/// build of the same code (the same IEEE operations in the same order, so the same bits).
+#[allow(clippy::too_many_arguments)]
+fn normal_band(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]], avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: the caller checked that the CPU has AVX2.
+            unsafe { normal_band_avx2(position, cells, valid, w, h, centre, y0, nrows) };
+            return;
+        }
+    }
+    let _ = avx2;
+    normal_band_body(position, cells, valid, w, h, centre, y0, nrows);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn normal_band_avx2(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+    normal_band_body(position, cells, valid, w, h, centre, y0, nrows);
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn normal_band_body(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+    let (cw, ch) = (w - 1, h - 1);
+    let mut above = CrossRow::new(w);
+    let mut below = CrossRow::new(w);
+    let mut top = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
+    let mut bottom = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
+    let mut sum = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
+    if y0 >= 1 {
+        split_row(&position[(y0 - 1) * w..y0 * w], &mut top);
+        split_row(&position[y0 * w..(y0 + 1) * w], &mut bottom);
+        cross_row_soa(&top, &bottom, &cells[(y0 - 1) * cw..y0 * cw], &mut above);
+    } else {
+        split_row(&position[..w], &mut bottom);
+    }
+    for (dy, nrow) in nrows.chunks_mut(w).enumerate() {
+        let y = y0 + dy;
+        std::mem::swap(&mut top, &mut bottom);
+        if y < ch {
+            split_row(&position[(y + 1) * w..(y + 2) * w], &mut bottom);
+            cross_row_soa(&top, &bottom, &cells[y * cw..(y + 1) * cw], &mut below);
+        } else {
+            below.clear();
+        }
+        if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
+            for (x, out) in nrow.iter_mut().enumerate() {
+                if valid[y * w + x] && *out == [0.0; 3] {
+                    let p = sub(position[y * w + x], centre);
+                    let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                    *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
+                }
+            }
+        }
+        std::mem::swap(&mut above, &mut below);
+    }
 }
 
 /// A vertex in a view: pixel position and 1 / z (0 when it cannot be drawn).
 type Projected = [f32; 3];
 
-/// A vertex's pixel position rounded both ways: floor(u), ceil(u), floor(v), ceil(v), with u
-/// and v clamped to [-1, 32768] first (which keeps every comparison with a pixel index of
-/// the image). A vertex that cannot be drawn has floors of [`FAR`] and ceilings of -[`FAR`],
-/// so that no box made with it is ever empty.
+/// A vertex's pixel position rounded both ways, as `[floor(u), -ceil(u), floor(v), -ceil(v)]`
+/// with u and v clamped to [-1, 32768] first (which keeps every comparison with a pixel index
+/// of the image), so that the pixel box of several vertices is their elementwise maximum:
+/// `[last column, -first column, last row, -first row]`. A vertex that cannot be drawn is
+/// all [`FAR`], so that no box made with it is ever empty.
 type Bounds = [i32; 4];
 const FAR: i32 = 1 << 20;
 
@@ -292,47 +406,54 @@ fn bounds_of(p: Projected) -> Bounds {
     if p[2] > 0.0 {
         let (fu, cu) = floor_ceil(p[0]);
         let (fv, cv) = floor_ceil(p[1]);
-        [fu, cu, fv, cv]
+        [fu, -cu, fv, -cv]
     } else {
-        [FAR, -FAR, FAR, -FAR]
+        [FAR; 4]
     }
+}
+
+#[inline(always)]
+fn box_of(a: &Bounds, b: &Bounds) -> Bounds {
+    [a[0].max(b[0]), a[1].max(b[1]), a[2].max(b[2]), a[3].max(b[3])]
 }
 
 fn project(s: &Surface, cam: &Camera, near: f64) -> (Vec<Projected>, Vec<Bounds>) {
     let mut out = vec![[0f32; 3]; s.h * s.w];
     let mut bounds = vec![[0i32; 4]; s.h * s.w];
-    let (r, t) = (cam.rotation, cam.translation);
+    let avx2 = simd_available();
     out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| {
-        for ((o, b), p) in o.iter_mut().zip(b.iter_mut()).zip(p) {
-            let z = r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2];
-            if z > near {
-                let x = (r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0]) / z;
-                let y = (r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1]) / z;
-                *o = [(cam.fx * x + cam.skew * y + cam.cx) as f32, (cam.fy * y + cam.cy) as f32, (1.0 / z) as f32];
-            } else {
-                *o = [0.0, 0.0, 0.0];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if avx2 {
+                // SAFETY: simd_available checked that the CPU has AVX2.
+                unsafe { project_chunk_avx2(o, b, p, cam, near) };
+                return;
             }
-            *b = bounds_of(*o);
         }
+        let _ = avx2;
+        project_chunk(o, b, p, cam, near);
     });
     (out, bounds)
 }
 
-#[inline(always)]
-fn minf(a: f32, b: f32) -> f32 {
-    if b < a {
-        b
-    } else {
-        a
-    }
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn project_chunk_avx2(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64) {
+    project_chunk(o, b, p, cam, near);
 }
 
+/// Projects vertices `p` into `o` and their [`Bounds`] into `b`; without branches, so that it
+/// vectorises (the values where `z <= near` are computed and dropped).
 #[inline(always)]
-fn maxf(a: f32, b: f32) -> f32 {
-    if b > a {
-        b
-    } else {
-        a
+fn project_chunk(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64) {
+    let (r, t) = (cam.rotation, cam.translation);
+    for ((o, b), p) in o.iter_mut().zip(b.iter_mut()).zip(p) {
+        let z = r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2];
+        let x = (r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0]) / z;
+        let y = (r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1]) / z;
+        let v = [(cam.fx * x + cam.skew * y + cam.cx) as f32, (cam.fy * y + cam.cy) as f32, (1.0 / z) as f32];
+        *o = if z > near { v } else { [0.0; 3] };
+        *b = bounds_of(*o);
     }
 }
 
@@ -388,10 +509,9 @@ fn draw_band<const K: usize>(q: &[Projected; 4], b: &[Bounds; 4], id: u64, keys:
     let (v0, v1, v2) = (q[i0 as usize], q[i1 as usize], q[i2 as usize]);
     let (b0, b1, b2) = (&b[i0 as usize], &b[i1 as usize], &b[i2 as usize]);
     // The pixel centres in [min u, max u] x [min v, max v] clipped to the image and the rows.
-    let c0 = b0[1].min(b1[1]).min(b2[1]).max(0);
-    let c1 = b0[0].max(b1[0]).max(b2[0]).min(w as i32 - 1);
-    let r0 = b0[3].min(b1[3]).min(b2[3]).max(rows.0);
-    let r1 = b0[2].max(b1[2]).max(b2[2]).min(rows.1);
+    let bx = box_of(&box_of(b0, b1), b2);
+    let (c0, c1) = ((-bx[1]).max(0), bx[0].min(w as i32 - 1));
+    let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
     if c0 > c1 || r0 > r1 {
         return;
     }
@@ -444,78 +564,70 @@ fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize,
     draw_band::<K>(q, &b, id, keys, w, (0, hf as i32));
 }
 
-/// Columns of a cell row per block of [`row_spans`].
-const BLOCK: usize = 32;
 /// Image rows per task of a view: drawn into its own z-buffer, then shaded.
 const VIEW_BAND: usize = 16;
+/// Cell rows per task of [`candidates`].
+const CELL_CHUNK: usize = 16;
 
-/// Per map row and block of [`BLOCK`] cells: the image rows `[min v, max v]` of the block's
-/// drawable vertices in that map row (empty: min > max).
-fn row_spans(s: &Surface, proj: &[Projected]) -> Vec<[f32; 2]> {
-    let cw = s.w - 1;
-    let blocks = cw.div_ceil(BLOCK);
-    let mut spans = vec![[f32::INFINITY, f32::NEG_INFINITY]; s.h * blocks];
-    spans.par_chunks_mut(blocks).zip(proj.par_chunks(s.w)).for_each(|(out, row)| {
-        for (j, span) in out.iter_mut().enumerate() {
-            // Cells j*BLOCK .. use vertices up to one past the last cell.
-            for p in &row[j * BLOCK..((j + 1) * BLOCK + 1).min(s.w)] {
-                if p[2] > 0.0 {
-                    span[0] = minf(span[0], p[1]);
-                    span[1] = maxf(span[1], p[1]);
+/// Per task of cell rows, per band of [`VIEW_BAND`] image rows: the cells whose pixel box
+/// (the box of their corners, within the image of `w` x `h` pixels) holds a pixel centre of
+/// the band. The others (most cells of a dense map) hold none in their triangles either.
+fn candidates(s: &Surface, bounds: &[Bounds], w: usize, h: usize) -> Vec<Vec<Vec<u32>>> {
+    let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
+    let bands = h.div_ceil(VIEW_BAND);
+    let (last_c, last_r) = (w as i32 - 1, h as i32 - 1);
+    (0..ch.div_ceil(CELL_CHUNK))
+        .into_par_iter()
+        .map(|chunk| {
+            let mut lists = vec![Vec::new(); bands];
+            for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
+                let cells = &s.cells[cy * cw..(cy + 1) * cw];
+                let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
+                for (cx, &m) in cells.iter().enumerate() {
+                    if m == 0 {
+                        continue;
+                    }
+                    let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
+                    let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
+                    let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
+                    if c0 > c1 || r0 > r1 {
+                        continue;
+                    }
+                    let cell = (cy * cw + cx) as u32;
+                    for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
+                        list.push(cell);
+                    }
                 }
             }
-        }
-    });
-    spans
+            lists
+        })
+        .collect()
 }
 
-/// Draws every triangle that may cover image rows `rows` (inclusive) into `keys` (those rows):
-/// per pixel `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
-fn visibility_band(s: &Surface, proj: &[Projected], bounds: &[Bounds], spans: &[[f32; 2]], w: usize, rows: (i32, i32), keys: &mut [u64]) {
-    let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
-    let blocks = cw.div_ceil(BLOCK);
-    let (lo, hi) = (rows.0 as f32, rows.1 as f32);
-    let last = w as i32 - 1;
-    for cy in 0..ch {
-        let (above, below) = (&spans[cy * blocks..(cy + 1) * blocks], &spans[(cy + 1) * blocks..(cy + 2) * blocks]);
-        let cells = &s.cells[cy * cw..(cy + 1) * cw];
-        let (top, bottom) = (&proj[cy * mw..(cy + 1) * mw], &proj[(cy + 1) * mw..(cy + 2) * mw]);
-        let (btop, bbottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
-        for j in 0..blocks {
-            if maxf(above[j][1], below[j][1]) < lo || minf(above[j][0], below[j][0]) > hi {
-                continue;
-            }
-            for cx in j * BLOCK..((j + 1) * BLOCK).min(cw) {
-                let m = cells[cx];
-                if m == 0 {
-                    continue;
-                }
-                let b = [btop[cx], btop[cx + 1], bbottom[cx], bbottom[cx + 1]];
-                // No pixel centre in the cell's box (within the image and these rows): none in
-                // its triangles'. A corner that cannot be drawn keeps the box open.
-                let c0 = b[0][1].min(b[1][1]).min(b[2][1]).min(b[3][1]).max(0);
-                let c1 = b[0][0].max(b[1][0]).max(b[2][0]).max(b[3][0]).min(last);
-                let r0 = b[0][3].min(b[1][3]).min(b[2][3]).min(b[3][3]).max(rows.0);
-                let r1 = b[0][2].max(b[1][2]).max(b[2][2]).max(b[3][2]).min(rows.1);
-                if c0 > c1 || r0 > r1 {
-                    continue;
-                }
-                let q = [top[cx], top[cx + 1], bottom[cx], bottom[cx + 1]];
-                let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
-                let id = ((cy * cw + cx) * 4) as u64;
-                if m & 1 != 0 && front[0] && front[2] && front[3] {
-                    draw_band::<0>(&q, &b, id, keys, w, rows);
-                }
-                if m & 2 != 0 && front[0] && front[3] && front[1] {
-                    draw_band::<1>(&q, &b, id + 1, keys, w, rows);
-                }
-                if m & 4 != 0 && front[0] && front[2] && front[1] {
-                    draw_band::<2>(&q, &b, id + 2, keys, w, rows);
-                }
-                if m & 8 != 0 && front[1] && front[2] && front[3] {
-                    draw_band::<3>(&q, &b, id + 3, keys, w, rows);
-                }
-            }
+/// Draws the triangles of `cells` into `keys` (image rows `rows`, inclusive): per pixel
+/// `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
+fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells: impl Iterator<Item = &'a u32>, w: usize, rows: (i32, i32), keys: &mut [u64]) {
+    let (cw, mw) = (s.w - 1, s.w);
+    for &cell in cells {
+        let cell = cell as usize;
+        let m = s.cells[cell];
+        let (cy, cx) = (cell / cw, cell % cw);
+        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
+        let b = [bounds[i], bounds[i + 1], bounds[j], bounds[j + 1]];
+        let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
+        let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
+        let id = (cell * 4) as u64;
+        if m & 1 != 0 && front[0] && front[2] && front[3] {
+            draw_band::<0>(&q, &b, id, keys, w, rows);
+        }
+        if m & 2 != 0 && front[0] && front[3] && front[1] {
+            draw_band::<1>(&q, &b, id + 1, keys, w, rows);
+        }
+        if m & 4 != 0 && front[0] && front[2] && front[1] {
+            draw_band::<2>(&q, &b, id + 2, keys, w, rows);
+        }
+        if m & 8 != 0 && front[1] && front[2] && front[3] {
+            draw_band::<3>(&q, &b, id + 3, keys, w, rows);
         }
     }
 }
@@ -525,12 +637,12 @@ fn visibility_band(s: &Surface, proj: &[Projected], bounds: &[Bounds], spans: &[
 fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
     let (h, w) = (cam.height, cam.width);
     let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
-    let spans = row_spans(s, proj);
+    let lists = candidates(s, &bounds, w, h);
     let mut keys = vec![EMPTY; h * w];
     for (band, k) in keys.chunks_mut(VIEW_BAND * w).enumerate() {
         let r0 = band * VIEW_BAND;
         let rows = (r0 as i32, (r0 + k.len() / w) as i32 - 1);
-        visibility_band(s, proj, &bounds, &spans, w, rows, k);
+        visibility_band(s, proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, rows, k);
     }
     keys
 }
@@ -772,7 +884,7 @@ pub fn render_map<P: Pixel>(
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
     for (v, cam) in cameras.iter().enumerate() {
         let (proj, bounds) = project(&s, cam, options.near);
-        let spans = row_spans(&s, &proj);
+        let lists = candidates(&s, &bounds, w, h);
         // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
         // the bands are disjoint, so the image does not depend on the number of threads.
         out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each_init(Vec::new, |keys, (band, out)| {
@@ -780,7 +892,7 @@ pub fn render_map<P: Pixel>(
             let n = out.len() / stride;
             keys.clear();
             keys.resize(n * w, EMPTY);
-            visibility_band(&s, &proj, &bounds, &spans, w, (row0 as i32, (row0 + n) as i32 - 1), keys);
+            visibility_band(&s, &proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
             shade(&s, &proj, keys, cam, tex, shading, out, stride, v * w, row0);
         });
     }
@@ -912,6 +1024,45 @@ mod tests {
         assert_eq!(a.dim(), (120, 320, 3));
         assert!(a.iter().filter(|v| v.is_finite()).count() > 3 * 5000);
     }
+    #[test]
+    fn simd_and_scalar_paths_agree_bitwise() {
+        if !simd_available() {
+            return;
+        }
+        let (e, g, mut d, _) = setup(61);
+        // A vertex with no valid neighbour (its normal falls back to the radial direction).
+        for (y, x) in [(10, 9), (10, 11), (9, 10), (11, 10), (9, 9), (11, 11), (9, 11), (11, 9)] {
+            d[[y, x]] = f32::NAN;
+        }
+        let s = surface(&e, &g, d.view(), None, &MapOptions::default());
+        let (w, h) = (s.w, s.h);
+        let valid: Vec<bool> = s.normal.iter().map(|n| *n != [0.0; 3]).collect();
+        for band in 0..h.div_ceil(SURFACE_BAND) {
+            let y0 = band * SURFACE_BAND;
+            let rows = (h - y0).min(SURFACE_BAND);
+            let mut a = vec![[0f32; 3]; rows * w];
+            let mut b = vec![[0f32; 3]; rows * w];
+            normal_band(&s.position, &s.cells, &valid, w, h, e.centre, y0, &mut a, true);
+            normal_band(&s.position, &s.cells, &valid, w, h, e.centre, y0, &mut b, false);
+            assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(a.iter().zip(&s.normal[y0 * w..]).all(|(x, y)| x == y));
+        }
+        // Some vertices behind the near plane.
+        let mut cam = camera();
+        cam.translation[2] -= 560.0;
+        for near in [1.0, 30.0] {
+            let n = s.position.len();
+            let (mut o1, mut b1) = (vec![[0f32; 3]; n], vec![[0i32; 4]; n]);
+            let (mut o2, mut b2) = (vec![[0f32; 3]; n], vec![[0i32; 4]; n]);
+            project_chunk(&mut o1, &mut b1, &s.position, &cam, near);
+            // SAFETY: simd_available() is true.
+            unsafe { project_chunk_avx2(&mut o2, &mut b2, &s.position, &cam, near) };
+            assert!(o1.iter().flatten().zip(o2.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert_eq!(b1, b2);
+            assert!(o1.iter().any(|p| p[2] == 0.0) && o1.iter().any(|p| p[2] > 0.0));
+        }
+    }
+
     type DrawFn = fn(&[Projected; 4], u64, &mut [u64], usize, f32, f32);
 
     #[test]
