@@ -314,9 +314,9 @@ fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec
     for x in 0..w {
         let n = [sx[x], sy[x], sz[x]];
         let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-        let ok = valid[x];
-        degenerate |= ok & !(len > 0.0);
-        out[x] = if ok & (len > 0.0) { [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32] } else { [0.0; 3] };
+        let (ok, nonzero) = (valid[x], len > 0.0);
+        degenerate |= ok & !nonzero;
+        out[x] = if ok & nonzero { [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32] } else { [0.0; 3] };
     }
     degenerate
 }
