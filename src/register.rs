@@ -485,23 +485,28 @@ const PLANE_SUMS: usize = 29;
 /// Sums of Horn's method: weight, 3 of w q, 3 of w y, 9 of w q y^T, and the kept count.
 const HORN_SUMS: usize = 17;
 
-/// The lookups of the points `start..start + out.len()` under `pose`.
+/// The lookups of the points `start..start + out.len()` under `pose` (`out.len()` a multiple
+/// of [`LANES`]). Padding points get a lookup too: [`Problem::lookups`] clears them.
 #[inline(always)]
 fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
     let (w, h) = (p.width, p.height);
     let (wmax, hmax) = ((w - 1) as f64, (h - 1) as f64);
+    let (xlast, ylast) = ((w - 2) as f64, (h - 2) as f64);
     let (r, o, m, mo) = (&pose.r, &pose.o, &pose.m, &pose.mo);
+    let cells = &p.cells[..];
+    debug_assert!(w >= 2 && h >= 2 && cells.len() == w * h);
+    let (px, py, pz) = (&p.x[start..start + out.len()], &p.y[start..start + out.len()], &p.z[start..start + out.len()]);
     for (b, block) in out.chunks_exact_mut(LANES).enumerate() {
         let block: &mut [Found; LANES] = block.try_into().expect("chunks_exact");
-        let base = start + b * LANES;
-        let px: &[f64; LANES] = p.x[base..base + LANES].try_into().expect("LANES");
-        let py: &[f64; LANES] = p.y[base..base + LANES].try_into().expect("LANES");
-        let pz: &[f64; LANES] = p.z[base..base + LANES].try_into().expect("LANES");
+        let px: &[f64; LANES] = px[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
+        let py: &[f64; LANES] = py[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
+        let pz: &[f64; LANES] = pz[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let mut d = [[0.0f64; LANES]; 3];
         let mut dist = [0.0f64; LANES];
-        let mut col = [0.0f64; LANES];
-        let mut row = [0.0f64; LANES];
-        let mut inside = [false; LANES];
+        let mut fx = [0.0f64; LANES];
+        let mut fy = [0.0f64; LANES];
+        let mut inside = [0.0f64; LANES];
+        let mut idx = [0i32; LANES];
         for l in 0..LANES {
             let (x, y, z) = (px[l], py[l], pz[l]);
             let d0 = r[0][0] * x + r[0][1] * y + r[0][2] * z + o[0];
@@ -514,52 +519,37 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             let lat = atan2_poly(u1, (u0 * u0 + u2 * u2).sqrt());
             let c = (lon - p.lon_min) * p.per_lon - 0.5;
             let rw = (p.lat_max - lat) * p.per_lat - 0.5;
-            let ok = c >= 0.0 && rw >= 0.0 && c <= wmax && rw <= hmax && base + l < p.n;
-            inside[l] = ok;
-            col[l] = if ok { c } else { 0.0 };
-            row[l] = if ok { rw } else { 0.0 };
+            let ok = c >= 0.0 && rw >= 0.0 && c <= wmax && rw <= hmax;
+            let c = if ok { c } else { 0.0 };
+            let rw = if ok { rw } else { 0.0 };
+            inside[l] = if ok { 1.0 } else { 0.0 };
+            // trunc of a non-negative number is its floor; the last pixel uses the cell before.
+            let x0 = c.trunc().min(xlast);
+            let y0 = rw.trunc().min(ylast);
+            fx[l] = c - x0;
+            fy[l] = rw - y0;
+            idx[l] = (y0 * w as f64 + x0) as i32;
             d[0][l] = d0;
             d[1][l] = d1;
             d[2][l] = d2;
             dist[l] = (d0 * d0 + d1 * d1 + d2 * d2).sqrt();
         }
-        let mut idx = [0usize; LANES];
-        let mut fx = [0.0f64; LANES];
-        let mut fy = [0.0f64; LANES];
+        let mut v = [[0.0f64; 4]; LANES];
         for l in 0..LANES {
-            let x0 = (col[l] as i32).min(w as i32 - 2);
-            let y0 = (row[l] as i32).min(h as i32 - 2);
-            fx[l] = col[l] - x0 as f64;
-            fy[l] = row[l] - y0 as f64;
-            idx[l] = y0 as usize * w + x0 as usize;
-        }
-        // The four cells around each position (gathers; positions outside read cell 0).
-        let mut taps = [[[0.0f32; LANES]; 4]; 4];
-        for l in 0..LANES {
-            let i = idx[l];
-            for (t, j) in [i, i + 1, i + w, i + w + 1].into_iter().enumerate() {
-                let cell = p.cells[j];
-                for k in 0..4 {
-                    taps[t][k][l] = cell[k];
-                }
-            }
-        }
-        for l in 0..LANES {
+            let i = (idx[l].max(0) as usize).min(w * h - w - 2);
             let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
             let k = [gx * gy, fx[l] * gy, gx * fy[l], fx[l] * fy[l]];
-            let mut v = [0.0f64; 4];
+            let (t0, t1, t2, t3) = (cells[i], cells[i + 1], cells[i + w], cells[i + w + 1]);
             for c in 0..4 {
-                v[c] = k[0] * taps[0][c][l] as f64
-                    + k[1] * taps[1][c][l] as f64
-                    + k[2] * taps[2][c][l] as f64
-                    + k[3] * taps[3][c][l] as f64;
+                v[l][c] = k[0] * t0[c] as f64 + k[1] * t1[c] as f64 + k[2] * t2[c] as f64 + k[3] * t3[c] as f64;
             }
+        }
+        for l in 0..LANES {
+            let v = v[l];
             let len = (v[1] * v[1] + v[2] * v[2] + v[3] * v[3]).sqrt();
             let dn = d[0][l] * v[1] + d[1][l] * v[2] + d[2][l] * v[3];
-            // The ray through the point meets the reference at distance D: the point's
-            // distance from that hit along the normal.
             let along = (dist[l] - v[0]) * dn / (dist[l] * len);
-            let valid = inside[l] && along.is_finite() && len > 1e-9;
+            let valid = inside[l] > 0.0 && along.is_finite() && len > 1e-9;
             block[l] = if valid {
                 [(v[1] / len) as f32, (v[2] / len) as f32, (v[3] / len) as f32, along as f32]
             } else {
@@ -755,6 +745,7 @@ impl Problem<'_> {
         let pose = Pose::new(t, self.e);
         out.resize(self.x.len(), NOT_FOUND);
         out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| lookup_chunk(self, &pose, c * CHUNK, o));
+        out[self.n..].fill(NOT_FOUND);
     }
 
     /// The update that minimises the weighted metric over the found pairs under `t`,
@@ -776,30 +767,63 @@ impl Problem<'_> {
     }
 }
 
+/// Buffers [`cut_and_scale`] reuses across iterations.
+#[derive(Default)]
+struct Ranks {
+    /// The bit patterns of the residuals within `max_distance`.
+    bits: Vec<u32>,
+    /// Counts per value of the top 16 bits.
+    hist: Vec<u32>,
+    /// The residuals of one histogram bin.
+    bin: Vec<u32>,
+}
+
+impl Ranks {
+    /// The `k`-th smallest (from 0) of `bits`, `k < bits.len()`: the histogram of the top 16
+    /// bits gives the bin, a selection within the bin the value (exact, as a sort would).
+    fn nth(&mut self, k: usize) -> u32 {
+        let mut below = 0usize;
+        let mut top = 0usize;
+        for (b, &c) in self.hist.iter().enumerate() {
+            if below + c as usize > k {
+                top = b;
+                break;
+            }
+            below += c as usize;
+        }
+        self.bin.clear();
+        self.bin.extend(self.bits.iter().copied().filter(|&v| (v >> 16) as usize == top));
+        let (_, v, _) = self.bin.select_nth_unstable(k - below);
+        *v
+    }
+}
+
 /// The cut (residuals above it rejected) and robust scale of an iteration, and the number of
-/// points found within `max_distance`. `scratch` is reused across iterations.
-fn cut_and_scale(found: &[Found], params: &IcpParams, scratch: &mut Vec<u32>) -> (f64, f64, usize) {
-    scratch.clear();
+/// points found within `max_distance`.
+fn cut_and_scale(found: &[Found], params: &IcpParams, ranks: &mut Ranks) -> (f64, f64, usize) {
+    ranks.bits.clear();
     // Non-negative floats order as their bit patterns.
-    scratch.extend(found.iter().map(|f| f[3].abs()).filter(|&r| (r as f64) <= params.max_distance).map(f32::to_bits));
-    let count = scratch.len();
+    ranks.bits.extend(found.iter().map(|f| f[3].abs()).filter(|&r| (r as f64) <= params.max_distance).map(f32::to_bits));
+    let count = ranks.bits.len();
     if count == 0 {
         return (params.max_distance, SCALE_FLOOR_MM, 0);
+    }
+    let bins = (ranks.bits.iter().copied().max().unwrap_or(0) >> 16) as usize + 1;
+    ranks.hist.clear();
+    ranks.hist.resize(bins, 0);
+    for &v in &ranks.bits {
+        ranks.hist[(v >> 16) as usize] += 1;
     }
     let keep = ((params.trim * count as f64).ceil() as usize).clamp(1, count);
     let cut = if keep == count {
         params.max_distance
     } else {
-        let (_, kth, _) = scratch.select_nth_unstable(keep - 1);
-        (f32::from_bits(*kth) as f64).min(params.max_distance)
+        (f32::from_bits(ranks.nth(keep - 1)) as f64).min(params.max_distance)
     };
-    // The kept residuals are the `keep` smallest: after the selection above they are the
-    // first `keep` entries (or all of them).
-    let kept = &mut scratch[..keep];
-    let mid = kept.len() / 2;
-    let (_, med, _) = kept.select_nth_unstable(mid);
+    // The median of the kept residuals, the `keep` smallest.
+    let med = ranks.nth(keep / 2);
     // Floored so that on near-perfect data the loss stays quadratic (and fast).
-    let scale = (1.4826 * f32::from_bits(*med) as f64).max(SCALE_FLOOR_MM);
+    let scale = (1.4826 * f32::from_bits(med) as f64).max(SCALE_FLOOR_MM);
     (cut, scale, count)
 }
 
@@ -1006,6 +1030,9 @@ pub fn icp(
     params: &IcpParams,
 ) -> Result<IcpOutcome> {
     check_maps(&reference, &moving, grid)?;
+    if reference.nrows() < 2 || reference.ncols() < 2 {
+        return Err(Error::invalid("reference", format!("must be at least 2 x 2 pixels, got {:?}", reference.dim())));
+    }
     check_transform("init", init)?;
     if let Some(m) = &mask {
         if m.dim() != moving.dim() {
@@ -1137,10 +1164,10 @@ pub fn icp(
     let mut t = *init;
     let mut iterations = 0;
     let mut converged = false;
-    let (mut found, mut scratch) = (Vec::new(), Vec::new());
+    let (mut found, mut ranks) = (Vec::new(), Ranks::default());
     while iterations < params.max_iterations {
         problem.lookups(&t, &mut found);
-        let (cut, scale, count) = cut_and_scale(&found, params, &mut scratch);
+        let (cut, scale, count) = cut_and_scale(&found, params, &mut ranks);
         if count < 6 {
             return Err(Error::Numerical(format!(
                 "ICP: only {count} correspondence(s) left at iteration {iterations} (max_distance {} mm); \
@@ -1159,7 +1186,7 @@ pub fn icp(
     }
     // Final evaluation at the estimate: distances of the kept pairs (to the tangent plane).
     problem.lookups(&t, &mut found);
-    let (cut, _, count) = cut_and_scale(&found, params, &mut scratch);
+    let (cut, _, count) = cut_and_scale(&found, params, &mut ranks);
     let (mut sum, mut kept) = (0.0, 0usize);
     for f in &found[..n] {
         let r = f[3].abs() as f64;
