@@ -15,8 +15,8 @@
 //! Speed: the reference is packed once per call into one table of (D, normal) cells, the
 //! moving points into structure-of-arrays; each iteration is one lookup pass and one
 //! accumulation pass over blocks of [`LANES`] points, written as fixed-width lane loops that
-//! the compiler vectorises (AVX-512 or AVX2 chosen at run time; no fused multiply-adds, so
-//! every path gives the same bits). The two angles of a point come from a polynomial
+//! the compiler vectorises (AVX-512 or AVX2 chosen at run time; the fused multiply-adds are
+//! explicit `mul_add`s, correctly rounded on every path, so every path gives the same bits). The two angles of a point come from a polynomial
 //! arctangent accurate to 3e-12 rad (1e-9 of a pixel at 512 columns). Sums are formed per
 //! lane and per chunk of [`CHUNK`] points and combined in a fixed order, so results are
 //! bitwise identical for any number of threads.
@@ -228,62 +228,102 @@ impl Trig {
     }
 }
 
+/// Every pixel's unit ray ([`Trig::direction`]), one row-major array per coordinate.
+struct Rays {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+}
+
+impl Rays {
+    fn new(e: &Ellipsoid, grid: &Grid) -> Self {
+        let trig = Trig::new(grid);
+        let (w, n) = (grid.width, grid.width * grid.height);
+        let (mut x, mut y, mut z) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        x.par_chunks_mut(w).zip(y.par_chunks_mut(w)).zip(z.par_chunks_mut(w)).enumerate().for_each(|(row, ((rx, ry), rz))| {
+            for col in 0..w {
+                let v = trig.direction(e, col, row);
+                (rx[col], ry[col], rz[col]) = (v[0], v[1], v[2]);
+            }
+        });
+        Rays { x, y, z }
+    }
+}
+
 /// Outward unit normals of the surface `c + D v` of a map, from central differences of the
 /// surface points over the grid (one-sided at holes and edges), NaN where a direction has no
 /// neighbour with data.
 pub fn map_normals(map: &ArrayView2<f32>, e: &Ellipsoid, grid: &Grid) -> Array3<f32> {
     let (h, w) = map.dim();
     let flat: Vec<f32> = map.iter().copied().collect();
-    let normals = normals_of(&flat, w, e, &Trig::new(grid));
+    let normals = normals_of(&flat, w, e, &Rays::new(e, grid));
     Array3::from_shape_fn((h, w, 3), |(y, x, k)| normals[y * w + x][k])
 }
 
-/// [`map_normals`] of a row-major map `w` pixels wide.
-fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, trig: &Trig) -> Vec<[f32; 3]> {
+/// [`map_normals`] of a row-major map `w` pixels wide. Written as branch-free row loops (a
+/// missing neighbour is a select), so that they vectorise.
+fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]> {
     let h = map.len() / w;
-    // Surface points once per pixel (NaN where there is no data).
-    let mut pts = vec![[f64::NAN; 3]; h * w];
-    pts.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, p) in row.iter_mut().enumerate() {
-            let d = map[y * w + x];
-            if d.is_finite() {
-                let v = trig.direction(e, x, y);
-                *p = [e.centre[0] + d as f64 * v[0], e.centre[1] + d as f64 * v[1], e.centre[2] + d as f64 * v[2]];
-            }
+    // Surface points once per pixel, one array per coordinate (NaN where there is no data).
+    let mut pts = [vec![f64::NAN; h * w], vec![f64::NAN; h * w], vec![f64::NAN; h * w]];
+    let [px, py, pz] = &mut pts;
+    px.par_chunks_mut(w).zip(py.par_chunks_mut(w)).zip(pz.par_chunks_mut(w)).enumerate().for_each(|(y, ((rx, ry), rz))| {
+        let src = &map[y * w..(y + 1) * w];
+        let (vx, vy, vz) = (&rays.x[y * w..(y + 1) * w], &rays.y[y * w..(y + 1) * w], &rays.z[y * w..(y + 1) * w]);
+        for x in 0..w {
+            let d = src[x];
+            let v = [vx[x], vy[x], vz[x]];
+            let ok = d.is_finite();
+            let d = d as f64;
+            rx[x] = if ok { e.centre[0] + d * v[0] } else { f64::NAN };
+            ry[x] = if ok { e.centre[1] + d * v[1] } else { f64::NAN };
+            rz[x] = if ok { e.centre[2] + d * v[2] } else { f64::NAN };
         }
     });
-    let point = |i: usize| -> Option<[f64; 3]> {
-        let p = pts[i];
-        p[0].is_finite().then_some(p)
-    };
+    let [px, py, pz] = &pts;
+    let c = e.centre;
     let mut out = vec![[f32::NAN; 3]; h * w];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
+        let at = |i: usize| [px[i], py[i], pz[i]];
+        // Rows without a neighbour above or below read their own row, flagged missing.
+        let (up, has_up) = if y > 0 { (y - 1, true) } else { (y, false) };
+        let (down, has_down) = if y + 1 < h { (y + 1, true) } else { (y, false) };
+        #[inline(always)]
+        fn diff(a: [f64; 3], a_ok: bool, b: [f64; 3], b_ok: bool, p: [f64; 3]) -> [f64; 3] {
+            let a = if a_ok { a } else { p };
+            let b = if b_ok { b } else { p };
+            [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+        }
+        let normal = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| -> [f32; 3] {
             let i = y * w + x;
-            let Some(p) = point(i) else { continue };
-            let diff = |a: Option<[f64; 3]>, b: Option<[f64; 3]>| -> Option<[f64; 3]> {
-                match (a, b) {
-                    (Some(a), Some(b)) => Some([a[0] - b[0], a[1] - b[1], a[2] - b[2]]),
-                    (Some(a), None) => Some([a[0] - p[0], a[1] - p[1], a[2] - p[2]]),
-                    (None, Some(b)) => Some([p[0] - b[0], p[1] - b[1], p[2] - b[2]]),
-                    (None, None) => None,
-                }
-            };
-            let right = if x + 1 < w { point(i + 1) } else { None };
-            let left = if x > 0 { point(i - 1) } else { None };
-            let down = if y + 1 < h { point(i + w) } else { None };
-            let up = if y > 0 { point(i - w) } else { None };
-            let (Some(dx), Some(dy)) = (diff(right, left), diff(down, up)) else { continue };
+            let p = at(i);
+            let (r, l, d, u) = (at(y * w + right), at(y * w + left), at(down * w + x), at(up * w + x));
+            let (r_ok, l_ok) = (has_right && r[0].is_finite(), has_left && l[0].is_finite());
+            let (d_ok, u_ok) = (has_down && d[0].is_finite(), has_up && u[0].is_finite());
+            let dx = diff(r, r_ok, l, l_ok, p);
+            let dy = diff(d, d_ok, u, u_ok, p);
             // Columns run towards +x (the face's left), rows downwards: dx x dy points into
             // the head, so the outward normal is dy x dx.
             let n = [dy[1] * dx[2] - dy[2] * dx[1], dy[2] * dx[0] - dy[0] * dx[2], dy[0] * dx[1] - dy[1] * dx[0]];
             let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-            if len > 0.0 && len.is_finite() {
-                let v = [p[0] - e.centre[0], p[1] - e.centre[1], p[2] - e.centre[2]];
-                let s = if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 { -1.0 } else { 1.0 };
-                *o = [(s * n[0] / len) as f32, (s * n[1] / len) as f32, (s * n[2] / len) as f32];
+            let v = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let s = if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 { -1.0 } else { 1.0 };
+            let ok = p[0].is_finite() && (r_ok || l_ok) && (d_ok || u_ok) && len > 0.0 && len.is_finite();
+            if ok {
+                [(s * n[0] / len) as f32, (s * n[1] / len) as f32, (s * n[2] / len) as f32]
+            } else {
+                [f32::NAN; 3]
             }
+        };
+        if w == 1 {
+            row[0] = normal(0, 0, false, 0, false);
+            return;
         }
+        row[0] = normal(0, 0, false, 1, true);
+        for x in 1..w - 1 {
+            row[x] = normal(x, x - 1, true, x + 1, true);
+        }
+        row[w - 1] = normal(w - 1, w - 2, true, w - 1, false);
     });
     out
 }
@@ -298,24 +338,25 @@ fn smooth_nan(map: &[f32], w: usize, sigma: f64) -> Vec<f32> {
     }
     let r = (3.0 * sigma).ceil() as usize;
     let k: Vec<f64> = (0..=2 * r).map(|i| (-0.5 * ((i as f64 - r as f64) / sigma).powi(2)).exp()).collect();
-    // Horizontal pass: weighted sums and weights of the values with data.
+    // Horizontal pass: weighted sums and weights of the values with data, over each row padded
+    // with r zeros either side (a missing value or weight adds an exact +0).
     let mut num = vec![0.0f64; h * w];
     let mut den = vec![0.0f64; h * w];
     num.par_chunks_mut(w).zip(den.par_chunks_mut(w)).enumerate().for_each(|(y, (nr, dr))| {
         let src = &map[y * w..(y + 1) * w];
-        for x in 0..w {
-            let lo = x.saturating_sub(r);
-            let hi = (x + r).min(w - 1);
-            let (mut s, mut sw) = (0.0, 0.0);
-            for (xx, &v) in src.iter().enumerate().take(hi + 1).skip(lo) {
-                if v.is_finite() {
-                    let kj = k[xx + r - x];
-                    s += kj * v as f64;
-                    sw += kj;
-                }
+        let mut vals = vec![0.0f64; w + 2 * r];
+        let mut ones = vec![0.0f64; w + 2 * r];
+        for (x, &v) in src.iter().enumerate() {
+            let ok = v.is_finite();
+            vals[x + r] = if ok { v as f64 } else { 0.0 };
+            ones[x + r] = if ok { 1.0 } else { 0.0 };
+        }
+        for (j, &kj) in k.iter().enumerate() {
+            let (vs, os) = (&vals[j..j + w], &ones[j..j + w]);
+            for x in 0..w {
+                nr[x] += kj * vs[x];
+                dr[x] += kj * os[x];
             }
-            nr[x] = s;
-            dr[x] = sw;
         }
     });
     let mut out = vec![f32::NAN; h * w];
@@ -371,7 +412,7 @@ fn atan2_poly(y: f64, x: f64) -> f64 {
     let z = a * a;
     let mut p = ATAN_POLY[14];
     for &c in ATAN_POLY[..14].iter().rev() {
-        p = p * z + c;
+        p = p.mul_add(z, c);
     }
     let mut r = a * p;
     r = if swap { std::f64::consts::FRAC_PI_2 - r } else { r };
@@ -381,6 +422,12 @@ fn atan2_poly(y: f64, x: f64) -> f64 {
     } else {
         r
     }
+}
+
+/// `m . (x, y, z) + o` in fused multiply-adds.
+#[inline(always)]
+fn dot3(m: &[f64; 3], x: f64, y: f64, z: f64, o: f64) -> f64 {
+    m[2].mul_add(z, m[1].mul_add(y, m[0].mul_add(x, o)))
 }
 
 /// What a lookup found for one moving point: the reference's unit normal and the signed
@@ -493,8 +540,8 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
     let (wmax, hmax) = ((w - 1) as f64, (h - 1) as f64);
     let (xlast, ylast) = ((w - 2) as f64, (h - 2) as f64);
     let (r, o, m, mo) = (&pose.r, &pose.o, &pose.m, &pose.mo);
-    let cells = &p.cells[..];
-    debug_assert!(w >= 2 && h >= 2 && cells.len() == w * h);
+    let cells = &p.cells[..w * h];
+    let last = w * h - w - 2;
     let (px, py, pz) = (&p.x[start..start + out.len()], &p.y[start..start + out.len()], &p.z[start..start + out.len()]);
     for (b, block) in out.chunks_exact_mut(LANES).enumerate() {
         let block: &mut [Found; LANES] = block.try_into().expect("chunks_exact");
@@ -503,76 +550,88 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
         let pz: &[f64; LANES] = pz[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let mut d = [[0.0f64; LANES]; 3];
         let mut dist = [0.0f64; LANES];
-        let mut fx = [0.0f64; LANES];
-        let mut fy = [0.0f64; LANES];
+        let mut k = [[0.0f64; LANES]; 4];
         let mut inside = [0.0f64; LANES];
-        let mut idx = [0i32; LANES];
+        let mut idx = [0u32; LANES];
         for l in 0..LANES {
             let (x, y, z) = (px[l], py[l], pz[l]);
-            let d0 = r[0][0] * x + r[0][1] * y + r[0][2] * z + o[0];
-            let d1 = r[1][0] * x + r[1][1] * y + r[1][2] * z + o[1];
-            let d2 = r[2][0] * x + r[2][1] * y + r[2][2] * z + o[2];
-            let u0 = m[0][0] * x + m[0][1] * y + m[0][2] * z + mo[0];
-            let u1 = m[1][0] * x + m[1][1] * y + m[1][2] * z + mo[1];
-            let u2 = m[2][0] * x + m[2][1] * y + m[2][2] * z + mo[2];
+            let d0 = dot3(&r[0], x, y, z, o[0]);
+            let d1 = dot3(&r[1], x, y, z, o[1]);
+            let d2 = dot3(&r[2], x, y, z, o[2]);
+            let u0 = dot3(&m[0], x, y, z, mo[0]);
+            let u1 = dot3(&m[1], x, y, z, mo[1]);
+            let u2 = dot3(&m[2], x, y, z, mo[2]);
             let lon = atan2_poly(u0, u2);
-            let lat = atan2_poly(u1, (u0 * u0 + u2 * u2).sqrt());
+            let lat = atan2_poly(u1, u0.mul_add(u0, u2 * u2).sqrt());
             let c = (lon - p.lon_min) * p.per_lon - 0.5;
             let rw = (p.lat_max - lat) * p.per_lat - 0.5;
             let ok = c >= 0.0 && rw >= 0.0 && c <= wmax && rw <= hmax;
             let c = if ok { c } else { 0.0 };
             let rw = if ok { rw } else { 0.0 };
             inside[l] = if ok { 1.0 } else { 0.0 };
-            // trunc of a non-negative number is its floor; the last pixel uses the cell before.
+            // trunc of a non-negative number is its floor; the last column and row use the
+            // cell before them.
             let x0 = c.trunc().min(xlast);
             let y0 = rw.trunc().min(ylast);
-            fx[l] = c - x0;
-            fy[l] = rw - y0;
-            idx[l] = (y0 * w as f64 + x0) as i32;
+            let (fx, fy) = (c - x0, rw - y0);
+            let (gx, gy) = (1.0 - fx, 1.0 - fy);
+            k[0][l] = gx * gy;
+            k[1][l] = fx * gy;
+            k[2][l] = gx * fy;
+            k[3][l] = fx * fy;
+            idx[l] = y0.mul_add(w as f64, x0).clamp(0.0, last as f64) as u32;
             d[0][l] = d0;
             d[1][l] = d1;
             d[2][l] = d2;
-            dist[l] = (d0 * d0 + d1 * d1 + d2 * d2).sqrt();
+            dist[l] = d0.mul_add(d0, d1.mul_add(d1, d2 * d2)).sqrt();
         }
+        // The four cells around each position (positions outside read cell 0).
         let mut v = [[0.0f64; 4]; LANES];
         for l in 0..LANES {
-            let i = (idx[l].max(0) as usize).min(w * h - w - 2);
-            let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
-            let k = [gx * gy, fx[l] * gy, gx * fy[l], fx[l] * fy[l]];
-            let (t0, t1, t2, t3) = (cells[i], cells[i + 1], cells[i + w], cells[i + w + 1]);
+            let i = idx[l] as usize;
+            // SAFETY: i <= last = w h - w - 2 (clamped above), so i + w + 1 < w h = cells.len().
+            let (t0, t1, t2, t3) = unsafe {
+                (*cells.get_unchecked(i), *cells.get_unchecked(i + 1), *cells.get_unchecked(i + w), *cells.get_unchecked(i + w + 1))
+            };
             for c in 0..4 {
-                v[l][c] = k[0] * t0[c] as f64 + k[1] * t1[c] as f64 + k[2] * t2[c] as f64 + k[3] * t3[c] as f64;
+                let (a, b) = (t0[c] as f64, t1[c] as f64);
+                v[l][c] = k[3][l].mul_add(t3[c] as f64, k[2][l].mul_add(t2[c] as f64, k[1][l].mul_add(b, k[0][l] * a)));
             }
         }
         for l in 0..LANES {
             let v = v[l];
-            let len = (v[1] * v[1] + v[2] * v[2] + v[3] * v[3]).sqrt();
-            let dn = d[0][l] * v[1] + d[1][l] * v[2] + d[2][l] * v[3];
+            let len = v[1].mul_add(v[1], v[2].mul_add(v[2], v[3] * v[3])).sqrt();
+            let dn = d[0][l].mul_add(v[1], d[1][l].mul_add(v[2], d[2][l] * v[3]));
+            // The ray through the point meets the reference at distance D: the point's
+            // distance from that hit along the normal.
             let along = (dist[l] - v[0]) * dn / (dist[l] * len);
             let valid = inside[l] > 0.0 && along.is_finite() && len > 1e-9;
+            let inv = 1.0 / len;
             block[l] = if valid {
-                [(v[1] / len) as f32, (v[2] / len) as f32, (v[3] / len) as f32, along as f32]
+                [(v[1] * inv) as f32, (v[2] * inv) as f32, (v[3] * inv) as f32, along as f32]
             } else {
                 NOT_FOUND
             };
         }
     }
 }
-
 /// Point-to-plane sums (see [`PLANE_SUMS`]) over the points `start..start + found.len()`,
 /// linearised about `mc` (relative to the ellipsoid's centre).
 #[inline(always)]
 fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS] {
     let mut acc = [[0.0f64; LANES]; PLANE_SUMS];
-    let (r, o) = (&pose.r, &pose.o);
+    let r = &pose.r;
+    let oc = [pose.o[0] - mc[0], pose.o[1] - mc[1], pose.o[2] - mc[2]];
+    let n_all = found.len();
+    let (px, py, pz, pw) = (&p.x[start..start + n_all], &p.y[start..start + n_all], &p.z[start..start + n_all], &p.weight[start..start + n_all]);
     for (b, block) in found.chunks_exact(LANES).enumerate() {
-        let base = start + b * LANES;
         let block: &[Found; LANES] = block.try_into().expect("chunks_exact");
-        let px: &[f64; LANES] = p.x[base..base + LANES].try_into().expect("LANES");
-        let py: &[f64; LANES] = p.y[base..base + LANES].try_into().expect("LANES");
-        let pz: &[f64; LANES] = p.z[base..base + LANES].try_into().expect("LANES");
-        let pw: &[f64; LANES] = p.weight[base..base + LANES].try_into().expect("LANES");
+        let px: &[f64; LANES] = px[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
+        let py: &[f64; LANES] = py[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
+        let pz: &[f64; LANES] = pz[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
+        let pw: &[f64; LANES] = pw[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let mut a = [[0.0f64; LANES]; 6];
+        let mut wa = [[0.0f64; LANES]; 6];
         let mut rhs = [0.0f64; LANES];
         let mut wl = [0.0f64; LANES];
         let mut kept = [0.0f64; LANES];
@@ -583,17 +642,19 @@ fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize,
             let res = along.abs();
             let w = wt.weight(res) * pw[l];
             let n = [f[0] as f64, f[1] as f64, f[2] as f64];
-            let q = [
-                r[0][0] * x + r[0][1] * y + r[0][2] * z + o[0] - mc[0],
-                r[1][0] * x + r[1][1] * y + r[1][2] * z + o[1] - mc[1],
-                r[2][0] * x + r[2][1] * y + r[2][2] * z + o[2] - mc[2],
+            let q = [dot3(&r[0], x, y, z, oc[0]), dot3(&r[1], x, y, z, oc[1]), dot3(&r[2], x, y, z, oc[2])];
+            let row = [
+                q[1].mul_add(n[2], -(q[2] * n[1])),
+                q[2].mul_add(n[0], -(q[0] * n[2])),
+                q[0].mul_add(n[1], -(q[1] * n[0])),
+                n[0],
+                n[1],
+                n[2],
             ];
-            a[0][l] = q[1] * n[2] - q[2] * n[1];
-            a[1][l] = q[2] * n[0] - q[0] * n[2];
-            a[2][l] = q[0] * n[1] - q[1] * n[0];
-            a[3][l] = n[0];
-            a[4][l] = n[1];
-            a[5][l] = n[2];
+            for i in 0..6 {
+                a[i][l] = row[i];
+                wa[i][l] = w * row[i];
+            }
             rhs[l] = if w > 0.0 { -along } else { 0.0 };
             wl[l] = w;
             kept[l] = if res <= wt.cut { 1.0 } else { 0.0 };
@@ -602,12 +663,12 @@ fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize,
         for i in 0..6 {
             for j in i..6 {
                 for l in 0..LANES {
-                    acc[k][l] += wl[l] * a[i][l] * a[j][l];
+                    acc[k][l] = wa[i][l].mul_add(a[j][l], acc[k][l]);
                 }
                 k += 1;
             }
             for l in 0..LANES {
-                acc[21 + i][l] += wl[l] * a[i][l] * rhs[l];
+                acc[21 + i][l] = wa[i][l].mul_add(rhs[l], acc[21 + i][l]);
             }
         }
         for l in 0..LANES {
@@ -617,7 +678,6 @@ fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize,
     }
     lanes_summed(&acc)
 }
-
 /// Horn sums (see [`HORN_SUMS`]) of the pairs (q, its foot on the reference's tangent plane),
 /// both relative to `mc` (relative to the ellipsoid's centre).
 #[inline(always)]
@@ -688,43 +748,65 @@ fn lanes_summed<const N: usize>(acc: &[[f64; LANES]; N]) -> [f64; N] {
     out
 }
 
-/// Wraps a lane-loop body in copies compiled for AVX-512 and AVX2, chosen at run time. The
-/// arithmetic is the same IEEE operations in the same order on every path (no fused
-/// multiply-adds), so all give the same bits.
+/// The widest instruction set a lane loop may use; [`Simd::Wide`] in use, lower levels for
+/// the tests that compare the paths.
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Debug)]
+enum Simd {
+    #[cfg_attr(not(test), allow(dead_code))]
+    Scalar,
+    /// AVX2 and FMA.
+    Narrow,
+    /// AVX-512 (F, DQ, VL), AVX2 and FMA.
+    Wide,
+}
+
+/// Wraps a lane-loop body in copies compiled for AVX-512 and AVX2 (both with FMA), chosen at
+/// run time up to a given [`Simd`] level. The arithmetic is the same IEEE operations in the
+/// same order on every path: the only fused multiply-adds are explicit `mul_add`s, which are
+/// correctly rounded everywhere (in software on a scalar path without FMA), so all paths give
+/// the same bits.
 macro_rules! dispatch {
-    ($name:ident => $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+    ($name:ident, $at:ident => $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        #[inline]
         fn $name($($arg: $ty),*) -> $ret {
+            $at(Simd::Wide, $($arg),*)
+        }
+
+        fn $at(max: Simd, $($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
             {
-                #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+                #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2,fma")]
                 unsafe fn wide($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
-                #[target_feature(enable = "avx2")]
+                #[target_feature(enable = "avx2,fma")]
                 unsafe fn narrow($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
-                if std::is_x86_feature_detected!("avx512f")
+                let narrow_ok = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+                if max >= Simd::Wide
+                    && narrow_ok
+                    && std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("avx512dq")
                     && std::is_x86_feature_detected!("avx512vl")
-                    && std::is_x86_feature_detected!("avx2")
                 {
                     // SAFETY: the features `wide` is compiled for are present.
                     return unsafe { wide($($arg),*) };
                 }
-                if std::is_x86_feature_detected!("avx2") {
-                    // SAFETY: AVX2 is present.
+                if max >= Simd::Narrow && narrow_ok {
+                    // SAFETY: AVX2 and FMA are present.
                     return unsafe { narrow($($arg),*) };
                 }
             }
+            let _ = max;
             $body($($arg),*)
         }
     };
 }
 
-dispatch!(lookup_chunk => lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
-dispatch!(plane_chunk => plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS]);
-dispatch!(horn_chunk => horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS]);
+dispatch!(lookup_chunk, lookup_at => lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
+dispatch!(plane_chunk, plane_at => plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS]);
+dispatch!(horn_chunk, horn_at => horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS]);
 
 /// Per-chunk sums combined in chunk order.
 fn chunked_sum<const N: usize>(len: usize, f: impl Fn(usize, usize) -> [f64; N] + Sync) -> [f64; N] {
@@ -1072,26 +1154,25 @@ pub fn icp(
         return Err(Error::invalid("moving", "has no finite value (all NaN)"));
     }
     let (h, w) = moving.dim();
-    let trig = Trig::new(grid);
-    let rows: Vec<Vec<[f64; 4]>> = (0..h)
-        .into_par_iter()
-        .map(|y| {
-            let (mov, msk, wts) = (moving.row(y), mask.as_ref().map(|m| m.row(y)), weights.as_ref().map(|m| m.row(y)));
-            (0..w)
-                .filter_map(|x| {
-                    let d = mov[x];
-                    let selected = msk.as_ref().is_none_or(|m| m[x]);
-                    let wt = wts.as_ref().map_or(1.0, |m| m[x] as f64);
-                    (selected && d.is_finite() && wt > 0.0).then(|| {
-                        let v = trig.direction(e, x, y);
-                        let d = d as f64;
-                        [e.centre[0] + d * v[0], e.centre[1] + d * v[1], e.centre[2] + d * v[2], wt]
-                    })
-                })
-                .collect()
-        })
-        .collect();
-    let n = rows.iter().map(Vec::len).sum::<usize>();
+    let rays = Rays::new(e, grid);
+    // The moving points in pixel order, structure of arrays, padded below.
+    let (mut xs, mut ys, mut zs, mut ws) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for y in 0..h {
+        let (mov, msk, wts) = (moving.row(y), mask.as_ref().map(|m| m.row(y)), weights.as_ref().map(|m| m.row(y)));
+        for x in 0..w {
+            let d = mov[x];
+            let selected = msk.as_ref().is_none_or(|m| m[x]);
+            let wt = wts.as_ref().map_or(1.0, |m| m[x] as f64);
+            if selected && d.is_finite() && wt > 0.0 {
+                let (i, d) = (y * w + x, d as f64);
+                xs.push(e.centre[0] + d * rays.x[i]);
+                ys.push(e.centre[1] + d * rays.y[i]);
+                zs.push(e.centre[2] + d * rays.z[i]);
+                ws.push(wt);
+            }
+        }
+    }
+    let n = xs.len();
     if n < 6 {
         let msg = match (&mask, &weights) {
             (Some(m), _) if !m.iter().any(|&b| b) => "selects no pixels".to_string(),
@@ -1109,14 +1190,6 @@ pub fn icp(
         return Err(Error::invalid(name, msg));
     }
     let padded = n.div_ceil(LANES) * LANES;
-    let (mut xs, mut ys, mut zs, mut ws) =
-        (Vec::with_capacity(padded), Vec::with_capacity(padded), Vec::with_capacity(padded), Vec::with_capacity(padded));
-    for p in rows.iter().flatten() {
-        xs.push(p[0]);
-        ys.push(p[1]);
-        zs.push(p[2]);
-        ws.push(p[3]);
-    }
     xs.resize(padded, 0.0);
     ys.resize(padded, 0.0);
     zs.resize(padded, 0.0);
@@ -1124,7 +1197,7 @@ pub fn icp(
     // Normals from the lightly smoothed reference: differences of single pixels would carry
     // the map's noise, doubled, into every plane.
     let flat: Vec<f32> = reference.iter().copied().collect();
-    let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, e, &trig);
+    let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, e, &rays);
     let cells: Vec<[f32; 4]> = flat
         .par_iter()
         .zip(normals.par_iter())
@@ -1496,7 +1569,7 @@ mod tests {
         let trig = Trig::new(&g);
         let w = g.width;
         let flat: Vec<f32> = reference.iter().copied().collect();
-        let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, &e, &trig);
+        let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, &e, &Rays::new(&e, &g));
         let cells = flat.iter().zip(&normals).map(|(&d, n)| [d, n[0], n[1], n[2]]).collect();
         let (mut x, mut y, mut z) = (Vec::new(), Vec::new(), Vec::new());
         for yy in 0..g.height {
@@ -1529,16 +1602,20 @@ mod tests {
             method: Method::PointToPlane,
         };
         let pz = Pose::new(&out.transform, &e);
-        let (mut a, mut b) = (vec![NOT_FOUND; n], vec![NOT_FOUND; n]);
-        lookup_chunk(&p, &pz, 0, &mut a);
-        lookup_body(&p, &pz, 0, &mut b);
         let bits = |v: &[Found]| v.iter().flat_map(|f| f.map(f32::to_bits)).collect::<Vec<_>>();
-        assert_eq!(bits(&a), bits(&b));
+        let mut a = vec![NOT_FOUND; n];
+        lookup_body(&p, &pz, 0, &mut a);
         assert!(a.iter().filter(|f| f[3].is_finite()).count() > n / 2);
         let wt = Weigher::new(Loss::Huber(3.0), 10.0, 0.1);
         let mc = [1.0, 2.0, 80.0];
-        assert_eq!(plane_chunk(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), plane_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits));
-        assert_eq!(horn_chunk(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), horn_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits));
+        for level in [Simd::Scalar, Simd::Narrow, Simd::Wide] {
+            let mut b = vec![NOT_FOUND; n];
+            lookup_at(level, &p, &pz, 0, &mut b);
+            assert_eq!(bits(&a), bits(&b), "lookups, {level:?}");
+            let (plane, horn) = (plane_at(level, &p, &pz, mc, wt, 0, &a), horn_at(level, &p, &pz, mc, wt, 0, &a));
+            assert_eq!(plane.map(f64::to_bits), plane_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), "plane, {level:?}");
+            assert_eq!(horn.map(f64::to_bits), horn_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), "horn, {level:?}");
+        }
     }
 
     #[test]
