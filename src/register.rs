@@ -260,6 +260,40 @@ pub fn map_normals(map: &ArrayView2<f32>, e: &Ellipsoid, grid: &Grid) -> Array3<
     Array3::from_shape_fn((h, w, 3), |(y, x, k)| normals[y * w + x][k])
 }
 
+/// The outward unit normal at surface point `p` from its right, left, down and up
+/// neighbours (each with a flag: the pixel exists), NaN where it has none. Branch-free, so
+/// that a row loop of it vectorises.
+#[inline(always)]
+fn normal_at(
+    p: [f64; 3],
+    c: [f64; 3],
+    right: ([f64; 3], bool),
+    left: ([f64; 3], bool),
+    down: ([f64; 3], bool),
+    up: ([f64; 3], bool),
+) -> [f32; 3] {
+    // A neighbour counts where it exists and has data; with one side missing the difference
+    // is one-sided (against p itself).
+    let ok = |n: ([f64; 3], bool)| n.1 & n.0[0].is_finite();
+    let (r_ok, l_ok, d_ok, u_ok) = (ok(right), ok(left), ok(down), ok(up));
+    let pick = |n: [f64; 3], ok: bool| if ok { n } else { p };
+    let diff = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dx = diff(pick(right.0, r_ok), pick(left.0, l_ok));
+    let dy = diff(pick(down.0, d_ok), pick(up.0, u_ok));
+    // Columns run towards +x (the face's left), rows downwards: dx x dy points into the head,
+    // so the outward normal is dy x dx.
+    let n = [dy[1] * dx[2] - dy[2] * dx[1], dy[2] * dx[0] - dy[0] * dx[2], dy[0] * dx[1] - dy[1] * dx[0]];
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    let v = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+    let s = if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 { -1.0 } else { 1.0 };
+    let valid = p[0].is_finite() & (r_ok | l_ok) & (d_ok | u_ok) & (len > 0.0) & len.is_finite();
+    if valid {
+        [(s * n[0] / len) as f32, (s * n[1] / len) as f32, (s * n[2] / len) as f32]
+    } else {
+        [f32::NAN; 3]
+    }
+}
+
 /// [`map_normals`] of a row-major map `w` pixels wide. Written as branch-free row loops (a
 /// missing neighbour is a select), so that they vectorise.
 fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]> {
@@ -284,46 +318,32 @@ fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]
     let c = e.centre;
     let mut out = vec![[f32::NAN; 3]; h * w];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let at = |i: usize| [px[i], py[i], pz[i]];
         // Rows without a neighbour above or below read their own row, flagged missing.
         let (up, has_up) = if y > 0 { (y - 1, true) } else { (y, false) };
         let (down, has_down) = if y + 1 < h { (y + 1, true) } else { (y, false) };
-        #[inline(always)]
-        fn diff(a: [f64; 3], a_ok: bool, b: [f64; 3], b_ok: bool, p: [f64; 3]) -> [f64; 3] {
-            let a = if a_ok { a } else { p };
-            let b = if b_ok { b } else { p };
-            [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-        }
-        let normal = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| -> [f32; 3] {
-            let i = y * w + x;
-            let p = at(i);
-            let (r, l, d, u) = (at(y * w + right), at(y * w + left), at(down * w + x), at(up * w + x));
-            let (r_ok, l_ok) = (has_right && r[0].is_finite(), has_left && l[0].is_finite());
-            let (d_ok, u_ok) = (has_down && d[0].is_finite(), has_up && u[0].is_finite());
-            let dx = diff(r, r_ok, l, l_ok, p);
-            let dy = diff(d, d_ok, u, u_ok, p);
-            // Columns run towards +x (the face's left), rows downwards: dx x dy points into
-            // the head, so the outward normal is dy x dx.
-            let n = [dy[1] * dx[2] - dy[2] * dx[1], dy[2] * dx[0] - dy[0] * dx[2], dy[0] * dx[1] - dy[1] * dx[0]];
-            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-            let v = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-            let s = if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 { -1.0 } else { 1.0 };
-            let ok = p[0].is_finite() && (r_ok || l_ok) && (d_ok || u_ok) && len > 0.0 && len.is_finite();
-            if ok {
-                [(s * n[0] / len) as f32, (s * n[1] / len) as f32, (s * n[2] / len) as f32]
-            } else {
-                [f32::NAN; 3]
-            }
+        let span = |r: usize| r * w..(r + 1) * w;
+        let (cx, cy, cz) = (&px[span(y)], &py[span(y)], &pz[span(y)]);
+        let (ux, uy, uz) = (&px[span(up)], &py[span(up)], &pz[span(up)]);
+        let (dx, dy, dz) = (&px[span(down)], &py[span(down)], &pz[span(down)]);
+        let edge = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| {
+            let p = [cx[x], cy[x], cz[x]];
+            let (r, l) = ([cx[right], cy[right], cz[right]], [cx[left], cy[left], cz[left]]);
+            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
+            normal_at(p, c, (r, has_right), (l, has_left), (d, has_down), (u, has_up))
         };
         if w == 1 {
-            row[0] = normal(0, 0, false, 0, false);
+            row[0] = edge(0, 0, false, 0, false);
             return;
         }
-        row[0] = normal(0, 0, false, 1, true);
+        row[0] = edge(0, 0, false, 1, true);
+        // The interior, written out so that it inlines and vectorises.
         for x in 1..w - 1 {
-            row[x] = normal(x, x - 1, true, x + 1, true);
+            let p = [cx[x], cy[x], cz[x]];
+            let (r, l) = ([cx[x + 1], cy[x + 1], cz[x + 1]], [cx[x - 1], cy[x - 1], cz[x - 1]]);
+            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
+            row[x] = normal_at(p, c, (r, true), (l, true), (d, has_down), (u, has_up));
         }
-        row[w - 1] = normal(w - 1, w - 2, true, w - 1, false);
+        row[w - 1] = edge(w - 1, w - 2, true, w - 1, false);
     });
     out
 }
@@ -884,17 +904,21 @@ impl Ranks {
 /// points found within `max_distance`.
 fn cut_and_scale(found: &[Found], params: &IcpParams, ranks: &mut Ranks) -> (f64, f64, usize) {
     ranks.bits.clear();
-    // Non-negative floats order as their bit patterns.
-    ranks.bits.extend(found.iter().map(|f| f[3].abs()).filter(|&r| (r as f64) <= params.max_distance).map(f32::to_bits));
+    ranks.hist.clear();
+    // Non-negative floats order as their bit patterns; the top 16 bits of a non-negative f32
+    // are below 0x8000.
+    ranks.hist.resize(0x8000, 0);
+    for f in found {
+        let r = f[3].abs();
+        if (r as f64) <= params.max_distance {
+            let b = r.to_bits();
+            ranks.bits.push(b);
+            ranks.hist[(b >> 16) as usize] += 1;
+        }
+    }
     let count = ranks.bits.len();
     if count == 0 {
         return (params.max_distance, SCALE_FLOOR_MM, 0);
-    }
-    let bins = (ranks.bits.iter().copied().max().unwrap_or(0) >> 16) as usize + 1;
-    ranks.hist.clear();
-    ranks.hist.resize(bins, 0);
-    for &v in &ranks.bits {
-        ranks.hist[(v >> 16) as usize] += 1;
     }
     let keep = ((params.trim * count as f64).ceil() as usize).clamp(1, count);
     let cut = if keep == count {
