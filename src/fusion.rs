@@ -21,6 +21,39 @@ pub enum Combine {
     Sum,
 }
 
+/// A pixel's running sums over the maps with data: (sum of W, sum of W D, largest W).
+pub(crate) type Sums = (f64, f64, f32);
+
+/// Adds one map's row (`d` and its confidence `c`) to the sums of a row; rows are added
+/// in map order.
+#[inline]
+pub(crate) fn accumulate(acc: &mut [Sums], d: &[f32], c: &[f32]) {
+    for ((a, &dv), &cv) in acc.iter_mut().zip(d).zip(c) {
+        if dv.is_finite() && cv > 0.0 {
+            a.0 += cv as f64;
+            a.1 += cv as f64 * dv as f64;
+            a.2 = a.2.max(cv);
+        }
+    }
+}
+
+/// The fused row from its sums.
+#[inline]
+pub(crate) fn finish(acc: &[Sums], combine: Combine, d_row: &mut [f32], w_row: &mut [f32]) {
+    for ((d, c), &(weight, sum, best)) in d_row.iter_mut().zip(w_row.iter_mut()).zip(acc) {
+        if weight > 0.0 {
+            *d = (sum / weight) as f32;
+            *c = match combine {
+                Combine::Max => best,
+                Combine::Sum => weight.min(1.0) as f32,
+            };
+        } else {
+            *d = f32::NAN;
+            *c = 0.0;
+        }
+    }
+}
+
 /// Fuses K maps, `displacements` and `confidences` both (K, H, W), into `d_out`, `w_out`.
 pub fn fuse_into(
     displacements: ArrayView3<f32>,
@@ -53,31 +86,14 @@ pub fn fuse_into(
     let plane = h * w;
     // Row by row, the maps accumulated one after the other: each pixel's sums are formed in
     // map order whatever the threads.
-    let fuse_row = |y: usize, d_row: &mut [f32], w_row: &mut [f32], acc: &mut Vec<(f64, f64, f32)>| {
+    let fuse_row = |y: usize, d_row: &mut [f32], w_row: &mut [f32], acc: &mut Vec<Sums>| {
         acc.clear();
         acc.resize(w, (0.0, 0.0, 0.0));
         for map in 0..k {
             let at = map * plane + y * w;
-            for ((a, &dv), &cv) in acc.iter_mut().zip(&ds[at..at + w]).zip(&cs[at..at + w]) {
-                if dv.is_finite() && cv > 0.0 {
-                    a.0 += cv as f64;
-                    a.1 += cv as f64 * dv as f64;
-                    a.2 = a.2.max(cv);
-                }
-            }
+            accumulate(acc, &ds[at..at + w], &cs[at..at + w]);
         }
-        for ((d, c), &(weight, sum, best)) in d_row.iter_mut().zip(w_row.iter_mut()).zip(acc.iter()) {
-            if weight > 0.0 {
-                *d = (sum / weight) as f32;
-                *c = match combine {
-                    Combine::Max => best,
-                    Combine::Sum => weight.min(1.0) as f32,
-                };
-            } else {
-                *d = f32::NAN;
-                *c = 0.0;
-            }
-        }
+        finish(acc, combine, d_row, w_row);
     };
     let (mut d_out, mut w_out) = (d_out, w_out);
     match (d_out.as_slice_mut(), w_out.as_slice_mut()) {

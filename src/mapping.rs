@@ -21,6 +21,7 @@
 //! cos(lat) cos(lon))`. The map is linear, so a ray parameter `t` there is the same along
 //! the world ray `radii * u`, and the distance is `t |radii * u|`.
 
+use std::borrow::Cow;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
 
@@ -29,6 +30,7 @@ use rayon::prelude::*;
 
 use crate::ellipsoid::{Ellipsoid, Grid};
 use crate::error::{Error, Result};
+use crate::fusion::{self, Combine};
 
 /// Triangles whose plane passes this close to the centre (relative to their size) are seen
 /// edge on: their footprint is degenerate and they are skipped.
@@ -213,7 +215,7 @@ fn project_all(e: &Ellipsoid, g: &Grid, flat: &[f64]) -> (Vec<Projected>, Option
     let axes = scaled_axes(e);
     let bad = AtomicUsize::new(usize::MAX);
     // A spare buffer if there is one: fresh memory costs page faults on every call.
-    let mut projected = SPARE_VERTICES.lock().ok().and_then(|mut spare| spare.take()).unwrap_or_default();
+    let mut projected = SPARE_VERTICES.lock().ok().and_then(|mut spare| spare.pop()).unwrap_or_default();
     flat.par_chunks_exact(3)
         .enumerate()
         .with_min_len(4096)
@@ -340,8 +342,23 @@ impl Frame {
     }
 }
 
-/// A vertex buffer kept between calls, as the frames.
-static SPARE_VERTICES: Mutex<Option<Vec<Projected>>> = Mutex::new(None);
+/// Vertex buffers kept between calls, as the frames (one per unit of a capture).
+static SPARE_VERTICES: Mutex<Vec<Vec<Projected>>> = Mutex::new(Vec::new());
+
+/// At most this many vertex buffers are kept.
+const SPARE_VERTEX_BUFFERS: usize = 4;
+
+/// Keeps a vertex buffer for the next call if it is not too large and there is room.
+fn give_back_vertices(projected: Vec<Projected>) {
+    if projected.capacity() * std::mem::size_of::<Projected>() > SPARE_BUDGET / SPARE_VERTEX_BUFFERS {
+        return;
+    }
+    if let Ok(mut spare) = SPARE_VERTICES.lock() {
+        if spare.len() < SPARE_VERTEX_BUFFERS {
+            spare.push(projected);
+        }
+    }
+}
 
 /// Frames kept between calls, so that repeated maps do not fault in fresh memory.
 static SPARE_FRAMES: Mutex<Vec<Frame>> = Mutex::new(Vec::new());
@@ -563,6 +580,242 @@ struct Planes {
     f: u32,
 }
 
+/// One triangle mesh to map: `vertices` (N, 3) in world mm, `faces` (M, 3) vertex indices,
+/// `confidence` an optional per-vertex confidence in [0, 1] (1 otherwise).
+#[derive(Clone, Copy)]
+pub struct MeshRef<'a> {
+    pub vertices: ArrayView2<'a, f64>,
+    pub faces: ArrayView2<'a, i64>,
+    pub confidence: Option<ArrayView1<'a, f32>>,
+}
+
+/// A checked mesh ready to rasterise: flat faces, projected vertices, confidence as a slice.
+struct Unit<'a> {
+    faces: Cow<'a, [i64]>,
+    projected: Vec<Projected>,
+    confidence: Option<Cow<'a, [f32]>>,
+}
+
+impl<'a> Unit<'a> {
+    fn prepare(e: &Ellipsoid, g: &Grid, mesh: &MeshRef<'a>) -> Result<Unit<'a>> {
+        check_mesh(&mesh.vertices, &mesh.faces, mesh.confidence.as_ref())?;
+        let vertex_flat: Cow<'a, [f64]> = match mesh.vertices.to_slice() {
+            Some(v) => Cow::Borrowed(v),
+            None => Cow::Owned(mesh.vertices.iter().copied().collect()),
+        };
+        let faces: Cow<'a, [i64]> = match mesh.faces.to_slice() {
+            Some(f) => Cow::Borrowed(f),
+            None => Cow::Owned(mesh.faces.iter().copied().collect()),
+        };
+        let (projected, bad_vertex) = project_all(e, g, &vertex_flat);
+        if let Some(i) = bad_vertex {
+            let (k, v) = (0..3).map(|k| (k, vertex_flat[3 * i + k])).find(|(_, v)| !v.is_finite()).unwrap_or((0, f64::NAN));
+            return Err(Error::invalid("vertices", format!("must be finite, found {v} in vertex {i} (coordinate {k})")));
+        }
+        // As a slice: ndarray's indexing costs a few instructions a hit.
+        let confidence = mesh.confidence.map(|c| match c.to_slice() {
+            Some(s) => Cow::Borrowed(s),
+            None => Cow::Owned(c.iter().copied().collect()),
+        });
+        Ok(Unit { faces, projected, confidence })
+    }
+
+    fn n_faces(&self) -> usize {
+        self.faces.len() / 3
+    }
+
+    /// Keeps the vertex buffer for the next call.
+    fn give_back(self) {
+        give_back_vertices(self.projected);
+    }
+}
+
+/// Rasterises every unit's triangles in one parallel pass over blocks of triangles of all
+/// units, so that the work of several meshes is shared out as one. Returns each unit's
+/// frames of farthest hits (at least one per unit with faces).
+fn rasterise(g: &Grid, raster: &Raster, units: &[Unit]) -> Result<Vec<Vec<Frame>>> {
+    let pixels = g.width * g.height;
+    let k = units.len();
+    let slots_wanted = rayon::current_num_threads().max(1);
+    let slots_n = slots_wanted.min((FRAME_BUDGET / (12 * pixels * k.max(1))).max(1));
+    let slots: Vec<Mutex<Vec<Option<Frame>>>> = (0..slots_n).map(|_| Mutex::new((0..k).map(|_| None).collect())).collect();
+    let blocks: Vec<(usize, usize)> =
+        units.iter().enumerate().flat_map(|(u, unit)| (0..unit.n_faces().div_ceil(BLOCK)).map(move |b| (u, b))).collect();
+    let bad_face: Vec<AtomicUsize> = (0..k).map(|_| AtomicUsize::new(usize::MAX)).collect();
+    blocks.par_iter().for_each(|&(u, block)| {
+        let unit = &units[u];
+        let slot = &slots[rayon::current_thread_index().unwrap_or(0) % slots_n];
+        let mut guard = slot.lock().unwrap_or_else(PoisonError::into_inner);
+        let frame = guard[u].get_or_insert_with(|| Frame::take(pixels));
+        let first = block * BLOCK;
+        let chunk = &unit.faces[3 * first..(3 * (first + BLOCK)).min(unit.faces.len())];
+        let projected = &unit.projected;
+        for (f, idx) in (first..).zip(chunk.chunks_exact(3)) {
+            // Negative indices wrap to past the end.
+            let vertex = |k: usize| projected.get(idx[k] as usize);
+            match (vertex(0), vertex(1), vertex(2)) {
+                (Some(a), Some(b), Some(c)) => raster.triangle(f as u32, [a, b, c], frame),
+                _ => {
+                    bad_face[u].fetch_min(f, Ordering::Relaxed);
+                }
+            }
+        }
+    });
+    let mut per_unit: Vec<Vec<Frame>> = (0..k).map(|_| Vec::new()).collect();
+    for slot in slots {
+        for (u, frame) in slot.into_inner().unwrap_or_else(PoisonError::into_inner).into_iter().enumerate() {
+            if let Some(frame) = frame {
+                per_unit[u].push(frame);
+            }
+        }
+    }
+    for (u, bad) in bad_face.iter().enumerate() {
+        let bad = bad.load(Ordering::Relaxed);
+        if bad != usize::MAX {
+            Frame::give_back(per_unit.into_iter().flatten().collect());
+            let n = units[u].projected.len() as i64;
+            let faces = &units[u].faces;
+            let i = (0..3).map(|k| faces[3 * bad + k]).find(|&i| i < 0 || i >= n).unwrap_or(-1);
+            return Err(Error::invalid(
+                "faces",
+                format!("face {bad} refers to vertex {i}, but there are only {n} vertices (valid: 0..{})", n - 1),
+            ));
+        }
+    }
+    if units.iter().zip(&per_unit).any(|(unit, frames)| unit.n_faces() > 0 && frames.is_empty()) {
+        return Err(Error::Numerical("no triangle block ran".into()));
+    }
+    Ok(per_unit)
+}
+
+/// Reusable row buffers of the final pass.
+#[derive(Default)]
+struct RowBuffers {
+    t: Vec<f64>,
+    tri: Vec<u32>,
+    /// One unit's row and the fusion sums, for [`fused_mesh_displacement_into`].
+    d: Vec<f32>,
+    w: Vec<f32>,
+    fused: Vec<fusion::Sums>,
+}
+
+/// Row `y` of one unit's map from its frames: the farthest hit over all frames (ties to the
+/// lowest face index), as distance (NaN: no hit) and interpolated confidence (0: no hit).
+/// Frames hold hits in any order; the pick is the same whatever frame found what.
+#[allow(clippy::too_many_arguments)]
+fn unit_row(
+    rays: &RayTable,
+    unit: &Unit,
+    frames: &[Frame],
+    y: usize,
+    width: usize,
+    buffers: &mut RowBuffers,
+    d_row: &mut [f32],
+    w_row: &mut [f32],
+) {
+    let span = y * width..(y + 1) * width;
+    let mut touching = frames.iter().filter(|f| f.touches(&span));
+    let Some(first) = touching.next() else {
+        d_row.fill(f32::NAN);
+        w_row.fill(0.0);
+        return;
+    };
+    let Some(second) = touching.next() else {
+        finish_row(rays, unit, y, &first.t[span.clone()], &first.tri[span], d_row, w_row);
+        return;
+    };
+    buffers.t.clear();
+    buffers.t.extend_from_slice(&first.t[span.clone()]);
+    buffers.tri.clear();
+    buffers.tri.extend_from_slice(&first.tri[span.clone()]);
+    for other in std::iter::once(second).chain(touching) {
+        for ((t, f), (&t2, &f2)) in
+            buffers.t.iter_mut().zip(buffers.tri.iter_mut()).zip(other.t[span.clone()].iter().zip(&other.tri[span.clone()]))
+        {
+            if t2 > *t || (t2 == *t && t2 > 0.0 && f2 < *f) {
+                (*t, *f) = (t2, f2);
+            }
+        }
+    }
+    finish_row(rays, unit, y, &buffers.t, &buffers.tri, d_row, w_row);
+}
+
+/// Distances and confidences of row `y` from its farthest hits.
+fn finish_row(rays: &RayTable, unit: &Unit, y: usize, t_row: &[f64], tri_row: &[u32], d_row: &mut [f32], w_row: &mut [f32]) {
+    let (cos2, up2) = (rays.cos2_lat[y], rays.up2_lat[y]);
+    for ((d, &t), &across2) in d_row.iter_mut().zip(t_row).zip(&rays.across2_lon) {
+        let distance = (t * (cos2 * across2 + up2).sqrt()) as f32;
+        *d = if t > 0.0 { distance } else { f32::NAN };
+    }
+    match &unit.confidence {
+        None => {
+            for (w, &t) in w_row.iter_mut().zip(t_row) {
+                *w = if t > 0.0 { 1.0 } else { 0.0 };
+            }
+        }
+        Some(c) => {
+            let (faces, projected) = (&unit.faces, &unit.projected);
+            for (x, (w, (&t, &f))) in w_row.iter_mut().zip(t_row.iter().zip(tri_row)).enumerate() {
+                *w = if t > 0.0 {
+                    let u = rays.scaled(x, y);
+                    let f = f as usize;
+                    let idx = [faces[3 * f] as usize, faces[3 * f + 1] as usize, faces[3 * f + 2] as usize];
+                    let [s0, s1, s2] = idx.map(|i| projected[i].s);
+                    let b = [dot(u, cross(s1, s2)), dot(u, cross(s2, s0)), dot(u, cross(s0, s1))];
+                    let sum = b[0] + b[1] + b[2];
+                    let v = (b[0] * c[idx[0]] as f64 + b[1] * c[idx[1]] as f64 + b[2] * c[idx[2]] as f64) / sum;
+                    v.clamp(0.0, 1.0) as f32
+                } else {
+                    0.0
+                };
+            }
+        }
+    }
+}
+
+/// Runs `row(y, d_row, w_row, buffers)` over the rows of two (H, W) outputs in parallel,
+/// through a temporary row where an output is not contiguous.
+fn for_each_row<F>(width: usize, d_out: &mut ArrayViewMut2<f32>, w_out: &mut ArrayViewMut2<f32>, row: F)
+where
+    F: Fn(usize, &mut [f32], &mut [f32], &mut RowBuffers) + Sync,
+{
+    d_out.axis_iter_mut(Axis(0)).into_par_iter().zip(w_out.axis_iter_mut(Axis(0))).enumerate().for_each_init(
+        RowBuffers::default,
+        |buffers, (y, (mut d_row, mut w_row))| match (d_row.as_slice_mut(), w_row.as_slice_mut()) {
+            (Some(d), Some(w)) => row(y, d, w, buffers),
+            _ => {
+                let (mut d, mut w) = (vec![0.0; width], vec![0.0; width]);
+                row(y, &mut d, &mut w, buffers);
+                d_row.iter_mut().zip(d).for_each(|(o, v)| *o = v);
+                w_row.iter_mut().zip(w).for_each(|(o, v)| *o = v);
+            }
+        },
+    );
+}
+
+/// Prepares the meshes (checked and projected, in parallel) and the ray table.
+fn prepare_units<'a>(e: &Ellipsoid, g: &Grid, meshes: &[MeshRef<'a>]) -> Result<(Vec<Unit<'a>>, RayTable)> {
+    let (units, rays) =
+        rayon::join(|| meshes.par_iter().map(|m| Unit::prepare(e, g, m)).collect::<Vec<_>>(), || RayTable::new(e, g));
+    let mut ok = Vec::with_capacity(units.len());
+    let mut error = None;
+    for unit in units {
+        match unit {
+            Ok(u) => ok.push(u),
+            Err(err) => {
+                error.get_or_insert(err);
+            }
+        }
+    }
+    match error {
+        Some(err) => {
+            ok.into_iter().for_each(Unit::give_back);
+            Err(err)
+        }
+        None => Ok((ok, rays)),
+    }
+}
+
 /// The displacement map of a triangle mesh: for every pixel the distance along its unit
 /// ray to the outermost intersection with the mesh, NaN where the ray misses it.
 ///
@@ -584,148 +837,79 @@ pub fn mesh_displacement_into(
     mut d_out: ArrayViewMut2<f32>,
     mut w_out: ArrayViewMut2<f32>,
 ) -> Result<()> {
-    check_mesh(&vertices, &faces, confidence.as_ref())?;
     check_outputs(g, &d_out, &w_out)?;
-
-    let vertices_owned: Vec<f64>;
-    let vertex_flat = match vertices.as_slice() {
-        Some(v) => v,
-        None => {
-            vertices_owned = vertices.iter().copied().collect();
-            &vertices_owned
-        }
-    };
-    let faces_owned: Vec<i64>;
-    let face_flat = match faces.as_slice() {
-        Some(f) => f,
-        None => {
-            faces_owned = faces.iter().copied().collect();
-            &faces_owned
-        }
-    };
-
-    let ((projected, bad_vertex), rays) = rayon::join(|| project_all(e, g, vertex_flat), || RayTable::new(e, g));
-    if let Some(i) = bad_vertex {
-        let (k, v) = (0..3).map(|k| (k, vertex_flat[3 * i + k])).find(|(_, v)| !v.is_finite()).unwrap_or((0, f64::NAN));
-        return Err(Error::invalid("vertices", format!("must be finite, found {v} in vertex {i} (coordinate {k})")));
-    }
-
+    let (units, rays) = prepare_units(e, g, &[MeshRef { vertices, faces, confidence }])?;
     let raster = Raster::new(g, &rays);
-    let pixels = g.width * g.height;
-    let slots_wanted = rayon::current_num_threads().max(1);
-    let slots_n = slots_wanted.min((FRAME_BUDGET / (12 * pixels)).max(1));
-    let slots: Vec<Mutex<Option<Frame>>> = (0..slots_n).map(|_| Mutex::new(None)).collect();
-    let n_vertices = projected.len() as u64;
-    let m = faces.nrows();
-    let bad_face = AtomicUsize::new(usize::MAX);
-    (0..m.div_ceil(BLOCK)).into_par_iter().for_each(|block| {
-        let slot = &slots[rayon::current_thread_index().unwrap_or(0) % slots_n];
-        let mut guard = slot.lock().unwrap_or_else(PoisonError::into_inner);
-        let frame = guard.get_or_insert_with(|| Frame::take(pixels));
-        let first = block * BLOCK;
-        let chunk = &face_flat[3 * first..(3 * (first + BLOCK)).min(face_flat.len())];
-        for (f, idx) in (first..).zip(chunk.chunks_exact(3)) {
-            // Negative indices wrap to past the end.
-            let vertex = |k: usize| projected.get(idx[k] as usize);
-            match (vertex(0), vertex(1), vertex(2)) {
-                (Some(a), Some(b), Some(c)) => raster.triangle(f as u32, [a, b, c], frame),
-                _ => {
-                    bad_face.fetch_min(f, Ordering::Relaxed);
-                }
-            }
+    let frames = match rasterise(g, &raster, &units) {
+        Ok(frames) => frames,
+        Err(err) => {
+            units.into_iter().for_each(Unit::give_back);
+            return Err(err);
         }
+    };
+    let (unit, unit_frames) = (&units[0], &frames[0]);
+    for_each_row(g.width, &mut d_out, &mut w_out, |y, d, w, buffers| {
+        unit_row(&rays, unit, unit_frames, y, g.width, buffers, d, w);
     });
-    let bad_face = bad_face.into_inner();
-    if bad_face != usize::MAX {
-        let n = n_vertices as i64;
-        let i = (0..3).map(|k| face_flat[3 * bad_face + k]).find(|&i| i < 0 || i >= n).unwrap_or(-1);
-        return Err(Error::invalid(
-            "faces",
-            format!("face {bad_face} refers to vertex {i}, but there are only {n} vertices (valid: 0..{})", n - 1),
-        ));
-    }
-    let mut frames: Vec<Frame> =
-        slots.into_iter().filter_map(|s| s.into_inner().unwrap_or_else(PoisonError::into_inner)).collect();
-    let Some((first, rest)) = frames.split_first_mut() else {
-        return Err(Error::Numerical("no triangle block ran".into()));
-    };
-
-    let width = g.width;
-    // As a slice: ndarray's indexing costs a few instructions a hit.
-    let confidence: Option<std::borrow::Cow<[f32]>> =
-        confidence.as_ref().map(|c| c.as_slice().map_or_else(|| c.iter().copied().collect::<Vec<_>>().into(), Into::into));
-    let finish = |y: usize, t_row: &[f64], tri_row: &[u32], d_row: &mut [f32], w_row: &mut [f32]| {
-        let (cos2, up2) = (rays.cos2_lat[y], rays.up2_lat[y]);
-        for ((d, &t), &across2) in d_row.iter_mut().zip(t_row).zip(&rays.across2_lon) {
-            let distance = (t * (cos2 * across2 + up2).sqrt()) as f32;
-            *d = if t > 0.0 { distance } else { f32::NAN };
-        }
-        match &confidence {
-            None => {
-                for (w, &t) in w_row.iter_mut().zip(t_row) {
-                    *w = if t > 0.0 { 1.0 } else { 0.0 };
-                }
-            }
-            Some(c) => {
-                for (x, (w, (&t, &f))) in w_row.iter_mut().zip(t_row.iter().zip(tri_row)).enumerate() {
-                    *w = if t > 0.0 {
-                        let u = rays.scaled(x, y);
-                        let f = f as usize;
-                        let idx = [face_flat[3 * f] as usize, face_flat[3 * f + 1] as usize, face_flat[3 * f + 2] as usize];
-                        let [s0, s1, s2] = idx.map(|i| projected[i].s);
-                        let b = [dot(u, cross(s1, s2)), dot(u, cross(s2, s0)), dot(u, cross(s0, s1))];
-                        let sum = b[0] + b[1] + b[2];
-                        let v = (b[0] * c[idx[0]] as f64 + b[1] * c[idx[1]] as f64 + b[2] * c[idx[2]] as f64) / sum;
-                        v.clamp(0.0, 1.0) as f32
-                    } else {
-                        0.0
-                    };
-                }
-            }
-        }
-    };
-    let first_dirty = first.dirty;
-    first
-        .t
-        .par_chunks_mut(width)
-        .zip(first.tri.par_chunks_mut(width))
-        .zip(d_out.axis_iter_mut(Axis(0)).into_par_iter().zip(w_out.axis_iter_mut(Axis(0))))
-        .enumerate()
-        .for_each(|(y, ((t_row, tri_row), (mut d_row, mut w_row)))| {
-            let span = y * width..(y + 1) * width;
-            let touched = (first_dirty.0 < span.end && span.start < first_dirty.1) || rest.iter().any(|other| other.touches(&span));
-            if !touched {
-                d_row.fill(f32::NAN);
-                w_row.fill(0.0);
-                return;
-            }
-            for other in rest.iter().filter(|other| other.touches(&span)) {
-                for ((t, f), (&t2, &f2)) in t_row.iter_mut().zip(tri_row.iter_mut()).zip(other.t[span.clone()].iter().zip(&other.tri[span.clone()])) {
-                    if t2 > *t || (t2 == *t && t2 > 0.0 && f2 < *f) {
-                        (*t, *f) = (t2, f2);
-                    }
-                }
-            }
-            match (d_row.as_slice_mut(), w_row.as_slice_mut()) {
-                (Some(d), Some(w)) => finish(y, t_row, tri_row, d, w),
-                _ => {
-                    let (mut d, mut w) = (vec![0.0; width], vec![0.0; width]);
-                    finish(y, t_row, tri_row, &mut d, &mut w);
-                    d_row.iter_mut().zip(d).for_each(|(o, v)| *o = v);
-                    w_row.iter_mut().zip(w).for_each(|(o, v)| *o = v);
-                }
-            }
-        });
-    // The merge wrote the others' hits into the first frame.
-    let dirty = frames.iter().fold((usize::MAX, 0), |(a, b), f| (a.min(f.dirty.0), b.max(f.dirty.1)));
-    frames[0].dirty = dirty;
-    Frame::give_back(frames);
-    if projected.capacity() * std::mem::size_of::<Projected>() <= SPARE_BUDGET {
-        if let Ok(mut spare) = SPARE_VERTICES.lock() {
-            *spare = Some(projected);
-        }
-    }
+    Frame::give_back(frames.into_iter().flatten().collect());
+    units.into_iter().for_each(Unit::give_back);
     Ok(())
+}
+
+/// Maps several meshes (the units of one capture) and fuses them by equation 1, as
+/// [`mesh_displacement_into`] for each followed by [`crate::fusion::fuse_into`], bit for
+/// bit, but in one parallel pass over all the meshes' triangles and one over the rows,
+/// without the per-unit maps. A mesh with no faces contributes nothing.
+pub fn fused_mesh_displacement_into(
+    e: &Ellipsoid,
+    g: &Grid,
+    meshes: &[MeshRef],
+    combine: Combine,
+    mut d_out: ArrayViewMut2<f32>,
+    mut w_out: ArrayViewMut2<f32>,
+) -> Result<()> {
+    check_outputs(g, &d_out, &w_out)?;
+    for m in meshes {
+        if m.faces.ncols() != 3 {
+            return Err(Error::invalid("faces", format!("expected shape (M, 3), got {:?}", m.faces.shape())));
+        }
+    }
+    let used: Vec<MeshRef> = meshes.iter().filter(|m| m.faces.nrows() > 0).copied().collect();
+    let (units, rays) = prepare_units(e, g, &used)?;
+    let raster = Raster::new(g, &rays);
+    let frames = match rasterise(g, &raster, &units) {
+        Ok(frames) => frames,
+        Err(err) => {
+            units.into_iter().for_each(Unit::give_back);
+            return Err(err);
+        }
+    };
+    let width = g.width;
+    for_each_row(width, &mut d_out, &mut w_out, |y, d, w, buffers| {
+        let mut acc = std::mem::take(&mut buffers.fused);
+        acc.clear();
+        acc.resize(width, (0.0, 0.0, 0.0));
+        let (mut ud, mut uw) = (std::mem::take(&mut buffers.d), std::mem::take(&mut buffers.w));
+        ud.resize(width, 0.0);
+        uw.resize(width, 0.0);
+        for (unit, unit_frames) in units.iter().zip(&frames) {
+            unit_row(&rays, unit, unit_frames, y, width, buffers, &mut ud, &mut uw);
+            fusion::accumulate(&mut acc, &ud, &uw);
+        }
+        fusion::finish(&acc, combine, d, w);
+        (buffers.fused, buffers.d, buffers.w) = (acc, ud, uw);
+    });
+    Frame::give_back(frames.into_iter().flatten().collect());
+    units.into_iter().for_each(Unit::give_back);
+    Ok(())
+}
+
+/// [`fused_mesh_displacement_into`] into new (H, W) arrays `(D, W)`.
+pub fn fused_mesh_displacement(e: &Ellipsoid, g: &Grid, meshes: &[MeshRef], combine: Combine) -> Result<(Array2<f32>, Array2<f32>)> {
+    let mut d = Array2::<f32>::zeros((g.height, g.width));
+    let mut w = Array2::<f32>::zeros((g.height, g.width));
+    fused_mesh_displacement_into(e, g, meshes, combine, d.view_mut(), w.view_mut())?;
+    Ok((d, w))
 }
 
 /// [`mesh_displacement_into`] into new (H, W) arrays `(D, W)`.

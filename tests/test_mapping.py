@@ -229,3 +229,54 @@ def test_ties_go_to_the_lower_face_index_for_any_thread_count(open_head):
     hit = np.isfinite(D)
     x = (e.centre + D[..., None] * e.rays((128, 128)))[..., 0]
     np.testing.assert_allclose(W[hit], np.clip(0.5 + x[hit] / 200.0, 0, 1), atol=1e-4)
+
+
+def test_fused_maps_of_several_meshes_are_the_unit_maps_fused(open_head):
+    """displacement_maps_fused (one pass over all units, as the build uses it) against each
+    unit mapped on its own and fused by fuse_maps: bit for bit, for 1 and 2 threads, and an
+    empty unit adds nothing."""
+    mesh, e = open_head
+    x = mesh.triangles_center[:, 0]
+    rng = np.random.default_rng(3)
+    units = []
+    for lo, hi in ((-np.inf, 20.0), (-30.0, 30.0), (-20.0, np.inf)):  # overlapping thirds
+        faces = mesh.faces[(x >= lo) & (x < hi)].astype(np.int64)
+        conf = rng.uniform(0.2, 1.0, len(mesh.vertices)).astype(np.float32)
+        units.append((np.asarray(mesh.vertices, np.float64), faces, conf))
+    units.append((np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.float32)))
+    shape = (192, 256)
+    packed, extent = e.packed(), e.extent_radians
+    results = []
+    try:
+        for threads in (1, 2):
+            facesynth.set_num_threads(threads)
+            maps = [facesynth._core.displacement_map_mesh(packed, extent, shape, v, f, c) for v, f, c in units[:3]]
+            ref = facesynth.fuse_maps([m[0] for m in maps], [m[1] for m in maps])
+            D, W = facesynth._core.displacement_maps_fused(
+                packed, extent, shape, [u[0] for u in units], [u[1] for u in units], [u[2] for u in units]
+            )
+            assert D.tobytes() == ref[0].tobytes() and W.tobytes() == ref[1].tobytes()
+            results.append((D.tobytes(), W.tobytes()))
+    finally:
+        facesynth.set_num_threads(0)
+    assert results[0] == results[1]
+    assert 0.3 < np.isfinite(D).mean() < 0.95
+    # No confidence: 1 wherever a unit is hit.
+    D1, W1 = facesynth._core.displacement_maps_fused(packed, extent, shape, [u[0] for u in units], [u[1] for u in units])
+    np.testing.assert_array_equal(W1, np.isfinite(D1).astype(np.float32))
+
+
+def test_fused_maps_refuse_bad_units(open_head):
+    mesh, e = open_head
+    v, f = np.asarray(mesh.vertices, np.float64), mesh.faces.astype(np.int64)
+    packed, extent = e.packed(), e.extent_radians
+    bad = f.copy()
+    bad[5, 1] = len(v) + 3
+    with pytest.raises(ValueError, match="faces"):
+        facesynth._core.displacement_maps_fused(packed, extent, (32, 32), [v, v], [f, bad])
+    with pytest.raises(ValueError, match="faces: got 1 arrays for 2"):
+        facesynth._core.displacement_maps_fused(packed, extent, (32, 32), [v, v], [f])
+    with pytest.raises(ValueError, match=r"vertices\[1\]"):
+        facesynth._core.displacement_maps_fused(packed, extent, (32, 32), [v, v[:, :2].copy()], [f, f])
+    with pytest.raises(ValueError, match="confidence"):
+        facesynth._core.displacement_maps_fused(packed, extent, (32, 32), [v], [f], [np.full(len(v), 2.0, np.float32)])

@@ -43,6 +43,16 @@ def displacement_map_points(
     sigma_px: float = 0.75,
     layer_mm: float = 4.0,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
+def displacement_maps_fused(
+    ellipsoid: NDArray[np.float64],
+    extent: tuple[float, float, float, float],
+    shape: tuple[int, int],
+    vertices: list[NDArray[np.float64]],
+    faces: list[NDArray[np.int64]],
+    confidences: list[NDArray[np.float32] | None] | None = None,
+    *,
+    combine: str = "max",
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...
 def fuse_maps(
     displacements: NDArray[np.float32], confidences: NDArray[np.float32], *, combine: str = "max"
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]: ...

@@ -212,16 +212,17 @@ def fuse_unit_maps(
     """The fused displacement and confidence of one frame's unit surfaces (equation 1):
     each surface rasterised into its own map with its per-vertex confidence
     (:func:`facesynth.displacement_map`), then the maps fused (:func:`facesynth.fuse_maps`)."""
-    h, w = shape
-    ds = np.full((len(frame.surfaces), h, w), np.nan, dtype=np.float32)
-    ws = np.zeros((len(frame.surfaces), h, w), dtype=np.float32)
-    packed, extent = ellipsoid.packed(), ellipsoid.extent_radians
-    for k, s in enumerate(frame.surfaces):
-        if len(s.faces) == 0:
-            continue  # a unit that measured nothing contributes nothing
-        ds[k], ws[k] = _core.displacement_map_mesh(packed, extent, (h, w), s.vertices, s.faces, s.confidence)
-    d, c = _core.fuse_maps(ds, ws)
-    return d, c
+    # One kernel for all units (bitwise the per-unit maps fused by fuse_maps): the units'
+    # triangles are shared out over the threads as one job and no per-unit map is kept.
+    used = [s for s in frame.surfaces if len(s.faces)]  # a unit that measured nothing adds nothing
+    return _core.displacement_maps_fused(
+        ellipsoid.packed(),
+        ellipsoid.extent_radians,
+        _shape(shape),
+        [s.vertices for s in used],
+        [s.faces for s in used],
+        [s.confidence for s in used],
+    )
 
 
 def camera_maps(
