@@ -298,6 +298,8 @@ fn check_outputs(g: &Grid, d: &ArrayViewMut2<f32>, w: &ArrayViewMut2<f32>) -> Re
 struct Frame {
     t: Vec<f64>,
     tri: Vec<u32>,
+    /// The confidence interpolated at that hit.
+    w: Vec<f32>,
     /// The pixels (flat indices, whole rows) that may hold hits: t is 0 outside them.
     dirty: (usize, usize),
 }
@@ -306,7 +308,7 @@ impl Frame {
     /// A cleared frame of `pixels`, reusing a spare one if there is.
     fn take(pixels: usize) -> Frame {
         let spare = SPARE_FRAMES.lock().ok().and_then(|mut spares| spares.pop());
-        let mut frame = spare.unwrap_or(Frame { t: Vec::new(), tri: Vec::new(), dirty: (0, 0) });
+        let mut frame = spare.unwrap_or(Frame { t: Vec::new(), tri: Vec::new(), w: Vec::new(), dirty: (0, 0) });
         if frame.t.len() == pixels {
             let (start, end) = frame.dirty;
             if start < end {
@@ -319,6 +321,7 @@ impl Frame {
         frame.dirty = (usize::MAX, 0);
         // Read only where t > 0.
         frame.tri.resize(pixels, 0);
+        frame.w.resize(pixels, 0.0);
         frame
     }
 
@@ -331,7 +334,7 @@ impl Frame {
     /// Keeps frames for the next call, up to [`SPARE_BUDGET`] bytes.
     fn give_back(frames: Vec<Frame>) {
         let Ok(mut spares) = SPARE_FRAMES.lock() else { return };
-        let size = |f: &Frame| f.t.capacity() * 8 + f.tri.capacity() * 4;
+        let size = |f: &Frame| f.t.capacity() * 8 + f.tri.capacity() * 4 + f.w.capacity() * 4;
         let mut kept: usize = spares.iter().map(size).sum();
         for frame in frames {
             if kept + size(&frame) <= SPARE_BUDGET {
@@ -412,7 +415,7 @@ impl<'a> Raster<'a> {
     /// and is left out of that range. Its latitudes are those of the vertices, widened where
     /// an edge's great circle bulges past both of its ends.
     #[inline]
-    fn triangle(&self, f: u32, v: [&Projected; 3], frame: &mut Frame) {
+    fn triangle(&self, f: u32, v: [&Projected; 3], conf: [f64; 3], frame: &mut Frame) {
         // Columns of the vertices off the poles (NaN is passed over).
         let lo = lesser(lesser(lesser(f64::INFINITY, v[0].col), v[1].col), v[2].col);
         let hi = greater(greater(greater(f64::NEG_INFINITY, v[0].col), v[1].col), v[2].col);
@@ -456,7 +459,7 @@ impl<'a> Raster<'a> {
         // positive (exact, so shared edges still agree).
         let sign = if volume < 0.0 { -1.0 } else { 1.0 };
         let flip = |e: [f64; 3]| [sign * e[0], sign * e[1], sign * e[2]];
-        let planes = Planes { e: [flip(e0), flip(e1), flip(e2)], volume: sign * volume, f };
+        let planes = Planes { e: [flip(e0), flip(e1), flip(e2)], volume: sign * volume, f, conf };
         if narrow {
             self.scan(&planes, (lo, hi), (row_lo, row_hi), frame);
         } else {
@@ -541,7 +544,7 @@ impl<'a> Raster<'a> {
             return;
         }
         let [e0, e1, e2] = planes.e;
-        let (volume, f) = (planes.volume, planes.f);
+        let (volume, f, conf) = (planes.volume, planes.f, planes.conf);
         let width = self.width;
         let (x0, x1, y0, y1) = (x0 as usize, x1 as usize + 1, y0 as usize, y1 as usize + 1);
         frame.dirty = (frame.dirty.0.min(y0 * width), frame.dirty.1.max(y1 * width));
@@ -551,11 +554,12 @@ impl<'a> Raster<'a> {
         for (y, &[sp, cp]) in (y0..).zip(lats) {
             let start = y * width + x0;
             let (t_row, tri_row) = (&mut frame.t[start..start + n], &mut frame.tri[start..start + n]);
+            let w_row = &mut frame.w[start..start + n];
             // u . e_i with u = (cp sin_lon, sp, cp cos_lon).
             let (a0, a1, a2) = (cp * e0[0], cp * e1[0], cp * e2[0]);
             let (c0, c1, c2) = (cp * e0[2], cp * e1[2], cp * e2[2]);
             let (k0, k1, k2) = (sp * e0[1], sp * e1[1], sp * e2[1]);
-            for ((&[sl, cl], best), tri) in lons.iter().zip(t_row.iter_mut()).zip(tri_row.iter_mut()) {
+            for (((&[sl, cl], best), tri), w) in lons.iter().zip(t_row.iter_mut()).zip(tri_row.iter_mut()).zip(w_row.iter_mut()) {
                 let b0 = a0 * sl + c0 * cl + k0;
                 let b1 = a1 * sl + c1 * cl + k1;
                 let b2 = a2 * sl + c2 * cl + k2;
@@ -565,6 +569,10 @@ impl<'a> Raster<'a> {
                     if sum > 0.0 && (t > *best || (t == *best && f < *tri)) {
                         *best = t;
                         *tri = f;
+                        // The barycentric confidence: the b_i are the hit's barycentric
+                        // coordinates times `sum` (1 exactly without confidence).
+                        let c = (b0 * conf[0] + b1 * conf[1] + b2 * conf[2]) / sum;
+                        *w = c.clamp(0.0, 1.0) as f32;
                     }
                 }
             }
@@ -578,6 +586,8 @@ struct Planes {
     e: [[f64; 3]; 3],
     volume: f64,
     f: u32,
+    /// Its vertices' confidences.
+    conf: [f64; 3],
 }
 
 /// One triangle mesh to map: `vertices` (N, 3) in world mm, `faces` (M, 3) vertex indices,
@@ -637,7 +647,7 @@ fn rasterise(g: &Grid, raster: &Raster, units: &[Unit]) -> Result<Vec<Vec<Frame>
     let pixels = g.width * g.height;
     let k = units.len();
     let slots_wanted = rayon::current_num_threads().max(1);
-    let slots_n = slots_wanted.min((FRAME_BUDGET / (12 * pixels * k.max(1))).max(1));
+    let slots_n = slots_wanted.min((FRAME_BUDGET / (16 * pixels * k.max(1))).max(1));
     let slots: Vec<Mutex<Vec<Option<Frame>>>> = (0..slots_n).map(|_| Mutex::new((0..k).map(|_| None).collect())).collect();
     let blocks: Vec<(usize, usize)> =
         units.iter().enumerate().flat_map(|(u, unit)| (0..unit.n_faces().div_ceil(BLOCK)).map(move |b| (u, b))).collect();
@@ -654,7 +664,10 @@ fn rasterise(g: &Grid, raster: &Raster, units: &[Unit]) -> Result<Vec<Vec<Frame>
             // Negative indices wrap to past the end.
             let vertex = |k: usize| projected.get(idx[k] as usize);
             match (vertex(0), vertex(1), vertex(2)) {
-                (Some(a), Some(b), Some(c)) => raster.triangle(f as u32, [a, b, c], frame),
+                (Some(a), Some(b), Some(c)) => {
+                    let conf = unit.confidence.as_ref().map_or([1.0; 3], |w| [0, 1, 2].map(|k| w[idx[k] as usize] as f64));
+                    raster.triangle(f as u32, [a, b, c], conf, frame)
+                }
                 _ => {
                     bad_face[u].fetch_min(f, Ordering::Relaxed);
                 }
@@ -693,6 +706,7 @@ fn rasterise(g: &Grid, raster: &Raster, units: &[Unit]) -> Result<Vec<Vec<Frame>
 struct RowBuffers {
     t: Vec<f64>,
     tri: Vec<u32>,
+    hit_w: Vec<f32>,
     /// One unit's row and the fusion sums, for [`fused_mesh_displacement_into`].
     d: Vec<f32>,
     w: Vec<f32>,
@@ -705,7 +719,6 @@ struct RowBuffers {
 #[allow(clippy::too_many_arguments)]
 fn unit_row(
     rays: &RayTable,
-    unit: &Unit,
     frames: &[Frame],
     y: usize,
     width: usize,
@@ -721,55 +734,35 @@ fn unit_row(
         return;
     };
     let Some(second) = touching.next() else {
-        finish_row(rays, unit, y, &first.t[span.clone()], &first.tri[span], d_row, w_row);
+        finish_row(rays, y, &first.t[span.clone()], &first.w[span], d_row, w_row);
         return;
     };
     buffers.t.clear();
     buffers.t.extend_from_slice(&first.t[span.clone()]);
     buffers.tri.clear();
     buffers.tri.extend_from_slice(&first.tri[span.clone()]);
+    buffers.hit_w.clear();
+    buffers.hit_w.extend_from_slice(&first.w[span.clone()]);
     for other in std::iter::once(second).chain(touching) {
-        for ((t, f), (&t2, &f2)) in
-            buffers.t.iter_mut().zip(buffers.tri.iter_mut()).zip(other.t[span.clone()].iter().zip(&other.tri[span.clone()]))
-        {
+        let theirs = other.t[span.clone()].iter().zip(&other.tri[span.clone()]).zip(&other.w[span.clone()]);
+        for (((t, f), w), ((&t2, &f2), &w2)) in buffers.t.iter_mut().zip(buffers.tri.iter_mut()).zip(buffers.hit_w.iter_mut()).zip(theirs) {
             if t2 > *t || (t2 == *t && t2 > 0.0 && f2 < *f) {
-                (*t, *f) = (t2, f2);
+                (*t, *f, *w) = (t2, f2, w2);
             }
         }
     }
-    finish_row(rays, unit, y, &buffers.t, &buffers.tri, d_row, w_row);
+    finish_row(rays, y, &buffers.t, &buffers.hit_w, d_row, w_row);
 }
 
 /// Distances and confidences of row `y` from its farthest hits.
-fn finish_row(rays: &RayTable, unit: &Unit, y: usize, t_row: &[f64], tri_row: &[u32], d_row: &mut [f32], w_row: &mut [f32]) {
+fn finish_row(rays: &RayTable, y: usize, t_row: &[f64], hit_w: &[f32], d_row: &mut [f32], w_row: &mut [f32]) {
     let (cos2, up2) = (rays.cos2_lat[y], rays.up2_lat[y]);
     for ((d, &t), &across2) in d_row.iter_mut().zip(t_row).zip(&rays.across2_lon) {
         let distance = (t * (cos2 * across2 + up2).sqrt()) as f32;
         *d = if t > 0.0 { distance } else { f32::NAN };
     }
-    match &unit.confidence {
-        None => {
-            for (w, &t) in w_row.iter_mut().zip(t_row) {
-                *w = if t > 0.0 { 1.0 } else { 0.0 };
-            }
-        }
-        Some(c) => {
-            let (faces, projected) = (&unit.faces, &unit.projected);
-            for (x, (w, (&t, &f))) in w_row.iter_mut().zip(t_row.iter().zip(tri_row)).enumerate() {
-                *w = if t > 0.0 {
-                    let u = rays.scaled(x, y);
-                    let f = f as usize;
-                    let idx = [faces[3 * f] as usize, faces[3 * f + 1] as usize, faces[3 * f + 2] as usize];
-                    let [s0, s1, s2] = idx.map(|i| projected[i].s);
-                    let b = [dot(u, cross(s1, s2)), dot(u, cross(s2, s0)), dot(u, cross(s0, s1))];
-                    let sum = b[0] + b[1] + b[2];
-                    let v = (b[0] * c[idx[0]] as f64 + b[1] * c[idx[1]] as f64 + b[2] * c[idx[2]] as f64) / sum;
-                    v.clamp(0.0, 1.0) as f32
-                } else {
-                    0.0
-                };
-            }
-        }
+    for ((w, &t), &c) in w_row.iter_mut().zip(t_row).zip(hit_w) {
+        *w = if t > 0.0 { c } else { 0.0 };
     }
 }
 
@@ -847,9 +840,9 @@ pub fn mesh_displacement_into(
             return Err(err);
         }
     };
-    let (unit, unit_frames) = (&units[0], &frames[0]);
+    let unit_frames = &frames[0];
     for_each_row(g.width, &mut d_out, &mut w_out, |y, d, w, buffers| {
-        unit_row(&rays, unit, unit_frames, y, g.width, buffers, d, w);
+        unit_row(&rays, unit_frames, y, g.width, buffers, d, w);
     });
     Frame::give_back(frames.into_iter().flatten().collect());
     units.into_iter().for_each(Unit::give_back);
@@ -892,8 +885,8 @@ pub fn fused_mesh_displacement_into(
         let (mut ud, mut uw) = (std::mem::take(&mut buffers.d), std::mem::take(&mut buffers.w));
         ud.resize(width, 0.0);
         uw.resize(width, 0.0);
-        for (unit, unit_frames) in units.iter().zip(&frames) {
-            unit_row(&rays, unit, unit_frames, y, width, buffers, &mut ud, &mut uw);
+        for unit_frames in &frames {
+            unit_row(&rays, unit_frames, y, width, buffers, &mut ud, &mut uw);
             fusion::accumulate(&mut acc, &ud, &uw);
         }
         fusion::finish(&acc, combine, d, w);
@@ -1266,6 +1259,41 @@ mod tests {
             }
         }
         (v, Array2::from_shape_vec((f.len() / 3, 3), f).unwrap())
+    }
+
+    /// The confidence taken at the hit (from the scan's edge-plane values) against the
+    /// barycentric interpolation recomputed afterwards from the winning triangle (the way
+    /// it was done before): within 1e-6, and for most pixels bit for bit.
+    #[test]
+    fn confidence_at_the_hit_is_the_barycentric_interpolation() {
+        let (v, f) = grid_patch(90, |lon, lat| 90.0 + 6.0 * (3.0 * lon).sin() * (2.0 * lat).cos());
+        let c = Array1::from_iter((0..v.nrows()).map(|i| (0.5 + 0.45 * (0.37 * i as f64).sin()) as f32));
+        let e = Ellipsoid::new([0.0; 3], ID, [90.0, 95.0, 85.0]).unwrap();
+        let g = Grid::new(Extent::new(-1.2, 1.2, -0.9, 0.9).unwrap(), 200, 160).unwrap();
+        let mesh = MeshRef { vertices: v.view(), faces: f.view(), confidence: Some(c.view()) };
+        let (units, rays) = prepare_units(&e, &g, &[mesh]).unwrap();
+        let frames = rasterise(&g, &Raster::new(&g, &rays), &units).unwrap();
+        let (unit, frame) = (&units[0], &frames[0][0]);
+        let (mut hits, mut same) = (0, 0);
+        for y in 0..g.height {
+            for x in 0..g.width {
+                let i = y * g.width + x;
+                if frame.t[i] <= 0.0 {
+                    continue;
+                }
+                let face = frame.tri[i] as usize;
+                let idx = [0, 1, 2].map(|k| unit.faces[3 * face + k] as usize);
+                let [s0, s1, s2] = idx.map(|k| unit.projected[k].s);
+                let u = rays.scaled(x, y);
+                let b = [dot(u, cross(s1, s2)), dot(u, cross(s2, s0)), dot(u, cross(s0, s1))];
+                let old = ((b[0] * c[idx[0]] as f64 + b[1] * c[idx[1]] as f64 + b[2] * c[idx[2]] as f64) / (b[0] + b[1] + b[2]))
+                    .clamp(0.0, 1.0) as f32;
+                assert!((old - frame.w[i]).abs() <= 1e-6, "pixel ({x}, {y}): {} against {old}", frame.w[i]);
+                hits += 1;
+                same += usize::from(old == frame.w[i]);
+            }
+        }
+        assert!(hits > 20_000 && same * 100 >= hits * 95, "{same} of {hits} bitwise");
     }
 
     #[test]
