@@ -274,8 +274,15 @@ fn check_mesh(vertices: &ArrayView2<f64>, faces: &ArrayView2<i64>, confidence: O
                 format!("expected one value per vertex ({}), got {}", vertices.nrows(), c.len()),
             ));
         }
-        if let Some((i, v)) = c.iter().enumerate().find(|(_, v)| !(0.0..=1.0).contains(*v)) {
-            return Err(Error::invalid("confidence", format!("must lie in [0, 1], found {v} at vertex {i}")));
+        // A branch-free pass first (it vectorises), the search only if it fails.
+        let all_in = match c.to_slice() {
+            Some(s) => s.iter().fold(true, |ok, &v| ok & (v >= 0.0) & (v <= 1.0)),
+            None => c.iter().all(|v| (0.0..=1.0).contains(v)),
+        };
+        if !all_in {
+            if let Some((i, v)) = c.iter().enumerate().find(|(_, v)| !(0.0..=1.0).contains(*v)) {
+                return Err(Error::invalid("confidence", format!("must lie in [0, 1], found {v} at vertex {i}")));
+            }
         }
     }
     Ok(())
