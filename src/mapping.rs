@@ -276,7 +276,7 @@ fn check_mesh(vertices: &ArrayView2<f64>, faces: &ArrayView2<i64>, confidence: O
         }
         // A branch-free pass first (it vectorises), the search only if it fails.
         let all_in = match c.to_slice() {
-            Some(s) => s.iter().fold(true, |ok, &v| ok & (v >= 0.0) & (v <= 1.0)),
+            Some(s) => s.iter().fold(true, |ok, &v| ok & (0.0..=1.0).contains(&v)),
             None => c.iter().all(|v| (0.0..=1.0).contains(v)),
         };
         if !all_in {
@@ -1280,11 +1280,13 @@ mod tests {
         let mesh = MeshRef { vertices: v.view(), faces: f.view(), confidence: Some(c.view()) };
         let (units, rays) = prepare_units(&e, &g, &[mesh]).unwrap();
         let frames = rasterise(&g, &Raster::new(&g, &rays), &units).unwrap();
-        let (unit, frame) = (&units[0], &frames[0][0]);
+        let unit = &units[0];
         let (mut hits, mut same) = (0, 0);
-        for y in 0..g.height {
-            for x in 0..g.width {
-                let i = y * g.width + x;
+        // Every worker's frame (a pixel two of them hit is counted twice).
+        let pixels = frames[0].iter().flat_map(|frame| (0..g.height * g.width).map(move |i| (frame, i)));
+        for (frame, i) in pixels {
+            let (x, y) = (i % g.width, i / g.width);
+            {
                 if frame.t[i] <= 0.0 {
                     continue;
                 }
