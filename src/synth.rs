@@ -133,6 +133,14 @@ fn tap<const C: usize>(src: &[f32], i: usize) -> &[f32; C] {
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn sample<const C: usize>(src: &[f32], h: usize, w: usize, sx: f32, sy: f32, edge: f32, out: &mut [f32; C]) -> bool {
+    sample_taps(|i| *tap::<C>(src, i * C), h, w, sx, sy, edge, out)
+}
+
+/// [`sample`] over any storage: `tap_at(i)` gives the `C` values of pixel `i` (row-major
+/// index in an (H, W) plane). The half-library kernel reads float16 through it.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn sample_taps<const C: usize, T: Fn(usize) -> [f32; C]>(tap_at: T, h: usize, w: usize, sx: f32, sy: f32, edge: f32, out: &mut [f32; C]) -> bool {
     let sx = sx.clamp(0.0, (w - 1) as f32);
     let sy = sy.clamp(0.0, (h - 1) as f32);
     let x0 = (sx as usize).min(w.saturating_sub(2));
@@ -141,16 +149,15 @@ fn sample<const C: usize>(src: &[f32], h: usize, w: usize, sx: f32, sy: f32, edg
     let ay = sy - y0 as f32;
     let x1 = (x0 + 1).min(w - 1);
     let y1 = (y0 + 1).min(h - 1);
-    let (i00, i01) = ((y0 * w + x0) * C, (y0 * w + x1) * C);
-    let (i10, i11) = ((y1 * w + x0) * C, (y1 * w + x1) * C);
-    let (t00, t01, t10, t11) = (tap::<C>(src, i00), tap::<C>(src, i01), tap::<C>(src, i10), tap::<C>(src, i11));
+    let (t00, t01) = (tap_at(y0 * w + x0), tap_at(y0 * w + x1));
+    let (t10, t11) = (tap_at(y1 * w + x0), tap_at(y1 * w + x1));
     if edge.is_finite() {
         // NaN taps are left out of the range (min/max ignore NaN); the NaN rule below holds.
         let lo = t00[0].min(t01[0]).min(t10[0]).min(t11[0]);
         let hi = t00[0].max(t01[0]).max(t10[0]).max(t11[0]);
         if hi - lo > edge {
             let near = if ay < 0.5 { if ax < 0.5 { t00 } else { t01 } } else if ax < 0.5 { t10 } else { t11 };
-            *out = *near;
+            *out = near;
             return !out.iter().any(|v| v.is_nan());
         }
     }

@@ -27,7 +27,7 @@ use half::f16;
 use ndarray::{ArrayView2, ArrayView3, ArrayView4, ArrayViewMut3, ArrayViewMut4};
 use rayon::prelude::*;
 
-use super::{active, check_weights, Blend, MAX_ACTIVE, MIN_WEIGHT, SYNTH_ROWS};
+use super::{active, check_weights, Blend, MAX_ACTIVE, SYNTH_ROWS};
 use crate::error::{Error, Result};
 
 /// Channels of the float16 part of a pixel (confidence and texture).
@@ -134,59 +134,7 @@ fn taps(fr: &Frame, q: usize) -> [f32; 5] {
 /// [`super::sample`] for the half library: bilinear at (sx, sy) in viseme plane `base`.
 #[inline(always)]
 fn sample(fr: &Frame, base: usize, sx: f32, sy: f32, edge: f32, out: &mut [f32; 5]) -> bool {
-    let (h, w) = (fr.h, fr.w);
-    let sx = sx.clamp(0.0, (w - 1) as f32);
-    let sy = sy.clamp(0.0, (h - 1) as f32);
-    let x0 = (sx as usize).min(w.saturating_sub(2));
-    let y0 = (sy as usize).min(h.saturating_sub(2));
-    let ax = sx - x0 as f32;
-    let ay = sy - y0 as f32;
-    let x1 = (x0 + 1).min(w - 1);
-    let y1 = (y0 + 1).min(h - 1);
-    let t00 = taps(fr, base + y0 * w + x0);
-    let t01 = taps(fr, base + y0 * w + x1);
-    let t10 = taps(fr, base + y1 * w + x0);
-    let t11 = taps(fr, base + y1 * w + x1);
-    if edge.is_finite() {
-        let lo = t00[0].min(t01[0]).min(t10[0]).min(t11[0]);
-        let hi = t00[0].max(t01[0]).max(t10[0]).max(t11[0]);
-        if hi - lo > edge {
-            let near = if ay < 0.5 { if ax < 0.5 { t00 } else { t01 } } else if ax < 0.5 { t10 } else { t11 };
-            *out = near;
-            return !out.iter().any(|v| v.is_nan());
-        }
-    }
-    let (w00, w01, w10, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
-    let mut clean = true;
-    for k in 0..5 {
-        let v = w00 * t00[k] + w01 * t01[k] + w10 * t10[k] + w11 * t11[k];
-        clean &= !v.is_nan();
-        out[k] = v;
-    }
-    if clean {
-        return true;
-    }
-    let all4 = [(t00, w00), (t01, w01), (t10, w10), (t11, w11)];
-    let mut all = true;
-    for k in 0..5 {
-        let mut acc = 0f32;
-        let mut wsum = 0f32;
-        for &(t, wt) in &all4 {
-            if wt > 0.0 && !t[k].is_nan() {
-                acc += wt * t[k];
-                wsum += wt;
-            }
-        }
-        out[k] = if wsum >= 1.0 - 1e-6 {
-            acc
-        } else if wsum >= MIN_WEIGHT {
-            acc / wsum
-        } else {
-            all = false;
-            f32::NAN
-        };
-    }
-    all
+    super::sample_taps(|i| taps(fr, base + i), fr.h, fr.w, sx, sy, edge, out)
 }
 
 /// The field of viseme `i` at pixel `p`.
