@@ -165,8 +165,9 @@ def main() -> None:
     ours = both(ours_fn(), repeat)
     rows.append(("paper, backward warp (into buffers)", *ours))
     edged = both(ours_fn(edge=5.0), repeat)
-    rows.append(("paper, edge 5 mm (synthesize's default)", *edged))
-    rows.append(("paper, edge 5 mm + occlusion 5 mm", *both(ours_fn(edge=5.0, occlusion=5.0), repeat)))
+    rows.append(("paper, edge 5 mm", *edged))
+    default = both(ours_fn(edge=5.0, occlusion=5.0), repeat)
+    rows.append(("**paper, edge 5 mm + occlusion 5 mm (synthesize's default)**", *default))
     rows.append(("paper, backward warp (new arrays)", *both(lambda: _core.synthesize_frames(maps, flows, weights), repeat)))
     rows.append(("crossfade baseline (no warp)", *both(ours_fn(warp="none"), repeat)))
     dom_fn = lambda: _core.synthesize_frames(maps, flows, dom, out=out, out_flow=out_flow)  # noqa: E731
@@ -190,8 +191,9 @@ def main() -> None:
 
     half_rows = [
         ("half library, backward warp, f16 out", half_fn()),
-        ("**half library, edge 5 mm, f16 out + W rule (default)**", half_fn(edge=5.0, confidence=True)),
-        ("half library, edge + occlusion 5 mm, f16 out", half_fn(edge=5.0, occlusion=5.0, confidence=True)),
+        ("half library, edge 5 mm, f16 out + W rule", half_fn(edge=5.0, confidence=True)),
+        ("**half library, edge + occlusion 5 mm, f16 out + W rule (the default's rules)**",
+         half_fn(edge=5.0, occlusion=5.0, confidence=True)),
         ("half library, edge 5 mm, f32 out", half_fn(out_r32, edge=5.0, confidence=True)),
         ("half library, edge 5 mm, f16 out + F^t", half_fn(edge=5.0, confidence=True, out_flow=out_flow)),
         ("half library, crossfade (no warp), f16 out", half_fn(warp="none", confidence=True)),
@@ -215,8 +217,9 @@ def main() -> None:
     print(f"\nmax |facesynth - cv2| = {diff:.2e} (no edge rule)")
     errors(maps, flows, weights, depth, rest16, flows16, ref)
     print(f"half library made once by _core.synthesis_half_library: {pack_cpu * 1e3:.1f} CPU ms ({len(maps)} visemes)")
-    half_default = rows[[r[0] for r in rows].index(half_rows[1][0])][1:]
-    for name, (t, _) in (("paper, backward", ours), ("default (edge 5 mm)", edged), ("half library, default", half_default)):
+    half_default = rows[[r[0] for r in rows].index(half_rows[2][0])][1:]
+    targets = (("paper, backward", ours), ("default (edge + occlusion 5 mm)", default), ("half library, default's rules", half_default))
+    for name, (t, _) in targets:
         print(f"target <= 1 ms a frame on {args.threads} threads, {name}: {'met' if t <= 1e-3 else 'NOT met'} ({t * 1e3:.3f} ms)")
     if not args.no_path:
         seconds, cpu, audio, frames = whole_path(size, maps, flows)
