@@ -77,12 +77,7 @@ def bench_icp_at(table, shape):
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    e = tt.ellipsoid()
-    rng = np.random.default_rng(0)
-    D0 = tt.noisy(tt.cast(np.eye(4), shape), rng, sigma=0.3)
-    M = tt.pose(2.0, [0.2, 1.0, 0.1], [1.0, -1.0, 1.5])
-    D1 = tt.noisy(tt.cast(M, shape), rng, sigma=0.3)
-    mask = facesynth.upper_face_mask(D0, e)
+    e, D0, D1, M, mask = tt.benchmark_pair(shape)
     n_points = int((mask & np.isfinite(D1)).sum())
     iters = 30
     task = f"ICP, {n_points // 1000}k points, {iters} iterations"

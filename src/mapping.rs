@@ -840,13 +840,8 @@ pub fn mesh_displacement_into(
     check_outputs(g, &d_out, &w_out)?;
     let (units, rays) = prepare_units(e, g, &[MeshRef { vertices, faces, confidence }])?;
     let raster = Raster::new(g, &rays);
-    let frames = match rasterise(g, &raster, &units) {
-        Ok(frames) => frames,
-        Err(err) => {
-            units.into_iter().for_each(Unit::give_back);
-            return Err(err);
-        }
-    };
+    // On an error the units are dropped: their buffers are freed, not kept for the next call.
+    let frames = rasterise(g, &raster, &units)?;
     let unit_frames = &frames[0];
     for_each_row(g.width, &mut d_out, &mut w_out, |y, d, w, buffers| {
         unit_row(&rays, unit_frames, y, g.width, buffers, d, w);
@@ -877,13 +872,8 @@ pub fn fused_mesh_displacement_into(
     let used: Vec<MeshRef> = meshes.iter().filter(|m| m.faces.nrows() > 0).copied().collect();
     let (units, rays) = prepare_units(e, g, &used)?;
     let raster = Raster::new(g, &rays);
-    let frames = match rasterise(g, &raster, &units) {
-        Ok(frames) => frames,
-        Err(err) => {
-            units.into_iter().for_each(Unit::give_back);
-            return Err(err);
-        }
-    };
+    // On an error the units are dropped: their buffers are freed, not kept for the next call.
+    let frames = rasterise(g, &raster, &units)?;
     let width = g.width;
     for_each_row(width, &mut d_out, &mut w_out, |y, d, w, buffers| {
         let mut acc = std::mem::take(&mut buffers.fused);

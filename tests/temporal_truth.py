@@ -90,6 +90,18 @@ def noisy(D: np.ndarray, rng: np.random.Generator, *, sigma: float = 0.4, holes:
     return out.astype(np.float32)
 
 
+def benchmark_pair(shape=(432, 544)):
+    """The ICP benchmark's problem (benches/bench_temporal.py; about 111k points in the default
+    mask at (432, 544)): (ellipsoid, reference map, moving map, true motion M, mask). The
+    transform that registers the moving map is inv(M)."""
+    e = ellipsoid()
+    rng = np.random.default_rng(0)
+    D0 = noisy(cast(np.eye(4), shape), rng, sigma=0.3)
+    M = pose(2.0, [0.2, 1.0, 0.1], [1.0, -1.0, 1.5])
+    D1 = noisy(cast(M, shape), rng, sigma=0.3)
+    return e, D0, D1, M, facesynth.upper_face_mask(D0, e)
+
+
 def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
     R = A[:3, :3].T @ B[:3, :3]
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))

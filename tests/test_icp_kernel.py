@@ -106,13 +106,7 @@ def test_registers_at_the_benchmark_size_as_well_as_open3d():
     """The benchmark's problem (about 110k points, 30 iterations, point-to-plane), against the
     true pose and against Open3D's point-to-plane ICP on the same points."""
     o3d = pytest.importorskip("open3d")
-    shape = (432, 544)
-    e = tt.ellipsoid()
-    rng = np.random.default_rng(0)
-    D0 = tt.noisy(tt.cast(np.eye(4), shape), rng, sigma=0.3)
-    M = tt.pose(2.0, [0.2, 1.0, 0.1], [1.0, -1.0, 1.5])
-    D1 = tt.noisy(tt.cast(M, shape), rng, sigma=0.3)
-    mask = facesynth.upper_face_mask(D0, e)
+    e, D0, D1, M, mask = tt.benchmark_pair((432, 544))
     truth = np.linalg.inv(M)
     outs = []
     try:

@@ -176,18 +176,18 @@ def _solve_skin(
     if len(d) == 0:
         return np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=bool)
     t, m, ok = _core.rig_solve_skin(
-        person.packed_skin_cached(),
-        person.table[2],
-        skin_state(state),
-        (float(c[0]), float(c[1]), float(c[2])),
-        np.ascontiguousarray(d, dtype=np.float64),
-        np.ascontiguousarray(e1, dtype=np.float64),
-        np.ascontiguousarray(e2, dtype=np.float64),
-        np.ascontiguousarray(m0, dtype=np.float64),
+        *_skin_arguments(person, state, c, d, e1, e2, m0),
         sheet=int(sheet),
         iters=int(iters),
     )
     return t, m, ok
+
+
+def _skin_arguments(person: Person, state: FrameState, c: F64, d: F64, e1: F64, e2: F64, m0: F64) -> tuple[Any, ...]:
+    """The positional arguments the two Rust skin solves share."""
+    f64 = np.float64
+    return (person.packed_skin_cached(), person.table[2], skin_state(state), (float(c[0]), float(c[1]), float(c[2])),
+            *(np.ascontiguousarray(a, dtype=f64) for a in (d, e1, e2, m0)))  # fmt: skip
 
 
 def _solve_skin_grid(
@@ -213,14 +213,7 @@ def _solve_skin_grid(
     if len(d) == 0:
         return np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=bool)
     t, m, ok = _core.rig_solve_skin_lattice(
-        person.packed_skin_cached(),
-        person.table[2],
-        skin_state(state),
-        (float(c[0]), float(c[1]), float(c[2])),
-        np.ascontiguousarray(d, dtype=np.float64),
-        np.ascontiguousarray(e1, dtype=np.float64),
-        np.ascontiguousarray(e2, dtype=np.float64),
-        np.ascontiguousarray(m0, dtype=np.float64),
+        *_skin_arguments(person, state, c, d, e1, e2, m0),
         np.ascontiguousarray(pixels, dtype=np.int64),
         width=int(width),
         sheet=int(sheet),
