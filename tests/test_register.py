@@ -513,3 +513,103 @@ def test_mask_below_the_nose_tip():
     assert (mask <= np.isfinite(D)).all() and (mask >= facesynth.upper_face_mask(D, e)).all()
     with pytest.raises(ValueError, match="below_tip_mm"):
         facesynth.upper_face_mask(D, e, below_tip_mm=-1.0)
+
+
+def _trajectory(rng, n, *, step_deg=0.5, step_mm=0.5):
+    """A head-like random walk of rigid poses (float64, (n, 4, 4))."""
+    from scipy.spatial.transform import Rotation
+
+    out = [np.eye(4)]
+    for _ in range(n - 1):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(np.radians(step_deg) * rng.normal(size=3)).as_matrix()
+        T[:3, 3] = step_mm * rng.normal(size=3)
+        out.append(out[-1] @ T)
+    return np.stack(out)
+
+
+def _perturb(rng, poses, *, deg, mm):
+    from scipy.spatial.transform import Rotation
+
+    out = poses.copy()
+    for t in range(len(poses)):
+        N = np.eye(4)
+        N[:3, :3] = Rotation.from_rotvec(np.radians(deg) * rng.normal(size=3)).as_matrix()
+        N[:3, 3] = mm * rng.normal(size=3)
+        out[t] = poses[t] @ N
+    return out
+
+
+def test_pose_errors_against_scipy():
+    """Each gauge's errors against scipy.spatial.transform: the angles of the error
+    rotations, the chordal L2 mean (scipy's Rotation.mean) for the best gauge's rotation and
+    least squares (numpy's lstsq) for its translation; the RPE free of any gauge."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(12)
+    true = _trajectory(rng, 30)
+    gauge = np.eye(4)
+    gauge[:3, :3] = Rotation.from_rotvec([0.01, -0.02, 0.015]).as_matrix()
+    gauge[:3, 3] = [0.3, -0.2, 0.5]
+    est = gauge @ _perturb(rng, true, deg=0.03, mm=0.05)
+
+    first = facesynth.pose_errors(est, true, gauge="first")
+    G = est[0] @ np.linalg.inv(true[0])
+    for t in range(len(true)):
+        delta = np.linalg.inv(G @ true[t]) @ est[t]
+        assert first.rotation_deg[t] == pytest.approx(np.degrees(Rotation.from_matrix(delta[:3, :3]).magnitude()), abs=1e-9)
+        assert first.translation_mm[t] == pytest.approx(np.linalg.norm(est[t][:3, 3] - (G @ true[t])[:3, 3]), abs=1e-9)
+    assert first.rotation_deg[0] < 1e-9 and first.translation_mm[0] < 1e-9
+
+    best = facesynth.pose_errors(est, true, gauge="best")
+    R = Rotation.from_matrix(np.einsum("tij,tkj->tik", est[:, :3, :3], true[:, :3, :3])).mean().as_matrix()
+    assert np.allclose(best.gauge[:3, :3], R, atol=1e-12)
+    # Translation: least squares over the frames, given the rotation.
+    A = np.tile(np.eye(3), (len(true), 1))
+    b = (est[:, :3, 3] - true[:, :3, 3] @ R.T).reshape(-1)
+    assert np.allclose(best.gauge[:3, 3], np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-12)
+    # The gauge found is the one applied, to within the perturbation's average.
+    assert np.degrees(Rotation.from_matrix(best.gauge[:3, :3].T @ gauge[:3, :3]).magnitude()) < 0.03
+    # It removes the offset: the best gauge's errors are the perturbation's, smaller than
+    # those of frame 0's gauge on the whole.
+    assert np.mean(best.rotation_deg**2) < np.mean(first.rotation_deg[1:] ** 2)
+    assert np.median(best.rotation_deg) < 0.06 and np.median(best.translation_mm) < 0.15
+    for t in range(len(true)):
+        delta = np.linalg.inv(best.gauge @ true[t]) @ est[t]
+        assert best.rotation_deg[t] == pytest.approx(np.degrees(Rotation.from_matrix(delta[:3, :3]).magnitude()), abs=1e-9)
+
+    # RPE: the same in both gauges, and unchanged by any rigid change of the reference.
+    rel = [np.linalg.inv(np.linalg.inv(true[t - 1]) @ true[t]) @ (np.linalg.inv(est[t - 1]) @ est[t]) for t in range(1, len(true))]
+    ref = np.degrees([Rotation.from_matrix(r[:3, :3]).magnitude() for r in rel])
+    assert np.allclose(best.relative_rotation_deg, ref, atol=1e-9)
+    assert np.allclose(best.relative_translation_mm, [np.linalg.norm(r[:3, 3]) for r in rel], atol=1e-9)
+    assert np.array_equal(first.relative_rotation_deg, best.relative_rotation_deg)
+    moved = facesynth.pose_errors(tt.pose(20.0, [1, 2, 3], [5.0, -3.0, 8.0]) @ est, true, gauge="best")
+    assert np.allclose(moved.relative_rotation_deg, best.relative_rotation_deg, atol=1e-9)
+    # ... and so are the best gauge's errors (the gauge absorbs it).
+    assert np.allclose(moved.rotation_deg, best.rotation_deg, atol=1e-8)
+    assert np.allclose(moved.translation_mm, best.translation_mm, atol=1e-8)
+
+    s = best.summary()
+    assert s["rotation_median_deg"] == pytest.approx(np.median(best.rotation_deg))
+    assert s["rpe_rotation_p95_deg"] == pytest.approx(np.percentile(ref, 95))
+    assert first.summary()["rotation_median_deg"] == pytest.approx(np.median(first.rotation_deg[1:]))
+    # Exact trajectories have no error in either gauge.
+    assert facesynth.pose_errors(gauge @ true, true, gauge="best").rotation_deg.max() < 1e-6
+
+
+def test_pose_errors_bad_input():
+    true = np.stack([np.eye(4)] * 3)
+    with pytest.raises(ValueError, match="estimated, true"):
+        facesynth.pose_errors(true[:2], true)
+    with pytest.raises(ValueError, match="gauge"):
+        facesynth.pose_errors(true, true, gauge="mean")  # type: ignore[arg-type]
+    bad = true.copy()
+    bad[1, 0, 0] = 2.0
+    with pytest.raises(ValueError, match="estimated"):
+        facesynth.pose_errors(bad, true)
+    bad[1, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="true"):
+        facesynth.pose_errors(true, bad)
+    with pytest.raises(ValueError, match="shape"):
+        facesynth.pose_errors(np.eye(4), true)

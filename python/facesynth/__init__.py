@@ -65,8 +65,10 @@ __all__ += [
 from .filter import fill_holes, filter_video, smooth  # noqa: E402
 from .register import (  # noqa: E402
     IcpResult,
+    PoseErrors,
     icp,
     nose_tip,
+    pose_errors,
     register_sequence,
     register_video,
     resample_map,
@@ -76,10 +78,12 @@ from .register import (  # noqa: E402
 
 __all__ += [
     "IcpResult",
+    "PoseErrors",
     "fill_holes",
     "filter_video",
     "icp",
     "nose_tip",
+    "pose_errors",
     "register_sequence",
     "register_video",
     "resample_map",

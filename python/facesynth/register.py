@@ -803,3 +803,172 @@ def register_video(
     if bar:
         bar.close()
     return results
+
+
+Gauge = Literal["first", "best"]
+
+
+def _rigid_stack(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    P = np.asarray(value, dtype=np.float64)
+    if P.ndim != 3 or P.shape[1:] != (4, 4) or len(P) == 0:
+        raise ValueError(f"{name}: expected rigid poses of shape (T, 4, 4) with T >= 1, got shape {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError(f"{name}: must be finite")
+    R = P[:, :3, :3]
+    if not (np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-6) and np.all(np.linalg.det(R) > 0)):
+        raise ValueError(f"{name}: the 3x3 blocks must be rotations (orthonormal, det +1)")
+    return P
+
+
+def _angle_deg(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation angles (deg) of a stack of rotation matrices, accurate for small angles
+    (from the skew part and the trace together, not the trace alone)."""
+    skew = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=-1)
+    trace = np.trace(R, axis1=1, axis2=2)
+    return np.degrees(np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), 0.5 * (trace - 1.0)))
+
+
+def _rigid_inverse(P: NDArray[np.float64]) -> NDArray[np.float64]:
+    out = np.zeros_like(P)
+    Rt = P[..., :3, :3].swapaxes(-1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ P[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+@dataclass(frozen=True)
+class PoseErrors:
+    """Per-frame errors of an estimated pose trajectory against the true one
+    (:func:`pose_errors`).
+
+    Attributes
+    ----------
+    rotation_deg : ndarray, float64, shape (T,)
+        Angle of ``inv(G @ true[t]) @ estimated[t]`` (degrees), G the gauge.
+    translation_mm : ndarray, float64, shape (T,)
+        ``|estimated[t][:3, 3] - (G @ true[t])[:3, 3]|`` (mm).
+    relative_rotation_deg : ndarray, float64, shape (T - 1,)
+        Relative pose error between consecutive frames (gauge-free): the angle of
+        ``inv(inv(true[t-1]) @ true[t]) @ (inv(estimated[t-1]) @ estimated[t])``.
+    relative_translation_mm : ndarray, float64, shape (T - 1,)
+        The length of that transform's translation.
+    gauge : ndarray, float64, shape (4, 4)
+        G: the rigid transform applied to the true trajectory before comparing.
+    kind : {"first", "best"}
+        How G was chosen.
+    """
+
+    rotation_deg: NDArray[np.float64]
+    translation_mm: NDArray[np.float64]
+    relative_rotation_deg: NDArray[np.float64]
+    relative_translation_mm: NDArray[np.float64]
+    gauge: NDArray[np.float64]
+    kind: Gauge
+
+    def summary(self) -> dict[str, float]:
+        """Medians and 95th percentiles: ``rotation_median_deg``, ``rotation_p95_deg``,
+        ``translation_median_mm``, ``translation_p95_mm``, ``rpe_rotation_median_deg``,
+        ``rpe_rotation_p95_deg``, ``rpe_translation_median_mm``, ``rpe_translation_p95_mm``.
+
+        With ``kind="first"`` frame 0 (exact by construction) is left out of the absolute
+        figures; with ``"best"`` every frame counts. NaN where there is nothing to count."""
+
+        def stats(x: NDArray[np.float64]) -> tuple[float, float]:
+            if x.size == 0:
+                return float("nan"), float("nan")
+            return float(np.median(x)), float(np.percentile(x, 95))
+
+        skip = 1 if self.kind == "first" and len(self.rotation_deg) > 1 else 0
+        out: dict[str, float] = {}
+        for key, x in (("rotation", self.rotation_deg[skip:]), ("translation", self.translation_mm[skip:]),
+                       ("rpe_rotation", self.relative_rotation_deg), ("rpe_translation", self.relative_translation_mm)):
+            unit = "deg" if key.endswith("rotation") else "mm"
+            out[f"{key}_median_{unit}"], out[f"{key}_p95_{unit}"] = stats(x)
+        return out
+
+
+def pose_errors(estimated: ArrayLike, true: ArrayLike, *, gauge: Gauge = "first") -> PoseErrors:
+    """Errors of an estimated pose trajectory against the true one, in a stated gauge.
+
+    A trajectory of registered poses is known only up to the choice of the reference frame
+    (the gauge): ``estimated[t]`` takes frame t's points into the coordinates of an estimated
+    reference, which differs from the true reference by a fixed rigid transform G (with maps
+    that are measured, G is frame 0's own measurement bias). The errors are those of
+    ``estimated[t]`` against ``G @ true[t]``:
+
+    - ``gauge="first"``: G makes frame 0 exact, ``G = estimated[0] @ inv(true[0])``. With
+      ``true`` relative to frame 0 and ``estimated[0]`` the identity (as
+      :func:`register_sequence` returns it) G is the identity: the error of ``T_{0,t}``
+      against ``P_0^-1 P_t``. Every frame's error then carries frame 0's own bias.
+    - ``gauge="best"``: the absolute trajectory error (ATE) of Sturm et al. (2012, the TUM
+      RGB-D benchmark), here with G a full rigid pose found from all frames by least squares
+      on the poses (not Horn's alignment of positions alone): its rotation is the chordal L2
+      mean of ``R_est[t] R_true[t]^T``, the rotation nearest (in the Frobenius norm, by an
+      SVD with det +1) to their sum, which minimises ``sum_t |R_G R_true[t] - R_est[t]|_F^2``;
+      its translation then minimises ``sum_t |R_G p_true[t] + t_G - p_est[t]|^2``, i.e.
+      ``t_G = mean_t(p_est[t] - R_G p_true[t])``.
+
+    The relative pose error (RPE) between consecutive frames does not depend on the gauge.
+
+    Parameters
+    ----------
+    estimated : array_like, float64, shape (T, 4, 4)
+        Estimated poses (e.g. :func:`register_sequence`'s, frame t to frame 0).
+    true : array_like, float64, shape (T, 4, 4)
+        True poses in the same convention (x_ref = true[t] x_t). Any fixed reference will
+        do: with a rig's rig-to-reference poses ``P`` pass ``P`` or ``inv(P[0]) @ P``.
+    gauge : {"first", "best"}, optional
+
+    Returns
+    -------
+    PoseErrors
+
+    Raises
+    ------
+    ValueError
+        If the stacks differ in length, are not (T, 4, 4) rigid transforms, or ``gauge`` is
+        unknown.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> true = np.stack([np.eye(4)] * 5); true[:, 0, 3] = np.arange(5.0)
+    >>> est = true.copy(); est[0, 1, 3] += 0.5     # only frame 0 is off, by 0.5 mm
+    >>> np.round(pose_errors(est, true, gauge="first").translation_mm, 3).tolist()
+    [0.0, 0.5, 0.5, 0.5, 0.5]
+    >>> np.round(pose_errors(est, true, gauge="best").translation_mm, 3).tolist()
+    [0.4, 0.1, 0.1, 0.1, 0.1]
+    """
+    E = _rigid_stack("estimated", estimated)
+    P = _rigid_stack("true", true)
+    if len(E) != len(P):
+        raise ValueError(f"estimated, true: expected the same number of poses, got {len(E)} and {len(P)}")
+    if gauge == "first":
+        G = E[0] @ _rigid_inverse(P[0])
+    elif gauge == "best":
+        G = np.eye(4)
+        G[:3, :3] = _nearest_rotation(np.einsum("tij,tkj->ik", E[:, :3, :3], P[:, :3, :3]))
+        G[:3, 3] = np.mean(E[:, :3, 3] - P[:, :3, 3] @ G[:3, :3].T, axis=0)
+    else:
+        raise ValueError(f"gauge: expected 'first' or 'best', got {gauge!r}")
+    aligned = G @ P
+    delta = _rigid_inverse(aligned) @ E
+    rel_true = _rigid_inverse(P[:-1]) @ P[1:]
+    rel_est = _rigid_inverse(E[:-1]) @ E[1:]
+    rel = _rigid_inverse(rel_true) @ rel_est
+    return PoseErrors(
+        rotation_deg=_angle_deg(delta[:, :3, :3]),
+        translation_mm=np.linalg.norm(E[:, :3, 3] - aligned[:, :3, 3], axis=-1),
+        relative_rotation_deg=_angle_deg(rel[:, :3, :3]),
+        relative_translation_mm=np.linalg.norm(rel[:, :3, 3], axis=-1),
+        gauge=G,
+        kind=gauge,
+    )
+
+
+def _nearest_rotation(M: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The rotation nearest to M in the Frobenius norm (SVD, det +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ S @ Vt
