@@ -1,9 +1,13 @@
 """Sequence registration accuracy and cost on maps BUILT from rig captures (issue 5).
 
 Simulates captures of the virtual rig (or reuses them from --cache), builds them into 3D
-videos, registers each with every weighting of ``facesynth.register_sequence`` and prints
-a markdown table: median and 95th-percentile rotation error and median translation error
-against the rig's true poses, and CPU time on one thread.
+videos, registers each with the default of ``facesynth.register_sequence`` and its alternatives
+(no gate, no weighting, stability weighting) and prints a markdown table against the rig's
+true poses (``facesynth.pose_errors``): rotation median and 95th percentile and translation
+median in frame 0's gauge (the error of T_0,t against P_0^-1 P_t, which carries frame 0's own
+map error in every frame) and in the best gauge (the absolute trajectory error, ATE), the
+median relative pose error between consecutive frames (RPE, gauge-free), and CPU time on one
+thread with its ratio to the default's.
 
     python benches/bench_register.py --quick            # 2 captures of 20 frames
     python benches/bench_register.py --seeds 0 1 2 3 4 --frames 40 --cache /tmp/regbench
@@ -12,17 +16,13 @@ against the rig's true poses, and CPU time on one thread.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import temporal_truth as tt  # noqa: E402
-
-import facesynth  # noqa: E402
+import facesynth
 
 
 def capture(root: Path, seed: int, frames: int, shape: tuple[int, int]) -> tuple[facesynth.Video3D, np.ndarray]:
@@ -50,24 +50,28 @@ def main() -> int:
         args.seeds, args.frames = [1, 2], 20
     facesynth.set_num_threads(1)
     root = args.cache or Path(tempfile.mkdtemp(prefix="bench_register_"))
-    print("| capture | weighting | rotation median deg | rotation p95 deg | translation median mm | CPU s (1 thread) | CPU ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| capture | method | frame-0 gauge rot med / p95 deg | tra med mm | ATE rot med / p95 deg | ATE tra med mm "
+          "| RPE rot med deg | RPE tra med mm | CPU s (1 thread) | CPU ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    variants = [("default (confidence, gate 8)", {}), ("no gate", {"gate": None}),
+                ("none", {"weighting": None, "gate": None}), ("stability", {"weighting": "stability", "gate": None})]
     for seed in args.seeds:
         video, P = capture(root, seed, args.frames, (args.shape, args.shape))
         maps = [video.displacement(i) for i in range(len(video))]
         conf = [video.confidence(i) for i in range(len(video))]
-        truth = [np.linalg.inv(P[0]) @ P[i] for i in range(len(maps))]
+        truth = np.linalg.inv(P[0]) @ P
         base = None
-        for weighting in ("confidence", None, "stability"):
+        for name, options in variants:
             t0 = time.process_time()
-            poses, _ = facesynth.register_sequence(maps, ellipsoid=video.ellipsoid, weighting=weighting,  # type: ignore[arg-type]
-                                                   confidence=conf)
+            poses, _ = facesynth.register_sequence(maps, ellipsoid=video.ellipsoid, confidence=conf, **options)
             cpu = time.process_time() - t0
             base = base or cpu
-            rot = [tt.rotation_error_deg(T, G) for T, G in zip(poses[1:], truth[1:])]
-            tra = [tt.translation_error(T, G) for T, G in zip(poses[1:], truth[1:])]
-            print(f"| seed {seed}, {len(maps)} frames | {weighting} | {np.median(rot):.4f} | {np.percentile(rot, 95):.4f} "
-                  f"| {np.median(tra):.4f} | {cpu:.2f} | {cpu / base:.2f} |", flush=True)
+            f = facesynth.pose_errors(poses, truth, gauge="first").summary()
+            b = facesynth.pose_errors(poses, truth, gauge="best").summary()
+            print(f"| seed {seed}, {len(maps)} frames | {name} | {f['rotation_median_deg']:.4f} / {f['rotation_p95_deg']:.4f} "
+                  f"| {f['translation_median_mm']:.4f} | {b['rotation_median_deg']:.4f} / {b['rotation_p95_deg']:.4f} "
+                  f"| {b['translation_median_mm']:.4f} | {b['rpe_rotation_median_deg']:.4f} | {b['rpe_translation_median_mm']:.4f} "
+                  f"| {cpu:.2f} | {cpu / base:.2f} |", flush=True)
     return 0
 
 

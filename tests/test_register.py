@@ -372,10 +372,11 @@ def test_registers_maps_built_from_a_capture(built_registration):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "median rotation error 0.053 deg against 0.05 on this 10-frame capture (0.0565 with the "
-    "former stability default, 0.046 unweighted with the old mask): the error is set by frame "
-    "0's own distortion, common to all 9 pairs; on four 40-frame captures the default reaches "
-    "0.025-0.043 deg"))
+    "median rotation error 0.053 deg against 0.05 on this 10-frame capture in frame 0's gauge: "
+    "frame 0's own built map is off by 0.054 deg (registered to the rig's true map of that "
+    "frame; the other 9 frames' maps: median 0.016), and that offset is in all 9 estimates. "
+    "In the best gauge (ATE) the same poses are 0.020 deg off (test below); on four 40-frame "
+    "captures the frame-0 gauge gives 0.025-0.043 deg"))
 def test_rotation_of_maps_built_from_a_capture(built_registration):
     """The issue's rotation bound on maps BUILT from a rig capture. The default sequence
     registration weights each frame's points by the built confidence W (the noisy rims at
@@ -383,6 +384,17 @@ def test_rotation_of_maps_built_from_a_capture(built_registration):
     poses, _results, truth = built_registration
     rot = [tt.rotation_error_deg(T, G) for T, G in zip(poses[1:], truth[1:])]
     assert np.median(rot) <= 0.05, f"median rotation error {np.median(rot):.4f} deg: {np.round(rot, 3)}"
+
+
+@pytest.mark.slow
+def test_trajectory_of_maps_built_from_a_capture(built_registration):
+    """The issue's bounds on the whole trajectory in the best gauge (the absolute trajectory
+    error, with the one rigid transform that best aligns the estimate to the truth removed),
+    and on the gauge-free error of each frame's motion from the previous one (RPE)."""
+    poses, _results, truth = built_registration
+    best = facesynth.pose_errors(poses, np.stack(truth), gauge="best").summary()
+    assert best["rotation_median_deg"] <= 0.05 and best["translation_median_mm"] <= 0.1, best
+    assert best["rpe_rotation_median_deg"] <= 0.05 and best["rpe_translation_median_mm"] <= 0.1, best
 
 
 @pytest.mark.slow
@@ -613,3 +625,37 @@ def test_pose_errors_bad_input():
         facesynth.pose_errors(true, bad)
     with pytest.raises(ValueError, match="shape"):
         facesynth.pose_errors(np.eye(4), true)
+
+
+def test_gate_leaves_out_a_blink():
+    """Frames in which a patch of the upper face moves non-rigidly (an eyelid closing over the
+    eye, 2.5 mm) are registered again without it, and better; frames without one keep their
+    poses bitwise."""
+    e = tt.ellipsoid()
+    shape = (96, 128)
+    rng = np.random.default_rng(21)
+    motions = [np.eye(4)] + [tt.pose(rng.uniform(0.5, 2), rng.normal(size=3), rng.uniform(-1.5, 1.5, 3)) for _ in range(7)]
+    blinks = {2, 3, 6}
+    maps = []
+    for t, M in enumerate(motions):
+        D = tt.noisy(tt.cast(M, shape), rng, sigma=0.2, holes=0)
+        if t in blinks:
+            D[22:32, 36:56] -= 2.5
+        maps.append(D)
+    mask = facesynth.upper_face_mask(maps[0], e)
+    assert mask[22:32, 36:56].all()
+    gated, results = facesynth.register_sequence(maps, ellipsoid=e, mask=mask)
+    plain, _ = facesynth.register_sequence(maps, ellipsoid=e, mask=mask, gate=None)
+    truth = [np.linalg.inv(M) for M in motions]
+    for t in range(1, len(maps)):
+        if t in blinks:
+            before, after = tt.rotation_error_deg(plain[t], truth[t]), tt.rotation_error_deg(gated[t], truth[t])
+            assert after < 0.5 * before and after < 0.05, (t, before, after)
+            assert tt.translation_error(gated[t], truth[t]) < 0.5 * tt.translation_error(plain[t], truth[t])
+            assert results[t].points < 0.97 * mask.sum()
+        else:
+            assert np.array_equal(gated[t], plain[t]), t
+    with pytest.raises(ValueError, match="gate"):
+        facesynth.register_sequence(maps[:2], ellipsoid=e, mask=mask, gate=0.0)
+    with pytest.raises(ValueError, match="gate"):
+        facesynth.register_sequence(maps[:2], ellipsoid=e, mask=mask, gate=float("nan"))

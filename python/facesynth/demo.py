@@ -260,6 +260,10 @@ class PipelineDemoResult:
     #: Wall-clock seconds of each stage, and CPU seconds (all threads of this process).
     seconds: dict[str, float]
     cpu_seconds: dict[str, float]
+    #: Registration in the best gauge (absolute trajectory error, :func:`facesynth.pose_errors`):
+    #: median rotation (deg) and translation (mm) error with the best-aligning rigid transform removed.
+    rotation_ate_deg: float = float("nan")
+    translation_ate_mm: float = float("nan")
 
 
 #: The library's source sentence: the paper's (every viseme of Table 1).
@@ -408,6 +412,9 @@ def run_pipeline_demo(
         rot.append(angle)
         trans.append(float(np.linalg.norm(delta[:3, 3])))
     rms = float(np.median([r.rms for r in results]))
+    from .register import pose_errors
+
+    ate = pose_errors(video.poses, np.linalg.inv(true_poses[0]) @ true_poses, gauge="best").summary()
 
     # Shape of the middle frame against the rig's true surface of that frame (trimesh proximity).
     truth = CaptureTruth(capture)
@@ -442,4 +449,6 @@ def run_pipeline_demo(
         missing_visemes=library.missing,
         seconds=seconds,
         cpu_seconds=cpu_seconds,
+        rotation_ate_deg=ate["rotation_median_deg"],
+        translation_ate_mm=ate["translation_median_mm"],
     )

@@ -231,6 +231,23 @@ error falls from 0.046 to 0.038 degree on average over the five (6 rows); 22 mm 
 into the upper lip) is about as accurate in rotation but worse in translation."""
 
 
+SEQUENCE_GATE = 8.0
+"""Default ``gate`` of :func:`register_sequence`: after the refinement, a frame's pixels whose
+smoothed residual against frame 0 exceeds this many robust standard deviations (1.4826 x
+the median absolute smoothed residual of that frame), in a region of at least 0.2% of the
+mask, are taken to move non-rigidly and that frame is registered again without them.
+
+On the virtual rig these regions are the blinking upper eyelids, and only they: on maps
+built from six rig captures (10-215 frames, 256 x 256) the gate found exactly the frames
+with a blink of more than about half (1, 4 and 6 frames of s2, s4 and the demo capture)
+and no other frame. On those frames of seed 4 the rotation error halved (0.075-0.113 ->
+0.027-0.059 degree), and no capture's median moved by more than 0.0012 degree."""
+
+_GATE_SIGMA = 3.0  # px: the residual is smoothed first, so that noise does not trip the gate
+_GATE_GROW = 3  # px the gated region is grown by, to take in its fading rim
+_GATE_MIN_FRACTION = 0.002  # of the mask: smaller regions are left to the robust loss
+
+
 def _rows_below(D: NDArray[np.float32], e: Ellipsoid, row: int, col: int, mm: float) -> int:
     """Rows below ``row`` that span ``mm``, at the row pitch of the surface just above it
     in the column ``col`` (the nose's ridge, which runs about vertically)."""
@@ -579,6 +596,32 @@ def _carried(reference: NDArray[np.float32], pose: NDArray[np.float64], e: Ellip
     return out
 
 
+def _rigid_part(reference: NDArray[np.float32], frame: NDArray[np.float32], pose: NDArray[np.float64],
+                e: Ellipsoid, mask: NDArray[np.bool_], gate: float) -> NDArray[np.bool_] | None:
+    """``mask`` less the region where ``frame`` (registered by ``pose``) departs from the
+    reference by more than ``gate`` robust standard deviations (see register_sequence's
+    ``gate``), or None if there is no such region."""
+    from scipy import ndimage
+
+    from .filter import smooth
+
+    moved, _ = resample_map(frame, pose, ellipsoid=e)
+    residual = np.where(mask, moved - reference, np.nan).astype(np.float32)
+    s = _GATE_SIGMA
+    smoothed = np.abs(smooth(residual, sigma=(0.0, s, s), mode="nearest", min_weight=0.3))
+    finite = smoothed[np.isfinite(smoothed)]
+    if finite.size == 0:
+        return None
+    threshold = gate * 1.4826 * float(np.median(finite))
+    with np.errstate(invalid="ignore"):
+        moving = smoothed > threshold
+    if moving.sum() < _GATE_MIN_FRACTION * mask.sum():
+        return None
+    moving = ndimage.binary_dilation(moving, iterations=_GATE_GROW)
+    rest = mask & ~moving
+    return rest if rest.any() else None
+
+
 def register_sequence(
     maps: Sequence[ArrayLike] | NDArray[np.float32],
     *,
@@ -587,6 +630,7 @@ def register_sequence(
     refine: bool = True,
     weighting: Weighting | None = "confidence",
     confidence: Sequence[ArrayLike] | NDArray[np.float32] | None = None,
+    gate: float | None = SEQUENCE_GATE,
     progress: Callable[[int], None] | None = None,
     **icp_options: Any,
 ) -> tuple[NDArray[np.float64], list[IcpResult]]:
@@ -601,6 +645,8 @@ def register_sequence(
     ``weighting="stability"`` (3 frames or more), every frame is instead registered to frame 0
     once more with per-pixel weights from how steady each pixel was over the sequence
     (:func:`stability_weights`, carried into each frame like the mask), at twice the cost.
+    With ``gate`` (default :data:`SEQUENCE_GATE`) and ``refine``, a frame with a region that
+    clearly moved non-rigidly against frame 0 (a blink) is registered once more without it.
 
     Parameters
     ----------
@@ -622,6 +668,14 @@ def register_sequence(
     confidence : sequence of (H, W) float32 arrays, or an array (T, H, W), optional
         Per-frame confidence W in [0, 1] (NaN counts as 0), as the build stage writes it;
         :func:`register_video` passes the video's.
+    gate : float or None, optional
+        After the refinement, each frame is resampled into frame 0's pose, its residual
+        against frame 0 (in the mask) smoothed by a NaN-aware Gaussian of 3 pixels, and the
+        pixels where it exceeds ``gate`` robust standard deviations of that frame's smoothed
+        residual (grown by 3 pixels) are left out of one more registration, if they make at
+        least 0.2% of the mask. Noise, spread over the whole mask, does not trip it; a
+        blinking eyelid does. A frame with no such region keeps its pose bitwise. ``None``
+        turns it off (and saves a resampling per frame).
     progress : callable, optional
         Called with the index of each frame done.
     **icp_options
@@ -666,6 +720,9 @@ def register_sequence(
         raise ValueError(f"weighting: expected 'confidence', 'stability' or None, got {weighting!r}")
     if "weights" in icp_options:
         raise ValueError("weights: not an option of register_sequence (see weighting=)")
+    if gate is not None and not (isinstance(gate, (int, float, np.floating)) and not isinstance(gate, bool)
+                                 and math.isfinite(gate) and gate > 0):
+        raise ValueError(f"gate: expected a number of robust standard deviations > 0, or None, got {gate!r}")
     conf: list[NDArray[np.float32] | None] = [None] * len(frames)
     if confidence is not None:
         if len(confidence) != len(frames):
@@ -703,6 +760,14 @@ def register_sequence(
         results.append(result)
         if progress is not None:
             progress(t)
+    if gate is not None and refine:
+        for t in range(1, len(frames)):
+            rigid = _rigid_part(reference, frames[t], poses[t], e, ref_mask, float(gate))
+            if rigid is not None:
+                (m,) = _carried(reference, poses[t], e, rigid)
+                result = icp(reference, frames[t], ellipsoid=e, mask=m, init=poses[t], weights=conf[t], **icp_options)
+                poses[t] = result.transform
+                results[t] = result
     if weighting == "stability" and refine and len(frames) >= 3:
         weights = stability_weights(frames, poses, ellipsoid=e)
         for t in range(1, len(frames)):
@@ -719,6 +784,7 @@ def register_video(
     mask: ArrayLike | None = None,
     reference: int = 0,
     weighting: Weighting | None = "confidence",
+    gate: float | None = SEQUENCE_GATE,
     resample: bool = True,
     progress: bool = False,
     **icp_options: Any,
@@ -741,6 +807,9 @@ def register_video(
     weighting : {"confidence", "stability", None}, optional
         As :func:`register_sequence`; ``"confidence"`` (default) weights each frame's points
         by the video's confidence W.
+    gate : float or None, optional
+        As :func:`register_sequence`: frames with a region that moved non-rigidly (a blink)
+        are registered again without it; ``None`` turns it off.
     resample : bool, optional
         Resample the maps into the reference pose (default True).
     progress : bool, optional
@@ -772,7 +841,7 @@ def register_video(
 
         bar = tqdm(total=2 * n if resample else n, desc="register", unit="frame")
     poses, results = register_sequence(
-        maps, ellipsoid=e, mask=mask, weighting=weighting, confidence=confidence, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
+        maps, ellipsoid=e, mask=mask, weighting=weighting, confidence=confidence, gate=gate, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
     )
     old = video.poses
     new = np.array([poses[t] @ old[t] for t in range(n)])
@@ -793,7 +862,7 @@ def register_video(
         rms = [r.rms for r in results[1:]] or [0.0]
         video.add_provenance(
             "register",
-            settings={**(results[-1].settings if results else {}), "resampled": bool(resample), "weighting": weighting,
+            settings={**(results[-1].settings if results else {}), "resampled": bool(resample), "weighting": weighting, "gate": gate,
                       "mask": "given" if mask is not None else "upper_face_mask"},
             inputs=[str(video.path)],
             rms_mm_median=float(np.median(rms)),

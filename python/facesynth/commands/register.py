@@ -29,6 +29,10 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--weighting", choices=["confidence", "stability", "none"], default="confidence",
                    help="weight each frame's points by its confidence W (default), by each pixel's steadiness "
                    "over the video (a second pass, twice the time), or not at all")
+    p.add_argument("--gate", type=float, default=8.0,
+                   help="register a frame again without any region whose residual exceeds this many robust "
+                   "standard deviations (a blink; default 8)")
+    p.add_argument("--no-gate", action="store_true", help="no second registration of non-rigid regions")
     p.add_argument("--no-resample", action="store_true", help="only write the poses")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -49,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         mask=mask,
         weighting=None if args.weighting == "none" else args.weighting,
         resample=not args.no_resample,
+        gate=None if args.no_gate else args.gate,
         progress=not args.quiet,
         method=args.method,
         max_iterations=args.max_iterations,
