@@ -2,7 +2,7 @@
 
 Simulates captures of the virtual rig (or reuses them from --cache), builds them into 3D
 videos, registers each with the default of ``facesynth.register_sequence`` and its alternatives
-(no gate, no weighting, stability weighting) and prints a markdown table against the rig's
+(smoothed over time, no gate, no weighting, stability weighting) and prints a markdown table against the rig's
 true poses (``facesynth.pose_errors``): rotation median and 95th percentile and translation
 median in frame 0's gauge (the error of T_0,t against P_0^-1 P_t, which carries frame 0's own
 map error in every frame) and in the best gauge (the absolute trajectory error, ATE), the
@@ -19,6 +19,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +54,7 @@ def main() -> int:
     print("| capture | method | frame-0 gauge rot med / p95 deg | tra med mm | ATE rot med / p95 deg | ATE tra med mm "
           "| RPE rot med deg | RPE tra med mm | CPU s (1 thread) | CPU ratio |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    variants = [("default (confidence, gate 8)", {}), ("no gate", {"gate": None}),
+    variants: list[tuple[str, dict[str, Any]]] = [("default (confidence, gate 8)", {}), ("+ smooth_window=9", {"smooth_window": 9}), ("no gate", {"gate": None}),
                 ("none", {"weighting": None, "gate": None}), ("stability", {"weighting": "stability", "gate": None})]
     for seed in args.seeds:
         video, P = capture(root, seed, args.frames, (args.shape, args.shape))

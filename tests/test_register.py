@@ -659,3 +659,61 @@ def test_gate_leaves_out_a_blink():
         facesynth.register_sequence(maps[:2], ellipsoid=e, mask=mask, gate=0.0)
     with pytest.raises(ValueError, match="gate"):
         facesynth.register_sequence(maps[:2], ellipsoid=e, mask=mask, gate=float("nan"))
+
+
+def test_smooth_trajectory():
+    """A trajectory quadratic in time (one axis of rotation) is kept; independent per-frame
+    errors on a smooth head motion shrink (against the truth, in both gauges and the RPE)."""
+    from scipy.spatial.transform import Rotation
+
+    t = np.arange(60) / 25.0
+    quad = np.tile(np.eye(4), (60, 1, 1))
+    quad[:, :3, :3] = Rotation.from_rotvec(np.outer(0.01 + 0.02 * t - 0.03 * t**2, [0.3, 0.9, 0.1])).as_matrix()
+    quad[:, :3, 3] = np.stack([t, -0.5 * t**2, 0.2 + 0 * t], axis=1)
+    assert np.allclose(facesynth.smooth_trajectory(quad, window=9), quad, atol=1e-12)
+
+    # A smooth head motion (a degree or two, below 1 Hz) with independent errors per frame.
+    rng = np.random.default_rng(5)
+    true = np.tile(np.eye(4), (100, 1, 1))
+    t = np.arange(100) / 25.0
+    true[:, :3, :3] = Rotation.from_rotvec(np.radians(np.stack([np.sin(2.0 * t), 0.8 * np.sin(1.3 * t + 1), 0.5 * np.cos(3.1 * t)], 1))).as_matrix()
+    true[:, :3, 3] = np.stack([np.sin(1.1 * t), 0.5 * np.cos(2.3 * t), 0.7 * np.sin(0.7 * t)], 1)
+    true = np.linalg.inv(true[0]) @ true
+    noisy = _perturb(rng, true, deg=0.03, mm=0.03)
+    noisy = np.linalg.inv(noisy[0]) @ noisy
+    noisy[0] = np.eye(4)
+    smoothed = facesynth.smooth_trajectory(noisy, window=9)
+    assert np.array_equal(smoothed[0], np.eye(4))
+    # In frame 0's gauge every frame shares frame 0's error, one draw: only "smaller" is asked.
+    for gauge, factor in (("first", 1.0), ("best", 0.8)):
+        before = facesynth.pose_errors(noisy, true, gauge=gauge).summary()
+        after = facesynth.pose_errors(smoothed, true, gauge=gauge).summary()
+        for key in ("rotation_median_deg", "translation_median_mm"):
+            assert after[key] < factor * before[key], (gauge, key, before[key], after[key])
+    assert after["rpe_rotation_median_deg"] < 0.5 * before["rpe_rotation_median_deg"]
+    # Short trajectories: the window shrinks to fit; fewer than 3 frames are left as they are.
+    assert np.array_equal(facesynth.smooth_trajectory(noisy[:2]), noisy[:2])
+    assert facesynth.smooth_trajectory(noisy[:4], window=9).shape == (4, 4, 4)
+    for bad in (4, 1, 2.0, True):
+        with pytest.raises(ValueError, match="window"):
+            facesynth.smooth_trajectory(noisy, window=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="poses"):
+        facesynth.smooth_trajectory(noisy[:, :3])
+
+
+@pytest.mark.slow
+def test_smoothed_trajectory_of_maps_built_from_a_capture(built_capture, built_registration):
+    """With ``smooth_window=9`` (the head moves smoothly over 0.36 s) the built capture's
+    trajectory is closer to the truth in the best gauge and in its frame-to-frame motion."""
+    video, _P = built_capture
+    poses, _results, truth = built_registration
+    maps = [video.displacement(i) for i in range(len(video))]
+    confidence = [video.confidence(i) for i in range(len(video))]
+    smoothed, _ = facesynth.register_sequence(maps, ellipsoid=video.ellipsoid, confidence=confidence, smooth_window=9)
+    before = facesynth.pose_errors(poses, np.stack(truth), gauge="best").summary()
+    after = facesynth.pose_errors(smoothed, np.stack(truth), gauge="best").summary()
+    assert after["rotation_median_deg"] < before["rotation_median_deg"] <= 0.05
+    assert after["translation_median_mm"] < before["translation_median_mm"]
+    assert after["rpe_rotation_median_deg"] < 0.5 * before["rpe_rotation_median_deg"]
+    with pytest.raises(ValueError, match="window"):
+        facesynth.register_sequence(maps[:2], ellipsoid=video.ellipsoid, smooth_window=8)

@@ -72,6 +72,7 @@ from .register import (  # noqa: E402
     register_sequence,
     register_video,
     resample_map,
+    smooth_trajectory,
     stability_weights,
     upper_face_mask,
 )
@@ -88,6 +89,7 @@ __all__ += [
     "register_video",
     "resample_map",
     "smooth",
+    "smooth_trajectory",
     "stability_weights",
     "upper_face_mask",
 ]

@@ -7,6 +7,9 @@ foot of the point on the reference's tangent plane, so an iteration costs O(poin
 k-d tree. :func:`register_sequence` chains frame-to-frame estimates and refines each against
 frame 0 (no drift); :func:`register_video` does that for a :class:`facesynth.Video3D`, writes
 the poses and resamples every map into the reference pose with :func:`resample_map`.
+:func:`pose_errors` scores a trajectory against true poses in frame 0's gauge or in the best
+one (the absolute trajectory error), with the relative pose error between frames;
+:func:`smooth_trajectory` smooths poses over time (an option of :func:`register_sequence`).
 
 Transforms follow Open3D's ``registration_icp``: the 4x4 result takes the moving map's
 points onto the reference, ``x_ref = T x_moving``. That is the rig-to-reference pose a
@@ -631,6 +634,7 @@ def register_sequence(
     weighting: Weighting | None = "confidence",
     confidence: Sequence[ArrayLike] | NDArray[np.float32] | None = None,
     gate: float | None = SEQUENCE_GATE,
+    smooth_window: int | None = None,
     progress: Callable[[int], None] | None = None,
     **icp_options: Any,
 ) -> tuple[NDArray[np.float64], list[IcpResult]]:
@@ -676,6 +680,11 @@ def register_sequence(
         least 0.2% of the mask. Noise, spread over the whole mask, does not trip it; a
         blinking eyelid does. A frame with no such region keeps its pose bitwise. ``None``
         turns it off (and saves a resampling per frame).
+    smooth_window : int, optional
+        If given, the poses are finally smoothed over time by :func:`smooth_trajectory`
+        with this window (odd, frames): a local quadratic fit, which assumes that the head
+        moves smoothly over the window. Off by default; ``results`` stay those of the
+        registrations.
     progress : callable, optional
         Called with the index of each frame done.
     **icp_options
@@ -720,6 +729,8 @@ def register_sequence(
         raise ValueError(f"weighting: expected 'confidence', 'stability' or None, got {weighting!r}")
     if "weights" in icp_options:
         raise ValueError("weights: not an option of register_sequence (see weighting=)")
+    if smooth_window is not None:
+        _window(smooth_window)
     if gate is not None and not (isinstance(gate, (int, float, np.floating)) and not isinstance(gate, bool)
                                  and math.isfinite(gate) and gate > 0):
         raise ValueError(f"gate: expected a number of robust standard deviations > 0, or None, got {gate!r}")
@@ -775,6 +786,8 @@ def register_sequence(
             result = icp(reference, frames[t], ellipsoid=e, mask=m, init=poses[t], weights=w, **icp_options)
             poses[t] = result.transform
             results[t] = result
+    if smooth_window is not None:
+        poses = smooth_trajectory(poses, window=smooth_window)
     return poses, results
 
 
@@ -1041,3 +1054,74 @@ def _nearest_rotation(M: NDArray[np.float64]) -> NDArray[np.float64]:
     U, _, Vt = np.linalg.svd(M)
     S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
     return U @ S @ Vt
+
+
+def _window(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 3 or value % 2 == 0:
+        raise ValueError(f"window: expected an odd number of frames >= 3, got {value!r}")
+    return int(value)
+
+
+def smooth_trajectory(poses: ArrayLike, *, window: int = 9) -> NDArray[np.float64]:
+    """Smooths a pose trajectory over time by a local quadratic fit (Savitzky-Golay).
+
+    Each rotation is written as a rotation vector about the trajectory's chordal L2 mean
+    rotation, and each coordinate of that vector and of the translation is replaced by the
+    value at the frame of a least-squares quadratic fitted over ``window`` frames centred on
+    it (``scipy.signal.savgol_filter``, order 2; the first and last frames by the fit of the
+    first and last window). A trajectory that is quadratic in time (and turns about one axis)
+    is kept exactly; per-frame errors that are independent from frame to frame shrink (by
+    about 0.6 in standard deviation for 9 frames). At 25 frames a second, 9 frames (0.36 s)
+    pass head motion up to about 2 Hz nearly unchanged (half power at about 4.6 Hz), so this
+    assumes a head that moves smoothly at that scale. The result is re-expressed relative to
+    its first frame when the input's first pose is the identity (as
+    :func:`register_sequence` returns it).
+
+    Parameters
+    ----------
+    poses : array_like, float64, shape (T, 4, 4)
+        Rigid poses, one per frame.
+    window : int, optional
+        Frames in each fit: odd, at least 3; shortened to the longest odd length <= T.
+
+    Returns
+    -------
+    ndarray, float64, shape (T, 4, 4)
+        The input unchanged if T < 3.
+
+    Raises
+    ------
+    ValueError
+        If ``poses`` is not a stack of rigid 4x4 transforms or ``window`` is not odd >= 3.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> poses = np.stack([np.eye(4)] * 7)
+    >>> poses[:, 0, 3] = 0.1 * np.arange(1, 8) ** 2           # a quadratic path is kept
+    >>> poses[3, 1, 3] = 0.7                                  # a jump in one frame is not
+    >>> out = smooth_trajectory(poses, window=5)
+    >>> bool(np.allclose(out[:, 0, 3], poses[:, 0, 3])), round(float(out[3, 1, 3]), 3)
+    (True, 0.34)
+    """
+    from scipy.signal import savgol_filter
+    from scipy.spatial.transform import Rotation
+
+    P = _rigid_stack("poses", poses)
+    w = _window(window)
+    n = len(P)
+    w = min(w, n if n % 2 else n - 1)
+    if w < 3:
+        return P.copy()
+    mean = _nearest_rotation(P[:, :3, :3].sum(axis=0))
+    tangent = Rotation.from_matrix(np.einsum("ji,tjk->tik", mean, P[:, :3, :3])).as_rotvec()
+    order = min(2, w - 1)
+    tangent = savgol_filter(tangent, w, order, axis=0, mode="interp")
+    shift = savgol_filter(P[:, :3, 3], w, order, axis=0, mode="interp")
+    out = np.tile(np.eye(4), (n, 1, 1))
+    out[:, :3, :3] = mean @ Rotation.from_rotvec(tangent).as_matrix()
+    out[:, :3, 3] = shift
+    if np.array_equal(P[0], np.eye(4)):
+        out = _rigid_inverse(out[0]) @ out
+        out[0] = np.eye(4)
+    return out
