@@ -235,16 +235,19 @@ into the upper lip) is about as accurate in rotation but worse in translation.""
 
 
 SEQUENCE_GATE = 8.0
-"""Default ``gate`` of :func:`register_sequence`: after the refinement, a frame's pixels whose
-smoothed residual against frame 0 exceeds this many robust standard deviations (1.4826 x
-the median absolute smoothed residual of that frame), in a region of at least 0.2% of the
-mask, are taken to move non-rigidly and that frame is registered again without them.
+"""Default ``gate`` of :func:`register_sequence`: after a frame's refinement, its pixels
+whose smoothed residual against frame 0 exceeds this many robust standard deviations
+(1.4826 x the median absolute smoothed residual of that frame), in a region of at least
+0.2% of the mask, are taken to move non-rigidly and the frame is registered again without
+them.
 
-On the virtual rig these regions are the blinking upper eyelids, and only they: on maps
-built from six rig captures (10-215 frames, 256 x 256) the gate found exactly the frames
-with a blink of more than about half (1, 4 and 6 frames of s2, s4 and the demo capture)
-and no other frame. On those frames of seed 4 the rotation error halved (0.075-0.113 ->
-0.027-0.059 degree), and no capture's median moved by more than 0.0012 degree."""
+On maps built from six rig captures (10-215 frames, 256 x 256) it fired on exactly the
+frames whose eyelids were more than 0.3 closed (1, 4 and 6 frames of seeds 2 and 4 and the
+215-frame demo capture) and on no other frame. On seed 4's four blink frames the rotation
+error in frame 0's gauge fell from 0.075-0.113 to 0.027-0.058 degree; on the demo
+capture's six (whose maps are noisier, 0.055 degree a frame) it made no difference. Its
+residual comes from the resampling that carries the mask into the frame, so it adds no
+resampling."""
 
 _GATE_SIGMA = 3.0  # px: the residual is smoothed first, so that noise does not trip the gate
 _GATE_GROW = 3  # px the gated region is grown by, to take in its fading rim
@@ -587,29 +590,34 @@ def _carried(reference: NDArray[np.float32], pose: NDArray[np.float64], e: Ellip
     """The reference's ``mask`` (and ``weights``) carried into a frame whose points ``pose``
     takes to the reference: each frame pixel gets the value of the reference point its ray
     sees (the reference resampled into the frame's pose), False / 0 where it sees none."""
+    return _carried_and_seen(reference, pose, e, mask, weights)[1:]
+
+
+def _carried_and_seen(reference: NDArray[np.float32], pose: NDArray[np.float64], e: Ellipsoid,
+                      mask: NDArray[np.bool_], weights: NDArray[np.float32] | None = None) -> list[Any]:
+    """As :func:`_carried`, with the reference's displacement as the frame's rays see it first."""
     planes = [mask.astype(np.float32)] + ([weights] if weights is not None else [])
-    _, ch = resample_map(reference, np.linalg.inv(pose), ellipsoid=e, channels=np.dstack(planes))
+    seen, ch = resample_map(reference, np.linalg.inv(pose), ellipsoid=e, channels=np.dstack(planes))
     assert ch is not None
     ch = np.nan_to_num(ch, nan=0.0)
-    out: list[Any] = [ch[..., 0] > 0.5]
+    out: list[Any] = [seen, ch[..., 0] > 0.5]
     if weights is not None:
         out.append(np.ascontiguousarray(np.clip(ch[..., 1], 0.0, None), dtype=np.float32))
-    if not out[0].any():
-        out[0] = mask
+    if not out[1].any():
+        out[1] = mask
     return out
 
 
-def _rigid_part(reference: NDArray[np.float32], frame: NDArray[np.float32], pose: NDArray[np.float64],
-                e: Ellipsoid, mask: NDArray[np.bool_], gate: float) -> NDArray[np.bool_] | None:
-    """``mask`` less the region where ``frame`` (registered by ``pose``) departs from the
-    reference by more than ``gate`` robust standard deviations (see register_sequence's
-    ``gate``), or None if there is no such region."""
+def _rigid_part(frame: NDArray[np.float32], seen: NDArray[np.float32], mask: NDArray[np.bool_],
+                gate: float) -> NDArray[np.bool_] | None:
+    """``mask`` (a frame's pixels) less the region where ``frame`` departs from ``seen`` (the
+    reference resampled into the frame's registered pose) by more than ``gate`` robust
+    standard deviations (see register_sequence's ``gate``), or None if there is none."""
     from scipy import ndimage
 
     from .filter import smooth
 
-    moved, _ = resample_map(frame, pose, ellipsoid=e)
-    residual = np.where(mask, moved - reference, np.nan).astype(np.float32)
+    residual = np.where(mask, frame - seen, np.nan).astype(np.float32)
     s = _GATE_SIGMA
     smoothed = np.abs(smooth(residual, sigma=(0.0, s, s), mode="nearest", min_weight=0.3))
     finite = smoothed[np.isfinite(smoothed)]
@@ -673,13 +681,14 @@ def register_sequence(
         Per-frame confidence W in [0, 1] (NaN counts as 0), as the build stage writes it;
         :func:`register_video` passes the video's.
     gate : float or None, optional
-        After the refinement, each frame is resampled into frame 0's pose, its residual
-        against frame 0 (in the mask) smoothed by a NaN-aware Gaussian of 3 pixels, and the
-        pixels where it exceeds ``gate`` robust standard deviations of that frame's smoothed
-        residual (grown by 3 pixels) are left out of one more registration, if they make at
-        least 0.2% of the mask. Noise, spread over the whole mask, does not trip it; a
-        blinking eyelid does. A frame with no such region keeps its pose bitwise. ``None``
-        turns it off (and saves a resampling per frame).
+        After a frame's refinement, its residual against frame 0 (frame 0 resampled into
+        the frame's pose, in the carried mask) is smoothed by a NaN-aware Gaussian of 3
+        pixels, and the pixels where it exceeds ``gate`` robust standard deviations of that
+        frame's smoothed residual (grown by 3 pixels) are left out of one more registration,
+        if they make at least 0.2% of the mask. Noise, spread over the whole mask, does not
+        trip it; a blinking eyelid does (:data:`SEQUENCE_GATE`). A frame with no such region
+        keeps its pose bitwise, and so do all other frames (the chain runs on the poses
+        before the gate). ``None`` turns it off.
     smooth_window : int, optional
         If given, the poses are finally smoothed over time by :func:`smooth_trajectory`
         with this window (odd, frames): a local quadratic fit, which assumes that the head
@@ -754,11 +763,13 @@ def register_sequence(
     ref_mask = np.asarray(mask, dtype=bool)
     masks = [ref_mask]
     step = np.eye(4)
+    # The chain runs on the poses before any gate, so that a gated frame changes no other.
+    anchor = np.eye(4)
     for t in range(1, len(frames)):
         # Frame to frame, starting from the previous step's motion (heads move smoothly).
         local = icp(frames[t - 1], frames[t], ellipsoid=e, mask=masks[t - 1], init=step, weights=conf[t], **icp_options)
         step = local.transform
-        chained = poses[t - 1] @ step
+        chained = anchor @ step
         if refine:
             # The mask is the reference's, carried along with the head into frame t.
             (m,) = _carried(reference, chained, e, ref_mask)
@@ -766,19 +777,18 @@ def register_sequence(
             poses[t] = result.transform
         else:
             result, poses[t] = local, chained
-        (m,) = _carried(reference, poses[t], e, ref_mask)
+        anchor = poses[t].copy()
+        seen, m = _carried_and_seen(reference, poses[t], e, ref_mask)
+        if gate is not None and refine:
+            # A region that moved non-rigidly against frame 0 (a blink): once more without it.
+            rigid = _rigid_part(frames[t], seen, m, float(gate))
+            if rigid is not None:
+                result = icp(reference, frames[t], ellipsoid=e, mask=rigid, init=poses[t], weights=conf[t], **icp_options)
+                poses[t] = result.transform
         masks.append(m)
         results.append(result)
         if progress is not None:
             progress(t)
-    if gate is not None and refine:
-        for t in range(1, len(frames)):
-            rigid = _rigid_part(reference, frames[t], poses[t], e, ref_mask, float(gate))
-            if rigid is not None:
-                (m,) = _carried(reference, poses[t], e, rigid)
-                result = icp(reference, frames[t], ellipsoid=e, mask=m, init=poses[t], weights=conf[t], **icp_options)
-                poses[t] = result.transform
-                results[t] = result
     if weighting == "stability" and refine and len(frames) >= 3:
         weights = stability_weights(frames, poses, ellipsoid=e)
         for t in range(1, len(frames)):
