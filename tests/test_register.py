@@ -296,6 +296,11 @@ def test_register_command_and_atomicity(tmp_path):
     assert main(["register", str(tmp_path / "clip"), "--quiet"]) == 0
     video = facesynth.Video3D.load(tmp_path / "clip")
     assert tt.translation_error(video.pose(1), np.linalg.inv(motions[1])) < 0.3
+    # The options reach the registration and its provenance.
+    assert main(["register", str(tmp_path / "clip"), "--quiet", "--no-gate", "--no-resample", "--smooth-window", "3"]) == 0
+    assert facesynth.Video3D.load(tmp_path / "clip").provenance[-1]["settings"]["gate"] is None
+    assert main(["register", str(tmp_path / "clip"), "--quiet", "--gate", "-1"]) == 2
+    video = facesynth.Video3D.load(tmp_path / "clip")
     # Registering again changes (almost) nothing: the maps are already in the reference pose.
     facesynth.register_video(video)
     again = facesynth.Video3D.load(tmp_path / "clip")

@@ -171,8 +171,8 @@ def upper_face_mask(
 
     The nose tip is found by :func:`nose_tip`. The mask keeps the rows at least ``margin``
     rows above it. The lower face (mouth, jaw) moves non-rigidly in speech and is left out,
-    as in the paper. The eyes stay in: the built confidence W (or :func:`stability_weights`)
-    lowers the pull of noisy rims and blinking lids. With ``below_tip_mm`` the nose below the
+    as in the paper. The eyes stay in: the built confidence W lowers the pull of noisy rims,
+    and :func:`register_sequence`'s ``gate`` leaves out blinking lids where they move. With ``below_tip_mm`` the nose below the
     row of the tip takes part too (:func:`register_sequence`'s default).
 
     Parameters
@@ -808,6 +808,7 @@ def register_video(
     reference: int = 0,
     weighting: Weighting | None = "confidence",
     gate: float | None = SEQUENCE_GATE,
+    smooth_window: int | None = None,
     resample: bool = True,
     progress: bool = False,
     **icp_options: Any,
@@ -833,6 +834,8 @@ def register_video(
     gate : float or None, optional
         As :func:`register_sequence`: frames with a region that moved non-rigidly (a blink)
         are registered again without it; ``None`` turns it off.
+    smooth_window : int, optional
+        As :func:`register_sequence`: smooth the poses over this many frames (off by default).
     resample : bool, optional
         Resample the maps into the reference pose (default True).
     progress : bool, optional
@@ -864,7 +867,8 @@ def register_video(
 
         bar = tqdm(total=2 * n if resample else n, desc="register", unit="frame")
     poses, results = register_sequence(
-        maps, ellipsoid=e, mask=mask, weighting=weighting, confidence=confidence, gate=gate, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
+        maps, ellipsoid=e, mask=mask, weighting=weighting, confidence=confidence, gate=gate,
+        smooth_window=smooth_window, progress=(lambda _i: bar.update(1)) if bar else None, **icp_options
     )
     old = video.poses
     new = np.array([poses[t] @ old[t] for t in range(n)])
@@ -885,7 +889,8 @@ def register_video(
         rms = [r.rms for r in results[1:]] or [0.0]
         video.add_provenance(
             "register",
-            settings={**(results[-1].settings if results else {}), "resampled": bool(resample), "weighting": weighting, "gate": gate,
+            settings={**(results[-1].settings if results else {}), "resampled": bool(resample), "weighting": weighting,
+                      "gate": gate, "smooth_window": smooth_window,
                       "mask": "given" if mask is not None else "upper_face_mask"},
             inputs=[str(video.path)],
             rms_mm_median=float(np.median(rms)),

@@ -33,6 +33,9 @@ def add_parser(subparsers: Any) -> None:
                    help="register a frame again without any region whose residual exceeds this many robust "
                    "standard deviations (a blink; default 8)")
     p.add_argument("--no-gate", action="store_true", help="no second registration of non-rigid regions")
+    p.add_argument("--smooth-window", type=int, metavar="FRAMES",
+                   help="smooth the poses over time by a local quadratic fit over this many frames (odd; "
+                   "assumes smooth head motion; default off)")
     p.add_argument("--no-resample", action="store_true", help="only write the poses")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         weighting=None if args.weighting == "none" else args.weighting,
         resample=not args.no_resample,
         gate=None if args.no_gate else args.gate,
+        smooth_window=args.smooth_window,
         progress=not args.quiet,
         method=args.method,
         max_iterations=args.max_iterations,
