@@ -660,6 +660,15 @@ def test_gate_leaves_out_a_blink():
             assert results[t].points < 0.97 * mask.sum()
         else:
             assert np.array_equal(gated[t], plain[t]), t
+    # The same poses on 1 and 2 threads, gated frames and smoothing included.
+    outs = []
+    try:
+        for n in (1, 2):
+            facesynth.set_num_threads(n)
+            outs.append(facesynth.register_sequence(maps[:4], ellipsoid=e, mask=mask, smooth_window=3)[0])
+    finally:
+        facesynth.set_num_threads(0)
+    assert np.array_equal(outs[0], outs[1])
     with pytest.raises(ValueError, match="gate"):
         facesynth.register_sequence(maps[:2], ellipsoid=e, mask=mask, gate=0.0)
     with pytest.raises(ValueError, match="gate"):
