@@ -198,6 +198,17 @@ fn smooth_on(
     Ok(())
 }
 
+/// Writes 0 into every 4 KiB page of a freshly allocated output, in parallel chunks of 2 MiB,
+/// before [`smooth`] fills it. The first write to a page is a page fault in which the OS
+/// zeroes (and may first have to back) the page, a transparent huge page of 2 MiB at a time
+/// for large arrays; done by the strips, nearly every fault falls in the first strip of each
+/// thread, where both threads wait on the same pages. Done here, the threads share the
+/// faults evenly and at once. Pointless for a buffer that has been written before.
+pub fn first_touch(out: &mut [f32]) {
+    const PAGE: usize = 4096 / std::mem::size_of::<f32>();
+    out.par_chunks_mut(512 * PAGE).for_each(|chunk| chunk.iter_mut().step_by(PAGE).for_each(|v| *v = 0.0));
+}
+
 /// Options of [`fill_holes`].
 #[derive(Clone, Copy, Debug)]
 pub struct FillParams {
@@ -458,14 +469,15 @@ mod tests {
     #[test]
     fn every_backend_gives_bitwise_the_same() {
         // Odd widths (vector tails), NaN, weights, every border mode, clean and holed strips;
-        // and a width of whole vectors, where the y pass reads the input directly.
-        for w in [45, 48] {
-            backends_agree(w);
+        // and a width of whole vectors, where the y pass reads the input directly; the last
+        // group of output frames of the temporal pass 1, 2 or 3 frames short of the others.
+        for (w, t) in [(45, 6), (48, 7), (48, 9)] {
+            backends_agree(w, t);
         }
     }
 
-    fn backends_agree(w: usize) {
-        let (t, h) = (6, 37);
+    fn backends_agree(w: usize, t: usize) {
+        let h = 37;
         let stack = Array3::<f32>::from_shape_fn((t, h, w), |(k, y, x)| {
             let i = (k * h + y) * w + x;
             if x > 20 && i.is_multiple_of(13) {

@@ -73,6 +73,7 @@ fn smooth_stack<'py>(
     let params = SmoothParams { sigma: [sigma.0, sigma.1, sigma.2], truncate, border: border(mode)?, min_weight };
     let sv = s.as_array();
     let wv = w.as_ref().map(|a| a.as_array());
+    let fresh = out.is_none();
     let out = match out {
         Some(o) => {
             let o = o
@@ -97,8 +98,13 @@ fn smooth_stack<'py>(
     {
         // Fails (as a borrow conflict) if `out` shares memory with the stack or the weights.
         let mut guard = out.try_readwrite().map_err(|e| PyValueError::new_err(format!("out: {e}")))?;
-        let ov = guard.as_array_mut();
-        super::run(py, move || crate::filter::smooth(sv, wv, &params, ov))?;
+        let mut ov = guard.as_array_mut();
+        super::run(py, move || {
+            if fresh {
+                crate::filter::first_touch(ov.as_slice_mut().expect("a new array is contiguous"));
+            }
+            crate::filter::smooth(sv, wv, &params, ov)
+        })?;
     }
     Ok(out)
 }

@@ -44,7 +44,7 @@ pub(super) struct Job<'a> {
 /// height. Chosen from the shape and kernel only; the results do not depend on it at all.
 pub(super) fn strip_rows(dim: (usize, usize, usize), rt: usize, ry: usize) -> usize {
     let (t_len, h, w) = dim;
-    let per_row = ((2 * rt + 1).min(t_len) + 1) * stride(w) * 2 * std::mem::size_of::<f32>();
+    let per_row = (2 * rt + T_GROUP).min(t_len) * stride(w) * 2 * std::mem::size_of::<f32>();
     let s = ((3 << 19) / per_row).max(2 * ry).clamp(4, 64).min(h);
     h.div_ceil(h.div_ceil(s))
 }
@@ -190,6 +190,55 @@ fn weighted_sums<B: Lanes, const C: usize, const O: usize>(
     }
 }
 
+/// Calls `$tap(j, lo, hi)` for every tap `j` of a block of `O` outputs, with the outputs
+/// `lo .. hi` that tap `j` reaches (`0 <= j - o < k.len()`), in increasing `j`. Outputs only
+/// get the taps of their own kernel (the padding zeros of a window of `k.len() + O - 1`
+/// taps would add exactly nothing, at a third of the y pass's arithmetic); the first and last
+/// `O - 1` taps are spelled out so that `lo` and `hi` are constants there and every
+/// accumulator stays in a register.
+macro_rules! for_each_tap {
+    ($o:expr, $k_len:expr, ($j:ident, $lo:ident, $hi:ident, $inside:ident) => $body:block) => {{
+        let o_: usize = $o;
+        let k_len: usize = $k_len;
+        if k_len + 1 < o_ {
+            // Short kernels: every output at every tap, with weight 0 off its kernel.
+            for $j in 0..k_len + o_ - 1 {
+                let ($lo, $hi, $inside) = (0, o_, false);
+                $body
+            }
+        } else {
+            for_each_tap!(@ramp o_, k_len, ($j, $lo, $hi, $inside) => $body, 0 1 2 3 4 5 6 7 8 9 10 11 12 13 14);
+        }
+    }};
+    (@ramp $o:ident, $k_len:ident, ($j:ident, $lo:ident, $hi:ident, $inside:ident) => $body:block, $($n:literal)*) => {{
+        $( if $n + 1 < $o {
+            let ($j, $lo, $hi, $inside) = ($n, 0, $n + 1, true);
+            $body
+        } )*
+        for $j in $o - 1..$k_len {
+            let ($lo, $hi, $inside) = (0, $o, true);
+            $body
+        }
+        $( if $n + 1 < $o {
+            let ($j, $lo, $hi, $inside) = ($k_len + $n, $n + 1, $o, true);
+            $body
+        } )*
+    }};
+}
+
+/// The weight of tap `j` for output `o`: `k[j - o]`, 0 off the kernel; `inside`: `j - o` is
+/// known to be within the kernel.
+#[inline(always)]
+fn tap_weight(k: &[f32], j: usize, o: usize, inside: bool) -> f32 {
+    if inside {
+        debug_assert!(o <= j && j - o < k.len());
+        // SAFETY: `for_each_tap` gives `inside` only for outputs that tap j reaches.
+        unsafe { *k.get_unchecked(j - o) }
+    } else {
+        j.checked_sub(o).and_then(|i| k.get(i)).copied().unwrap_or(0.0)
+    }
+}
+
 /// One block of [`weighted_sums`]: `PER` vectors from column `c` on, per output and channel.
 ///
 /// # Safety
@@ -205,24 +254,19 @@ unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>
 ) {
     let lanes = B::N;
     let mut a = [B::splat(0.0); 16];
-    // weight[o] = k[j - o] at tap j.
-    let mut weight = [B::splat(0.0); O];
-    for (j, &off) in offs.iter().enumerate() {
-        for o in (1..O).rev() {
-            weight[o] = weight[o - 1];
-        }
-        weight[0] = B::splat(k.get(j).copied().unwrap_or(0.0));
+    for_each_tap!(O, k.len(), (j, lo, hi, inside) => {
+        let off = offs[j];
         for ch in 0..C {
             let p = sp[ch].wrapping_add(off + c);
             for i in 0..PER {
                 let x = B::load(p.wrapping_add(i * lanes));
-                for o in 0..O {
+                for o in lo..hi {
                     let slot = (o * C + ch) * PER + i;
-                    a[slot] = B::fma(weight[o], x, a[slot]);
+                    a[slot] = B::fma(B::splat(tap_weight(k, j, o, inside)), x, a[slot]);
                 }
             }
         }
-    }
+    });
     for o in 0..O {
         for ch in 0..C {
             for i in 0..PER {
@@ -367,29 +411,25 @@ unsafe fn raw_block<B: Lanes, const O: usize, const MASKED: bool, const PER: usi
     let zero = B::splat(0.0);
     let mut a = [zero; 16];
     let mut d = [zero; 16];
-    let mut weight = [zero; O];
-    for (j, &o_j) in offs.iter().enumerate() {
-        for o in (1..O).rev() {
-            weight[o] = weight[o - 1];
-        }
-        weight[0] = B::splat(k.get(j).copied().unwrap_or(0.0));
-        let p = sp.wrapping_add(o_j + c);
+    for_each_tap!(O, k.len(), (j, lo, hi, inside) => {
+        let p = sp.wrapping_add(offs[j] + c);
         for i in 0..PER {
             let x = B::load(p.wrapping_add(i * lanes));
             let v = B::sub(x, off);
             if MASKED {
                 let m = B::ordered(x);
-                for o in 0..O {
-                    a[o * PER + i] = B::fma_where(m, weight[o], v, a[o * PER + i]);
-                    d[o * PER + i] = B::add_where(m, d[o * PER + i], weight[o]);
+                for o in lo..hi {
+                    let w = B::splat(tap_weight(k, j, o, inside));
+                    a[o * PER + i] = B::fma_where(m, w, v, a[o * PER + i]);
+                    d[o * PER + i] = B::add_where(m, d[o * PER + i], w);
                 }
             } else {
-                for o in 0..O {
-                    a[o * PER + i] = B::fma(weight[o], v, a[o * PER + i]);
+                for o in lo..hi {
+                    a[o * PER + i] = B::fma(B::splat(tap_weight(k, j, o, inside)), v, a[o * PER + i]);
                 }
             }
         }
-    }
+    });
     for o in 0..O {
         for i in 0..PER {
             B::store(dp[0].wrapping_add(o * dst_stride + c + i * lanes), a[o * PER + i]);
@@ -540,6 +580,10 @@ fn extend_line(line: &mut [f32], r: usize, w: usize, border: Border) {
     }
 }
 
+/// Output frames the temporal pass makes at once (each load of a smoothed frame serves them
+/// all).
+const T_GROUP: usize = 4;
+
 /// Output rows the y pass makes at once.
 const Y_BLOCK: usize = 8;
 
@@ -552,7 +596,7 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     let halo = rows + 2 * ry;
     let slot_len = rows * st;
     // Output frames t and t + 1 are made together, from 2 rt + 2 source frames.
-    let n_slots = (2 * rt + 2).min(t_len);
+    let n_slots = (2 * rt + T_GROUP).min(t_len);
     // Each line: its samples at a 64-byte boundary (`pad` floats in), the border rule's rx
     // extra samples on either side, room for one vector more at the end.
     let pad = rx.div_ceil(16).max(1) * 16;
@@ -569,8 +613,8 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.slot_frame.resize(n_slots, None);
     sc.slot_clean.resize(n_slots, false);
     sc.slot_ones.resize(n_slots, false);
-    sc.row_num.resize(2 * row_len, 0.0);
-    sc.row_den.resize(2 * row_len, 0.0);
+    sc.row_num.resize(T_GROUP * row_len, 0.0);
+    sc.row_den.resize(T_GROUP * row_len, 0.0);
     let (ky, kt) = (&job.ky[..], &job.kt[..]);
     sc.offs_y.clear();
     sc.offs_y.extend((0..job.ky.len() + Y_BLOCK - 1).map(|j| j * st));
@@ -585,9 +629,9 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
 
     let mut t = 0;
     while t < t_len {
-        let pair = t + 1 < t_len;
+        let group = T_GROUP.min(t_len - t);
         sc.frames_t.clear();
-        sc.frames_t.extend((0..job.kt.len() + pair as usize).map(|j| job.border.index(t as isize + j as isize - rt as isize, t_len)));
+        sc.frames_t.extend((0..job.kt.len() + group - 1).map(|j| job.border.index(t as isize + j as isize - rt as isize, t_len)));
         // Spatial passes of the frames the ring lacks, into slots no longer needed.
         for j in 0..sc.frames_t.len() {
             let f = sc.frames_t[j];
@@ -686,13 +730,17 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
         for r in 0..rows {
             let (num, den) = (&sc.slot_num[r * st..], &sc.slot_den[r * st..]);
             let (rn, rd) = (&mut sc.row_num[..], &mut sc.row_den[..]);
-            match (pair, all_clean) {
-                (true, true) => weighted_sums::<B, 1, 2>(kt, [num], &sc.offs_t, st, [rn], row_len),
-                (true, false) => weighted_sums::<B, 2, 2>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
-                (false, true) => weighted_sums::<B, 1, 1>(kt, [num], &sc.offs_t, st, [rn], row_len),
-                (false, false) => weighted_sums::<B, 2, 1>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
+            match (group, all_clean) {
+                (4, true) => weighted_sums::<B, 1, 4>(kt, [num], &sc.offs_t, st, [rn], row_len),
+                (4, false) => weighted_sums::<B, 2, 4>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
+                (3, true) => weighted_sums::<B, 1, 3>(kt, [num], &sc.offs_t, st, [rn], row_len),
+                (3, false) => weighted_sums::<B, 2, 3>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
+                (2, true) => weighted_sums::<B, 1, 2>(kt, [num], &sc.offs_t, st, [rn], row_len),
+                (2, false) => weighted_sums::<B, 2, 2>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
+                (_, true) => weighted_sums::<B, 1, 1>(kt, [num], &sc.offs_t, st, [rn], row_len),
+                (_, false) => weighted_sums::<B, 2, 1>(kt, [num, den], &sc.offs_t, st, [rn, rd], row_len),
             }
-            for p in 0..1 + pair as usize {
+            for p in 0..group {
                 let at = p * row_len..(p + 1) * row_len;
                 let den = (!all_clean).then_some(&sc.row_den[at.clone()]);
                 let num = &sc.row_num[at];
@@ -708,7 +756,7 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
                 }
             }
         }
-        t += 1 + pair as usize;
+        t += group;
     }
     // SAFETY: features checked by the caller.
     unsafe {
