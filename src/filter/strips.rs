@@ -2,8 +2,9 @@
 //!
 //! Per strip, each source frame's rows (with the y halo) become value and weight channels,
 //! are convolved down the columns and along the rows into one slot of a ring of
-//! `min(2 rt + 2, T)` spatially smoothed frames; as soon as the ring holds the frames an
-//! output frame needs, the temporal pass sums them, divides and writes the output rows. So
+//! `min(2 rt + 4, T)` spatially smoothed frames; as soon as the ring holds the frames the
+//! next 4 output frames need, the temporal pass sums them, divides and writes the output
+//! rows. So
 //! the input is read about once, the output written once, and all else stays in the core's
 //! cache (the strip height is chosen for that). The weight channel is not convolved for
 //! frames whose strip has no NaN and no weights (it is 1 there), and an output frame whose
@@ -38,10 +39,10 @@ pub(super) struct Job<'a> {
     pub min_weight: f32,
 }
 
-/// Rows per strip: the ring and the converted rows of a strip fill about 1.5 MiB (of a
-/// core's 2 MiB of L2 on the machines this was tuned on: 1 MiB made 21 strips of a 512-row
-/// stack, more halo rows to read and an uneven split over 2 threads), and strips are of even
-/// height. Chosen from the shape and kernel only; the results do not depend on it at all.
+/// Rows per strip: the ring of a strip fills about 1.5 MiB (of a core's 2 MiB of L2 on the
+/// machines this was tuned on; for sigma_t = 1, 12 frames of 32 rows of 512, so a 512-row
+/// stack makes 16 strips, an even split over 2 threads; 1.25 MiB measured the same, 1.75 MiB
+/// slower), and strips are of even height. Chosen from the shape and kernel only; the results do not depend on it at all.
 pub(super) fn strip_rows(dim: (usize, usize, usize), rt: usize, ry: usize) -> usize {
     let (t_len, h, w) = dim;
     let per_row = (2 * rt + T_GROUP).min(t_len) * stride(w) * 2 * std::mem::size_of::<f32>();
@@ -149,9 +150,8 @@ unsafe fn strip_avx2(job: &Job, y0: usize, out: ArrayViewMut3<f32>, sc: &mut Scr
 /// k[j - o] src[ch][offs[j] + c]` (`k` taken as 0 outside its length), taps in order, for
 /// `c < n` (a multiple of the lane count), with `offs.len() = k.len() + O - 1`. Every pass of
 /// the kernel is this, with lines at different offsets. Several outputs share each load (the
-/// y pass makes 4 rows at once, the t pass 2 frames; the padding zeros add exactly nothing to
-/// finite data), the weights move along registers from tap to tap, and many accumulators
-/// keep both FMA units busy: loads, not arithmetic, are what limits these loops.
+/// y pass makes 8 rows at once, the t pass 4 frames), each output gets only the taps of its
+/// own kernel (see [`for_each_tap`]), and many accumulators keep both FMA units busy.
 #[inline(always)]
 fn weighted_sums<B: Lanes, const C: usize, const O: usize>(
     k: &[f32],
