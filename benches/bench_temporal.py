@@ -14,7 +14,8 @@ and a call that returns a fresh 50 MB array pays for its first-touch page faults
 zeroes every page, and on this VM the host may have to back it first): that cost is
 usually 3-5 ms but was seen at 180 ms in single runs, which made a lone sample of the
 smoothing's "CPU" read 4-5 times its wall time. The "into a reused out=" row shows the
-smoothing without that cost.
+smoothing without that cost. (facesynth touches a fresh output's pages from both threads, in
+2 MiB chunks, before the kernel runs, as any call does; the faults are paid in every call.)
 """
 
 from __future__ import annotations
