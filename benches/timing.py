@@ -19,7 +19,10 @@ def best(fn: Callable[[], Any], repeat: int = 5, *, warmup: bool = False) -> tup
     out = None
     for _ in range(repeat):
         w, c = time.perf_counter(), time.process_time()
-        out = fn()
+        result = fn()
         cpus.append(time.process_time() - c)
         walls.append(time.perf_counter() - w)
+        # Rebinding frees the previous call's result: outside the timing, as a single call
+        # does not pay for it.
+        out = result
     return min(walls), min(cpus), out
