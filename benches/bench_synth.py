@@ -195,6 +195,8 @@ def main() -> None:
         ("**half library, edge + occlusion 5 mm, f16 out + W rule (the default's rules)**",
          half_fn(edge=5.0, occlusion=5.0, confidence=True)),
         ("half library, edge 5 mm, f32 out", half_fn(out_r32, edge=5.0, confidence=True)),
+        ("**half library, edge + occlusion 5 mm, f32 out + W rule (what synthesize(half=True) runs)**",
+         half_fn(out_r32, edge=5.0, occlusion=5.0, confidence=True)),
         ("half library, edge 5 mm, f16 out + F^t", half_fn(edge=5.0, confidence=True, out_flow=out_flow)),
         ("half library, crossfade (no warp), f16 out", half_fn(warp="none", confidence=True)),
     ]
@@ -217,8 +219,12 @@ def main() -> None:
     print(f"\nmax |facesynth - cv2| = {diff:.2e} (no edge rule)")
     errors(maps, flows, weights, depth, rest16, flows16, ref)
     print(f"half library made once by _core.synthesis_half_library: {pack_cpu * 1e3:.1f} CPU ms ({len(maps)} visemes)")
-    half_default = rows[[r[0] for r in rows].index(half_rows[2][0])][1:]
-    targets = (("paper, backward", ours), ("default (edge + occlusion 5 mm)", default), ("half library, default's rules", half_default))
+    names = [r[0] for r in rows]
+    half_default = rows[names.index(half_rows[2][0])][1:]
+    runs = rows[names.index(half_rows[4][0])][1:]
+    targets = (("paper, backward", ours), ("default (edge + occlusion 5 mm), float32 kernel (--float32)", default),
+               ("half library, default's rules, f16 out", half_default),
+               ("half library, default's rules, f32 out (what synthesize(half=True) and `facesynth synth` run)", runs))
     for name, (t, _) in targets:
         print(f"target <= 1 ms a frame on {args.threads} threads, {name}: {'met' if t <= 1e-3 else 'NOT met'} ({t * 1e3:.3f} ms)")
     if not args.no_path:

@@ -308,9 +308,19 @@ def test_cli_synth_with_rig_speech(tmp_path, capsys):
     assert 1 in [s["viseme"] for s in v.segments["visemes"]]
     expect = synthesize_maps(library(), frame_weights(viseme_timeline(v.segments), "paper"))
     for f in range(0, len(v), 5):
-        # The CLI stores the texture as float16 (rounded to nearest), D as float32.
-        assert np.array_equal(v.texture(f), expect["T"][f].astype(np.float16).astype(np.float32), equal_nan=True), f
-        assert np.array_equal(v.displacement(f), expect["D"][f], equal_nan=True), f
+        # The CLI stores the texture as float16 (rounded to nearest), D as float32, and makes
+        # such frames from the library rounded to float16 (W, T and the fields; D float32).
+        # The storage is lossy already: a library rounded first differs from the float32
+        # kernel's frame rounded to float16 by at most one float16 step, and D only by the
+        # fields' rounding (2^-11 relative, well under 1e-3 px), which moves each sample by
+        # that much: at most 1e-3 mm here.
+        stored, want = v.texture(f), expect["T"][f].astype(np.float16).astype(np.float32)
+        assert np.array_equal(np.isnan(stored), np.isnan(want)), f
+        step = np.spacing(np.abs(want).astype(np.float16)).astype(np.float32)
+        assert np.all(np.abs(stored - want)[~np.isnan(want)] <= step[~np.isnan(want)]), f
+        depth = v.displacement(f)
+        assert np.array_equal(np.isnan(depth), np.isnan(expect["D"][f])), f
+        assert np.nanmax(np.abs(depth - expect["D"][f])) <= 1e-3, f
     assert main(["synth", str(folder), str(wav), str(tmp_path / "f32"), "--text", "hello mama", "--no-progress", "--float32"]) == 0
     v32 = facesynth.Video3D.load(tmp_path / "f32")
     assert np.array_equal(v32.texture(5), expect["T"][5], equal_nan=True)

@@ -104,6 +104,7 @@ import math
 import os
 import tempfile
 import time
+import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -387,6 +388,23 @@ def _frames(
     return frames, fields
 
 
+#: The float16 library of :func:`_half_library`, kept while its library and packed maps live.
+_HALF_LIBRARIES: weakref.WeakKeyDictionary[VisemeLibrary, tuple[Any, tuple[Any, Any, Any]]] = weakref.WeakKeyDictionary()
+
+
+def _half_library(library: VisemeLibrary) -> tuple[NDArray[np.float32], NDArray[np.float16], NDArray[np.float16]]:
+    """The library as ``_core.synthesize_frames_half`` reads it: D float32 (17, H, W), W R G B
+    float16 (17, H, W, 4), fields float16 (17, H, W, 2), rounded to nearest from
+    :meth:`VisemeLibrary.packed` (made again if the packed maps are made again)."""
+    maps, flows = library.packed()
+    kept = _HALF_LIBRARIES.get(library)
+    if kept is not None and kept[0] is maps:
+        return kept[1]
+    half = _core.synthesis_half_library(maps, flows)
+    _HALF_LIBRARIES[library] = (maps, half)
+    return half
+
+
 def synthesize(
     library: VisemeLibrary | str | os.PathLike[str],
     audio: str | os.PathLike[str] | ArrayLike,
@@ -446,6 +464,13 @@ def synthesize(
     half : bool, optional
         Store the confidence and texture as float16 (D stays float32; see
         :meth:`Video3D.write_frame`): frames half the size, written in half the time.
+        The frames are then made by the float16-library kernel
+        (``_core.synthesize_frames_half``: the library's W, T and fields rounded to float16,
+        D float32, all arithmetic float32), about a quarter faster; the stored W and T differ
+        from the float32 kernel's rounded to float16 by at most one float16 step, D by the
+        fields' rounding (about 1e-4 mm). ``half=False`` (``--float32``) runs the float32
+        kernel, as :func:`synthesize_maps` does (not with ``warp="forward"``, which is
+        always the float32 kernel).
     compression : str, optional
         The frames' EXR compression (:meth:`Video3D.write_frame`); "rle" (default) takes
         about 0.4 of the CPU time of "zip" for files about 12 % larger.
@@ -510,9 +535,16 @@ def synthesize(
         bar = tqdm(starts, desc="synth", unit="chunk", total=len(starts))
     packed = library.packed()[0]
     size = min(chunk, len(weights))
-    # Two sets of buffers: the writers read one while the kernel fills the other.
-    buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
-               for _ in range(2)]  # fmt: skip
+    # The float16 library when the frames are stored so: a quarter faster, and its rounding
+    # is below the storage's own.
+    halved = _half_library(library) if half and mode != "forward" else None
+    # Two sets of buffers: the writers read one while the kernel fills the other (float16
+    # library: D (T, H, W) and W R G B (T, H, W, 4), float32 for the writer to round once).
+    if halved is None:
+        buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
+                   for _ in range(2)]  # fmt: skip
+    else:
+        buffers = [(np.empty((size, h, w), np.float32), np.empty((size, h, w, 4), np.float32)) for _ in range(2)]
     pending: list[list[Any]] = [[], []]
     with video.frame_writer(workers=workers, half=half, compression=compression) as writer:
         for c, s in enumerate(bar):
@@ -522,10 +554,18 @@ def synthesize(
                 fut.result()
             t1 = time.perf_counter()
             n = min(chunk, len(weights) - s)
-            frames, _ = _frames(library, weights[s : s + n], warp=mode, max_gap=2, edge=edge, occlusion=occlusion,
-                                out=(buffers[b][0][:n], buffers[b][1][:n]))  # fmt: skip
+            if halved is None:
+                frames, _ = _frames(library, weights[s : s + n], warp=mode, max_gap=2, edge=edge, occlusion=occlusion,
+                                    out=(buffers[b][0][:n], buffers[b][1][:n]))  # fmt: skip
+                depth, conf, tex = frames[..., 0], frames[..., 1], frames[..., 2:5]
+            else:
+                # confidence=True: W made 0 where it or D is NaN and clipped to [0, 1], as _frames does.
+                depth, rest, _ = _core.synthesize_frames_half(
+                    *halved, np.ascontiguousarray(weights[s : s + n], np.float32), warp=mode, edge=edge,
+                    occlusion=occlusion, confidence=True, out_depth=buffers[b][0][:n], out_rest=buffers[b][1][:n])  # fmt: skip
+                conf, tex = rest[..., 0], rest[..., 1:4]
             t2 = time.perf_counter()
-            pending[b] = [writer.write(s + m, frames[m, ..., 0], frames[m, ..., 1], frames[m, ..., 2:5],
+            pending[b] = [writer.write(s + m, depth[m], conf[m], tex[m],
                                        time=float(timeline.times[s + m])) for m in range(n)]  # fmt: skip
             clock["write"] += t1 - t0
             clock["synthesis"] += t2 - t1
@@ -536,6 +576,7 @@ def synthesize(
             "synth",
             {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
              "edge_mm": edge, "occlusion_mm": occlusion, "half": half, "compression": compression,
+             "kernel": "float32" if halved is None else "float16 library (W, T, fields float16; D float32)",
              "convention": "alpha = W(t) (eq. 6) weighs V_k; D^t = (1-alpha) D~_j + alpha D~_k; "
                            "V_j moved by alpha (F_j - F_k), V_k by (1-alpha) (F_k - F_j); where the moved "
                            "displacements differ by more than occlusion_mm, the most weighted viseme (equal "

@@ -322,6 +322,13 @@ mod simd {
         let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
         let normalise = wclean < 1.0 - 1e-6;
         let wc = _mm256_set1_ps(wclean);
+        let occv = _mm256_set1_ps(fr.blend.occlusion);
+        // Lane masks of pixel pair j (lanes 2j, 2j + 1) spread over that pair's eight values.
+        let sels: [__m256i; 4] = std::array::from_fn(|j| {
+            let (a, b) = (2 * j as i32, 2 * j as i32 + 1);
+            _mm256_setr_epi32(a, a, a, a, b, b, b, b)
+        });
+        let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
         let mut x = 0usize;
         while x + 8 <= w {
@@ -345,91 +352,91 @@ mod simd {
             for (n, &(i, wt)) in act.iter().enumerate() {
                 let base = i * plane;
                 let own = base + p;
-                let own_d = load8(depth.add(own));
                 let mut pairs = [zero; 4];
-                let d = {
-                    let still = if fr.warping {
-                        let f = fl.add(own * 2);
-                        let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.add(8)), fb));
-                        let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
-                        if s != 0xff {
-                            Some((dx, dy, s))
-                        } else {
-                            None
-                        }
+                let still = if fr.warping {
+                    let f = fl.add(own * 2);
+                    let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.add(8)), fb));
+                    let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
+                    if s != 0xff {
+                        Some((dx, dy, s))
                     } else {
                         None
-                    };
-                    match still {
-                        None => {
-                            for (j, pr) in pairs.iter_mut().enumerate() {
-                                *pr = load_ph8(rest.add((own + 2 * j) * REST));
-                            }
-                            own_d
+                    }
+                } else {
+                    None
+                };
+                let d = match still {
+                    None => {
+                        for (j, pr) in pairs.iter_mut().enumerate() {
+                            *pr = load_ph8(rest.add((own + 2 * j) * REST));
                         }
-                        Some((dx, dy, still)) => {
-                            let inf = _mm256_set1_ps(f32::INFINITY);
-                            let finite = _mm256_and_ps(
-                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
-                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
-                            );
-                            dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                            let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
-                            let sy = _mm256_sub_ps(yv, dy);
-                            // f32::clamp (a NaN position becomes the far edge: a valid index).
-                            let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
-                            let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
-                            let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                            let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                            let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
-                            // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
-                            let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
-                            let g = depth.add(base);
-                            let d00 = _mm256_i32gather_ps::<4>(g, i00);
-                            let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
-                            let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
-                            let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
-                            let bil = _mm256_add_ps(
-                                _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
-                                _mm256_mul_ps(w11, d11),
-                            );
-                            let mut d = bil;
-                            let mut near = 0i32;
-                            let mut inear = Lanes([0i32; 8]);
-                            if edged {
-                                let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
-                                // The scalar rule leaves NaN taps out of the span: those lanes go there.
-                                dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
-                                let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
-                                let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
-                                let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
-                                near = _mm256_movemask_ps(far) & !still & 0xff;
-                                if near != 0 {
-                                    let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
-                                    let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
-                                    let up = _mm256_blendv_ps(d01, d00, lx);
-                                    let down = _mm256_blendv_ps(d11, d10, lx);
-                                    d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
-                                    let off = _mm256_add_epi32(
-                                        _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
-                                        _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
-                                    );
-                                    _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
-                                }
+                        load8(depth.add(own))
+                    }
+                    Some((dx, dy, still)) => {
+                        let inf = _mm256_set1_ps(f32::INFINITY);
+                        let finite = _mm256_and_ps(
+                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
+                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
+                        );
+                        dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
+                        let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
+                        let sy = _mm256_sub_ps(yv, dy);
+                        // f32::clamp (a NaN position becomes the far edge: a valid index).
+                        let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
+                        let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
+                        let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
+                        let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
+                        let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+                        let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+                        let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+                        let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
+                        // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
+                        let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
+                        let g = depth.add(base);
+                        let d00 = _mm256_i32gather_ps::<4>(g, i00);
+                        let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
+                        let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
+                        let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
+                        let bil = _mm256_add_ps(
+                            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
+                            _mm256_mul_ps(w11, d11),
+                        );
+                        let mut d = bil;
+                        let mut near = 0i32;
+                        let mut inear = Lanes([0i32; 8]);
+                        if edged {
+                            let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
+                            // The scalar rule leaves NaN taps out of the span: those lanes go there.
+                            dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
+                            let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
+                            let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
+                            let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
+                            near = _mm256_movemask_ps(far) & !still & 0xff;
+                            if near != 0 {
+                                let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
+                                let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
+                                let up = _mm256_blendv_ps(d01, d00, lx);
+                                let down = _mm256_blendv_ps(d11, d10, lx);
+                                d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
+                                let off = _mm256_add_epi32(
+                                    _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
+                                    _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
+                                );
+                                _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
                             }
-                            let mut idx = Lanes([0i32; 8]);
-                            _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
+                        }
+                        let mut idx = Lanes([0i32; 8]);
+                        _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
+                        // Lanes that take their own pixel or the nearest tap: their four channels
+                        // one by one, and their pairs from those.
+                        let special = still | near;
+                        let mut rq = [_mm_setzero_ps(); 8];
+                        if special != 0 {
                             let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
                             _mm256_store_ps(a00.0.as_mut_ptr(), w00);
                             _mm256_store_ps(a01.0.as_mut_ptr(), w01);
                             _mm256_store_ps(a10.0.as_mut_ptr(), w10);
                             _mm256_store_ps(a11.0.as_mut_ptr(), w11);
-                            // Pairs of pixels that both sample bilinearly are done as pairs below.
-                            let special = still | near;
-                            let mut rq = [_mm_setzero_ps(); 8];
                             for (q, r) in rq.iter_mut().enumerate() {
                                 if (special >> (q & !1)) & 3 == 0 {
                                     continue;
@@ -447,39 +454,34 @@ mod simd {
                                     _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
                                 };
                             }
-                            for (j, pr) in pairs.iter_mut().enumerate() {
-                                let (qa, qb) = (2 * j, 2 * j + 1);
-                                if (special >> qa) & 3 != 0 {
-                                    *pr = _mm256_setr_m128(rq[qa], rq[qb]);
-                                    continue;
-                                }
-                                // Tap k of both pixels as [a | b], times the weights permuted to
-                                // match: the per-pixel sums above, in the same order.
-                                let (ta, tb) = (base + idx.0[qa] as usize, base + idx.0[qb] as usize);
-                                let (a0, b0) = (load_ph8(rest.add(ta * REST)), load_ph8(rest.add(tb * REST)));
-                                let (a1, b1) = (load_ph8(rest.add((ta + w) * REST)), load_ph8(rest.add((tb + w) * REST)));
-                                let (ia, ib) = (qa as i32, qb as i32);
-                                let sel = _mm256_setr_epi32(ia, ia, ia, ia, ib, ib, ib, ib);
-                                let s = _mm256_add_ps(
-                                    _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
-                                    _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
-                                );
-                                let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
-                                *pr = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)));
+                        }
+                        for (j, pr) in pairs.iter_mut().enumerate() {
+                            let (qa, qb) = (2 * j, 2 * j + 1);
+                            if (special >> qa) & 3 != 0 {
+                                *pr = _mm256_setr_m128(rq[qa], rq[qb]);
+                                continue;
                             }
-                            let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(
-                                _mm256_and_si256(_mm256_set1_epi32(still), _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128)),
-                                _mm256_setzero_si256(),
-                            ));
-                            _mm256_blendv_ps(d, own_d, sv)
+                            // Tap k of both pixels as [a | b], times the weights permuted to
+                            // match: the per-pixel sums above, in the same order.
+                            let (ta, tb) = (base + idx.0[qa] as usize, base + idx.0[qb] as usize);
+                            let (a0, b0) = (load_ph8(rest.add(ta * REST)), load_ph8(rest.add(tb * REST)));
+                            let (a1, b1) = (load_ph8(rest.add((ta + w) * REST)), load_ph8(rest.add((tb + w) * REST)));
+                            let sel = sels[j];
+                            let s = _mm256_add_ps(
+                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                            );
+                            let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
+                            *pr = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)));
+                        }
+                        if still != 0 {
+                            let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(still), bits), _mm256_setzero_si256()));
+                            _mm256_blendv_ps(d, load8(depth.add(own)), sv)
+                        } else {
+                            d
                         }
                     }
                 };
-                dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d, d)) & 0xff) as u32;
-                for (j, pr) in pairs.iter().enumerate() {
-                    let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*pr, *pr));
-                    dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
-                }
                 let wv = _mm256_set1_ps(wt);
                 acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
                 for j in 0..4 {
@@ -492,14 +494,19 @@ mod simd {
                         // super::occluder per lane: no choice yet, or a front surface.
                         let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
                         best_d = _mm256_blendv_ps(best_d, d, m);
-                        let mut lanes = Lanes([0f32; 8]);
-                        _mm256_store_ps(lanes.0.as_mut_ptr(), m);
                         for j in 0..4 {
-                            let mj = _mm256_setr_m128(_mm_set1_ps(lanes.0[2 * j]), _mm_set1_ps(lanes.0[2 * j + 1]));
-                            best[j] = _mm256_blendv_ps(best[j], pairs[j], mj);
+                            best[j] = _mm256_blendv_ps(best[j], pairs[j], _mm256_permutevar8x32_ps(m, sels[j]));
                         }
                     }
                 }
+            }
+            // NaN in a sample of any viseme makes its lane's blend NaN (the weights are finite
+            // and > 0), and so does inf - inf: the reference path redoes those lanes, which is
+            // what it would give anyway.
+            dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(acc_d, acc_d)) & 0xff) as u32;
+            for (j, a) in acc.iter().enumerate() {
+                let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*a, *a));
+                dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
             }
             if dirty == 0xff {
                 pixels(fr, y, x..x + 8, drow, rrow, frow.as_deref_mut());
@@ -514,19 +521,11 @@ mod simd {
                 }
             }
             if fr.layered {
-                let (mut l, mut u, mut b) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
-                _mm256_store_ps(l.0.as_mut_ptr(), lo);
-                _mm256_store_ps(u.0.as_mut_ptr(), hi);
-                _mm256_store_ps(b.0.as_mut_ptr(), best_d);
-                let mut take = [0i32; 8];
-                for (q, t) in take.iter_mut().enumerate() {
-                    *t = if super::takes_top(&fr.blend, l.0[q], u.0[q], b.0[q]) { -1 } else { 0 };
-                }
-                let tv = _mm256_castsi256_ps(_mm256_loadu_si256(take.as_ptr() as *const __m256i));
-                d = _mm256_blendv_ps(d, best_d, tv);
+                // super::takes_top per lane.
+                let take = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(hi, lo), occv), _mm256_cmp_ps::<_CMP_ORD_Q>(best_d, best_d));
+                d = _mm256_blendv_ps(d, best_d, take);
                 for j in 0..4 {
-                    let m = _mm256_setr_m128(_mm_set1_ps(f32::from_bits(take[2 * j] as u32)), _mm_set1_ps(f32::from_bits(take[2 * j + 1] as u32)));
-                    out[j] = _mm256_blendv_ps(out[j], best[j], m);
+                    out[j] = _mm256_blendv_ps(out[j], best[j], _mm256_permutevar8x32_ps(take, sels[j]));
                 }
             }
             _mm256_maskstore_ps(drow.as_mut_ptr().add(x), all, d);
