@@ -81,7 +81,9 @@ impl RestElem for f16 {
     #[inline(always)]
     unsafe fn store8(p: *mut Self, v: std::arch::x86_64::__m256) {
         use std::arch::x86_64::*;
-        _mm_storeu_si128(p as *mut __m128i, _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v));
+        // A masked store is one instruction in every profile (`_mm_storeu_si128` is a copy
+        // with overlap checks in the dev profile).
+        _mm_maskstore_epi32(p as *mut i32, _mm_set1_epi32(-1), _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v));
     }
 }
 
@@ -329,20 +331,21 @@ mod simd {
             _mm256_setr_epi32(a, a, a, a, b, b, b, b)
         });
         let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        let row_step = w * REST;
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
         let mut x = 0usize;
         while x + 8 <= w {
             let p = y * w + x;
             let (mut fa, mut fb) = (zero, zero);
             for &(i, wt) in act {
-                let f = fl.add((i * plane + p) * 2);
+                let f = fl.wrapping_add(i.wrapping_mul(plane).wrapping_add(p) << 1);
                 let wv = _mm256_set1_ps(wt);
                 fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, load_ph8(f)));
-                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load_ph8(f.add(8))));
+                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load_ph8(f.wrapping_add(8))));
             }
             if let Some(fo) = frow.as_deref_mut() {
-                _mm256_maskstore_ps(fo.as_mut_ptr().add(2 * x), all, fa);
-                _mm256_maskstore_ps(fo.as_mut_ptr().add(2 * x + 8), all, fb);
+                _mm256_maskstore_ps(fo.as_mut_ptr().wrapping_add(2 * x), all, fa);
+                _mm256_maskstore_ps(fo.as_mut_ptr().wrapping_add(2 * x + 8), all, fb);
             }
             let mut acc_d = zero;
             let mut acc = [zero; 4];
@@ -350,12 +353,12 @@ mod simd {
             let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
             let (mut best_d, mut best) = (_mm256_set1_ps(f32::NAN), [zero; 4]);
             for (n, &(i, wt)) in act.iter().enumerate() {
-                let base = i * plane;
-                let own = base + p;
+                let base = i.wrapping_mul(plane);
+                let own = base.wrapping_add(p);
                 let mut pairs = [zero; 4];
                 let still = if fr.warping {
-                    let f = fl.add(own * 2);
-                    let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.add(8)), fb));
+                    let f = fl.wrapping_add(own << 1);
+                    let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
                     let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
                     if s != 0xff {
                         Some((dx, dy, s))
@@ -368,9 +371,9 @@ mod simd {
                 let d = match still {
                     None => {
                         for (j, pr) in pairs.iter_mut().enumerate() {
-                            *pr = load_ph8(rest.add((own + 2 * j) * REST));
+                            *pr = load_ph8(rest.wrapping_add(own.wrapping_add(2 * j).wrapping_mul(REST)));
                         }
-                        load8(depth.add(own))
+                        load8(depth.wrapping_add(own))
                     }
                     Some((dx, dy, still)) => {
                         let inf = _mm256_set1_ps(f32::INFINITY);
@@ -392,7 +395,7 @@ mod simd {
                         let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
                         // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
                         let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
-                        let g = depth.add(base);
+                        let g = depth.wrapping_add(base);
                         let d00 = _mm256_i32gather_ps::<4>(g, i00);
                         let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
                         let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
@@ -442,13 +445,13 @@ mod simd {
                                     continue;
                                 }
                                 *r = if still & (1 << q) != 0 {
-                                    load_ph4(rest.add((own + q) * REST))
+                                    load_ph4(rest.wrapping_add(own.wrapping_add(q).wrapping_mul(REST)))
                                 } else if near & (1 << q) != 0 {
-                                    load_ph4(rest.add((base + inear.0[q] as usize) * REST))
+                                    load_ph4(rest.wrapping_add(base.wrapping_add(inear.0[q] as usize).wrapping_mul(REST)))
                                 } else {
-                                    let t = base + idx.0[q] as usize;
-                                    let top = _mm256_mul_ps(load_ph8(rest.add(t * REST)), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
-                                    let bot = _mm256_mul_ps(load_ph8(rest.add((t + w) * REST)), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
+                                    let t = base.wrapping_add(idx.0[q] as usize);
+                                    let top = _mm256_mul_ps(load_ph8(rest.wrapping_add(t.wrapping_mul(REST))), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
+                                    let bot = _mm256_mul_ps(load_ph8(rest.wrapping_add(t.wrapping_add(w).wrapping_mul(REST))), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
                                     let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
                                     let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
                                     _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
@@ -463,9 +466,10 @@ mod simd {
                             }
                             // Tap k of both pixels as [a | b], times the weights permuted to
                             // match: the per-pixel sums above, in the same order.
-                            let (ta, tb) = (base + idx.0[qa] as usize, base + idx.0[qb] as usize);
-                            let (a0, b0) = (load_ph8(rest.add(ta * REST)), load_ph8(rest.add(tb * REST)));
-                            let (a1, b1) = (load_ph8(rest.add((ta + w) * REST)), load_ph8(rest.add((tb + w) * REST)));
+                            // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
+                            let (ta, tb) = (rest.wrapping_add(base.wrapping_add(idx.0[qa] as usize).wrapping_mul(REST)), rest.wrapping_add(base.wrapping_add(idx.0[qb] as usize).wrapping_mul(REST)));
+                            let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                            let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
                             let sel = sels[j];
                             let s = _mm256_add_ps(
                                 _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
@@ -476,7 +480,7 @@ mod simd {
                         }
                         if still != 0 {
                             let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(still), bits), _mm256_setzero_si256()));
-                            _mm256_blendv_ps(d, load8(depth.add(own)), sv)
+                            _mm256_blendv_ps(d, load8(depth.wrapping_add(own)), sv)
                         } else {
                             d
                         }
@@ -528,14 +532,14 @@ mod simd {
                     out[j] = _mm256_blendv_ps(out[j], best[j], _mm256_permutevar8x32_ps(take, sels[j]));
                 }
             }
-            _mm256_maskstore_ps(drow.as_mut_ptr().add(x), all, d);
+            _mm256_maskstore_ps(drow.as_mut_ptr().wrapping_add(x), all, d);
             for (j, o) in out.iter().enumerate() {
                 let mut o = *o;
                 if fr.confidence {
                     // f32::clamp of each pixel's channel 0 (maxps returns its second operand on ties).
                     o = _mm256_blend_ps::<0x11>(o, _mm256_min_ps(one, _mm256_max_ps(zero, o)));
                 }
-                T::store8(rrow.as_mut_ptr().add((x + 2 * j) * REST), o);
+                T::store8(rrow.as_mut_ptr().wrapping_add((x + 2 * j) * REST), o);
             }
             if dirty != 0 {
                 for q in 0..8 {
