@@ -274,10 +274,15 @@ mod simd {
             && std::is_x86_feature_detected!("f16c")
     }
 
-    /// Eight float16 at `p` as f32x8.
-    #[inline(always)]
+    /// Eight float16 at `p` as f32x8: `vcvtph2ps` reading memory (a load and one arithmetic
+    /// micro-op; a separate load leaves the conversion a shuffle-port micro-op more, and
+    /// the shuffle port is this kernel's busiest).
+    #[inline]
+    #[target_feature(enable = "avx,f16c")]
     unsafe fn load_ph8(p: *const half::f16) -> __m256 {
-        _mm256_cvtph_ps(_mm_lddqu_si128(p as *const __m128i))
+        let v: __m256;
+        std::arch::asm!("vcvtph2ps {v}, xmmword ptr [{p}]", v = out(ymm_reg) v, p = in(reg) p, options(pure, readonly, nostack, preserves_flags));
+        v
     }
 
     /// Four float16 at `p` as f32x4.
