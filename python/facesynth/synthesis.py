@@ -560,9 +560,10 @@ def synthesize(
                 depth, conf, tex = frames[..., 0], frames[..., 1], frames[..., 2:5]
             else:
                 # confidence=True: W made 0 where it or D is NaN and clipped to [0, 1], as _frames does.
-                depth, rest, _ = _core.synthesize_frames_half(
-                    *halved, np.ascontiguousarray(weights[s : s + n], np.float32), warp=mode, edge=edge,
-                    occlusion=occlusion, confidence=True, out_depth=buffers[b][0][:n], out_rest=buffers[b][1][:n])  # fmt: skip
+                depth, rest = buffers[b][0][:n], buffers[b][1][:n]
+                _core.synthesize_frames_half(*halved, np.ascontiguousarray(weights[s : s + n], np.float32), warp=mode,
+                                             edge=edge, occlusion=occlusion, confidence=True, out_depth=depth,
+                                             out_rest=rest)  # fmt: skip
                 conf, tex = rest[..., 0], rest[..., 1:4]
             t2 = time.perf_counter()
             pending[b] = [writer.write(s + m, depth[m], conf[m], tex[m],
