@@ -7,7 +7,9 @@ Each frame blends two visemes with D, W, R, G, B and smooth, varying flows, as t
 method does (weights from a real timeline of equation 6). Prints ms a frame (wall clock with
 ``--threads``, and CPU time on one thread, which a loaded machine inflates less), frames per
 second and ratios (theirs / ours: > 1 means facesynth is faster). Target: <= 1 ms a frame on
-2 cores.
+2 cores by synthesize()'s default rules (edge and occlusion 5 mm); the row marked "what
+synthesize(half=True) runs" is the kernel call `facesynth synth` makes (the float16 library
+is made once per library and is not in that row: its time is printed below the table).
 
 Then the whole path from a new WAV to its 3D video: the rig's voice says a sentence, and
 :func:`facesynth.synthesize` aligns it (pocketsphinx, with the transcript), makes the frames

@@ -19,6 +19,10 @@
 //! per tap (two taps from one 128-bit load of eight halves). The same operations in the same
 //! order as [`pixel`], so the output is bitwise the scalar path's (tested); pixels with
 //! anything unusual (NaN about, non-finite fields, edge taps holding NaN) take [`pixel`].
+//! NaN is looked for once a block, in the blends (a NaN sample of any viseme makes its
+//! lane's blend NaN), and the row is written for the dev profile too: wrapping index
+//! arithmetic, stores and float16 conversions that are single instructions (`facesynth
+//! synth` and `synthesize(half=True)` run this kernel).
 //!
 //! With `confidence`, channel 1 (the first float16 channel) is made what a frame stores: 0
 //! where it or D is NaN, else clamped to [0, 1].
