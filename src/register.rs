@@ -30,6 +30,7 @@ use rayon::prelude::*;
 use crate::ellipsoid::{Ellipsoid, Grid};
 use crate::error::{require_finite, Error, Result};
 
+
 /// Points per chunk of every reduction. Fixed, so sums never depend on the thread count.
 const CHUNK: usize = 4096;
 
@@ -215,7 +216,7 @@ impl Trig {
     }
 
     /// The unit ray of pixel (x, y), as [`Ellipsoid::direction`] computes it.
-    #[inline]
+    #[cfg(test)]
     fn direction(&self, e: &Ellipsoid, x: usize, y: usize) -> [f64; 3] {
         let (sl, cl, sp, cp) = (self.sin_lon[x], self.cos_lon[x], self.sin_lat[y], self.cos_lat[y]);
         let local = [e.radii[0] * cp * sl, e.radii[1] * sp, e.radii[2] * cp * cl];
@@ -228,13 +229,16 @@ impl Trig {
     }
 }
 
-/// Every pixel's unit ray ([`Trig::direction`]), one row-major array per coordinate.
+/// Every pixel's unit ray ([`Trig::direction`]), one row-major array per coordinate (the
+/// tests' unbanded reference).
+#[cfg(test)]
 struct Rays {
     x: Vec<f64>,
     y: Vec<f64>,
     z: Vec<f64>,
 }
 
+#[cfg(test)]
 impl Rays {
     fn new(e: &Ellipsoid, grid: &Grid) -> Self {
         let trig = Trig::new(grid);
@@ -256,8 +260,22 @@ impl Rays {
 pub fn map_normals(map: &ArrayView2<f32>, e: &Ellipsoid, grid: &Grid) -> Array3<f32> {
     let (h, w) = map.dim();
     let flat: Vec<f32> = map.iter().copied().collect();
-    let normals = normals_of(&flat, w, e, &Rays::new(e, grid));
-    Array3::from_shape_fn((h, w, 3), |(y, x, k)| normals[y * w + x][k])
+    let trig = Trig::new(grid);
+    let input = BandInput { map: &flat, w, e, trig: &trig, taps: &[] };
+    let mut out = Array3::<f32>::zeros((h, w, 3));
+    out.axis_chunks_iter_mut(Axis(0), BAND).into_par_iter().enumerate().for_each_init(BandScratch::default, |sc, (b, mut part)| {
+        let rows = b * BAND..((b + 1) * BAND).min(h);
+        let y0 = rows.start;
+        band_normals(&input, rows.start, rows.end, sc);
+        for y in rows {
+            for (x, nv) in sc.normal[(y - y0) * w..(y - y0 + 1) * w].iter().enumerate() {
+                for k in 0..3 {
+                    part[[y - y0, x, k]] = nv[k];
+                }
+            }
+        }
+    });
+    out
 }
 
 /// The outward unit normal at surface point `p` from its right, left, down and up
@@ -294,8 +312,10 @@ fn normal_at(
     }
 }
 
-/// [`map_normals`] of a row-major map `w` pixels wide. Written as branch-free row loops (a
+/// [`map_normals`] of a row-major map `w` pixels wide, unbanded (the tests' reference for
+/// [`band_normals`]). Written as branch-free row loops (a
 /// missing neighbour is a select), so that they vectorise.
+#[cfg(test)]
 fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]> {
     let h = map.len() / w;
     // Surface points once per pixel, one array per coordinate (NaN where there is no data).
@@ -350,7 +370,8 @@ fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]
 
 /// A NaN-aware separable Gaussian of standard deviation `sigma` pixels over a row-major map
 /// `w` pixels wide (normalised convolution over the neighbours with data, truncated at
-/// 3 sigma); NaN stays NaN.
+/// 3 sigma); NaN stays NaN. Unbanded: the tests' reference for [`band_normals`].
+#[cfg(test)]
 fn smooth_nan(map: &[f32], w: usize, sigma: f64) -> Vec<f32> {
     let h = map.len() / w;
     if sigma <= 0.0 {
@@ -402,6 +423,183 @@ fn smooth_nan(map: &[f32], w: usize, sigma: f64) -> Vec<f32> {
     out
 }
 
+/// Rows per band of the setup pass: each band smooths, differences and packs its rows of the
+/// reference (and converts its rows of the moving map) with scratch rows that stay in cache,
+/// recomputing the few rows around it that its smoothing and differences read. The band size
+/// only decides how the work is cut: every pixel's arithmetic is the same for any value.
+const BAND: usize = 16;
+
+/// Scratch rows of one band (reused across the bands a thread takes).
+#[derive(Default)]
+struct BandScratch {
+    /// One row padded by the kernel's radius: values and has-data flags.
+    vals: Vec<f64>,
+    ones: Vec<f64>,
+    /// Horizontal-pass sums and weights of the rows the band's smoothing reads.
+    num: Vec<f64>,
+    den: Vec<f64>,
+    /// Vertical-pass sums and weights of one row.
+    s: Vec<f64>,
+    sw: Vec<f64>,
+    /// Smoothed values of one row.
+    smooth: Vec<f32>,
+    /// Unit rays and smoothed surface points of the rows the band's differences read.
+    ray: [Vec<f64>; 3],
+    pts: [Vec<f64>; 3],
+    /// Normals of one row.
+    normal: Vec<[f32; 3]>,
+}
+
+/// The Gaussian taps of [`smooth_nan`]'s kernel (radius 3 sigma), none for `sigma <= 0`.
+fn gaussian_taps(sigma: f64) -> Vec<f64> {
+    if sigma <= 0.0 {
+        return Vec::new();
+    }
+    let r = (3.0 * sigma).ceil() as usize;
+    (0..=2 * r).map(|i| (-0.5 * ((i as f64 - r as f64) / sigma).powi(2)).exp()).collect()
+}
+
+/// What [`band_body`] reads: a row-major map `w` pixels wide on the grid of `trig`, and the
+/// smoothing's taps.
+struct BandInput<'a> {
+    map: &'a [f32],
+    w: usize,
+    e: &'a Ellipsoid,
+    trig: &'a Trig,
+    taps: &'a [f64],
+}
+
+/// The reference rows `y0..y1` of a row-major map `w` pixels wide: the normals of its surface
+/// smoothed by `taps` (see [`smooth_nan`] and [`normals_of`], bitwise the same numbers), into
+/// `sc.normal` (row-major from row `y0`). Leaves the rays of rows `y0..y1` in `sc.ray`, from
+/// row `y0 - first` on, `first` returned. Row loops over slices of the row's length, plain
+/// IEEE arithmetic (no fused operations), so that they vectorise and every instruction set
+/// gives the same bits.
+#[inline(always)]
+fn band_body(input: &BandInput, y0: usize, y1: usize, sc: &mut BandScratch) -> usize {
+    let &BandInput { map, w, e, trig, taps } = input;
+    let h = map.len() / w;
+    // Rows whose smoothed surface points the differences read, and the rows their vertical
+    // pass reads.
+    let (p0, p1) = (y0.saturating_sub(1), (y1 + 1).min(h));
+    let r = taps.len() / 2;
+    let (h0, h1) = (p0.saturating_sub(r), (p1 + r).min(h));
+    if !taps.is_empty() {
+        let m = (h1 - h0) * w;
+        sc.num.clear();
+        sc.num.resize(m, 0.0);
+        sc.den.clear();
+        sc.den.resize(m, 0.0);
+        sc.vals.resize(w + 2 * r, 0.0);
+        sc.ones.resize(w + 2 * r, 0.0);
+        for y in h0..h1 {
+            let src = &map[y * w..(y + 1) * w];
+            let (vals, ones) = (&mut sc.vals[r..r + w], &mut sc.ones[r..r + w]);
+            for x in 0..w {
+                let ok = src[x].is_finite();
+                vals[x] = if ok { src[x] as f64 } else { 0.0 };
+                ones[x] = if ok { 1.0 } else { 0.0 };
+            }
+            let (nr, dr) = (&mut sc.num[(y - h0) * w..(y - h0 + 1) * w], &mut sc.den[(y - h0) * w..(y - h0 + 1) * w]);
+            for (j, &kj) in taps.iter().enumerate() {
+                let (vs, os) = (&sc.vals[j..j + w], &sc.ones[j..j + w]);
+                for x in 0..w {
+                    nr[x] += kj * vs[x];
+                    dr[x] += kj * os[x];
+                }
+            }
+        }
+    }
+    let m = (p1 - p0) * w;
+    for k in 0..3 {
+        sc.ray[k].resize(m, 0.0);
+        sc.pts[k].resize(m, 0.0);
+    }
+    sc.s.resize(w, 0.0);
+    sc.sw.resize(w, 0.0);
+    sc.smooth.resize(w, 0.0);
+    let c = e.centre;
+    let (sin_lon, cos_lon) = (&trig.sin_lon[..w], &trig.cos_lon[..w]);
+    for y in p0..p1 {
+        let src = &map[y * w..(y + 1) * w];
+        let smooth = &mut sc.smooth[..w];
+        if taps.is_empty() {
+            smooth.copy_from_slice(src);
+        } else {
+            let (lo, hi) = (y.saturating_sub(r), (y + r).min(h - 1));
+            let (s, sw) = (&mut sc.s[..w], &mut sc.sw[..w]);
+            s.fill(0.0);
+            sw.fill(0.0);
+            for yy in lo..=hi {
+                let kj = taps[yy + r - y];
+                let (nr, dr) = (&sc.num[(yy - h0) * w..(yy - h0 + 1) * w], &sc.den[(yy - h0) * w..(yy - h0 + 1) * w]);
+                for x in 0..w {
+                    s[x] += kj * nr[x];
+                    sw[x] += kj * dr[x];
+                }
+            }
+            for x in 0..w {
+                smooth[x] = if src[x].is_finite() { (s[x] / sw[x]) as f32 } else { f32::NAN };
+            }
+        }
+        let span = (y - p0) * w..(y - p0 + 1) * w;
+        let [rx, ry, rz] = &mut sc.ray;
+        let (rx, ry, rz) = (&mut rx[span.clone()], &mut ry[span.clone()], &mut rz[span.clone()]);
+        // Trig::direction of every pixel of the row, written out.
+        let (sp, cp) = (trig.sin_lat[y], trig.cos_lat[y]);
+        let (ax, rd) = (&e.axes, &e.radii);
+        for x in 0..w {
+            let local = [rd[0] * cp * sin_lon[x], rd[1] * sp, rd[2] * cp * cos_lon[x]];
+            let v0 = local[0] * ax[0][0] + local[1] * ax[1][0] + local[2] * ax[2][0];
+            let v1 = local[0] * ax[0][1] + local[1] * ax[1][1] + local[2] * ax[2][1];
+            let v2 = local[0] * ax[0][2] + local[1] * ax[1][2] + local[2] * ax[2][2];
+            let n = (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
+            (rx[x], ry[x], rz[x]) = (v0 / n, v1 / n, v2 / n);
+        }
+        let [px, py, pz] = &mut sc.pts;
+        let (px, py, pz) = (&mut px[span.clone()], &mut py[span.clone()], &mut pz[span]);
+        for x in 0..w {
+            let d = smooth[x];
+            let ok = d.is_finite();
+            let d = d as f64;
+            px[x] = if ok { c[0] + d * rx[x] } else { f64::NAN };
+            py[x] = if ok { c[1] + d * ry[x] } else { f64::NAN };
+            pz[x] = if ok { c[2] + d * rz[x] } else { f64::NAN };
+        }
+    }
+    let [px, py, pz] = &sc.pts;
+    sc.normal.resize((y1 - y0) * w, [0.0; 3]);
+    for y in y0..y1 {
+        let row = &mut sc.normal[(y - y0) * w..(y - y0 + 1) * w];
+        let (up, has_up) = if y > 0 { (y - 1, true) } else { (y, false) };
+        let (down, has_down) = if y + 1 < h { (y + 1, true) } else { (y, false) };
+        let span = |r: usize| (r - p0) * w..(r - p0 + 1) * w;
+        let (cx, cy, cz) = (&px[span(y)], &py[span(y)], &pz[span(y)]);
+        let (ux, uy, uz) = (&px[span(up)], &py[span(up)], &pz[span(up)]);
+        let (dx, dy, dz) = (&px[span(down)], &py[span(down)], &pz[span(down)]);
+        let edge = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| {
+            let p = [cx[x], cy[x], cz[x]];
+            let (r, l) = ([cx[right], cy[right], cz[right]], [cx[left], cy[left], cz[left]]);
+            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
+            normal_at(p, c, (r, has_right), (l, has_left), (d, has_down), (u, has_up))
+        };
+        if w == 1 {
+            row[0] = edge(0, 0, false, 0, false);
+            continue;
+        }
+        row[0] = edge(0, 0, false, 1, true);
+        // The interior, written out so that it inlines and vectorises.
+        for x in 1..w - 1 {
+            let p = [cx[x], cy[x], cz[x]];
+            let (r, l) = ([cx[x + 1], cy[x + 1], cz[x + 1]], [cx[x - 1], cy[x - 1], cz[x - 1]]);
+            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
+            row[x] = normal_at(p, c, (r, true), (l, true), (d, has_down), (u, has_up));
+        }
+        row[w - 1] = edge(w - 1, w - 2, true, w - 1, false);
+    }
+    y0 - p0
+}
+
 /// atan(a) = a P(a^2) on [0, 1] to within 3e-12 rad: a least-squares (Lawson) near-minimax fit.
 const ATAN_POLY: [f64; 15] = [
     0.9999999999162759,
@@ -422,13 +620,21 @@ const ATAN_POLY: [f64; 15] = [
 ];
 
 /// `y.atan2(x)` to within 3e-12 rad, branch-free (selects), so that a lane loop of it
-/// vectorises. `atan2(0, 0)` is 0.
-#[inline(always)]
+/// vectorises. `atan2(0, 0)` is 0. (The lookup computes its two angles with one shared
+/// division; this is the plain form, for the tests.)
+#[cfg(test)]
 fn atan2_poly(y: f64, x: f64) -> f64 {
     let (ax, ay) = (x.abs(), y.abs());
     let swap = ay > ax;
     let (num, den) = if swap { (ax, ay) } else { (ay, ax) };
     let a = if den > 0.0 { num / den } else { 0.0 };
+    atan2_finish(a, swap, x < 0.0, y < 0.0)
+}
+
+/// The angle `atan2(y, x)` from `a = min(|x|, |y|) / max(|x|, |y|)` (0 where both are 0),
+/// `swap` (|y| > |x|) and the signs of `x` and `y`.
+#[inline(always)]
+fn atan2_finish(a: f64, swap: bool, x_negative: bool, y_negative: bool) -> f64 {
     let z = a * a;
     let mut p = ATAN_POLY[14];
     for &c in ATAN_POLY[..14].iter().rev() {
@@ -436,8 +642,8 @@ fn atan2_poly(y: f64, x: f64) -> f64 {
     }
     let mut r = a * p;
     r = if swap { std::f64::consts::FRAC_PI_2 - r } else { r };
-    r = if x < 0.0 { std::f64::consts::PI - r } else { r };
-    if y < 0.0 {
+    r = if x_negative { std::f64::consts::PI - r } else { r };
+    if y_negative {
         -r
     } else {
         r
@@ -572,7 +778,7 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
         let mut dist = [0.0f64; LANES];
         let mut k = [[0.0f64; LANES]; 4];
         let mut inside = [0.0f64; LANES];
-        let mut idx = [0u32; LANES];
+        let mut idx = [0i32; LANES];
         for l in 0..LANES {
             let (x, y, z) = (px[l], py[l], pz[l]);
             let d0 = dot3(&r[0], x, y, z, o[0]);
@@ -581,8 +787,20 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             let u0 = dot3(&m[0], x, y, z, mo[0]);
             let u1 = dot3(&m[1], x, y, z, mo[1]);
             let u2 = dot3(&m[2], x, y, z, mo[2]);
-            let lon = atan2_poly(u0, u2);
-            let lat = atan2_poly(u1, u0.mul_add(u0, u2 * u2).sqrt());
+            // lon = atan2(u0, u2), lat = atan2(u1, rho): both ratios from one division.
+            let rho = u0.mul_add(u0, u2 * u2).sqrt();
+            let (a0, a1, a2) = (u0.abs(), u1.abs(), u2.abs());
+            let (swap_lon, swap_lat) = (a0 > a2, a1 > rho);
+            let (n_lon, d_lon) = if swap_lon { (a2, a0) } else { (a0, a2) };
+            let (n_lat, d_lat) = if swap_lat { (rho, a1) } else { (a1, rho) };
+            let inv = 1.0 / (d_lon * d_lat);
+            // d_lon > 0 implies rho > 0, so d_lat > 0; where d_lon = 0, rho = 0 too and both
+            // ratios are 0.
+            let some = d_lon > 0.0;
+            let t_lon = if some { n_lon * d_lat * inv } else { 0.0 };
+            let t_lat = if some { n_lat * d_lon * inv } else { 0.0 };
+            let lon = atan2_finish(t_lon, swap_lon, u2 < 0.0, u0 < 0.0);
+            let lat = atan2_finish(t_lat, swap_lat, false, u1 < 0.0);
             let c = (lon - p.lon_min) * p.per_lon - 0.5;
             let rw = (p.lat_max - lat) * p.per_lat - 0.5;
             let ok = c >= 0.0 && rw >= 0.0 && c <= wmax && rw <= hmax;
@@ -599,7 +817,8 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             k[1][l] = fx * gy;
             k[2][l] = gx * fy;
             k[3][l] = fx * fy;
-            idx[l] = y0.mul_add(w as f64, x0).clamp(0.0, last as f64) as u32;
+            // SAFETY: clamped to [0, last], and last < 2^31 (icp refuses larger maps).
+            idx[l] = unsafe { y0.mul_add(w as f64, x0).clamp(0.0, last as f64).to_int_unchecked::<i32>() };
             d[0][l] = d0;
             d[1][l] = d1;
             d[2][l] = d2;
@@ -624,9 +843,11 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             let dn = d[0][l].mul_add(v[1], d[1][l].mul_add(v[2], d[2][l] * v[3]));
             // The ray through the point meets the reference at distance D: the point's
             // distance from that hit along the normal.
-            let along = (dist[l] - v[0]) * dn / (dist[l] * len);
+            // One division for both 1 / (dist len) and 1 / len.
+            let b = 1.0 / (dist[l] * len);
+            let along = (dist[l] - v[0]) * dn * b;
             let valid = inside[l] > 0.0 && along.is_finite() && len > 1e-9;
-            let inv = 1.0 / len;
+            let inv = dist[l] * b;
             block[l] = if valid {
                 [(v[1] * inv) as f32, (v[2] * inv) as f32, (v[3] * inv) as f32, along as f32]
             } else {
@@ -826,6 +1047,7 @@ macro_rules! dispatch {
 
 dispatch!(lookup_chunk, lookup_at => lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
 dispatch!(plane_chunk, plane_at => plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS]);
+dispatch!(band_normals, band_at => band_body(input: &BandInput, y0: usize, y1: usize, sc: &mut BandScratch) -> usize);
 dispatch!(horn_chunk, horn_at => horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS]);
 
 /// Per-chunk sums combined in chunk order.
@@ -842,12 +1064,29 @@ fn chunked_sum<const N: usize>(len: usize, f: impl Fn(usize, usize) -> [f64; N] 
 }
 
 impl Problem<'_> {
-    /// Every point's lookup under `t`, into `out` (reused across iterations).
-    fn lookups(&self, t: &Transform, out: &mut Vec<Found>) {
+    /// Every point's lookup under `t`, into `out`, and per chunk of [`CHUNK`] points the
+    /// histogram of the residuals' keys and the count within `max_distance`, into `ranks`
+    /// (both reused across iterations).
+    fn lookups(&self, t: &Transform, max_distance: f64, out: &mut Vec<Found>, ranks: &mut Ranks) {
         let pose = Pose::new(t, self.e);
+        let chunks = self.x.len().div_ceil(CHUNK);
         out.resize(self.x.len(), NOT_FOUND);
-        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| lookup_chunk(self, &pose, c * CHUNK, o));
-        out[self.n..].fill(NOT_FOUND);
+        ranks.hist.resize(chunks * KEYS, 0);
+        ranks.within.resize(chunks, 0);
+        let parts = out.par_chunks_mut(CHUNK).zip(ranks.hist.par_chunks_mut(KEYS)).zip(ranks.within.par_iter_mut());
+        parts.enumerate().for_each(|(c, ((o, hist), within))| {
+            lookup_chunk(self, &pose, c * CHUNK, o);
+            let real = self.n.saturating_sub(c * CHUNK).min(o.len());
+            o[real..].fill(NOT_FOUND);
+            hist.fill(0);
+            let mut count = 0;
+            for f in o.iter() {
+                let r = f[3].abs();
+                hist[key(r)] += 1;
+                count += usize::from(r as f64 <= max_distance);
+            }
+            *within = count;
+        });
     }
 
     /// The update that minimises the weighted metric over the found pairs under `t`,
@@ -869,65 +1108,202 @@ impl Problem<'_> {
     }
 }
 
-/// Buffers [`cut_and_scale`] reuses across iterations.
+/// The moving pixels that take part in row `y`: masked, with data and weight > 0; or the
+/// first weight of the row that is negative or not finite.
+fn selected_in_row(
+    moving: &ArrayView2<f32>,
+    mask: Option<&ArrayView2<bool>>,
+    weights: Option<&ArrayView2<f32>>,
+    y: usize,
+) -> std::result::Result<usize, f32> {
+    let mov = moving.row(y);
+    if let Some(w) = weights {
+        if let Some(&bad) = w.row(y).iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
+            return Err(bad);
+        }
+    }
+    let mut count = 0;
+    for x in 0..mov.len() {
+        let selected = mask.is_none_or(|m| m[[y, x]]);
+        let wt = weights.map_or(1.0, |m| m[[y, x]]);
+        count += usize::from(selected && mov[x].is_finite() && wt > 0.0);
+    }
+    Ok(count)
+}
+
+/// Splits the first `lens.iter().sum()` elements of `v` into consecutive pieces of `lens`.
+fn split_lens<T>(mut v: &mut [T], lens: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
+    let mut out = Vec::new();
+    for len in lens {
+        let (a, b) = std::mem::take(&mut v).split_at_mut(len);
+        out.push(a);
+        v = b;
+    }
+    out
+}
+
+impl<'a> Problem<'a> {
+    /// Packs the reference (values and normals of its smoothed surface) and the moving points
+    /// in one parallel pass over bands of rows; `counts` are the selected pixels per row.
+    #[allow(clippy::too_many_arguments)]
+    fn build(
+        reference: &ArrayView2<f32>,
+        moving: &ArrayView2<f32>,
+        mask: Option<&ArrayView2<bool>>,
+        weights: Option<&ArrayView2<f32>>,
+        counts: &[usize],
+        e: &'a Ellipsoid,
+        grid: &Grid,
+        params: &IcpParams,
+    ) -> Problem<'a> {
+        let (h, w) = reference.dim();
+        let n: usize = counts.iter().sum();
+        let padded = n.div_ceil(LANES) * LANES;
+        let flat: std::borrow::Cow<[f32]> = match reference.as_slice() {
+            Some(s) => s.into(),
+            None => reference.iter().copied().collect::<Vec<_>>().into(),
+        };
+        let trig = Trig::new(grid);
+        let taps = gaussian_taps(params.normal_sigma);
+        let input = BandInput { map: &flat, w, e, trig: &trig, taps: &taps };
+        let mut cells: Vec<[f32; 4]> = Vec::with_capacity(h * w);
+        let mut coords: [Vec<f64>; 4] = std::array::from_fn(|_| Vec::with_capacity(padded));
+        let bands = h.div_ceil(BAND);
+        let band_rows = |b: usize| b * BAND..((b + 1) * BAND).min(h);
+        let band_points = |b: usize| counts[band_rows(b)].iter().sum::<usize>();
+        let cell_parts = split_lens(&mut cells.spare_capacity_mut()[..h * w], (0..bands).map(|b| band_rows(b).len() * w));
+        let [cx, cy, cz, cw] = &mut coords;
+        let parts = [cx, cy, cz, cw].map(|c| split_lens(&mut c.spare_capacity_mut()[..n], (0..bands).map(band_points)));
+        let [px, py, pz, pw] = parts;
+        let jobs: Vec<_> = cell_parts.into_iter().zip(px).zip(py).zip(pz).zip(pw).enumerate().collect();
+        jobs.into_par_iter().for_each_init(BandScratch::default, |sc, (b, ((((cells, px), py), pz), pw))| {
+            let rows = band_rows(b);
+            let y0 = rows.start;
+            let first = band_normals(&input, rows.start, rows.end, sc);
+            let src = &flat[rows.start * w..rows.end * w];
+            for ((out, &d), nv) in cells.iter_mut().zip(src).zip(&sc.normal) {
+                let cell = if d.is_finite() && nv[0].is_finite() { [d, nv[0], nv[1], nv[2]] } else { [f32::NAN; 4] };
+                out.write(cell);
+            }
+            let mut k = 0;
+            for y in rows {
+                let (mov, off) = (moving.row(y), (y - y0 + first) * w);
+                for x in 0..w {
+                    let d = mov[x];
+                    let selected = mask.is_none_or(|m| m[[y, x]]);
+                    let wt = weights.map_or(1.0, |m| m[[y, x]] as f64);
+                    if selected && d.is_finite() && wt > 0.0 {
+                        let d = d as f64;
+                        px[k].write(e.centre[0] + d * sc.ray[0][off + x]);
+                        py[k].write(e.centre[1] + d * sc.ray[1][off + x]);
+                        pz[k].write(e.centre[2] + d * sc.ray[2][off + x]);
+                        pw[k].write(wt);
+                        k += 1;
+                    }
+                }
+            }
+            debug_assert_eq!(k, px.len());
+        });
+        // SAFETY: the bands wrote every cell and the first n elements of every coordinate
+        // (each band its rows' cells and its `counts` points, split above).
+        unsafe {
+            cells.set_len(h * w);
+            for c in &mut coords {
+                c.set_len(n);
+            }
+        }
+        for c in &mut coords {
+            c.resize(padded, 0.0);
+        }
+        let [x, y, z, weight] = coords;
+        let ext = grid.extent;
+        Problem {
+            cells,
+            width: w,
+            height: h,
+            e,
+            lon_min: ext.lon_min,
+            lat_max: ext.lat_max,
+            per_lon: w as f64 / (ext.lon_max - ext.lon_min),
+            per_lat: h as f64 / (ext.lat_max - ext.lat_min),
+            x,
+            y,
+            z,
+            weight,
+            n,
+            method: params.method,
+        }
+    }
+}
+
+/// Bits of a residual's key: the top bits of a non-negative f32 (exponent and 3 mantissa
+/// bits), which order as the residuals do.
+const KEY_SHIFT: u32 = 20;
+const KEYS: usize = 1 << (31 - KEY_SHIFT);
+
+#[inline(always)]
+fn key(r: f32) -> usize {
+    (r.to_bits() >> KEY_SHIFT) as usize
+}
+
+/// The rank statistics of one iteration's residuals, buffers reused across iterations.
 #[derive(Default)]
 struct Ranks {
-    /// The bit patterns of the residuals within `max_distance`.
-    bits: Vec<u32>,
-    /// Counts per value of the top 16 bits.
+    /// Per chunk of the lookups, the count of each key ([`KEYS`] a chunk).
     hist: Vec<u32>,
-    /// The residuals of one histogram bin.
-    bin: Vec<u32>,
+    /// Per chunk, the residuals within `max_distance`.
+    within: Vec<usize>,
+    /// The counts of each key over all chunks.
+    total: Vec<u32>,
 }
 
 impl Ranks {
-    /// The `k`-th smallest (from 0) of `bits`, `k < bits.len()`: the histogram of the top 16
-    /// bits gives the bin, a selection within the bin the value (exact, as a sort would).
-    fn nth(&mut self, k: usize) -> u32 {
+    /// The `k`-th smallest (from 0) of the residuals `|found[..][3]|` (their bit patterns,
+    /// which order as they do), `k` below their number: the histogram gives the key, a
+    /// selection among the residuals of that key the value (exact, as a sort would).
+    fn nth(&self, found: &[Found], k: usize) -> u32 {
         let mut below = 0usize;
         let mut top = 0usize;
-        for (b, &c) in self.hist.iter().enumerate() {
+        for (b, &c) in self.total.iter().enumerate() {
             if below + c as usize > k {
                 top = b;
                 break;
             }
             below += c as usize;
         }
-        self.bin.clear();
-        self.bin.extend(self.bits.iter().copied().filter(|&v| (v >> 16) as usize == top));
-        let (_, v, _) = self.bin.select_nth_unstable(k - below);
+        let mut bin: Vec<u32> = found
+            .par_chunks(CHUNK)
+            .flat_map_iter(|part| part.iter().map(|f| f[3].abs()).filter(|&r| key(r) == top).map(f32::to_bits))
+            .collect();
+        let (_, v, _) = bin.select_nth_unstable(k - below);
         *v
     }
 }
 
 /// The cut (residuals above it rejected) and robust scale of an iteration, and the number of
-/// points found within `max_distance`.
+/// points found within `max_distance`, from the lookups' `found` and `ranks`.
 fn cut_and_scale(found: &[Found], params: &IcpParams, ranks: &mut Ranks) -> (f64, f64, usize) {
-    ranks.bits.clear();
-    ranks.hist.clear();
-    // Non-negative floats order as their bit patterns; the top 16 bits of a non-negative f32
-    // are below 0x8000.
-    ranks.hist.resize(0x8000, 0);
-    for f in found {
-        let r = f[3].abs();
-        if (r as f64) <= params.max_distance {
-            let b = r.to_bits();
-            ranks.bits.push(b);
-            ranks.hist[(b >> 16) as usize] += 1;
-        }
-    }
-    let count = ranks.bits.len();
+    let count: usize = ranks.within.iter().sum();
     if count == 0 {
         return (params.max_distance, SCALE_FLOOR_MM, 0);
     }
+    ranks.total.clear();
+    ranks.total.resize(KEYS, 0);
+    for hist in ranks.hist.chunks_exact(KEYS) {
+        for (t, &c) in ranks.total.iter_mut().zip(hist) {
+            *t += c;
+        }
+    }
+    // The residuals within max_distance are the `count` smallest (the others, and the NaN of
+    // points without a match, order above them), so ranks below `count` are theirs.
     let keep = ((params.trim * count as f64).ceil() as usize).clamp(1, count);
     let cut = if keep == count {
         params.max_distance
     } else {
-        (f32::from_bits(ranks.nth(keep - 1)) as f64).min(params.max_distance)
+        (f32::from_bits(ranks.nth(found, keep - 1)) as f64).min(params.max_distance)
     };
     // The median of the kept residuals, the `keep` smallest.
-    let med = ranks.nth(keep / 2);
+    let med = ranks.nth(found, keep / 2);
     // Floored so that on near-perfect data the loss stays quadratic (and fast).
     let scale = (1.4826 * f32::from_bits(med) as f64).max(SCALE_FLOOR_MM);
     (cut, scale, count)
@@ -1139,6 +1515,9 @@ pub fn icp(
     if reference.nrows() < 2 || reference.ncols() < 2 {
         return Err(Error::invalid("reference", format!("must be at least 2 x 2 pixels, got {:?}", reference.dim())));
     }
+    if reference.len() > i32::MAX as usize {
+        return Err(Error::invalid("reference", format!("must have fewer than 2^31 pixels, got {:?}", reference.dim())));
+    }
     check_transform("init", init)?;
     if let Some(m) = &mask {
         if m.dim() != moving.dim() {
@@ -1148,9 +1527,6 @@ pub fn icp(
     if let Some(w) = &weights {
         if w.dim() != moving.dim() {
             return Err(Error::invalid("weights", format!("expected shape {:?}, got {:?}", moving.dim(), w.dim())));
-        }
-        if let Some(bad) = w.iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
-            return Err(Error::invalid("weights", format!("must be finite and >= 0, found {bad}")));
         }
     }
     if !(params.trim > 0.0 && params.trim <= 1.0) {
@@ -1177,26 +1553,15 @@ pub fn icp(
     if !moving.iter().any(|v| v.is_finite()) {
         return Err(Error::invalid("moving", "has no finite value (all NaN)"));
     }
-    let (h, w) = moving.dim();
-    let rays = Rays::new(e, grid);
-    // The moving points in pixel order, structure of arrays, padded below.
-    let (mut xs, mut ys, mut zs, mut ws) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for y in 0..h {
-        let (mov, msk, wts) = (moving.row(y), mask.as_ref().map(|m| m.row(y)), weights.as_ref().map(|m| m.row(y)));
-        for x in 0..w {
-            let d = mov[x];
-            let selected = msk.as_ref().is_none_or(|m| m[x]);
-            let wt = wts.as_ref().map_or(1.0, |m| m[x] as f64);
-            if selected && d.is_finite() && wt > 0.0 {
-                let (i, d) = (y * w + x, d as f64);
-                xs.push(e.centre[0] + d * rays.x[i]);
-                ys.push(e.centre[1] + d * rays.y[i]);
-                zs.push(e.centre[2] + d * rays.z[i]);
-                ws.push(wt);
-            }
-        }
-    }
-    let n = xs.len();
+    let h = moving.nrows();
+    // The selected pixels per row (and the weights' check), so that the bands below can
+    // write their points in place.
+    let counts = (0..h)
+        .into_par_iter()
+        .map(|y| selected_in_row(&moving, mask.as_ref(), weights.as_ref(), y))
+        .collect::<std::result::Result<Vec<usize>, f32>>()
+        .map_err(|bad| Error::invalid("weights", format!("must be finite and >= 0, found {bad}")))?;
+    let n: usize = counts.iter().sum();
     if n < 6 {
         let msg = match (&mask, &weights) {
             (Some(m), _) if !m.iter().any(|&b| b) => "selects no pixels".to_string(),
@@ -1213,57 +1578,32 @@ pub fn icp(
         };
         return Err(Error::invalid(name, msg));
     }
-    let padded = n.div_ceil(LANES) * LANES;
-    xs.resize(padded, 0.0);
-    ys.resize(padded, 0.0);
-    zs.resize(padded, 0.0);
-    ws.resize(padded, 0.0);
     // Normals from the lightly smoothed reference: differences of single pixels would carry
     // the map's noise, doubled, into every plane.
-    let flat: Vec<f32> = reference.iter().copied().collect();
-    let normals = normals_of(&smooth_nan(&flat, w, params.normal_sigma), w, e, &rays);
-    let cells: Vec<[f32; 4]> = flat
-        .par_iter()
-        .zip(normals.par_iter())
-        .map(|(&d, nv)| if d.is_finite() && nv[0].is_finite() { [d, nv[0], nv[1], nv[2]] } else { [f32::NAN; 4] })
-        .collect();
-    let ext = grid.extent;
-    let problem = Problem {
-        cells,
-        width: w,
-        height: h,
-        e,
-        lon_min: ext.lon_min,
-        lat_max: ext.lat_max,
-        per_lon: w as f64 / (ext.lon_max - ext.lon_min),
-        per_lat: h as f64 / (ext.lat_max - ext.lat_min),
-        x: xs,
-        y: ys,
-        z: zs,
-        weight: ws,
-        n,
-        method: params.method,
-    };
+    let problem = Problem::build(&reference, &moving, mask.as_ref(), weights.as_ref(), &counts, e, grid, params);
 
     // Centroid and extent of the moving points, for the convergence test and as the centre
-    // the updates are linearised about.
-    let mut centroid = [0.0; 3];
-    for (k, coord) in [&problem.x, &problem.y, &problem.z].into_iter().enumerate() {
-        centroid[k] = coord[..n].iter().sum::<f64>() / n as f64;
-    }
-    let radius = (0..n)
-        .map(|i| {
-            ((problem.x[i] - centroid[0]).powi(2) + (problem.y[i] - centroid[1]).powi(2) + (problem.z[i] - centroid[2]).powi(2))
-                .sqrt()
+    // the updates are linearised about (sums per chunk, in chunk order).
+    let coords = [&problem.x[..n], &problem.y[..n], &problem.z[..n]];
+    let sums = chunked_sum(n, |a, b| coords.map(|c| c[a..b].iter().sum::<f64>()));
+    let centroid = sums.map(|s| s / n as f64);
+    let radius = (0..n.div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|c| {
+            (c * CHUNK..((c + 1) * CHUNK).min(n))
+                .map(|i| {
+                    ((coords[0][i] - centroid[0]).powi(2) + (coords[1][i] - centroid[1]).powi(2) + (coords[2][i] - centroid[2]).powi(2))
+                        .sqrt()
+                })
+                .fold(0.0, f64::max)
         })
-        .fold(0.0, f64::max);
-
+        .reduce(|| 0.0, f64::max);
     let mut t = *init;
     let mut iterations = 0;
     let mut converged = false;
     let (mut found, mut ranks) = (Vec::new(), Ranks::default());
     while iterations < params.max_iterations {
-        problem.lookups(&t, &mut found);
+        problem.lookups(&t, params.max_distance, &mut found, &mut ranks);
         let (cut, scale, count) = cut_and_scale(&found, params, &mut ranks);
         if count < 6 {
             return Err(Error::Numerical(format!(
@@ -1282,16 +1622,20 @@ pub fn icp(
         }
     }
     // Final evaluation at the estimate: distances of the kept pairs (to the tangent plane).
-    problem.lookups(&t, &mut found);
+    problem.lookups(&t, params.max_distance, &mut found, &mut ranks);
     let (cut, _, count) = cut_and_scale(&found, params, &mut ranks);
-    let (mut sum, mut kept) = (0.0, 0usize);
-    for f in &found[..n] {
-        let r = f[3].abs() as f64;
-        if r <= cut {
-            sum += r * r;
-            kept += 1;
+    let [sum, kept] = chunked_sum(n, |a, b| {
+        let (mut sum, mut kept) = (0.0, 0.0);
+        for f in &found[a..b] {
+            let r = f[3].abs() as f64;
+            if r <= cut {
+                sum += r * r;
+                kept += 1.0;
+            }
         }
-    }
+        [sum, kept]
+    });
+    let kept = kept as usize;
     let rms = if kept > 0 { (sum / kept as f64).sqrt() } else { f64::NAN };
     Ok(IcpOutcome {
         transform: t,
@@ -1639,6 +1983,44 @@ mod tests {
             let (plane, horn) = (plane_at(level, &p, &pz, mc, wt, 0, &a), horn_at(level, &p, &pz, mc, wt, 0, &a));
             assert_eq!(plane.map(f64::to_bits), plane_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), "plane, {level:?}");
             assert_eq!(horn.map(f64::to_bits), horn_body(&p, &pz, mc, wt, 0, &a).map(f64::to_bits), "horn, {level:?}");
+        }
+    }
+
+    #[test]
+    fn banded_setup_is_the_unbanded_smoothing_and_normals() {
+        let (e, g) = setup();
+        let mut map = surface_map(&e, &g, &IDENTITY);
+        let (h, w) = map.dim();
+        for (i, v) in map.iter_mut().enumerate() {
+            // Holes, and a little deterministic roughness.
+            if i % 37 == 5 || (i / w) % 23 == 4 && (i % w) % 5 == 0 {
+                *v = f32::NAN;
+            } else {
+                *v += 0.01 * ((i * 7919) % 101) as f32;
+            }
+        }
+        let flat: Vec<f32> = map.iter().copied().collect();
+        let trig = Trig::new(&g);
+        let rays = Rays::new(&e, &g);
+        let bits = |v: &[[f32; 3]]| v.iter().flat_map(|n| n.map(f32::to_bits)).collect::<Vec<_>>();
+        for sigma in [0.0, 0.7, 1.6] {
+            let want = normals_of(&smooth_nan(&flat, w, sigma), w, &e, &rays);
+            let taps = gaussian_taps(sigma);
+            for level in [Simd::Scalar, Simd::Narrow, Simd::Wide] {
+                let mut got = Vec::new();
+                let mut sc = BandScratch::default();
+                for y0 in (0..h).step_by(BAND) {
+                    let y1 = (y0 + BAND).min(h);
+                    let first = band_at(level, &BandInput { map: &flat, w, e: &e, trig: &trig, taps: &taps }, y0, y1, &mut sc);
+                    got.extend_from_slice(&sc.normal);
+                    for y in y0..y1 {
+                        let at = (y - y0 + first) * w;
+                        assert_eq!(sc.ray[0][at..at + w], rays.x[y * w..(y + 1) * w]);
+                        assert_eq!(sc.ray[2][at..at + w], rays.z[y * w..(y + 1) * w]);
+                    }
+                }
+                assert_eq!(bits(&got), bits(&want), "sigma {sigma}, {level:?}");
+            }
         }
     }
 
