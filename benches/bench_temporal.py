@@ -83,6 +83,9 @@ def bench_icp_at(table, shape):
     task = f"ICP, {n_points // 1000}k points, {iters} iterations"
     t_pl, r = timed(lambda: facesynth.icp(D0, D1, ellipsoid=e, mask=mask, max_iterations=iters, tolerance=0.0), 3)
     assert r.iterations == iters
+    # The setup's share: one iteration costs the whole setup (smoothing, normals, packing the
+    # tables and the moving points) plus one lookup pass and one update.
+    t_one, _ = timed(lambda: facesynth.icp(D0, D1, ellipsoid=e, mask=mask, max_iterations=1, tolerance=0.0), 5)
     t_pp, _ = timed(
         lambda: facesynth.icp(D0, D1, ellipsoid=e, mask=mask, max_iterations=iters, tolerance=0.0, method="point_to_point"), 3
     )
@@ -117,6 +120,9 @@ def bench_icp_at(table, shape):
         ],
     )
     row(table, task, "facesynth point_to_point", t_pp, [("Open3D point_to_point", t_o3d_pp)])
+    per_iteration = ((t_pl[0] - t_one[0]) / (iters - 1), (t_pl[1] - t_one[1]) / (iters - 1))
+    table.append((task, "facesynth point_to_plane, 1 iteration (setup + 1)", t_one, None))
+    table.append((task, f"facesynth point_to_plane, each further iteration (from the 1 and {iters} rows)", per_iteration, None))
 
 
 def bench_smooth(table, quick):

@@ -837,6 +837,7 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
                 v[l][c] = k[3][l].mul_add(t3[c] as f64, k[2][l].mul_add(t2[c] as f64, k[1][l].mul_add(b, k[0][l] * a)));
             }
         }
+        let mut res = [[0.0f32; LANES]; 4];
         for l in 0..LANES {
             let v = v[l];
             let len = v[1].mul_add(v[1], v[2].mul_add(v[2], v[3] * v[3])).sqrt();
@@ -846,13 +847,16 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             // One division for both 1 / (dist len) and 1 / len.
             let b = 1.0 / (dist[l] * len);
             let along = (dist[l] - v[0]) * dn * b;
-            let valid = inside[l] > 0.0 && along.is_finite() && len > 1e-9;
             let inv = dist[l] * b;
-            block[l] = if valid {
-                [(v[1] * inv) as f32, (v[2] * inv) as f32, (v[3] * inv) as f32, along as f32]
-            } else {
-                NOT_FOUND
-            };
+            // Selects, not branches, so that the loop stays vectorised.
+            let valid = (inside[l] > 0.0) & along.is_finite() & (len > 1e-9);
+            for c in 0..3 {
+                res[c][l] = if valid { (v[c + 1] * inv) as f32 } else { NOT_FOUND[c] };
+            }
+            res[3][l] = if valid { along as f32 } else { NOT_FOUND[3] };
+        }
+        for l in 0..LANES {
+            block[l] = [res[0][l], res[1][l], res[2][l], res[3][l]];
         }
     }
 }
@@ -1271,9 +1275,13 @@ impl Ranks {
             }
             below += c as usize;
         }
+        // The residuals of that key, chunk by chunk (skipping the chunks whose histogram has
+        // none).
         let mut bin: Vec<u32> = found
             .par_chunks(CHUNK)
-            .flat_map_iter(|part| part.iter().map(|f| f[3].abs()).filter(|&r| key(r) == top).map(f32::to_bits))
+            .zip(self.hist.par_chunks(KEYS))
+            .filter(|(_, hist)| hist[top] > 0)
+            .flat_map_iter(|(part, _)| part.iter().map(|f| f[3].abs()).filter(|&r| key(r) == top).map(f32::to_bits))
             .collect();
         let (_, v, _) = bin.select_nth_unstable(k - below);
         *v
