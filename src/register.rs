@@ -12,9 +12,12 @@
 //! SVD, and never a reflection) for point-to-point, the linearised 6x6 normal equations for
 //! point-to-plane (normals from the reference map's gradients, lightly smoothed).
 //!
-//! Speed: the reference is packed once per call into one table of (D, normal) cells, the
-//! moving points into structure-of-arrays; each iteration is one lookup pass and one
-//! accumulation pass over blocks of [`LANES`] points, written as fixed-width lane loops that
+//! Speed: the setup is one parallel pass over bands of [`BAND`] rows that smooths the
+//! reference, takes its normals and packs it into one table of (D, normal) cells, and writes
+//! the moving points (structure of arrays) in place, with no full-size temporaries. Each
+//! iteration is one lookup pass (which also counts the residuals' histogram per chunk, from
+//! which the median and the trimming cut are selected exactly) and one accumulation pass over
+//! blocks of [`LANES`] points, written as fixed-width lane loops that
 //! the compiler vectorises (AVX-512 or AVX2 chosen at run time; the fused multiply-adds are
 //! explicit `mul_add`s, correctly rounded on every path, so every path gives the same bits). The two angles of a point come from a polynomial
 //! arctangent accurate to 3e-12 rad (1e-9 of a pixel at 512 columns). Sums are formed per

@@ -129,3 +129,24 @@ def test_registers_at_the_benchmark_size_as_well_as_open3d():
     theirs = reg.registration_icp(src, dst, 5.0, np.eye(4), reg.TransformationEstimationPointToPlane(), crit)
     t = np.asarray(theirs.transformation)
     assert ours[0] <= tt.rotation_error_deg(t, truth) and ours[1] <= tt.translation_error(t, truth)
+
+
+def test_strided_maps_give_the_contiguous_result(pair):
+    """Maps, mask and weights handed over as strided views (every other row of a taller
+    array; the kernel packs them itself) register bitwise as their contiguous copies."""
+    e, a, b, _ = pair
+    mask = np.ones(a.shape, bool)
+    mask[:, :10] = False
+    weights = np.linspace(0.5, 1.0, a.size, dtype=np.float32).reshape(a.shape)
+
+    def strided(x):
+        tall = np.empty((2 * x.shape[0],) + x.shape[1:], x.dtype)
+        tall[::2] = x
+        return tall[::2]
+
+    views = [strided(x) for x in (a, b, mask, weights)]
+    assert not any(v.flags["C_CONTIGUOUS"] for v in views)
+    want = facesynth.icp(a, b, ellipsoid=e, mask=mask, weights=weights, max_iterations=8)
+    got = facesynth.icp(views[0], views[1], ellipsoid=e, mask=views[2], weights=views[3], max_iterations=8)
+    assert np.array_equal(want.transform, got.transform) and want.rms == got.rms
+    assert (want.iterations, want.inliers, want.points) == (got.iterations, got.inliers, got.points)
