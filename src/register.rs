@@ -1077,7 +1077,12 @@ impl Problem<'_> {
     fn lookups(&self, t: &Transform, max_distance: f64, out: &mut Vec<Found>, ranks: &mut Ranks) {
         let pose = Pose::new(t, self.e);
         let chunks = self.x.len().div_ceil(CHUNK);
-        out.resize(self.x.len(), NOT_FOUND);
+        if out.len() != self.x.len() {
+            // First touch of the pages in parallel (a serial fill would fault them all in on
+            // one thread); every element is overwritten below.
+            out.clear();
+            out.par_extend((0..self.x.len()).into_par_iter().map(|_| NOT_FOUND));
+        }
         ranks.hist.resize(chunks * KEYS, 0);
         ranks.within.resize(chunks, 0);
         let parts = out.par_chunks_mut(CHUNK).zip(ranks.hist.par_chunks_mut(KEYS)).zip(ranks.within.par_iter_mut());
