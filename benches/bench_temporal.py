@@ -41,9 +41,10 @@ def best_of(fn, repeat):
     out = None
     for _ in range(repeat):
         t, c = time.perf_counter(), time.process_time()
-        out = fn()
+        result = fn()
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
+        out = result  # frees the previous result outside the timing, as a single call would
     return (min(wall), min(cpu)), out
 
 
