@@ -21,7 +21,7 @@
 //! built for AVX2, chosen at run time; both builds do the same IEEE operations in the same
 //! order (no fused multiply-add), so they give the same bits (tested).
 
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 
 use ndarray::{Array3, ArrayView2, ArrayView3};
 use rayon::prelude::*;
@@ -74,9 +74,55 @@ struct Surface {
     h: usize,
     w: usize,
     position: Vec<[f64; 3]>,
+    /// Whether each vertex exists.
+    valid: Vec<bool>,
     /// Per cell (row-major over (H-1) x (W-1)): bit k set when triangle kind k exists.
     cells: Vec<u8>,
     normal: Vec<[f32; 3]>,
+}
+
+/// The buffers of one [`render_map`] call, kept between calls (every value is overwritten
+/// before it is read, so nothing carries over but the memory). Fresh buffers of this size
+/// cost page faults on every frame: about 3000 a frame and 4 ms of system time with 2
+/// threads, as measured.
+#[derive(Default)]
+struct Scratch {
+    position: Vec<[f64; 3]>,
+    valid: Vec<bool>,
+    cells: Vec<u8>,
+    normal: Vec<[f32; 3]>,
+    proj: Vec<Projected>,
+    bounds: Vec<Bounds>,
+    keys: Vec<u64>,
+    lists: Vec<Vec<Vec<u32>>>,
+}
+
+/// Buffers of finished calls; a call takes one (or makes a fresh one) and gives it back.
+static SCRATCH: Mutex<Vec<Scratch>> = Mutex::new(Vec::new());
+
+impl Scratch {
+    fn take() -> Scratch {
+        SCRATCH.lock().map(|mut pool| pool.pop()).ok().flatten().unwrap_or_default()
+    }
+
+    /// Gives back the buffers of `surface` and self; at most two sets are kept.
+    fn give(mut self, surface: Surface) {
+        self.position = surface.position;
+        self.valid = surface.valid;
+        self.cells = surface.cells;
+        self.normal = surface.normal;
+        if let Ok(mut pool) = SCRATCH.lock() {
+            if pool.len() < 2 {
+                pool.push(self);
+            }
+        }
+    }
+}
+
+/// `v` resized to `n` values, its old values left (the caller overwrites every one).
+fn reuse<T: Copy + Default>(mut v: Vec<T>, n: usize) -> Vec<T> {
+    v.resize(n, T::default());
+    v
 }
 
 #[inline]
@@ -128,15 +174,21 @@ fn cell_mask(ok: [bool; 4], dz: [f64; 4], max_jump: f64) -> u8 {
 /// Rows of the map per task of the surface pass.
 const SURFACE_BAND: usize = 16;
 
+#[cfg(test)]
 fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions) -> Surface {
+    surface_in(e, g, d, confidence, options, &mut Scratch::default())
+}
+
+/// The surface, in buffers taken from `scratch`.
+fn surface_in(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions, scratch: &mut Scratch) -> Surface {
     let (h, w) = d.dim();
     let (cw, ch) = (w - 1, h - 1);
     let d = d.as_standard_layout();
     let d = d.as_slice().expect("standard layout");
-    let conf = confidence.map(|c| c.as_standard_layout().into_owned());
+    let conf = confidence.as_ref().map(|c| c.as_standard_layout());
     let conf = conf.as_ref().map(|c| c.as_slice().expect("standard layout"));
-    let mut position = vec![[0f64; 3]; h * w];
-    let mut valid = vec![false; h * w];
+    let mut position = reuse(std::mem::take(&mut scratch.position), h * w);
+    let mut valid = reuse(std::mem::take(&mut scratch.valid), h * w);
     let (sin_lon, cos_lon): (Vec<f64>, Vec<f64>) = (0..w).map(|x| g.lon(x as f64).sin_cos()).unzip();
     let (r, a) = (e.radii, e.axes);
     let centre = e.centre;
@@ -160,10 +212,12 @@ fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<Array
                 let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
                 let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
                 pos[x] = [centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2];
+            } else {
+                pos[x] = [0.0; 3];
             }
         }
     });
-    let mut cells = vec![0u8; ch * cw];
+    let mut cells = reuse(std::mem::take(&mut scratch.cells), ch * cw);
     cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
         for (x, cell) in row.iter_mut().enumerate() {
             let i = y * w + x;
@@ -190,13 +244,13 @@ fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<Array
     // cell it is the bottom-right corner of, then bottom-left, top-right, top-left; kinds in
     // increasing order; absent kinds add an exact zero), so the normals agree bitwise. A band
     // of rows computes each cell row's cross products once.
-    let mut normal = vec![[0f32; 3]; h * w];
+    let mut normal = reuse(std::mem::take(&mut scratch.normal), h * w);
     let avx2 = simd_available();
     normal.par_chunks_mut(SURFACE_BAND * w).enumerate().for_each(|(band, nrows)| {
         let y0 = band * SURFACE_BAND;
         normal_band(&position, &cells, &valid, w, h, centre, y0, nrows, avx2);
     });
-    Surface { h, w, position, cells, normal }
+    Surface { h, w, position, valid, cells, normal }
 }
 
 /// Whether the AVX2 build of the surface pass can run (bitwise the same numbers).
@@ -417,9 +471,17 @@ fn box_of(a: &Bounds, b: &Bounds) -> Bounds {
     [a[0].max(b[0]), a[1].max(b[1]), a[2].max(b[2]), a[3].max(b[3])]
 }
 
+#[cfg(test)]
 fn project(s: &Surface, cam: &Camera, near: f64) -> (Vec<Projected>, Vec<Bounds>) {
-    let mut out = vec![[0f32; 3]; s.h * s.w];
-    let mut bounds = vec![[0i32; 4]; s.h * s.w];
+    let (mut out, mut bounds) = (Vec::new(), Vec::new());
+    project_into(s, cam, near, &mut out, &mut bounds);
+    (out, bounds)
+}
+
+/// Every vertex projected into `out` (resized), its [`Bounds`] into `bounds`.
+fn project_into(s: &Surface, cam: &Camera, near: f64, out: &mut Vec<Projected>, bounds: &mut Vec<Bounds>) {
+    out.resize(s.h * s.w, [0.0; 3]);
+    bounds.resize(s.h * s.w, [0; 4]);
     let avx2 = simd_available();
     out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| {
         #[cfg(target_arch = "x86_64")]
@@ -433,7 +495,6 @@ fn project(s: &Surface, cam: &Camera, near: f64) -> (Vec<Projected>, Vec<Bounds>
         let _ = avx2;
         project_chunk(o, b, p, cam, near);
     });
-    (out, bounds)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -496,7 +557,8 @@ impl GridEdge {
     #[inline(always)]
     fn inside(&self, x: f64, y: f64) -> (bool, f64) {
         let e = self.sign * self.raw(x, y);
-        (e > 0.0 || (e == 0.0 && self.owns()), e)
+        // Without short circuits, so that it compiles without branches.
+        ((e > 0.0) | ((e == 0.0) & self.owns()), e)
     }
 }
 
@@ -545,14 +607,52 @@ fn draw_band<const K: usize>(q: &[Projected; 4], b: &[Bounds; 4], id: u64, keys:
             let (in0, e0) = edges[0].inside(x, y);
             let (in1, e1) = edges[1].inside(x, y);
             let (in2, e2) = edges[2].inside(x, y);
-            if in0 & in1 & in2 {
-                let z = 1.0 / (e0 * wz[0] + e1 * wz[1] + e2 * wz[2]);
-                let k = ((z as f32).to_bits() as u64) << 32 | id;
-                if k < *key {
-                    *key = k;
-                }
-            }
+            // Computed for every centre and dropped outside: cheaper than a branch that
+            // mispredicts on about half of the centres of a small triangle.
+            let z = 1.0 / (e0 * wz[0] + e1 * wz[1] + e2 * wz[2]);
+            let k = ((z as f32).to_bits() as u64) << 32 | id;
+            *key = (*key).min(if in0 & in1 & in2 { k } else { EMPTY });
         }
+    }
+}
+
+/// What [`draw_band`] writes for triangle kind `K` at pixel centre `(c, r)` (inside the
+/// image and the band), when that is the only centre in the box of the triangle's cell:
+/// the same tests and the same numbers for that one pixel, without branches (most cells of
+/// a dense map hold one pixel centre, and whether it is inside is a coin toss).
+#[inline(always)]
+fn pixel_key<const K: usize>(q: &[Projected; 4], b: &[Bounds; 4], id: u64, c: i32, r: i32) -> u64 {
+    let [i0, i1, i2] = KINDS[K];
+    let (v0, v1, v2) = (q[i0 as usize], q[i1 as usize], q[i2 as usize]);
+    let bx = box_of(&box_of(&b[i0 as usize], &b[i1 as usize]), &b[i2 as usize]);
+    let in_box = (c <= bx[0]) & (-c <= bx[1]) & (r <= bx[2]) & (-r <= bx[3]);
+    let p = [[v0[0] as f64, v0[1] as f64], [v1[0] as f64, v1[1] as f64], [v2[0] as f64, v2[1] as f64]];
+    let corner = [i0, i1, i2];
+    let mut edges = [GridEdge::new(p[0], p[1]); 3];
+    let mut flip = [false; 3];
+    for k in 0..3 {
+        let (m, n) = ((k + 1) % 3, (k + 2) % 3);
+        flip[k] = corner[m] > corner[n];
+        edges[k] = if flip[k] { GridEdge::new(p[n], p[m]) } else { GridEdge::new(p[m], p[n]) };
+    }
+    let area = if flip[0] { -edges[0].raw(p[0][0], p[0][1]) } else { edges[0].raw(p[0][0], p[0][1]) };
+    let drawable = (area != 0.0) & area.is_finite();
+    let orient = if area > 0.0 { 1.0 } else { -1.0 };
+    for k in 0..3 {
+        edges[k].sign = if flip[k] { -orient } else { orient };
+    }
+    let inv_area = 1.0 / area.abs();
+    let wz = [v0[2] as f64 * inv_area, v1[2] as f64 * inv_area, v2[2] as f64 * inv_area];
+    let (x, y) = (c as f64, r as f64);
+    let (in0, e0) = edges[0].inside(x, y);
+    let (in1, e1) = edges[1].inside(x, y);
+    let (in2, e2) = edges[2].inside(x, y);
+    let z = 1.0 / (e0 * wz[0] + e1 * wz[1] + e2 * wz[2]);
+    let key = ((z as f32).to_bits() as u64) << 32 | id;
+    if in_box & drawable & in0 & in1 & in2 {
+        key
+    } else {
+        EMPTY
     }
 }
 
@@ -572,14 +672,22 @@ const CELL_CHUNK: usize = 16;
 /// Per task of cell rows, per band of [`VIEW_BAND`] image rows: the cells whose pixel box
 /// (the box of their corners, within the image of `w` x `h` pixels) holds a pixel centre of
 /// the band. The others (most cells of a dense map) hold none in their triangles either.
+#[cfg(test)]
 fn candidates(s: &Surface, bounds: &[Bounds], w: usize, h: usize) -> Vec<Vec<Vec<u32>>> {
+    let mut lists = Vec::new();
+    candidates_into(s, bounds, w, h, &mut lists);
+    lists
+}
+
+/// [`candidates`] into `lists` (resized; the lists' memory is reused).
+fn candidates_into(s: &Surface, bounds: &[Bounds], w: usize, h: usize, lists: &mut Vec<Vec<Vec<u32>>>) {
     let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
     let bands = h.div_ceil(VIEW_BAND);
     let (last_c, last_r) = (w as i32 - 1, h as i32 - 1);
-    (0..ch.div_ceil(CELL_CHUNK))
-        .into_par_iter()
-        .map(|chunk| {
-            let mut lists = vec![Vec::new(); bands];
+    lists.resize_with(ch.div_ceil(CELL_CHUNK), Vec::new);
+    lists.par_iter_mut().enumerate().for_each(|(chunk, lists)| {
+            lists.resize_with(bands, Vec::new);
+            lists.iter_mut().for_each(Vec::clear);
             for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
                 let cells = &s.cells[cy * cw..(cy + 1) * cw];
                 let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
@@ -599,15 +707,14 @@ fn candidates(s: &Surface, bounds: &[Bounds], w: usize, h: usize) -> Vec<Vec<Vec
                     }
                 }
             }
-            lists
-        })
-        .collect()
+    });
 }
 
 /// Draws the triangles of `cells` into `keys` (image rows `rows`, inclusive): per pixel
 /// `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
 fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells: impl Iterator<Item = &'a u32>, w: usize, rows: (i32, i32), keys: &mut [u64]) {
     let (cw, mw) = (s.w - 1, s.w);
+    let last_c = w as i32 - 1;
     for &cell in cells {
         let cell = cell as usize;
         let m = s.cells[cell];
@@ -617,6 +724,28 @@ fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells
         let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
         let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
         let id = (cell * 4) as u64;
+        let bx = box_of(&box_of(&b[0], &b[1]), &box_of(&b[2], &b[3]));
+        let (c0, c1) = ((-bx[1]).max(0), bx[0].min(last_c));
+        let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
+        if c0 == c1 && r0 == r1 {
+            // One pixel centre in the cell's box, so in each triangle's box at most that one.
+            let mut k = EMPTY;
+            if m & 1 != 0 && front[0] && front[2] && front[3] {
+                k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
+            }
+            if m & 2 != 0 && front[0] && front[3] && front[1] {
+                k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
+            }
+            if m & 4 != 0 && front[0] && front[2] && front[1] {
+                k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
+            }
+            if m & 8 != 0 && front[1] && front[2] && front[3] {
+                k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
+            }
+            let slot = &mut keys[(r0 - rows.0) as usize * w + c0 as usize];
+            *slot = (*slot).min(k);
+            continue;
+        }
         if m & 1 != 0 && front[0] && front[2] && front[3] {
             draw_band::<0>(&q, &b, id, keys, w, rows);
         }
@@ -877,25 +1006,29 @@ pub fn render_map<P: Pixel>(
     }
     let tex = texture.as_standard_layout();
     let tex = tex.as_slice().expect("standard layout");
-    let s = surface(e, g, d, confidence, options);
+    let mut scratch = Scratch::take();
+    let s = surface_in(e, g, d, confidence, options, &mut scratch);
     let views = cameras.len();
     let mut out = Array3::<P>::from_elem((h, w * views, 3), P::BACKGROUND);
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
+    let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
+    let mut keys = reuse(std::mem::take(&mut scratch.keys), h * w);
     for (v, cam) in cameras.iter().enumerate() {
-        let (proj, bounds) = project(&s, cam, options.near);
-        let lists = candidates(&s, &bounds, w, h);
+        project_into(&s, cam, options.near, &mut proj, &mut bounds);
+        candidates_into(&s, &bounds, w, h, &mut lists);
         // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
         // the bands are disjoint, so the image does not depend on the number of threads.
-        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each_init(Vec::new, |keys, (band, out)| {
+        out_slice.par_chunks_mut(VIEW_BAND * stride).zip(keys.par_chunks_mut(VIEW_BAND * w)).enumerate().for_each(|(band, (out, keys))| {
             let row0 = band * VIEW_BAND;
             let n = out.len() / stride;
-            keys.clear();
-            keys.resize(n * w, EMPTY);
+            keys.fill(EMPTY);
             visibility_band(&s, &proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
             shade(&s, &proj, keys, cam, tex, shading, out, stride, v * w, row0);
         });
     }
+    (scratch.proj, scratch.bounds, scratch.lists, scratch.keys) = (proj, bounds, lists, keys);
+    scratch.give(s);
     Ok(out)
 }
 
@@ -1105,6 +1238,17 @@ mod timing {
     use super::*;
     use crate::ellipsoid::Extent;
 
+    /// CPU time of every thread of the process so far (Linux's schedstat, in ns).
+    fn cpu_ms() -> f64 {
+        let mut ns = 0u64;
+        for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+            if let Ok(s) = std::fs::read_to_string(task.path().join("schedstat")) {
+                ns += s.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+            }
+        }
+        ns as f64 * 1e-6
+    }
+
     #[test]
     #[ignore]
     fn time_render_map() {
@@ -1125,31 +1269,82 @@ mod timing {
         let loops = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
+            if std::env::var("FS_ONLY").is_ok() {
+                // Mean CPU time of render_map alone (schedstat counts in scheduler ticks, so
+                // only a total over many calls is precise).
+                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let c0 = cpu_ms();
+                for _ in 0..loops {
+                    let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                }
+                eprintln!("render_map mean CPU {:.2} ms over {loops} calls, {threads} threads", (cpu_ms() - c0) / loops as f64);
+                return;
+            }
             let texs = tex.as_slice().unwrap();
             let mut best = [f64::INFINITY; 5];
             let mut drawn = 0;
+            let mut cpu_best = f64::INFINITY;
+            let mut cpu_stage = [f64::INFINITY; 5];
             for _ in 0..loops {
                 let t0 = std::time::Instant::now();
+                let k0 = cpu_ms();
                 let s = surface(&e, &g, d.view(), None, &opts);
+                let k1 = cpu_ms();
                 let t1 = std::time::Instant::now();
-                let (proj, _) = project(&s, &cam, opts.near);
+                let (proj, bounds) = project(&s, &cam, opts.near);
+                let k2 = cpu_ms();
                 let t2 = std::time::Instant::now();
+                let lists = candidates(&s, &bounds, cam.width, cam.height);
+                let k3 = cpu_ms();
+                drop(lists);
                 let keys = visibility(&s, &proj, &cam);
+                let k4 = cpu_ms();
                 let t3 = std::time::Instant::now();
                 let mut out = vec![0u8; cam.height * cam.width * 3];
+                let k5 = cpu_ms();
                 shade::<u8>(&s, &proj, &keys, &cam, texs, &shading, &mut out, cam.width * 3, 0, 0);
+                let k6 = cpu_ms();
+                for (b, t) in cpu_stage.iter_mut().zip([k1 - k0, k2 - k1, k3 - k2, k4 - k3, k6 - k5]) {
+                    *b = b.min(t);
+                }
                 let t4 = std::time::Instant::now();
+                let c0 = cpu_ms();
                 let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
                 let t5 = std::time::Instant::now();
+                cpu_best = cpu_best.min(cpu_ms() - c0);
                 for (b, t) in best.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4]) {
                     *b = b.min(t.as_secs_f64() * 1e3);
                 }
                 drawn = keys.iter().filter(|&&k| k != EMPTY).count();
+                if std::env::var("FS_STATS").is_ok() {
+                    let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
+                    let lists = candidates(&s, &bounds, cam.width, cam.height);
+                    let mut hist = [0usize; 6];
+                    let mw = s.w;
+                    for l in lists.iter().flatten().flatten() {
+                        let c = *l as usize;
+                        let (cy, cx) = (c / (mw - 1), c % (mw - 1));
+                        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
+                        let b = box_of(&box_of(&bounds[i], &bounds[i + 1]), &box_of(&bounds[j], &bounds[j + 1]));
+                        let n = ((b[0] + b[1] + 1).max(0) * (b[2] + b[3] + 1).max(0)) as usize;
+                        hist[n.min(5)] += 1;
+                    }
+                    eprintln!("candidate entries by box pixel count (0..5+): {hist:?}");
+                }
+            }
+            if let Ok(path) = std::env::var("FS_DUMP") {
+                let a = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let b = render_map::<f32>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let mut bytes: Vec<u8> = a.iter().copied().collect();
+                bytes.extend(b.iter().flat_map(|v| v.to_le_bytes()));
+                std::fs::write(path, bytes).unwrap();
             }
             eprintln!(
                 "threads {threads}: surface {:.2} project {:.2} visibility {:.2} shade {:.2} ms; render_map {:.2} ms; drawn {drawn}",
                 best[0], best[1], best[2], best[3], best[4]
             );
+            eprintln!("render_map CPU (all threads) best {cpu_best:.2} ms");
+            eprintln!("CPU per stage: surface {:.2} project {:.2} candidates {:.2} visibility (with bounds and candidates) {:.2} shade {:.2} ms", cpu_stage[0], cpu_stage[1], cpu_stage[2], cpu_stage[3], cpu_stage[4]);
         });
     }
 }
