@@ -91,8 +91,9 @@ struct Scratch {
     valid: Vec<bool>,
     cells: Vec<u8>,
     normal: Vec<[f32; 3]>,
-    proj: Vec<Projected>,
-    bounds: Vec<Bounds>,
+    /// Per view.
+    proj: Vec<Vec<Projected>>,
+    bounds: Vec<Vec<Bounds>>,
     keys: Vec<u64>,
     lists: Vec<Vec<Vec<u32>>>,
 }
@@ -176,11 +177,24 @@ const SURFACE_BAND: usize = 16;
 
 #[cfg(test)]
 fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions) -> Surface {
-    surface_in(e, g, d, confidence, options, &mut Scratch::default())
+    surface_in(e, g, d, confidence, options, &mut Scratch::default(), &[], &mut [], &mut [])
 }
 
-/// The surface, in buffers taken from `scratch`.
-fn surface_in(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions, scratch: &mut Scratch) -> Surface {
+/// The surface, in buffers taken from `scratch`; also every vertex projected into each of
+/// `cams` (into `proj[v]` and `bounds[v]`, resized) as [`project_into`] does, while the
+/// vertex positions are still in cache.
+#[allow(clippy::too_many_arguments)]
+fn surface_in(
+    e: &Ellipsoid,
+    g: &Grid,
+    d: ArrayView2<f32>,
+    confidence: Option<ArrayView2<f32>>,
+    options: &MapOptions,
+    scratch: &mut Scratch,
+    cams: &[Camera],
+    proj: &mut [Vec<Projected>],
+    bounds: &mut [Vec<Bounds>],
+) -> Surface {
     let (h, w) = d.dim();
     let (cw, ch) = (w - 1, h - 1);
     let d = d.as_standard_layout();
@@ -193,7 +207,20 @@ fn surface_in(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<Ar
     let (r, a) = (e.radii, e.axes);
     let centre = e.centre;
     let min_conf = options.min_confidence;
-    position.par_chunks_mut(w).zip(valid.par_chunks_mut(w)).enumerate().for_each(|(y, (pos, ok))| {
+    let band = SURFACE_BAND * w;
+    let mut views: Vec<Vec<(&mut [Projected], &mut [Bounds])>> = (0..h.div_ceil(SURFACE_BAND)).map(|_| Vec::new()).collect();
+    for (p, b) in proj.iter_mut().zip(bounds.iter_mut()) {
+        p.resize(h * w, [0.0; 3]);
+        b.resize(h * w, [0; 4]);
+        for (slot, chunks) in views.iter_mut().zip(p.chunks_mut(band).zip(b.chunks_mut(band))) {
+            slot.push(chunks);
+        }
+    }
+    let avx2 = simd_available();
+    let near = options.near;
+    position.par_chunks_mut(band).zip(valid.par_chunks_mut(band)).zip(views.into_par_iter()).enumerate().for_each(|(bi, ((pos_band, ok_band), mut views))| {
+      for (dy, (pos, ok)) in pos_band.chunks_mut(w).zip(ok_band.chunks_mut(w)).enumerate() {
+        let y = bi * SURFACE_BAND + dy;
         let (sp, cp) = g.lat(y as f64).sin_cos();
         let drow = &d[y * w..(y + 1) * w];
         for x in 0..w {
@@ -216,6 +243,10 @@ fn surface_in(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<Ar
                 pos[x] = [0.0; 3];
             }
         }
+        for ((p, b), cam) in views.iter_mut().zip(cams) {
+            project_dispatch(&mut p[dy * w..(dy + 1) * w], &mut b[dy * w..(dy + 1) * w], pos, cam, near, avx2);
+        }
+      }
     });
     let mut cells = reuse(std::mem::take(&mut scratch.cells), ch * cw);
     cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
@@ -479,22 +510,27 @@ fn project(s: &Surface, cam: &Camera, near: f64) -> (Vec<Projected>, Vec<Bounds>
 }
 
 /// Every vertex projected into `out` (resized), its [`Bounds`] into `bounds`.
+#[cfg(test)]
 fn project_into(s: &Surface, cam: &Camera, near: f64, out: &mut Vec<Projected>, bounds: &mut Vec<Bounds>) {
     out.resize(s.h * s.w, [0.0; 3]);
     bounds.resize(s.h * s.w, [0; 4]);
     let avx2 = simd_available();
-    out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if avx2 {
-                // SAFETY: simd_available checked that the CPU has AVX2.
-                unsafe { project_chunk_avx2(o, b, p, cam, near) };
-                return;
-            }
+    out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| project_dispatch(o, b, p, cam, near, avx2));
+}
+
+/// [`project_chunk`], its AVX2 build when `avx2`.
+#[inline(always)]
+fn project_dispatch(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { project_chunk_avx2(o, b, p, cam, near) };
+            return;
         }
-        let _ = avx2;
-        project_chunk(o, b, p, cam, near);
-    });
+    }
+    let _ = avx2;
+    project_chunk(o, b, p, cam, near);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -855,8 +891,133 @@ pub fn srgb8(v: f32) -> u8 {
     k as u8
 }
 
+/// Pixels per chunk of [`ShadeRow`].
+const LANES: usize = 8;
+/// Per drawn pixel, gathered: its column, the pixel positions and 1 / z of the triangle's
+/// three vertices (`P + 3 * vertex + [x, y, 1/z]`), the cell's map column and row, the
+/// (dx, dy) of the triangle's corners in the cell (`OFFSET + 2 * vertex`), and the vertex
+/// normals (`NORMAL + 3 * vertex + axis`).
+const COL: usize = 0;
+const P: usize = 1;
+const CELL: usize = 10;
+const OFFSET: usize = 12;
+const NORMAL: usize = 18;
+const INPUTS: usize = 27;
+/// Per drawn pixel, computed: the texel to the top left of the map position (as floats),
+/// its bilinear weights and the Lambert factor.
+const OUTPUTS: usize = 5;
+
+/// One image row's drawn pixels in chunks of [`LANES`], each chunk structure of arrays
+/// (local to the chunk, so that the arithmetic over its lanes vectorises).
+struct ShadeRow {
+    n: usize,
+    input: Vec<[[f32; LANES]; INPUTS]>,
+    output: Vec<[[f32; LANES]; OUTPUTS]>,
+}
+
+impl ShadeRow {
+    /// Room for `w` pixels.
+    fn new(w: usize) -> Self {
+        let chunks = w.div_ceil(LANES);
+        ShadeRow { n: 0, input: vec![[[0.0; LANES]; INPUTS]; chunks], output: vec![[[0.0; LANES]; OUTPUTS]; chunks] }
+    }
+
+    #[inline(always)]
+    fn set(&mut self, i: usize, field: usize, v: f32) {
+        self.input[i / LANES][field][i % LANES] = v;
+    }
+
+    #[inline(always)]
+    fn get(&self, i: usize, field: usize) -> f32 {
+        self.output[i / LANES][field][i % LANES]
+    }
+}
+
+/// The per-pixel arithmetic of shading for every pixel of `r` (row `y`): perspective-correct
+/// barycentrics, the map position (clamped to the map of `tw` x `th`), and the Lambert
+/// factor (1 without a light). No branches, over chunks of lanes, so that it vectorises;
+/// `avx2` picks the AVX2 build of the same IEEE operations (the same bits).
+fn shade_math(r: &mut ShadeRow, y: f64, tw: usize, th: usize, light: Option<[f32; 3]>, ambient: f32, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: the caller checked that the CPU has AVX2.
+            unsafe { shade_math_avx2(r, y, tw, th, light, ambient) };
+            return;
+        }
+    }
+    let _ = avx2;
+    shade_math_body(r, y, tw, th, light, ambient);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn shade_math_avx2(r: &mut ShadeRow, y: f64, tw: usize, th: usize, light: Option<[f32; 3]>, ambient: f32) {
+    shade_math_body(r, y, tw, th, light, ambient);
+}
+
+/// `v.clamp(0.0, hi)` (NaN stays NaN) without its assertion, which keeps loops from
+/// vectorising.
+#[inline(always)]
+fn clamp(v: f32, hi: f32) -> f32 {
+    let v = if v < 0.0 { 0.0 } else { v };
+    if v > hi {
+        hi
+    } else {
+        v
+    }
+}
+
+#[inline(always)]
+fn shade_math_body(r: &mut ShadeRow, y: f64, tw: usize, th: usize, light: Option<[f32; 3]>, ambient: f32) {
+    let (twf, thf) = ((tw - 1) as f32, (th - 1) as f32);
+    let (l, lit) = match light {
+        Some(l) => (l, true),
+        None => ([0.0; 3], false),
+    };
+    let chunks = r.n.div_ceil(LANES);
+    for (a, out) in r.input[..chunks].iter().zip(&mut r.output[..chunks]) {
+        let mut o = [[0f32; LANES]; OUTPUTS];
+        for i in 0..LANES {
+            // 2D barycentrics at the pixel centre, then weighted by 1/z (perspective-correct).
+            let x = a[COL][i] as f64;
+            let v = |k: usize| a[P + k][i] as f64;
+            let (p0x, p0y, p1x, p1y, p2x, p2y) = (v(0), v(1), v(3), v(4), v(6), v(7));
+            let area = (p1x - p0x) * (p2y - p0y) - (p1y - p0y) * (p2x - p0x);
+            let b0 = ((p1x - x) * (p2y - y) - (p1y - y) * (p2x - x)) / area;
+            let b1 = ((p2x - x) * (p0y - y) - (p2y - y) * (p0x - x)) / area;
+            let b2 = 1.0 - b0 - b1;
+            let (w0, w1, w2) = (b0 * v(2), b1 * v(5), b2 * v(8));
+            let sum = w0 + w1 + w2;
+            let (b0, b1, b2) = ((w0 / sum) as f32, (w1 / sum) as f32, (w2 / sum) as f32);
+            // Map position for the bilinear texture, clamped at the border.
+            let off = |k: usize| a[OFFSET + k][i];
+            let mx = clamp(a[CELL][i] + b0 * off(0) + b1 * off(2) + b2 * off(4), twf);
+            let my = clamp(a[CELL + 1][i] + b0 * off(1) + b1 * off(3) + b2 * off(5), thf);
+            // In [0, twf] or NaN, so the floor is the truncation `as usize` makes of it (which
+            // makes NaN 0, as the caller's cast does).
+            let (x0, y0) = (mx.floor(), my.floor());
+            o[0][i] = x0;
+            o[1][i] = y0;
+            o[2][i] = mx - x0;
+            o[3][i] = my - y0;
+            let nv = |k: usize| a[NORMAL + k][i];
+            let nx = b0 * nv(0) + b1 * nv(3) + b2 * nv(6);
+            let ny = b0 * nv(1) + b1 * nv(4) + b2 * nv(7);
+            let nz = b0 * nv(2) + b1 * nv(5) + b2 * nv(8);
+            let len = (nx * nx + ny * ny + nz * nz).sqrt().max(1e-12);
+            let cosine = (nx * l[0] + ny * l[1] + nz * l[2]) / len;
+            // Without a light the factor is 1, and `albedo * 1` is the albedo, bit for bit.
+            o[4][i] = if lit { ambient + (1.0 - ambient) * cosine.max(0.0) } else { 1.0 };
+        }
+        *out = o;
+    }
+}
+
 /// Shades the drawn pixels of image rows `row0..` of one view (`keys` holds those rows) into
-/// `out` (the same rows, of `stride` values; this view's columns start at `col0`).
+/// `out` (the same rows, of `stride` values; this view's columns start at `col0`): per row,
+/// the drawn pixels' triangles are gathered, their arithmetic done at once by
+/// [`shade_math`], then the texture sampled bilinearly (non-finite texels count as 0).
 #[allow(clippy::too_many_arguments)]
 fn shade<P: Pixel>(
     s: &Surface,
@@ -876,14 +1037,14 @@ fn shade<P: Pixel>(
     // reciprocal, under cw / 2^64 per unit, stays below 1 / cw over that range).
     let inv_cw = (u64::MAX / cw as u64) as u128 + 1;
     let (tw, th) = (s.w, s.h);
-    let (twf, thf) = ((tw - 1) as f32, (th - 1) as f32);
     let light = shading.light.map(|l| [l[0] as f32, l[1] as f32, l[2] as f32]);
-    let ambient = shading.ambient;
+    let avx2 = simd_available();
     // Per kind: the (dy, dx) of its three corners.
     let offsets: [[(usize, usize); 3]; 4] = [0, 1, 2, 3].map(|k| KINDS[k].map(|c| CORNERS[c as usize]));
+    let mut r = ShadeRow::new(w);
     for (i, (row, keys)) in out.chunks_mut(stride).zip(keys.chunks(w)).enumerate() {
         let row = &mut row[col0 * 3..(col0 + w) * 3];
-        let y = (row0 + i) as f64;
+        let mut n = 0;
         for (c, (&key, px)) in keys.iter().zip(row.chunks_exact_mut(3)).enumerate() {
             if key == EMPTY {
                 px[0] = P::BACKGROUND;
@@ -899,38 +1060,29 @@ fn shade<P: Pixel>(
             let i0 = (cy + o[0].0) * s.w + cx + o[0].1;
             let i1 = (cy + o[1].0) * s.w + cx + o[1].1;
             let i2 = (cy + o[2].0) * s.w + cx + o[2].1;
-            let (q0, q1, q2) = (proj[i0], proj[i1], proj[i2]);
-            // 2D barycentrics at the pixel centre, then weighted by 1/z (perspective-correct).
-            let x = c as f64;
-            let (p0x, p0y, p1x, p1y, p2x, p2y) =
-                (q0[0] as f64, q0[1] as f64, q1[0] as f64, q1[1] as f64, q2[0] as f64, q2[1] as f64);
-            let area = (p1x - p0x) * (p2y - p0y) - (p1y - p0y) * (p2x - p0x);
-            let b0 = ((p1x - x) * (p2y - y) - (p1y - y) * (p2x - x)) / area;
-            let b1 = ((p2x - x) * (p0y - y) - (p2y - y) * (p0x - x)) / area;
-            let b2 = 1.0 - b0 - b1;
-            let (w0, w1, w2) = (b0 * q0[2] as f64, b1 * q1[2] as f64, b2 * q2[2] as f64);
-            let sum = w0 + w1 + w2;
-            let (b0, b1, b2) = ((w0 / sum) as f32, (w1 / sum) as f32, (w2 / sum) as f32);
-            // Map position and bilinear texture (clamped at the border, non-finite texels 0).
-            let mx = (cx as f32 + b0 * o[0].1 as f32 + b1 * o[1].1 as f32 + b2 * o[2].1 as f32).clamp(0.0, twf);
-            let my = (cy as f32 + b0 * o[0].0 as f32 + b1 * o[1].0 as f32 + b2 * o[2].0 as f32).clamp(0.0, thf);
-            let (x0, y0) = (mx as usize, my as usize);
-            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
-            let (fx, fy) = (mx - x0 as f32, my - y0 as f32);
-            let (t00, t01, t10, t11) = ((y0 * tw + x0) * 3, (y0 * tw + x1) * 3, (y1 * tw + x0) * 3, (y1 * tw + x1) * 3);
-            let shade = match light {
-                Some(l) => {
-                    let (n0, n1, n2) = (s.normal[i0], s.normal[i1], s.normal[i2]);
-                    let nx = b0 * n0[0] + b1 * n1[0] + b2 * n2[0];
-                    let ny = b0 * n0[1] + b1 * n1[1] + b2 * n2[1];
-                    let nz = b0 * n0[2] + b1 * n1[2] + b2 * n2[2];
-                    let len = (nx * nx + ny * ny + nz * nz).sqrt().max(1e-12);
-                    let cosine = (nx * l[0] + ny * l[1] + nz * l[2]) / len;
-                    ambient + (1.0 - ambient) * cosine.max(0.0)
+            r.set(n, COL, c as f32);
+            for (k, v) in [i0, i1, i2].into_iter().enumerate() {
+                let (q, nv) = (proj[v], s.normal[v]);
+                for a in 0..3 {
+                    r.set(n, P + 3 * k + a, q[a]);
+                    r.set(n, NORMAL + 3 * k + a, nv[a]);
                 }
-                None => 1.0,
-            };
-            for (k, o) in px.iter_mut().enumerate() {
+                r.set(n, OFFSET + 2 * k, o[k].1 as f32);
+                r.set(n, OFFSET + 2 * k + 1, o[k].0 as f32);
+            }
+            r.set(n, CELL, cx as f32);
+            r.set(n, CELL + 1, cy as f32);
+            n += 1;
+        }
+        r.n = n;
+        shade_math(&mut r, (row0 + i) as f64, tw, th, light, shading.ambient, avx2);
+        for j in 0..n {
+            let (x0, y0) = (r.get(j, 0) as usize, r.get(j, 1) as usize);
+            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
+            let (fx, fy, lambert) = (r.get(j, 2), r.get(j, 3), r.get(j, 4));
+            let (t00, t01, t10, t11) = ((y0 * tw + x0) * 3, (y0 * tw + x1) * 3, (y1 * tw + x0) * 3, (y1 * tw + x1) * 3);
+            let c = r.input[j / LANES][COL][j % LANES] as usize;
+            for (k, o) in row[c * 3..c * 3 + 3].iter_mut().enumerate() {
                 let texel = |i: usize| {
                     let v = texture[i + k];
                     if v.is_finite() {
@@ -942,7 +1094,7 @@ fn shade<P: Pixel>(
                 let top = texel(t00) * (1.0 - fx) + texel(t01) * fx;
                 let bottom = texel(t10) * (1.0 - fx) + texel(t11) * fx;
                 let albedo = top * (1.0 - fy) + bottom * fy;
-                *o = P::from_linear(if light.is_some() { albedo * shade } else { albedo });
+                *o = P::from_linear(albedo * lambert);
             }
         }
     }
@@ -1007,24 +1159,26 @@ pub fn render_map<P: Pixel>(
     let tex = texture.as_standard_layout();
     let tex = tex.as_slice().expect("standard layout");
     let mut scratch = Scratch::take();
-    let s = surface_in(e, g, d, confidence, options, &mut scratch);
     let views = cameras.len();
+    let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
+    proj.resize_with(views, Vec::new);
+    bounds.resize_with(views, Vec::new);
+    let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds);
     let mut out = Array3::<P>::from_elem((h, w * views, 3), P::BACKGROUND);
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
-    let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
     let mut keys = reuse(std::mem::take(&mut scratch.keys), h * w);
     for (v, cam) in cameras.iter().enumerate() {
-        project_into(&s, cam, options.near, &mut proj, &mut bounds);
-        candidates_into(&s, &bounds, w, h, &mut lists);
+        let (proj, bounds) = (&proj[v], &bounds[v]);
+        candidates_into(&s, bounds, w, h, &mut lists);
         // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
         // the bands are disjoint, so the image does not depend on the number of threads.
         out_slice.par_chunks_mut(VIEW_BAND * stride).zip(keys.par_chunks_mut(VIEW_BAND * w)).enumerate().for_each(|(band, (out, keys))| {
             let row0 = band * VIEW_BAND;
             let n = out.len() / stride;
             keys.fill(EMPTY);
-            visibility_band(&s, &proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
-            shade(&s, &proj, keys, cam, tex, shading, out, stride, v * w, row0);
+            visibility_band(&s, proj, bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
+            shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0);
         });
     }
     (scratch.proj, scratch.bounds, scratch.lists, scratch.keys) = (proj, bounds, lists, keys);
@@ -1193,6 +1347,52 @@ mod tests {
             assert!(o1.iter().flatten().zip(o2.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert_eq!(b1, b2);
             assert!(o1.iter().any(|p| p[2] == 0.0) && o1.iter().any(|p| p[2] > 0.0));
+        }
+    }
+
+    #[test]
+    fn shading_arithmetic_is_the_same_with_and_without_simd() {
+        if !simd_available() {
+            return;
+        }
+        let mut x = 0x9e37_79b9_u32;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            x as f32 / u32::MAX as f32
+        };
+        let n = 83;
+        let mut r = ShadeRow::new(n);
+        r.n = n;
+        for i in 0..n {
+            r.set(i, COL, (i % 40) as f32);
+            for k in 0..3 {
+                r.set(i, P + 3 * k, 40.0 * next() - 5.0);
+                r.set(i, P + 3 * k + 1, 3.0 + 2.0 * next());
+                r.set(i, P + 3 * k + 2, 1.0 / (500.0 + 100.0 * next()));
+                r.set(i, OFFSET + 2 * k, (next() > 0.5) as u8 as f32);
+                r.set(i, OFFSET + 2 * k + 1, (next() > 0.5) as u8 as f32);
+                for a in 0..3 {
+                    r.set(i, NORMAL + 3 * k + a, 2.0 * next() - 1.0);
+                }
+            }
+            r.set(i, CELL, (30.0 * next()).floor());
+            r.set(i, CELL + 1, (30.0 * next()).floor());
+        }
+        // A degenerate triangle (NaN barycentrics) and one whose normals cancel.
+        for k in 0..3 {
+            r.set(5, P + 3 * k, 1.0);
+            r.set(6, NORMAL + 3 * k, if k == 0 { 1.0 } else { -0.5 });
+        }
+        for light in [Some([0.3, -0.4, 0.866]), None] {
+            let mut a = ShadeRow { n, input: r.input.clone(), output: r.output.clone() };
+            let mut b = ShadeRow { n, input: r.input.clone(), output: r.output.clone() };
+            shade_math(&mut a, 4.0, 31, 31, light, 0.2, true);
+            shade_math(&mut b, 4.0, 31, 31, light, 0.2, false);
+            let bits = |r: &ShadeRow| r.output.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b));
+            assert!(a.get(5, 0).is_nan() && (0..n).filter(|&i| i != 5).all(|i| (0.0..=30.0).contains(&a.get(i, 0))));
         }
     }
 
