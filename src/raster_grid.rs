@@ -16,10 +16,14 @@
 //! Visibility keeps per pixel the smallest `(depth as f32, triangle)` pair, which does not
 //! depend on the order triangles are visited in. One pass lists, per band of image rows, the
 //! cells whose box holds a pixel centre of that band; each band is then drawn into its own
-//! z-buffer and shaded, so the image is the same for any number of threads. The normal and
-//! projection passes are written without branches over structure-of-arrays rows and also
-//! built for AVX2, chosen at run time; both builds do the same IEEE operations in the same
-//! order (no fused multiply-add), so they give the same bits (tested).
+//! z-buffer and shaded, so the image is the same for any number of threads. A cell whose box
+//! holds one pixel centre (most of them) is tested at that centre without branches.
+//! Shading gathers each row's drawn pixels in chunks of [`LANES`] and does their arithmetic
+//! at once. The cell, normal, projection (done in the position pass, while the positions are
+//! in cache) and shading passes are written without branches over structure-of-arrays rows
+//! and also built for AVX2, chosen at run time; both builds do the same IEEE operations in
+//! the same order (no fused multiply-add), so they give the same bits (tested). The large
+//! buffers are kept between calls (see [`Scratch`]).
 
 use std::sync::{Mutex, OnceLock};
 
@@ -69,11 +73,15 @@ pub struct Shading {
     pub ambient: f32,
 }
 
+/// Three coordinates per vertex as three arrays.
+type Soa = [Vec<f64>; 3];
+
 /// One frame's surface, shared by all views: positions, triangles and vertex normals.
 struct Surface {
     h: usize,
     w: usize,
-    position: Vec<[f64; 3]>,
+    /// Vertex positions, structure of arrays (x, y, z).
+    position: Soa,
     /// Whether each vertex exists.
     valid: Vec<bool>,
     /// Per cell (row-major over (H-1) x (W-1)): bit k set when triangle kind k exists.
@@ -87,7 +95,7 @@ struct Surface {
 /// threads, as measured.
 #[derive(Default)]
 struct Scratch {
-    position: Vec<[f64; 3]>,
+    position: Soa,
     valid: Vec<bool>,
     cells: Vec<u8>,
     normal: Vec<[f32; 3]>,
@@ -172,6 +180,56 @@ fn cell_mask(ok: [bool; 4], dz: [f64; 4], max_jump: f64) -> u8 {
     mask
 }
 
+/// Marks a cell for [`cell_mask`] in [`cell_row`].
+const NOT_FLAT: u8 = 0xff;
+
+/// [`cell_row`], its AVX2 build when `avx2` (the same comparisons, the same cells).
+#[inline(always)]
+fn cell_row_dispatch(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32], max_jump: f64, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { cell_row_avx2(row, top, bottom, dt, db, max_jump) };
+            return;
+        }
+    }
+    let _ = avx2;
+    cell_row(row, top, bottom, dt, db, max_jump);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn cell_row_avx2(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32], max_jump: f64) {
+    cell_row(row, top, bottom, dt, db, max_jump);
+}
+
+/// One row of cells from the validity and displacement of its corner rows, without branches:
+/// a cell with its four corners and a range of at most `max_jump` holds both triangles of the
+/// diagonal `map_to_mesh` picks (the flatter one), a cell without corners none, and any other
+/// is [`NOT_FLAT`], for [`cell_mask`].
+#[inline(always)]
+fn cell_row(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32], max_jump: f64) {
+    let n = row.len();
+    let (t0, t1, b0, b1) = (&top[..n], &top[1..=n], &bottom[..n], &bottom[1..=n]);
+    let (d0, d1, d2, d3) = (&dt[..n], &dt[1..=n], &db[..n], &db[1..=n]);
+    for x in 0..n {
+        let dz = [d0[x] as f64, d1[x] as f64, d2[x] as f64, d3[x] as f64];
+        let (lo, hi) = (dz[0].min(dz[1]).min(dz[2]).min(dz[3]), dz[0].max(dz[1]).max(dz[2]).max(dz[3]));
+        let all = t0[x] & t1[x] & b0[x] & b1[x];
+        let none = !(t0[x] | t1[x] | b0[x] | b1[x]);
+        // Both triangles span at most the cell's range: no cut (as cell_mask finds).
+        let flat = if (dz[0] - dz[3]).abs() < (dz[1] - dz[2]).abs() { 0b11 } else { 0b1100 };
+        row[x] = if all & (hi - lo <= max_jump) {
+            flat
+        } else if none {
+            0
+        } else {
+            NOT_FLAT
+        };
+    }
+}
+
 /// Rows of the map per task of the surface pass.
 const SURFACE_BAND: usize = 16;
 
@@ -201,7 +259,8 @@ fn surface_in(
     let d = d.as_slice().expect("standard layout");
     let conf = confidence.as_ref().map(|c| c.as_standard_layout());
     let conf = conf.as_ref().map(|c| c.as_slice().expect("standard layout"));
-    let mut position = reuse(std::mem::take(&mut scratch.position), h * w);
+    let [px, py, pz] = std::mem::take(&mut scratch.position);
+    let (mut px, mut py, mut pz) = (reuse(px, h * w), reuse(py, h * w), reuse(pz, h * w));
     let mut valid = reuse(std::mem::take(&mut scratch.valid), h * w);
     let (sin_lon, cos_lon): (Vec<f64>, Vec<f64>) = (0..w).map(|x| g.lon(x as f64).sin_cos()).unzip();
     let (r, a) = (e.radii, e.axes);
@@ -218,57 +277,52 @@ fn surface_in(
     }
     let avx2 = simd_available();
     let near = options.near;
-    position.par_chunks_mut(band).zip(valid.par_chunks_mut(band)).zip(views.into_par_iter()).enumerate().for_each(|(bi, ((pos_band, ok_band), mut views))| {
-      for (dy, (pos, ok)) in pos_band.chunks_mut(w).zip(ok_band.chunks_mut(w)).enumerate() {
-        let y = bi * SURFACE_BAND + dy;
-        let (sp, cp) = g.lat(y as f64).sin_cos();
-        let drow = &d[y * w..(y + 1) * w];
-        for x in 0..w {
-            let dv = drow[x];
-            let confident = match conf {
-                Some(c) => c[y * w + x] >= min_conf,
-                None => true,
-            };
-            let good = dv.is_finite() && dv > 0.0 && confident;
-            ok[x] = good;
-            if good {
-                // The same operations as map_to_mesh, so the vertices agree bitwise.
-                let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
-                let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
-                let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
-                let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
-                let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
-                pos[x] = [centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2];
-            } else {
-                pos[x] = [0.0; 3];
+    let bands = px.par_chunks_mut(band).zip(py.par_chunks_mut(band)).zip(pz.par_chunks_mut(band));
+    bands.zip(valid.par_chunks_mut(band)).zip(views.into_par_iter()).enumerate().for_each(|(bi, ((((xb, yb), zb), ok_band), mut views))| {
+        for (dy, ok) in ok_band.chunks_mut(w).enumerate() {
+            let row = dy * w..(dy + 1) * w;
+            let (ox, oy, oz) = (&mut xb[row.clone()], &mut yb[row.clone()], &mut zb[row]);
+            let y = bi * SURFACE_BAND + dy;
+            let (sp, cp) = g.lat(y as f64).sin_cos();
+            let drow = &d[y * w..(y + 1) * w];
+            for x in 0..w {
+                let dv = drow[x];
+                let confident = match conf {
+                    Some(c) => c[y * w + x] >= min_conf,
+                    None => true,
+                };
+                let good = dv.is_finite() && dv > 0.0 && confident;
+                ok[x] = good;
+                if good {
+                    // The same operations as map_to_mesh, so the vertices agree bitwise.
+                    let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
+                    let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
+                    let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
+                    let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
+                    let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
+                    (ox[x], oy[x], oz[x]) = (centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2);
+                } else {
+                    (ox[x], oy[x], oz[x]) = (0.0, 0.0, 0.0);
+                }
+            }
+            for ((p, b), cam) in views.iter_mut().zip(cams) {
+                project_dispatch(&mut p[dy * w..(dy + 1) * w], &mut b[dy * w..(dy + 1) * w], [ox, oy, oz], cam, near, avx2);
             }
         }
-        for ((p, b), cam) in views.iter_mut().zip(cams) {
-            project_dispatch(&mut p[dy * w..(dy + 1) * w], &mut b[dy * w..(dy + 1) * w], pos, cam, near, avx2);
-        }
-      }
     });
     let mut cells = reuse(std::mem::take(&mut scratch.cells), ch * cw);
+    let avx2 = simd_available();
     cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
+        let (top, bottom) = (&valid[y * w..(y + 1) * w], &valid[(y + 1) * w..(y + 2) * w]);
+        let (dt, db) = (&d[y * w..(y + 1) * w], &d[(y + 1) * w..(y + 2) * w]);
+        cell_row_dispatch(row, top, bottom, dt, db, options.max_jump, avx2);
+        // The cells that are not whole and flat (few): as map_to_mesh cuts them.
         for (x, cell) in row.iter_mut().enumerate() {
-            let i = y * w + x;
-            let ok = [valid[i], valid[i + 1], valid[i + w], valid[i + w + 1]];
-            if ok == [false; 4] {
-                *cell = 0;
-                continue;
+            if *cell == NOT_FLAT {
+                let ok = [top[x], top[x + 1], bottom[x], bottom[x + 1]];
+                let dz = [dt[x] as f64, dt[x + 1] as f64, db[x] as f64, db[x + 1] as f64];
+                *cell = cell_mask(ok, dz, options.max_jump);
             }
-            let dz = [d[i] as f64, d[i + 1] as f64, d[i + w] as f64, d[i + w + 1] as f64];
-            let (lo, hi) = (dz[0].min(dz[1]).min(dz[2]).min(dz[3]), dz[0].max(dz[1]).max(dz[2]).max(dz[3]));
-            *cell = if ok == [true; 4] && hi - lo <= options.max_jump {
-                // Both triangles span at most the cell's range: no cut (as cell_mask finds).
-                if (dz[0] - dz[3]).abs() < (dz[1] - dz[2]).abs() {
-                    0b11
-                } else {
-                    0b1100
-                }
-            } else {
-                cell_mask(ok, dz, options.max_jump)
-            };
         }
     });
     // Normals: each vertex sums its triangles' cross products in map_to_mesh's order (the
@@ -276,6 +330,7 @@ fn surface_in(
     // increasing order; absent kinds add an exact zero), so the normals agree bitwise. A band
     // of rows computes each cell row's cross products once.
     let mut normal = reuse(std::mem::take(&mut scratch.normal), h * w);
+    let position = [px, py, pz];
     let avx2 = simd_available();
     normal.par_chunks_mut(SURFACE_BAND * w).enumerate().for_each(|(band, nrows)| {
         let y0 = band * SURFACE_BAND;
@@ -322,14 +377,10 @@ impl CrossRow {
     }
 }
 
-/// Positions of one map row as structure of arrays.
+/// Map row `y` of `position` (of width `w`).
 #[inline(always)]
-fn split_row(position: &[[f64; 3]], out: &mut [Vec<f64>; 3]) {
-    for (i, p) in position.iter().enumerate() {
-        out[0][i] = p[0];
-        out[1][i] = p[1];
-        out[2][i] = p[2];
-    }
+fn soa_row(position: &Soa, y: usize, w: usize) -> [&[f64]; 3] {
+    [&position[0][y * w..(y + 1) * w], &position[1][y * w..(y + 1) * w], &position[2][y * w..(y + 1) * w]]
 }
 
 fn left(v: &[f64], n: usize) -> &[f64] {
@@ -342,12 +393,12 @@ fn right(v: &[f64], n: usize) -> &[f64] {
 
 /// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
 #[inline(always)]
-fn cross_row_soa(top: &[Vec<f64>; 3], bottom: &[Vec<f64>; 3], cells: &[u8], out: &mut CrossRow) {
+fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut CrossRow) {
     let cw = cells.len();
-    let (tlx, tly, tlz) = (left(&top[0], cw), left(&top[1], cw), left(&top[2], cw));
-    let (trx, try_, trz) = (right(&top[0], cw), right(&top[1], cw), right(&top[2], cw));
-    let (blx, bly, blz) = (left(&bottom[0], cw), left(&bottom[1], cw), left(&bottom[2], cw));
-    let (brx, bry, brz) = (right(&bottom[0], cw), right(&bottom[1], cw), right(&bottom[2], cw));
+    let (tlx, tly, tlz) = (left(top[0], cw), left(top[1], cw), left(top[2], cw));
+    let (trx, try_, trz) = (right(top[0], cw), right(top[1], cw), right(top[2], cw));
+    let (blx, bly, blz) = (left(bottom[0], cw), left(bottom[1], cw), left(bottom[2], cw));
+    let (brx, bry, brz) = (right(bottom[0], cw), right(bottom[1], cw), right(bottom[2], cw));
     for (kind, rows) in out.c.chunks_mut(3).enumerate() {
         let [ox, oy, oz] = rows else { unreachable!() };
         let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
@@ -409,7 +460,7 @@ fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec
 /// Normals of map rows `y0..` (`nrows`, whole rows of width `w`); `avx2` picks the AVX2
 /// build of the same code (the same IEEE operations in the same order, so the same bits).
 #[allow(clippy::too_many_arguments)]
-fn normal_band(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]], avx2: bool) {
+fn normal_band(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]], avx2: bool) {
     #[cfg(target_arch = "x86_64")]
     {
         if avx2 {
@@ -425,39 +476,32 @@ fn normal_band(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h:
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn normal_band_avx2(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+unsafe fn normal_band_avx2(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
     normal_band_body(position, cells, valid, w, h, centre, y0, nrows);
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn normal_band_body(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+fn normal_band_body(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
     let (cw, ch) = (w - 1, h - 1);
     let mut above = CrossRow::new(w);
     let mut below = CrossRow::new(w);
-    let mut top = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
-    let mut bottom = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
     let mut sum = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
     if y0 >= 1 {
-        split_row(&position[(y0 - 1) * w..y0 * w], &mut top);
-        split_row(&position[y0 * w..(y0 + 1) * w], &mut bottom);
-        cross_row_soa(&top, &bottom, &cells[(y0 - 1) * cw..y0 * cw], &mut above);
-    } else {
-        split_row(&position[..w], &mut bottom);
+        cross_row_soa(soa_row(position, y0 - 1, w), soa_row(position, y0, w), &cells[(y0 - 1) * cw..y0 * cw], &mut above);
     }
     for (dy, nrow) in nrows.chunks_mut(w).enumerate() {
         let y = y0 + dy;
-        std::mem::swap(&mut top, &mut bottom);
         if y < ch {
-            split_row(&position[(y + 1) * w..(y + 2) * w], &mut bottom);
-            cross_row_soa(&top, &bottom, &cells[y * cw..(y + 1) * cw], &mut below);
+            cross_row_soa(soa_row(position, y, w), soa_row(position, y + 1, w), &cells[y * cw..(y + 1) * cw], &mut below);
         } else {
             below.clear();
         }
         if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
             for (x, out) in nrow.iter_mut().enumerate() {
                 if valid[y * w + x] && *out == [0.0; 3] {
-                    let p = sub(position[y * w + x], centre);
+                    let i = y * w + x;
+                    let p = sub([position[0][i], position[1][i], position[2][i]], centre);
                     let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
                     *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
                 }
@@ -488,9 +532,10 @@ fn floor_ceil(x: f32) -> (i32, i32) {
 
 #[inline(always)]
 fn bounds_of(p: Projected) -> Bounds {
+    // Both computed and one picked, without a branch.
+    let (fu, cu) = floor_ceil(p[0]);
+    let (fv, cv) = floor_ceil(p[1]);
     if p[2] > 0.0 {
-        let (fu, cu) = floor_ceil(p[0]);
-        let (fv, cv) = floor_ceil(p[1]);
         [fu, -cu, fv, -cv]
     } else {
         [FAR; 4]
@@ -515,12 +560,13 @@ fn project_into(s: &Surface, cam: &Camera, near: f64, out: &mut Vec<Projected>, 
     out.resize(s.h * s.w, [0.0; 3]);
     bounds.resize(s.h * s.w, [0; 4]);
     let avx2 = simd_available();
-    out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| project_dispatch(o, b, p, cam, near, avx2));
+    let p = &s.position;
+    project_dispatch(out, bounds, [&p[0], &p[1], &p[2]], cam, near, avx2);
 }
 
 /// [`project_chunk`], its AVX2 build when `avx2`.
 #[inline(always)]
-fn project_dispatch(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64, avx2: bool) {
+fn project_dispatch(o: &mut [Projected], b: &mut [Bounds], p: [&[f64]; 3], cam: &Camera, near: f64, avx2: bool) {
     #[cfg(target_arch = "x86_64")]
     {
         if avx2 {
@@ -535,22 +581,39 @@ fn project_dispatch(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: 
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn project_chunk_avx2(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64) {
+unsafe fn project_chunk_avx2(o: &mut [Projected], b: &mut [Bounds], p: [&[f64]; 3], cam: &Camera, near: f64) {
     project_chunk(o, b, p, cam, near);
 }
 
 /// Projects vertices `p` into `o` and their [`Bounds`] into `b`; without branches, so that it
 /// vectorises (the values where `z <= near` are computed and dropped).
 #[inline(always)]
-fn project_chunk(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64) {
+fn project_chunk(o: &mut [Projected], b: &mut [Bounds], p: [&[f64]; 3], cam: &Camera, near: f64) {
     let (r, t) = (cam.rotation, cam.translation);
-    for ((o, b), p) in o.iter_mut().zip(b.iter_mut()).zip(p) {
+    let n = o.len();
+    let (o, b, px, py, pz) = (&mut o[..n], &mut b[..n], &p[0][..n], &p[1][..n], &p[2][..n]);
+    let vertex = |p: [f64; 3]| {
         let z = r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2];
         let x = (r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0]) / z;
         let y = (r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1]) / z;
         let v = [(cam.fx * x + cam.skew * y + cam.cx) as f32, (cam.fy * y + cam.cy) as f32, (1.0 / z) as f32];
-        *o = if z > near { v } else { [0.0; 3] };
-        *b = bounds_of(*o);
+        let v = if z > near { v } else { [0.0; 3] };
+        (v, bounds_of(v))
+    };
+    // Chunks of LANES vertices through local arrays, which vectorises (interleaved stores
+    // straight into `o` and `b` do not); the rest one by one, the same arithmetic.
+    let whole = n - n % LANES;
+    for i in (0..whole).step_by(LANES) {
+        let mut v = [[0f32; 3]; LANES];
+        let mut bb = [[0i32; 4]; LANES];
+        for l in 0..LANES {
+            (v[l], bb[l]) = vertex([px[i + l], py[i + l], pz[i + l]]);
+        }
+        o[i..i + LANES].copy_from_slice(&v);
+        b[i..i + LANES].copy_from_slice(&bb);
+    }
+    for i in whole..n {
+        (o[i], b[i]) = vertex([px[i], py[i], pz[i]]);
     }
 }
 
@@ -722,27 +785,27 @@ fn candidates_into(s: &Surface, bounds: &[Bounds], w: usize, h: usize, lists: &m
     let (last_c, last_r) = (w as i32 - 1, h as i32 - 1);
     lists.resize_with(ch.div_ceil(CELL_CHUNK), Vec::new);
     lists.par_iter_mut().enumerate().for_each(|(chunk, lists)| {
-            lists.resize_with(bands, Vec::new);
-            lists.iter_mut().for_each(Vec::clear);
-            for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
-                let cells = &s.cells[cy * cw..(cy + 1) * cw];
-                let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
-                for (cx, &m) in cells.iter().enumerate() {
-                    if m == 0 {
-                        continue;
-                    }
-                    let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
-                    let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
-                    let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
-                    if c0 > c1 || r0 > r1 {
-                        continue;
-                    }
-                    let cell = (cy * cw + cx) as u32;
-                    for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
-                        list.push(cell);
-                    }
+        lists.resize_with(bands, Vec::new);
+        lists.iter_mut().for_each(Vec::clear);
+        for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
+            let cells = &s.cells[cy * cw..(cy + 1) * cw];
+            let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
+            for (cx, &m) in cells.iter().enumerate() {
+                if m == 0 {
+                    continue;
+                }
+                let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
+                let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
+                let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
+                if c0 > c1 || r0 > r1 {
+                    continue;
+                }
+                let cell = (cy * cw + cx) as u32;
+                for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
+                    list.push(cell);
                 }
             }
+        }
     });
 }
 
@@ -815,13 +878,14 @@ fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
 /// A value of the output image: linear float (NaN background) or 8-bit sRGB (black).
 pub trait Pixel: Copy + Send + Sync + 'static {
     const BACKGROUND: Self;
-    fn from_linear(v: f32) -> Self;
+    /// `t` is [`srgb_table`], looked up once by the caller.
+    fn from_linear(v: f32, t: &SrgbTable) -> Self;
 }
 
 impl Pixel for f32 {
     const BACKGROUND: Self = f32::NAN;
     #[inline]
-    fn from_linear(v: f32) -> Self {
+    fn from_linear(v: f32, _: &SrgbTable) -> Self {
         v
     }
 }
@@ -829,8 +893,8 @@ impl Pixel for f32 {
 impl Pixel for u8 {
     const BACKGROUND: Self = 0;
     #[inline]
-    fn from_linear(v: f32) -> Self {
-        srgb8(v)
+    fn from_linear(v: f32, t: &SrgbTable) -> Self {
+        srgb8_in(v, t)
     }
 }
 
@@ -843,14 +907,14 @@ fn srgb8_reference(v: f32) -> u8 {
 
 const SRGB_BINS: usize = 4096;
 
-struct SrgbTable {
+pub struct SrgbTable {
     /// `first[k]`: the smallest value in [0, 1] whose code is at least k (k = 1..=255).
     first: [f32; 257],
     /// The code at the start of each of `SRGB_BINS` equal bins of [0, 1].
     start: Vec<u8>,
 }
 
-fn srgb_table() -> &'static SrgbTable {
+pub fn srgb_table() -> &'static SrgbTable {
     static TABLE: OnceLock<SrgbTable> = OnceLock::new();
     TABLE.get_or_init(|| {
         let mut first = [f32::INFINITY; 257];
@@ -879,16 +943,21 @@ fn srgb_table() -> &'static SrgbTable {
 /// Linear [0, 1] to 8-bit sRGB, the same codes as [`srgb8_reference`] without a `powf`.
 #[inline]
 pub fn srgb8(v: f32) -> u8 {
+    srgb8_in(v, srgb_table())
+}
+
+/// [`srgb8`] with the table at hand: the code at the start of the value's bin, plus one if
+/// the value is past the next code's first value (no bin holds two code boundaries: tested).
+#[inline(always)]
+fn srgb8_in(v: f32, t: &SrgbTable) -> u8 {
     if v.is_nan() {
         return 0;
     }
     let c = v.clamp(0.0, 1.0);
-    let t = srgb_table();
-    let mut k = t.start[((c * SRGB_BINS as f32) as usize).min(SRGB_BINS - 1)] as usize;
-    while k < 255 && c >= t.first[k + 1] {
-        k += 1;
-    }
-    k as u8
+    // c * SRGB_BINS is exact (a power of two) and in [0, SRGB_BINS].
+    let bin = ((c * SRGB_BINS as f32) as u32).min(SRGB_BINS as u32 - 1) as usize;
+    let k = t.start[bin] as usize;
+    (k + usize::from(c >= t.first[k + 1])) as u8
 }
 
 /// Pixels per chunk of [`ShadeRow`].
@@ -1039,6 +1108,7 @@ fn shade<P: Pixel>(
     let (tw, th) = (s.w, s.h);
     let light = shading.light.map(|l| [l[0] as f32, l[1] as f32, l[2] as f32]);
     let avx2 = simd_available();
+    let table = srgb_table();
     // Per kind: the (dy, dx) of its three corners.
     let offsets: [[(usize, usize); 3]; 4] = [0, 1, 2, 3].map(|k| KINDS[k].map(|c| CORNERS[c as usize]));
     let mut r = ShadeRow::new(w);
@@ -1094,7 +1164,7 @@ fn shade<P: Pixel>(
                 let top = texel(t00) * (1.0 - fx) + texel(t01) * fx;
                 let bottom = texel(t10) * (1.0 - fx) + texel(t11) * fx;
                 let albedo = top * (1.0 - fy) + bottom * fy;
-                *o = P::from_linear(albedo * lambert);
+                *o = P::from_linear(albedo * lambert, table);
             }
         }
     }
@@ -1240,6 +1310,13 @@ mod tests {
         for v in [f32::NAN, -1.0, 0.0, 1.0, 2.0, f32::INFINITY, f32::NEG_INFINITY] {
             assert_eq!(srgb8(v), srgb8_reference(v));
         }
+        // Each bin [i, i + 1) / SRGB_BINS holds at most one code boundary, so one step from
+        // the bin's first code is enough: its largest value is at most one code above.
+        for i in 0..SRGB_BINS {
+            let last = if i + 1 == SRGB_BINS { 1.0 } else { f32::from_bits(((i + 1) as f32 / SRGB_BINS as f32).to_bits() - 1) };
+            assert!(srgb8_reference(last) as usize <= t.start[i] as usize + 1, "bin {i}");
+            assert_eq!(srgb8(last), srgb8_reference(last));
+        }
         let img = Array3::from_shape_fn((7, 9, 3), |(y, x, c)| (y * 27 + x * 3 + c) as f32 / 190.0);
         let reference = linear_to_srgb8(img.view()).unwrap();
         assert!(img.iter().zip(reference.iter()).all(|(&v, &r)| srgb8(v) == r));
@@ -1257,7 +1334,7 @@ mod tests {
         // Same vertices and normals as map_to_mesh, bitwise.
         for (k, &p) in mesh.pixels.iter().enumerate() {
             let p = p as usize;
-            assert_eq!(s.position[p], [mesh.vertices[[k, 0]], mesh.vertices[[k, 1]], mesh.vertices[[k, 2]]]);
+            assert_eq!([s.position[0][p], s.position[1][p], s.position[2][p]], [mesh.vertices[[k, 0]], mesh.vertices[[k, 1]], mesh.vertices[[k, 2]]]);
             let n = [0, 1, 2].map(|c| mesh.normals[[k, c]] as f32);
             assert_eq!(s.normal[p], n);
         }
@@ -1334,16 +1411,28 @@ mod tests {
             assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert!(a.iter().zip(&s.normal[y0 * w..]).all(|(x, y)| x == y));
         }
+        // Cells, with the hole's and the depth step's cuts.
+        let dv = d.as_slice().unwrap();
+        for y in 0..h - 1 {
+            let (top, bottom) = (&s.valid[y * w..(y + 1) * w], &s.valid[(y + 1) * w..(y + 2) * w]);
+            let (dt, db) = (&dv[y * w..(y + 1) * w], &dv[(y + 1) * w..(y + 2) * w]);
+            let (mut a, mut b) = (vec![0u8; w - 1], vec![0u8; w - 1]);
+            cell_row_dispatch(&mut a, top, bottom, dt, db, 5.0, true);
+            cell_row_dispatch(&mut b, top, bottom, dt, db, 5.0, false);
+            assert_eq!(a, b);
+        }
+        assert!(s.cells.iter().any(|&m| m == 0) && s.cells.iter().any(|&m| m.count_ones() == 1));
         // Some vertices behind the near plane.
         let mut cam = camera();
         cam.translation[2] -= 560.0;
         for near in [1.0, 30.0] {
-            let n = s.position.len();
+            let n = s.position[0].len();
+            let p = [&s.position[0][..], &s.position[1][..], &s.position[2][..]];
             let (mut o1, mut b1) = (vec![[0f32; 3]; n], vec![[0i32; 4]; n]);
             let (mut o2, mut b2) = (vec![[0f32; 3]; n], vec![[0i32; 4]; n]);
-            project_chunk(&mut o1, &mut b1, &s.position, &cam, near);
+            project_chunk(&mut o1, &mut b1, p, &cam, near);
             // SAFETY: simd_available() is true.
-            unsafe { project_chunk_avx2(&mut o2, &mut b2, &s.position, &cam, near) };
+            unsafe { project_chunk_avx2(&mut o2, &mut b2, p, &cam, near) };
             assert!(o1.iter().flatten().zip(o2.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert_eq!(b1, b2);
             assert!(o1.iter().any(|p| p[2] == 0.0) && o1.iter().any(|p| p[2] > 0.0));
@@ -1434,7 +1523,10 @@ mod timing {
     //! `FS_MAP=/dir cargo test --lib raster_grid::timing -- --ignored --nocapture` times each
     //! pass of [`render_map`] on a map dumped there (`map_hdr.bin`: ellipsoid 15, extent 4, K 9,
     //! R 9, t 3, light 3, H, W, Hm, Wm as f64; `map_d.bin` f32 (Hm, Wm); `map_tex.bin` f32
-    //! (Hm, Wm, 3)), with `FS_THREADS` threads.
+    //! (Hm, Wm, 3)), with `FS_THREADS` threads. `FS_ONLY=1`: only the mean CPU time of
+    //! `render_map` over `FS_LOOPS` calls; `FS_DUMP=file`: writes its u8 and f32 images there
+    //! (to compare builds bitwise); `FS_STATS=1`: how many pixel centres the candidate cells'
+    //! boxes hold.
     use super::*;
     use crate::ellipsoid::Extent;
 
