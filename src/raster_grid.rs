@@ -1421,7 +1421,7 @@ mod tests {
             cell_row_dispatch(&mut b, top, bottom, dt, db, 5.0, false);
             assert_eq!(a, b);
         }
-        assert!(s.cells.iter().any(|&m| m == 0) && s.cells.iter().any(|&m| m.count_ones() == 1));
+        assert!(s.cells.contains(&0) && s.cells.iter().any(|&m| m.count_ones() == 1));
         // Some vertices behind the near plane.
         let mut cam = camera();
         cam.translation[2] -= 560.0;
