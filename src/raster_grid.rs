@@ -16,12 +16,16 @@
 //! Visibility keeps per pixel the smallest `(depth as f32, triangle)` pair, which does not
 //! depend on the order triangles are visited in. One pass lists, per band of image rows, the
 //! cells whose box holds a pixel centre of that band; each band is then drawn into its own
-//! z-buffer and shaded, so the image is the same for any number of threads. The normal and
-//! projection passes are written without branches over structure-of-arrays rows and also
-//! built for AVX2, chosen at run time; both builds do the same IEEE operations in the same
-//! order (no fused multiply-add), so they give the same bits (tested).
+//! z-buffer and shaded, so the image is the same for any number of threads. A cell whose box
+//! holds one pixel centre (most of them) is tested at that centre without branches.
+//! Shading gathers each row's drawn pixels in chunks of [`LANES`] and does their arithmetic
+//! at once. The cell, normal, projection (done in the position pass, while the positions are
+//! in cache) and shading passes are written without branches over structure-of-arrays rows
+//! and also built for AVX2, chosen at run time; both builds do the same IEEE operations in
+//! the same order (no fused multiply-add), so they give the same bits (tested). The large
+//! buffers are kept between calls (see [`Scratch`]).
 
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 
 use ndarray::{Array3, ArrayView2, ArrayView3};
 use rayon::prelude::*;
@@ -69,14 +73,65 @@ pub struct Shading {
     pub ambient: f32,
 }
 
+/// Three coordinates per vertex as three arrays.
+type Soa = [Vec<f64>; 3];
+
 /// One frame's surface, shared by all views: positions, triangles and vertex normals.
 struct Surface {
     h: usize,
     w: usize,
-    position: Vec<[f64; 3]>,
+    /// Vertex positions, structure of arrays (x, y, z).
+    position: Soa,
+    /// Whether each vertex exists.
+    valid: Vec<bool>,
     /// Per cell (row-major over (H-1) x (W-1)): bit k set when triangle kind k exists.
     cells: Vec<u8>,
     normal: Vec<[f32; 3]>,
+}
+
+/// The buffers of one [`render_map`] call, kept between calls (every value is overwritten
+/// before it is read, so nothing carries over but the memory). Fresh buffers of this size
+/// cost page faults on every frame: about 3000 a frame and 4 ms of system time with 2
+/// threads, as measured.
+#[derive(Default)]
+struct Scratch {
+    position: Soa,
+    valid: Vec<bool>,
+    cells: Vec<u8>,
+    normal: Vec<[f32; 3]>,
+    /// Per view.
+    proj: Vec<Vec<Projected>>,
+    bounds: Vec<Vec<Bounds>>,
+    keys: Vec<u64>,
+    lists: Vec<Vec<Vec<u32>>>,
+}
+
+/// Buffers of finished calls; a call takes one (or makes a fresh one) and gives it back.
+static SCRATCH: Mutex<Vec<Scratch>> = Mutex::new(Vec::new());
+
+impl Scratch {
+    fn take() -> Scratch {
+        SCRATCH.lock().map(|mut pool| pool.pop()).ok().flatten().unwrap_or_default()
+    }
+
+    /// Gives back the buffers of `surface` and self; at most two sets are kept.
+    fn give(mut self, surface: Surface) {
+        self.position = surface.position;
+        self.valid = surface.valid;
+        self.cells = surface.cells;
+        self.normal = surface.normal;
+        if let Ok(mut pool) = SCRATCH.lock() {
+            if pool.len() < 2 {
+                pool.push(self);
+            }
+        }
+    }
+}
+
+/// `v` resized to `n` values, its old values left (the caller overwrites every one).
+fn reuse<T: Copy + Default>(mut v: Vec<T>, n: usize) -> Vec<T> {
+    v.resize(n, T::default());
+    v
 }
 
 #[inline]
@@ -125,78 +180,163 @@ fn cell_mask(ok: [bool; 4], dz: [f64; 4], max_jump: f64) -> u8 {
     mask
 }
 
+/// Marks a cell for [`cell_mask`] in [`cell_row`].
+const NOT_FLAT: u8 = 0xff;
+
+/// [`cell_row`], its AVX2 build when `avx2` (the same comparisons, the same cells).
+#[inline(always)]
+fn cell_row_dispatch(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32], max_jump: f64, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { cell_row_avx2(row, top, bottom, dt, db, max_jump) };
+            return;
+        }
+    }
+    let _ = avx2;
+    cell_row(row, top, bottom, dt, db, max_jump);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn cell_row_avx2(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32], max_jump: f64) {
+    cell_row(row, top, bottom, dt, db, max_jump);
+}
+
+/// One row of cells from the validity and displacement of its corner rows, without branches:
+/// a cell with its four corners and a range of at most `max_jump` holds both triangles of the
+/// diagonal `map_to_mesh` picks (the flatter one), a cell without corners none, and any other
+/// is [`NOT_FLAT`], for [`cell_mask`].
+#[inline(always)]
+fn cell_row(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32], max_jump: f64) {
+    let n = row.len();
+    let (t0, t1, b0, b1) = (&top[..n], &top[1..=n], &bottom[..n], &bottom[1..=n]);
+    let (d0, d1, d2, d3) = (&dt[..n], &dt[1..=n], &db[..n], &db[1..=n]);
+    for x in 0..n {
+        let dz = [d0[x] as f64, d1[x] as f64, d2[x] as f64, d3[x] as f64];
+        let (lo, hi) = (dz[0].min(dz[1]).min(dz[2]).min(dz[3]), dz[0].max(dz[1]).max(dz[2]).max(dz[3]));
+        let all = t0[x] & t1[x] & b0[x] & b1[x];
+        let none = !(t0[x] | t1[x] | b0[x] | b1[x]);
+        // Both triangles span at most the cell's range: no cut (as cell_mask finds).
+        let flat = if (dz[0] - dz[3]).abs() < (dz[1] - dz[2]).abs() { 0b11 } else { 0b1100 };
+        row[x] = if all & (hi - lo <= max_jump) {
+            flat
+        } else if none {
+            0
+        } else {
+            NOT_FLAT
+        };
+    }
+}
+
 /// Rows of the map per task of the surface pass.
 const SURFACE_BAND: usize = 16;
 
+#[cfg(test)]
 fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions) -> Surface {
+    surface_in(e, g, d, confidence, options, &mut Scratch::default(), &[], &mut [], &mut [])
+}
+
+/// The surface, in buffers taken from `scratch`; also every vertex projected into each of
+/// `cams` (into `proj[v]` and `bounds[v]`, resized) as [`project_into`] does, while the
+/// vertex positions are still in cache.
+#[allow(clippy::too_many_arguments)]
+fn surface_in(
+    e: &Ellipsoid,
+    g: &Grid,
+    d: ArrayView2<f32>,
+    confidence: Option<ArrayView2<f32>>,
+    options: &MapOptions,
+    scratch: &mut Scratch,
+    cams: &[Camera],
+    proj: &mut [Vec<Projected>],
+    bounds: &mut [Vec<Bounds>],
+) -> Surface {
     let (h, w) = d.dim();
     let (cw, ch) = (w - 1, h - 1);
     let d = d.as_standard_layout();
     let d = d.as_slice().expect("standard layout");
-    let conf = confidence.map(|c| c.as_standard_layout().into_owned());
+    let conf = confidence.as_ref().map(|c| c.as_standard_layout());
     let conf = conf.as_ref().map(|c| c.as_slice().expect("standard layout"));
-    let mut position = vec![[0f64; 3]; h * w];
-    let mut valid = vec![false; h * w];
+    let [px, py, pz] = std::mem::take(&mut scratch.position);
+    let (mut px, mut py, mut pz) = (reuse(px, h * w), reuse(py, h * w), reuse(pz, h * w));
+    let mut valid = reuse(std::mem::take(&mut scratch.valid), h * w);
     let (sin_lon, cos_lon): (Vec<f64>, Vec<f64>) = (0..w).map(|x| g.lon(x as f64).sin_cos()).unzip();
     let (r, a) = (e.radii, e.axes);
     let centre = e.centre;
     let min_conf = options.min_confidence;
-    position.par_chunks_mut(w).zip(valid.par_chunks_mut(w)).enumerate().for_each(|(y, (pos, ok))| {
-        let (sp, cp) = g.lat(y as f64).sin_cos();
-        let drow = &d[y * w..(y + 1) * w];
-        for x in 0..w {
-            let dv = drow[x];
-            let confident = match conf {
-                Some(c) => c[y * w + x] >= min_conf,
-                None => true,
-            };
-            let good = dv.is_finite() && dv > 0.0 && confident;
-            ok[x] = good;
-            if good {
-                // The same operations as map_to_mesh, so the vertices agree bitwise.
-                let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
-                let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
-                let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
-                let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
-                let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
-                pos[x] = [centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2];
+    let band = SURFACE_BAND * w;
+    let mut views: Vec<Vec<(&mut [Projected], &mut [Bounds])>> = (0..h.div_ceil(SURFACE_BAND)).map(|_| Vec::new()).collect();
+    for (p, b) in proj.iter_mut().zip(bounds.iter_mut()) {
+        p.resize(h * w, [0.0; 3]);
+        b.resize(h * w, [0; 4]);
+        for (slot, chunks) in views.iter_mut().zip(p.chunks_mut(band).zip(b.chunks_mut(band))) {
+            slot.push(chunks);
+        }
+    }
+    let avx2 = simd_available();
+    let near = options.near;
+    let bands = px.par_chunks_mut(band).zip(py.par_chunks_mut(band)).zip(pz.par_chunks_mut(band));
+    bands.zip(valid.par_chunks_mut(band)).zip(views.into_par_iter()).enumerate().for_each(|(bi, ((((xb, yb), zb), ok_band), mut views))| {
+        for (dy, ok) in ok_band.chunks_mut(w).enumerate() {
+            let row = dy * w..(dy + 1) * w;
+            let (ox, oy, oz) = (&mut xb[row.clone()], &mut yb[row.clone()], &mut zb[row]);
+            let y = bi * SURFACE_BAND + dy;
+            let (sp, cp) = g.lat(y as f64).sin_cos();
+            let drow = &d[y * w..(y + 1) * w];
+            for x in 0..w {
+                let dv = drow[x];
+                let confident = match conf {
+                    Some(c) => c[y * w + x] >= min_conf,
+                    None => true,
+                };
+                let good = dv.is_finite() && dv > 0.0 && confident;
+                ok[x] = good;
+                if good {
+                    // The same operations as map_to_mesh, so the vertices agree bitwise.
+                    let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
+                    let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
+                    let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
+                    let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
+                    let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
+                    (ox[x], oy[x], oz[x]) = (centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2);
+                } else {
+                    (ox[x], oy[x], oz[x]) = (0.0, 0.0, 0.0);
+                }
+            }
+            for ((p, b), cam) in views.iter_mut().zip(cams) {
+                project_dispatch(&mut p[dy * w..(dy + 1) * w], &mut b[dy * w..(dy + 1) * w], [ox, oy, oz], cam, near, avx2);
             }
         }
     });
-    let mut cells = vec![0u8; ch * cw];
+    let mut cells = reuse(std::mem::take(&mut scratch.cells), ch * cw);
+    let avx2 = simd_available();
     cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
+        let (top, bottom) = (&valid[y * w..(y + 1) * w], &valid[(y + 1) * w..(y + 2) * w]);
+        let (dt, db) = (&d[y * w..(y + 1) * w], &d[(y + 1) * w..(y + 2) * w]);
+        cell_row_dispatch(row, top, bottom, dt, db, options.max_jump, avx2);
+        // The cells that are not whole and flat (few): as map_to_mesh cuts them.
         for (x, cell) in row.iter_mut().enumerate() {
-            let i = y * w + x;
-            let ok = [valid[i], valid[i + 1], valid[i + w], valid[i + w + 1]];
-            if ok == [false; 4] {
-                *cell = 0;
-                continue;
+            if *cell == NOT_FLAT {
+                let ok = [top[x], top[x + 1], bottom[x], bottom[x + 1]];
+                let dz = [dt[x] as f64, dt[x + 1] as f64, db[x] as f64, db[x + 1] as f64];
+                *cell = cell_mask(ok, dz, options.max_jump);
             }
-            let dz = [d[i] as f64, d[i + 1] as f64, d[i + w] as f64, d[i + w + 1] as f64];
-            let (lo, hi) = (dz[0].min(dz[1]).min(dz[2]).min(dz[3]), dz[0].max(dz[1]).max(dz[2]).max(dz[3]));
-            *cell = if ok == [true; 4] && hi - lo <= options.max_jump {
-                // Both triangles span at most the cell's range: no cut (as cell_mask finds).
-                if (dz[0] - dz[3]).abs() < (dz[1] - dz[2]).abs() {
-                    0b11
-                } else {
-                    0b1100
-                }
-            } else {
-                cell_mask(ok, dz, options.max_jump)
-            };
         }
     });
     // Normals: each vertex sums its triangles' cross products in map_to_mesh's order (the
     // cell it is the bottom-right corner of, then bottom-left, top-right, top-left; kinds in
     // increasing order; absent kinds add an exact zero), so the normals agree bitwise. A band
     // of rows computes each cell row's cross products once.
-    let mut normal = vec![[0f32; 3]; h * w];
+    let mut normal = reuse(std::mem::take(&mut scratch.normal), h * w);
+    let position = [px, py, pz];
     let avx2 = simd_available();
     normal.par_chunks_mut(SURFACE_BAND * w).enumerate().for_each(|(band, nrows)| {
         let y0 = band * SURFACE_BAND;
         normal_band(&position, &cells, &valid, w, h, centre, y0, nrows, avx2);
     });
-    Surface { h, w, position, cells, normal }
+    Surface { h, w, position, valid, cells, normal }
 }
 
 /// Whether the AVX2 build of the surface pass can run (bitwise the same numbers).
@@ -237,14 +377,10 @@ impl CrossRow {
     }
 }
 
-/// Positions of one map row as structure of arrays.
+/// Map row `y` of `position` (of width `w`).
 #[inline(always)]
-fn split_row(position: &[[f64; 3]], out: &mut [Vec<f64>; 3]) {
-    for (i, p) in position.iter().enumerate() {
-        out[0][i] = p[0];
-        out[1][i] = p[1];
-        out[2][i] = p[2];
-    }
+fn soa_row(position: &Soa, y: usize, w: usize) -> [&[f64]; 3] {
+    [&position[0][y * w..(y + 1) * w], &position[1][y * w..(y + 1) * w], &position[2][y * w..(y + 1) * w]]
 }
 
 fn left(v: &[f64], n: usize) -> &[f64] {
@@ -257,12 +393,12 @@ fn right(v: &[f64], n: usize) -> &[f64] {
 
 /// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
 #[inline(always)]
-fn cross_row_soa(top: &[Vec<f64>; 3], bottom: &[Vec<f64>; 3], cells: &[u8], out: &mut CrossRow) {
+fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut CrossRow) {
     let cw = cells.len();
-    let (tlx, tly, tlz) = (left(&top[0], cw), left(&top[1], cw), left(&top[2], cw));
-    let (trx, try_, trz) = (right(&top[0], cw), right(&top[1], cw), right(&top[2], cw));
-    let (blx, bly, blz) = (left(&bottom[0], cw), left(&bottom[1], cw), left(&bottom[2], cw));
-    let (brx, bry, brz) = (right(&bottom[0], cw), right(&bottom[1], cw), right(&bottom[2], cw));
+    let (tlx, tly, tlz) = (left(top[0], cw), left(top[1], cw), left(top[2], cw));
+    let (trx, try_, trz) = (right(top[0], cw), right(top[1], cw), right(top[2], cw));
+    let (blx, bly, blz) = (left(bottom[0], cw), left(bottom[1], cw), left(bottom[2], cw));
+    let (brx, bry, brz) = (right(bottom[0], cw), right(bottom[1], cw), right(bottom[2], cw));
     for (kind, rows) in out.c.chunks_mut(3).enumerate() {
         let [ox, oy, oz] = rows else { unreachable!() };
         let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
@@ -324,7 +460,7 @@ fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec
 /// Normals of map rows `y0..` (`nrows`, whole rows of width `w`); `avx2` picks the AVX2
 /// build of the same code (the same IEEE operations in the same order, so the same bits).
 #[allow(clippy::too_many_arguments)]
-fn normal_band(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]], avx2: bool) {
+fn normal_band(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]], avx2: bool) {
     #[cfg(target_arch = "x86_64")]
     {
         if avx2 {
@@ -340,39 +476,32 @@ fn normal_band(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h:
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn normal_band_avx2(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+unsafe fn normal_band_avx2(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
     normal_band_body(position, cells, valid, w, h, centre, y0, nrows);
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn normal_band_body(position: &[[f64; 3]], cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+fn normal_band_body(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
     let (cw, ch) = (w - 1, h - 1);
     let mut above = CrossRow::new(w);
     let mut below = CrossRow::new(w);
-    let mut top = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
-    let mut bottom = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
     let mut sum = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
     if y0 >= 1 {
-        split_row(&position[(y0 - 1) * w..y0 * w], &mut top);
-        split_row(&position[y0 * w..(y0 + 1) * w], &mut bottom);
-        cross_row_soa(&top, &bottom, &cells[(y0 - 1) * cw..y0 * cw], &mut above);
-    } else {
-        split_row(&position[..w], &mut bottom);
+        cross_row_soa(soa_row(position, y0 - 1, w), soa_row(position, y0, w), &cells[(y0 - 1) * cw..y0 * cw], &mut above);
     }
     for (dy, nrow) in nrows.chunks_mut(w).enumerate() {
         let y = y0 + dy;
-        std::mem::swap(&mut top, &mut bottom);
         if y < ch {
-            split_row(&position[(y + 1) * w..(y + 2) * w], &mut bottom);
-            cross_row_soa(&top, &bottom, &cells[y * cw..(y + 1) * cw], &mut below);
+            cross_row_soa(soa_row(position, y, w), soa_row(position, y + 1, w), &cells[y * cw..(y + 1) * cw], &mut below);
         } else {
             below.clear();
         }
         if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
             for (x, out) in nrow.iter_mut().enumerate() {
                 if valid[y * w + x] && *out == [0.0; 3] {
-                    let p = sub(position[y * w + x], centre);
+                    let i = y * w + x;
+                    let p = sub([position[0][i], position[1][i], position[2][i]], centre);
                     let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
                     *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
                 }
@@ -403,9 +532,10 @@ fn floor_ceil(x: f32) -> (i32, i32) {
 
 #[inline(always)]
 fn bounds_of(p: Projected) -> Bounds {
+    // Both computed and one picked, without a branch.
+    let (fu, cu) = floor_ceil(p[0]);
+    let (fv, cv) = floor_ceil(p[1]);
     if p[2] > 0.0 {
-        let (fu, cu) = floor_ceil(p[0]);
-        let (fv, cv) = floor_ceil(p[1]);
         [fu, -cu, fv, -cv]
     } else {
         [FAR; 4]
@@ -417,43 +547,73 @@ fn box_of(a: &Bounds, b: &Bounds) -> Bounds {
     [a[0].max(b[0]), a[1].max(b[1]), a[2].max(b[2]), a[3].max(b[3])]
 }
 
+#[cfg(test)]
 fn project(s: &Surface, cam: &Camera, near: f64) -> (Vec<Projected>, Vec<Bounds>) {
-    let mut out = vec![[0f32; 3]; s.h * s.w];
-    let mut bounds = vec![[0i32; 4]; s.h * s.w];
-    let avx2 = simd_available();
-    out.par_chunks_mut(4096).zip(bounds.par_chunks_mut(4096)).zip(s.position.par_chunks(4096)).for_each(|((o, b), p)| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if avx2 {
-                // SAFETY: simd_available checked that the CPU has AVX2.
-                unsafe { project_chunk_avx2(o, b, p, cam, near) };
-                return;
-            }
-        }
-        let _ = avx2;
-        project_chunk(o, b, p, cam, near);
-    });
+    let (mut out, mut bounds) = (Vec::new(), Vec::new());
+    project_into(s, cam, near, &mut out, &mut bounds);
     (out, bounds)
+}
+
+/// Every vertex projected into `out` (resized), its [`Bounds`] into `bounds`.
+#[cfg(test)]
+fn project_into(s: &Surface, cam: &Camera, near: f64, out: &mut Vec<Projected>, bounds: &mut Vec<Bounds>) {
+    out.resize(s.h * s.w, [0.0; 3]);
+    bounds.resize(s.h * s.w, [0; 4]);
+    let avx2 = simd_available();
+    let p = &s.position;
+    project_dispatch(out, bounds, [&p[0], &p[1], &p[2]], cam, near, avx2);
+}
+
+/// [`project_chunk`], its AVX2 build when `avx2`.
+#[inline(always)]
+fn project_dispatch(o: &mut [Projected], b: &mut [Bounds], p: [&[f64]; 3], cam: &Camera, near: f64, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { project_chunk_avx2(o, b, p, cam, near) };
+            return;
+        }
+    }
+    let _ = avx2;
+    project_chunk(o, b, p, cam, near);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn project_chunk_avx2(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64) {
+unsafe fn project_chunk_avx2(o: &mut [Projected], b: &mut [Bounds], p: [&[f64]; 3], cam: &Camera, near: f64) {
     project_chunk(o, b, p, cam, near);
 }
 
 /// Projects vertices `p` into `o` and their [`Bounds`] into `b`; without branches, so that it
 /// vectorises (the values where `z <= near` are computed and dropped).
 #[inline(always)]
-fn project_chunk(o: &mut [Projected], b: &mut [Bounds], p: &[[f64; 3]], cam: &Camera, near: f64) {
+fn project_chunk(o: &mut [Projected], b: &mut [Bounds], p: [&[f64]; 3], cam: &Camera, near: f64) {
     let (r, t) = (cam.rotation, cam.translation);
-    for ((o, b), p) in o.iter_mut().zip(b.iter_mut()).zip(p) {
+    let n = o.len();
+    let (o, b, px, py, pz) = (&mut o[..n], &mut b[..n], &p[0][..n], &p[1][..n], &p[2][..n]);
+    let vertex = |p: [f64; 3]| {
         let z = r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2];
         let x = (r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0]) / z;
         let y = (r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1]) / z;
         let v = [(cam.fx * x + cam.skew * y + cam.cx) as f32, (cam.fy * y + cam.cy) as f32, (1.0 / z) as f32];
-        *o = if z > near { v } else { [0.0; 3] };
-        *b = bounds_of(*o);
+        let v = if z > near { v } else { [0.0; 3] };
+        (v, bounds_of(v))
+    };
+    // Chunks of LANES vertices through local arrays, which vectorises (interleaved stores
+    // straight into `o` and `b` do not); the rest one by one, the same arithmetic.
+    let whole = n - n % LANES;
+    for i in (0..whole).step_by(LANES) {
+        let mut v = [[0f32; 3]; LANES];
+        let mut bb = [[0i32; 4]; LANES];
+        for l in 0..LANES {
+            (v[l], bb[l]) = vertex([px[i + l], py[i + l], pz[i + l]]);
+        }
+        o[i..i + LANES].copy_from_slice(&v);
+        b[i..i + LANES].copy_from_slice(&bb);
+    }
+    for i in whole..n {
+        (o[i], b[i]) = vertex([px[i], py[i], pz[i]]);
     }
 }
 
@@ -496,7 +656,8 @@ impl GridEdge {
     #[inline(always)]
     fn inside(&self, x: f64, y: f64) -> (bool, f64) {
         let e = self.sign * self.raw(x, y);
-        (e > 0.0 || (e == 0.0 && self.owns()), e)
+        // Without short circuits, so that it compiles without branches.
+        ((e > 0.0) | ((e == 0.0) & self.owns()), e)
     }
 }
 
@@ -545,14 +706,52 @@ fn draw_band<const K: usize>(q: &[Projected; 4], b: &[Bounds; 4], id: u64, keys:
             let (in0, e0) = edges[0].inside(x, y);
             let (in1, e1) = edges[1].inside(x, y);
             let (in2, e2) = edges[2].inside(x, y);
-            if in0 & in1 & in2 {
-                let z = 1.0 / (e0 * wz[0] + e1 * wz[1] + e2 * wz[2]);
-                let k = ((z as f32).to_bits() as u64) << 32 | id;
-                if k < *key {
-                    *key = k;
-                }
-            }
+            // Computed for every centre and dropped outside: cheaper than a branch that
+            // mispredicts on about half of the centres of a small triangle.
+            let z = 1.0 / (e0 * wz[0] + e1 * wz[1] + e2 * wz[2]);
+            let k = ((z as f32).to_bits() as u64) << 32 | id;
+            *key = (*key).min(if in0 & in1 & in2 { k } else { EMPTY });
         }
+    }
+}
+
+/// What [`draw_band`] writes for triangle kind `K` at pixel centre `(c, r)` (inside the
+/// image and the band), when that is the only centre in the box of the triangle's cell:
+/// the same tests and the same numbers for that one pixel, without branches (most cells of
+/// a dense map hold one pixel centre, and whether it is inside is a coin toss).
+#[inline(always)]
+fn pixel_key<const K: usize>(q: &[Projected; 4], b: &[Bounds; 4], id: u64, c: i32, r: i32) -> u64 {
+    let [i0, i1, i2] = KINDS[K];
+    let (v0, v1, v2) = (q[i0 as usize], q[i1 as usize], q[i2 as usize]);
+    let bx = box_of(&box_of(&b[i0 as usize], &b[i1 as usize]), &b[i2 as usize]);
+    let in_box = (c <= bx[0]) & (-c <= bx[1]) & (r <= bx[2]) & (-r <= bx[3]);
+    let p = [[v0[0] as f64, v0[1] as f64], [v1[0] as f64, v1[1] as f64], [v2[0] as f64, v2[1] as f64]];
+    let corner = [i0, i1, i2];
+    let mut edges = [GridEdge::new(p[0], p[1]); 3];
+    let mut flip = [false; 3];
+    for k in 0..3 {
+        let (m, n) = ((k + 1) % 3, (k + 2) % 3);
+        flip[k] = corner[m] > corner[n];
+        edges[k] = if flip[k] { GridEdge::new(p[n], p[m]) } else { GridEdge::new(p[m], p[n]) };
+    }
+    let area = if flip[0] { -edges[0].raw(p[0][0], p[0][1]) } else { edges[0].raw(p[0][0], p[0][1]) };
+    let drawable = (area != 0.0) & area.is_finite();
+    let orient = if area > 0.0 { 1.0 } else { -1.0 };
+    for k in 0..3 {
+        edges[k].sign = if flip[k] { -orient } else { orient };
+    }
+    let inv_area = 1.0 / area.abs();
+    let wz = [v0[2] as f64 * inv_area, v1[2] as f64 * inv_area, v2[2] as f64 * inv_area];
+    let (x, y) = (c as f64, r as f64);
+    let (in0, e0) = edges[0].inside(x, y);
+    let (in1, e1) = edges[1].inside(x, y);
+    let (in2, e2) = edges[2].inside(x, y);
+    let z = 1.0 / (e0 * wz[0] + e1 * wz[1] + e2 * wz[2]);
+    let key = ((z as f32).to_bits() as u64) << 32 | id;
+    if in_box & drawable & in0 & in1 & in2 {
+        key
+    } else {
+        EMPTY
     }
 }
 
@@ -572,42 +771,49 @@ const CELL_CHUNK: usize = 16;
 /// Per task of cell rows, per band of [`VIEW_BAND`] image rows: the cells whose pixel box
 /// (the box of their corners, within the image of `w` x `h` pixels) holds a pixel centre of
 /// the band. The others (most cells of a dense map) hold none in their triangles either.
+#[cfg(test)]
 fn candidates(s: &Surface, bounds: &[Bounds], w: usize, h: usize) -> Vec<Vec<Vec<u32>>> {
+    let mut lists = Vec::new();
+    candidates_into(s, bounds, w, h, &mut lists);
+    lists
+}
+
+/// [`candidates`] into `lists` (resized; the lists' memory is reused).
+fn candidates_into(s: &Surface, bounds: &[Bounds], w: usize, h: usize, lists: &mut Vec<Vec<Vec<u32>>>) {
     let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
     let bands = h.div_ceil(VIEW_BAND);
     let (last_c, last_r) = (w as i32 - 1, h as i32 - 1);
-    (0..ch.div_ceil(CELL_CHUNK))
-        .into_par_iter()
-        .map(|chunk| {
-            let mut lists = vec![Vec::new(); bands];
-            for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
-                let cells = &s.cells[cy * cw..(cy + 1) * cw];
-                let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
-                for (cx, &m) in cells.iter().enumerate() {
-                    if m == 0 {
-                        continue;
-                    }
-                    let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
-                    let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
-                    let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
-                    if c0 > c1 || r0 > r1 {
-                        continue;
-                    }
-                    let cell = (cy * cw + cx) as u32;
-                    for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
-                        list.push(cell);
-                    }
+    lists.resize_with(ch.div_ceil(CELL_CHUNK), Vec::new);
+    lists.par_iter_mut().enumerate().for_each(|(chunk, lists)| {
+        lists.resize_with(bands, Vec::new);
+        lists.iter_mut().for_each(Vec::clear);
+        for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
+            let cells = &s.cells[cy * cw..(cy + 1) * cw];
+            let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
+            for (cx, &m) in cells.iter().enumerate() {
+                if m == 0 {
+                    continue;
+                }
+                let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
+                let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
+                let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
+                if c0 > c1 || r0 > r1 {
+                    continue;
+                }
+                let cell = (cy * cw + cx) as u32;
+                for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
+                    list.push(cell);
                 }
             }
-            lists
-        })
-        .collect()
+        }
+    });
 }
 
 /// Draws the triangles of `cells` into `keys` (image rows `rows`, inclusive): per pixel
 /// `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
 fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells: impl Iterator<Item = &'a u32>, w: usize, rows: (i32, i32), keys: &mut [u64]) {
     let (cw, mw) = (s.w - 1, s.w);
+    let last_c = w as i32 - 1;
     for &cell in cells {
         let cell = cell as usize;
         let m = s.cells[cell];
@@ -617,6 +823,28 @@ fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells
         let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
         let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
         let id = (cell * 4) as u64;
+        let bx = box_of(&box_of(&b[0], &b[1]), &box_of(&b[2], &b[3]));
+        let (c0, c1) = ((-bx[1]).max(0), bx[0].min(last_c));
+        let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
+        if c0 == c1 && r0 == r1 {
+            // One pixel centre in the cell's box, so in each triangle's box at most that one.
+            let mut k = EMPTY;
+            if m & 1 != 0 && front[0] && front[2] && front[3] {
+                k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
+            }
+            if m & 2 != 0 && front[0] && front[3] && front[1] {
+                k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
+            }
+            if m & 4 != 0 && front[0] && front[2] && front[1] {
+                k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
+            }
+            if m & 8 != 0 && front[1] && front[2] && front[3] {
+                k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
+            }
+            let slot = &mut keys[(r0 - rows.0) as usize * w + c0 as usize];
+            *slot = (*slot).min(k);
+            continue;
+        }
         if m & 1 != 0 && front[0] && front[2] && front[3] {
             draw_band::<0>(&q, &b, id, keys, w, rows);
         }
@@ -650,13 +878,14 @@ fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
 /// A value of the output image: linear float (NaN background) or 8-bit sRGB (black).
 pub trait Pixel: Copy + Send + Sync + 'static {
     const BACKGROUND: Self;
-    fn from_linear(v: f32) -> Self;
+    /// `t` is [`srgb_table`], looked up once by the caller.
+    fn from_linear(v: f32, t: &SrgbTable) -> Self;
 }
 
 impl Pixel for f32 {
     const BACKGROUND: Self = f32::NAN;
     #[inline]
-    fn from_linear(v: f32) -> Self {
+    fn from_linear(v: f32, _: &SrgbTable) -> Self {
         v
     }
 }
@@ -664,8 +893,8 @@ impl Pixel for f32 {
 impl Pixel for u8 {
     const BACKGROUND: Self = 0;
     #[inline]
-    fn from_linear(v: f32) -> Self {
-        srgb8(v)
+    fn from_linear(v: f32, t: &SrgbTable) -> Self {
+        srgb8_in(v, t)
     }
 }
 
@@ -678,14 +907,14 @@ fn srgb8_reference(v: f32) -> u8 {
 
 const SRGB_BINS: usize = 4096;
 
-struct SrgbTable {
+pub struct SrgbTable {
     /// `first[k]`: the smallest value in [0, 1] whose code is at least k (k = 1..=255).
     first: [f32; 257],
     /// The code at the start of each of `SRGB_BINS` equal bins of [0, 1].
     start: Vec<u8>,
 }
 
-fn srgb_table() -> &'static SrgbTable {
+pub fn srgb_table() -> &'static SrgbTable {
     static TABLE: OnceLock<SrgbTable> = OnceLock::new();
     TABLE.get_or_init(|| {
         let mut first = [f32::INFINITY; 257];
@@ -714,20 +943,150 @@ fn srgb_table() -> &'static SrgbTable {
 /// Linear [0, 1] to 8-bit sRGB, the same codes as [`srgb8_reference`] without a `powf`.
 #[inline]
 pub fn srgb8(v: f32) -> u8 {
+    srgb8_in(v, srgb_table())
+}
+
+/// [`srgb8`] with the table at hand: the code at the start of the value's bin, plus one if
+/// the value is past the next code's first value (no bin holds two code boundaries: tested).
+#[inline(always)]
+fn srgb8_in(v: f32, t: &SrgbTable) -> u8 {
     if v.is_nan() {
         return 0;
     }
     let c = v.clamp(0.0, 1.0);
-    let t = srgb_table();
-    let mut k = t.start[((c * SRGB_BINS as f32) as usize).min(SRGB_BINS - 1)] as usize;
-    while k < 255 && c >= t.first[k + 1] {
-        k += 1;
+    // c * SRGB_BINS is exact (a power of two) and in [0, SRGB_BINS].
+    let bin = ((c * SRGB_BINS as f32) as u32).min(SRGB_BINS as u32 - 1) as usize;
+    let k = t.start[bin] as usize;
+    (k + usize::from(c >= t.first[k + 1])) as u8
+}
+
+/// Pixels per chunk of [`ShadeRow`].
+const LANES: usize = 8;
+/// Per drawn pixel, gathered: its column, the pixel positions and 1 / z of the triangle's
+/// three vertices (`P + 3 * vertex + [x, y, 1/z]`), the cell's map column and row, the
+/// (dx, dy) of the triangle's corners in the cell (`OFFSET + 2 * vertex`), and the vertex
+/// normals (`NORMAL + 3 * vertex + axis`).
+const COL: usize = 0;
+const P: usize = 1;
+const CELL: usize = 10;
+const OFFSET: usize = 12;
+const NORMAL: usize = 18;
+const INPUTS: usize = 27;
+/// Per drawn pixel, computed: the texel to the top left of the map position (as floats),
+/// its bilinear weights and the Lambert factor.
+const OUTPUTS: usize = 5;
+
+/// One image row's drawn pixels in chunks of [`LANES`], each chunk structure of arrays
+/// (local to the chunk, so that the arithmetic over its lanes vectorises).
+struct ShadeRow {
+    n: usize,
+    input: Vec<[[f32; LANES]; INPUTS]>,
+    output: Vec<[[f32; LANES]; OUTPUTS]>,
+}
+
+impl ShadeRow {
+    /// Room for `w` pixels.
+    fn new(w: usize) -> Self {
+        let chunks = w.div_ceil(LANES);
+        ShadeRow { n: 0, input: vec![[[0.0; LANES]; INPUTS]; chunks], output: vec![[[0.0; LANES]; OUTPUTS]; chunks] }
     }
-    k as u8
+
+    #[inline(always)]
+    fn set(&mut self, i: usize, field: usize, v: f32) {
+        self.input[i / LANES][field][i % LANES] = v;
+    }
+
+    #[inline(always)]
+    fn get(&self, i: usize, field: usize) -> f32 {
+        self.output[i / LANES][field][i % LANES]
+    }
+}
+
+/// The per-pixel arithmetic of shading for every pixel of `r` (row `y`): perspective-correct
+/// barycentrics, the map position (clamped to the map of `tw` x `th`), and the Lambert
+/// factor (1 without a light). No branches, over chunks of lanes, so that it vectorises;
+/// `avx2` picks the AVX2 build of the same IEEE operations (the same bits).
+fn shade_math(r: &mut ShadeRow, y: f64, tw: usize, th: usize, light: Option<[f32; 3]>, ambient: f32, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: the caller checked that the CPU has AVX2.
+            unsafe { shade_math_avx2(r, y, tw, th, light, ambient) };
+            return;
+        }
+    }
+    let _ = avx2;
+    shade_math_body(r, y, tw, th, light, ambient);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn shade_math_avx2(r: &mut ShadeRow, y: f64, tw: usize, th: usize, light: Option<[f32; 3]>, ambient: f32) {
+    shade_math_body(r, y, tw, th, light, ambient);
+}
+
+/// `v.clamp(0.0, hi)` (NaN stays NaN) without its assertion, which keeps loops from
+/// vectorising.
+#[inline(always)]
+fn clamp(v: f32, hi: f32) -> f32 {
+    let v = if v < 0.0 { 0.0 } else { v };
+    if v > hi {
+        hi
+    } else {
+        v
+    }
+}
+
+#[inline(always)]
+fn shade_math_body(r: &mut ShadeRow, y: f64, tw: usize, th: usize, light: Option<[f32; 3]>, ambient: f32) {
+    let (twf, thf) = ((tw - 1) as f32, (th - 1) as f32);
+    let (l, lit) = match light {
+        Some(l) => (l, true),
+        None => ([0.0; 3], false),
+    };
+    let chunks = r.n.div_ceil(LANES);
+    for (a, out) in r.input[..chunks].iter().zip(&mut r.output[..chunks]) {
+        let mut o = [[0f32; LANES]; OUTPUTS];
+        for i in 0..LANES {
+            // 2D barycentrics at the pixel centre, then weighted by 1/z (perspective-correct).
+            let x = a[COL][i] as f64;
+            let v = |k: usize| a[P + k][i] as f64;
+            let (p0x, p0y, p1x, p1y, p2x, p2y) = (v(0), v(1), v(3), v(4), v(6), v(7));
+            let area = (p1x - p0x) * (p2y - p0y) - (p1y - p0y) * (p2x - p0x);
+            let b0 = ((p1x - x) * (p2y - y) - (p1y - y) * (p2x - x)) / area;
+            let b1 = ((p2x - x) * (p0y - y) - (p2y - y) * (p0x - x)) / area;
+            let b2 = 1.0 - b0 - b1;
+            let (w0, w1, w2) = (b0 * v(2), b1 * v(5), b2 * v(8));
+            let sum = w0 + w1 + w2;
+            let (b0, b1, b2) = ((w0 / sum) as f32, (w1 / sum) as f32, (w2 / sum) as f32);
+            // Map position for the bilinear texture, clamped at the border.
+            let off = |k: usize| a[OFFSET + k][i];
+            let mx = clamp(a[CELL][i] + b0 * off(0) + b1 * off(2) + b2 * off(4), twf);
+            let my = clamp(a[CELL + 1][i] + b0 * off(1) + b1 * off(3) + b2 * off(5), thf);
+            // In [0, twf] or NaN, so the floor is the truncation `as usize` makes of it (which
+            // makes NaN 0, as the caller's cast does).
+            let (x0, y0) = (mx.floor(), my.floor());
+            o[0][i] = x0;
+            o[1][i] = y0;
+            o[2][i] = mx - x0;
+            o[3][i] = my - y0;
+            let nv = |k: usize| a[NORMAL + k][i];
+            let nx = b0 * nv(0) + b1 * nv(3) + b2 * nv(6);
+            let ny = b0 * nv(1) + b1 * nv(4) + b2 * nv(7);
+            let nz = b0 * nv(2) + b1 * nv(5) + b2 * nv(8);
+            let len = (nx * nx + ny * ny + nz * nz).sqrt().max(1e-12);
+            let cosine = (nx * l[0] + ny * l[1] + nz * l[2]) / len;
+            // Without a light the factor is 1, and `albedo * 1` is the albedo, bit for bit.
+            o[4][i] = if lit { ambient + (1.0 - ambient) * cosine.max(0.0) } else { 1.0 };
+        }
+        *out = o;
+    }
 }
 
 /// Shades the drawn pixels of image rows `row0..` of one view (`keys` holds those rows) into
-/// `out` (the same rows, of `stride` values; this view's columns start at `col0`).
+/// `out` (the same rows, of `stride` values; this view's columns start at `col0`): per row,
+/// the drawn pixels' triangles are gathered, their arithmetic done at once by
+/// [`shade_math`], then the texture sampled bilinearly (non-finite texels count as 0).
 #[allow(clippy::too_many_arguments)]
 fn shade<P: Pixel>(
     s: &Surface,
@@ -747,14 +1106,15 @@ fn shade<P: Pixel>(
     // reciprocal, under cw / 2^64 per unit, stays below 1 / cw over that range).
     let inv_cw = (u64::MAX / cw as u64) as u128 + 1;
     let (tw, th) = (s.w, s.h);
-    let (twf, thf) = ((tw - 1) as f32, (th - 1) as f32);
     let light = shading.light.map(|l| [l[0] as f32, l[1] as f32, l[2] as f32]);
-    let ambient = shading.ambient;
+    let avx2 = simd_available();
+    let table = srgb_table();
     // Per kind: the (dy, dx) of its three corners.
     let offsets: [[(usize, usize); 3]; 4] = [0, 1, 2, 3].map(|k| KINDS[k].map(|c| CORNERS[c as usize]));
+    let mut r = ShadeRow::new(w);
     for (i, (row, keys)) in out.chunks_mut(stride).zip(keys.chunks(w)).enumerate() {
         let row = &mut row[col0 * 3..(col0 + w) * 3];
-        let y = (row0 + i) as f64;
+        let mut n = 0;
         for (c, (&key, px)) in keys.iter().zip(row.chunks_exact_mut(3)).enumerate() {
             if key == EMPTY {
                 px[0] = P::BACKGROUND;
@@ -770,38 +1130,29 @@ fn shade<P: Pixel>(
             let i0 = (cy + o[0].0) * s.w + cx + o[0].1;
             let i1 = (cy + o[1].0) * s.w + cx + o[1].1;
             let i2 = (cy + o[2].0) * s.w + cx + o[2].1;
-            let (q0, q1, q2) = (proj[i0], proj[i1], proj[i2]);
-            // 2D barycentrics at the pixel centre, then weighted by 1/z (perspective-correct).
-            let x = c as f64;
-            let (p0x, p0y, p1x, p1y, p2x, p2y) =
-                (q0[0] as f64, q0[1] as f64, q1[0] as f64, q1[1] as f64, q2[0] as f64, q2[1] as f64);
-            let area = (p1x - p0x) * (p2y - p0y) - (p1y - p0y) * (p2x - p0x);
-            let b0 = ((p1x - x) * (p2y - y) - (p1y - y) * (p2x - x)) / area;
-            let b1 = ((p2x - x) * (p0y - y) - (p2y - y) * (p0x - x)) / area;
-            let b2 = 1.0 - b0 - b1;
-            let (w0, w1, w2) = (b0 * q0[2] as f64, b1 * q1[2] as f64, b2 * q2[2] as f64);
-            let sum = w0 + w1 + w2;
-            let (b0, b1, b2) = ((w0 / sum) as f32, (w1 / sum) as f32, (w2 / sum) as f32);
-            // Map position and bilinear texture (clamped at the border, non-finite texels 0).
-            let mx = (cx as f32 + b0 * o[0].1 as f32 + b1 * o[1].1 as f32 + b2 * o[2].1 as f32).clamp(0.0, twf);
-            let my = (cy as f32 + b0 * o[0].0 as f32 + b1 * o[1].0 as f32 + b2 * o[2].0 as f32).clamp(0.0, thf);
-            let (x0, y0) = (mx as usize, my as usize);
-            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
-            let (fx, fy) = (mx - x0 as f32, my - y0 as f32);
-            let (t00, t01, t10, t11) = ((y0 * tw + x0) * 3, (y0 * tw + x1) * 3, (y1 * tw + x0) * 3, (y1 * tw + x1) * 3);
-            let shade = match light {
-                Some(l) => {
-                    let (n0, n1, n2) = (s.normal[i0], s.normal[i1], s.normal[i2]);
-                    let nx = b0 * n0[0] + b1 * n1[0] + b2 * n2[0];
-                    let ny = b0 * n0[1] + b1 * n1[1] + b2 * n2[1];
-                    let nz = b0 * n0[2] + b1 * n1[2] + b2 * n2[2];
-                    let len = (nx * nx + ny * ny + nz * nz).sqrt().max(1e-12);
-                    let cosine = (nx * l[0] + ny * l[1] + nz * l[2]) / len;
-                    ambient + (1.0 - ambient) * cosine.max(0.0)
+            r.set(n, COL, c as f32);
+            for (k, v) in [i0, i1, i2].into_iter().enumerate() {
+                let (q, nv) = (proj[v], s.normal[v]);
+                for a in 0..3 {
+                    r.set(n, P + 3 * k + a, q[a]);
+                    r.set(n, NORMAL + 3 * k + a, nv[a]);
                 }
-                None => 1.0,
-            };
-            for (k, o) in px.iter_mut().enumerate() {
+                r.set(n, OFFSET + 2 * k, o[k].1 as f32);
+                r.set(n, OFFSET + 2 * k + 1, o[k].0 as f32);
+            }
+            r.set(n, CELL, cx as f32);
+            r.set(n, CELL + 1, cy as f32);
+            n += 1;
+        }
+        r.n = n;
+        shade_math(&mut r, (row0 + i) as f64, tw, th, light, shading.ambient, avx2);
+        for j in 0..n {
+            let (x0, y0) = (r.get(j, 0) as usize, r.get(j, 1) as usize);
+            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
+            let (fx, fy, lambert) = (r.get(j, 2), r.get(j, 3), r.get(j, 4));
+            let (t00, t01, t10, t11) = ((y0 * tw + x0) * 3, (y0 * tw + x1) * 3, (y1 * tw + x0) * 3, (y1 * tw + x1) * 3);
+            let c = r.input[j / LANES][COL][j % LANES] as usize;
+            for (k, o) in row[c * 3..c * 3 + 3].iter_mut().enumerate() {
                 let texel = |i: usize| {
                     let v = texture[i + k];
                     if v.is_finite() {
@@ -813,7 +1164,7 @@ fn shade<P: Pixel>(
                 let top = texel(t00) * (1.0 - fx) + texel(t01) * fx;
                 let bottom = texel(t10) * (1.0 - fx) + texel(t11) * fx;
                 let albedo = top * (1.0 - fy) + bottom * fy;
-                *o = P::from_linear(if light.is_some() { albedo * shade } else { albedo });
+                *o = P::from_linear(albedo * lambert, table);
             }
         }
     }
@@ -877,25 +1228,31 @@ pub fn render_map<P: Pixel>(
     }
     let tex = texture.as_standard_layout();
     let tex = tex.as_slice().expect("standard layout");
-    let s = surface(e, g, d, confidence, options);
+    let mut scratch = Scratch::take();
     let views = cameras.len();
+    let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
+    proj.resize_with(views, Vec::new);
+    bounds.resize_with(views, Vec::new);
+    let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds);
     let mut out = Array3::<P>::from_elem((h, w * views, 3), P::BACKGROUND);
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
+    let mut keys = reuse(std::mem::take(&mut scratch.keys), h * w);
     for (v, cam) in cameras.iter().enumerate() {
-        let (proj, bounds) = project(&s, cam, options.near);
-        let lists = candidates(&s, &bounds, w, h);
+        let (proj, bounds) = (&proj[v], &bounds[v]);
+        candidates_into(&s, bounds, w, h, &mut lists);
         // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
         // the bands are disjoint, so the image does not depend on the number of threads.
-        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each_init(Vec::new, |keys, (band, out)| {
+        out_slice.par_chunks_mut(VIEW_BAND * stride).zip(keys.par_chunks_mut(VIEW_BAND * w)).enumerate().for_each(|(band, (out, keys))| {
             let row0 = band * VIEW_BAND;
             let n = out.len() / stride;
-            keys.clear();
-            keys.resize(n * w, EMPTY);
-            visibility_band(&s, &proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
-            shade(&s, &proj, keys, cam, tex, shading, out, stride, v * w, row0);
+            keys.fill(EMPTY);
+            visibility_band(&s, proj, bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
+            shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0);
         });
     }
+    (scratch.proj, scratch.bounds, scratch.lists, scratch.keys) = (proj, bounds, lists, keys);
+    scratch.give(s);
     Ok(out)
 }
 
@@ -953,6 +1310,13 @@ mod tests {
         for v in [f32::NAN, -1.0, 0.0, 1.0, 2.0, f32::INFINITY, f32::NEG_INFINITY] {
             assert_eq!(srgb8(v), srgb8_reference(v));
         }
+        // Each bin [i, i + 1) / SRGB_BINS holds at most one code boundary, so one step from
+        // the bin's first code is enough: its largest value is at most one code above.
+        for i in 0..SRGB_BINS {
+            let last = if i + 1 == SRGB_BINS { 1.0 } else { f32::from_bits(((i + 1) as f32 / SRGB_BINS as f32).to_bits() - 1) };
+            assert!(srgb8_reference(last) as usize <= t.start[i] as usize + 1, "bin {i}");
+            assert_eq!(srgb8(last), srgb8_reference(last));
+        }
         let img = Array3::from_shape_fn((7, 9, 3), |(y, x, c)| (y * 27 + x * 3 + c) as f32 / 190.0);
         let reference = linear_to_srgb8(img.view()).unwrap();
         assert!(img.iter().zip(reference.iter()).all(|(&v, &r)| srgb8(v) == r));
@@ -970,7 +1334,7 @@ mod tests {
         // Same vertices and normals as map_to_mesh, bitwise.
         for (k, &p) in mesh.pixels.iter().enumerate() {
             let p = p as usize;
-            assert_eq!(s.position[p], [mesh.vertices[[k, 0]], mesh.vertices[[k, 1]], mesh.vertices[[k, 2]]]);
+            assert_eq!([s.position[0][p], s.position[1][p], s.position[2][p]], [mesh.vertices[[k, 0]], mesh.vertices[[k, 1]], mesh.vertices[[k, 2]]]);
             let n = [0, 1, 2].map(|c| mesh.normals[[k, c]] as f32);
             assert_eq!(s.normal[p], n);
         }
@@ -1047,19 +1411,77 @@ mod tests {
             assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert!(a.iter().zip(&s.normal[y0 * w..]).all(|(x, y)| x == y));
         }
+        // Cells, with the hole's and the depth step's cuts.
+        let dv = d.as_slice().unwrap();
+        for y in 0..h - 1 {
+            let (top, bottom) = (&s.valid[y * w..(y + 1) * w], &s.valid[(y + 1) * w..(y + 2) * w]);
+            let (dt, db) = (&dv[y * w..(y + 1) * w], &dv[(y + 1) * w..(y + 2) * w]);
+            let (mut a, mut b) = (vec![0u8; w - 1], vec![0u8; w - 1]);
+            cell_row_dispatch(&mut a, top, bottom, dt, db, 5.0, true);
+            cell_row_dispatch(&mut b, top, bottom, dt, db, 5.0, false);
+            assert_eq!(a, b);
+        }
+        assert!(s.cells.contains(&0) && s.cells.iter().any(|&m| m.count_ones() == 1));
         // Some vertices behind the near plane.
         let mut cam = camera();
         cam.translation[2] -= 560.0;
         for near in [1.0, 30.0] {
-            let n = s.position.len();
+            let n = s.position[0].len();
+            let p = [&s.position[0][..], &s.position[1][..], &s.position[2][..]];
             let (mut o1, mut b1) = (vec![[0f32; 3]; n], vec![[0i32; 4]; n]);
             let (mut o2, mut b2) = (vec![[0f32; 3]; n], vec![[0i32; 4]; n]);
-            project_chunk(&mut o1, &mut b1, &s.position, &cam, near);
+            project_chunk(&mut o1, &mut b1, p, &cam, near);
             // SAFETY: simd_available() is true.
-            unsafe { project_chunk_avx2(&mut o2, &mut b2, &s.position, &cam, near) };
+            unsafe { project_chunk_avx2(&mut o2, &mut b2, p, &cam, near) };
             assert!(o1.iter().flatten().zip(o2.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert_eq!(b1, b2);
             assert!(o1.iter().any(|p| p[2] == 0.0) && o1.iter().any(|p| p[2] > 0.0));
+        }
+    }
+
+    #[test]
+    fn shading_arithmetic_is_the_same_with_and_without_simd() {
+        if !simd_available() {
+            return;
+        }
+        let mut x = 0x9e37_79b9_u32;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            x as f32 / u32::MAX as f32
+        };
+        let n = 83;
+        let mut r = ShadeRow::new(n);
+        r.n = n;
+        for i in 0..n {
+            r.set(i, COL, (i % 40) as f32);
+            for k in 0..3 {
+                r.set(i, P + 3 * k, 40.0 * next() - 5.0);
+                r.set(i, P + 3 * k + 1, 3.0 + 2.0 * next());
+                r.set(i, P + 3 * k + 2, 1.0 / (500.0 + 100.0 * next()));
+                r.set(i, OFFSET + 2 * k, (next() > 0.5) as u8 as f32);
+                r.set(i, OFFSET + 2 * k + 1, (next() > 0.5) as u8 as f32);
+                for a in 0..3 {
+                    r.set(i, NORMAL + 3 * k + a, 2.0 * next() - 1.0);
+                }
+            }
+            r.set(i, CELL, (30.0 * next()).floor());
+            r.set(i, CELL + 1, (30.0 * next()).floor());
+        }
+        // A degenerate triangle (NaN barycentrics) and one whose normals cancel.
+        for k in 0..3 {
+            r.set(5, P + 3 * k, 1.0);
+            r.set(6, NORMAL + 3 * k, if k == 0 { 1.0 } else { -0.5 });
+        }
+        for light in [Some([0.3, -0.4, 0.866]), None] {
+            let mut a = ShadeRow { n, input: r.input.clone(), output: r.output.clone() };
+            let mut b = ShadeRow { n, input: r.input.clone(), output: r.output.clone() };
+            shade_math(&mut a, 4.0, 31, 31, light, 0.2, true);
+            shade_math(&mut b, 4.0, 31, 31, light, 0.2, false);
+            let bits = |r: &ShadeRow| r.output.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b));
+            assert!(a.get(5, 0).is_nan() && (0..n).filter(|&i| i != 5).all(|i| (0.0..=30.0).contains(&a.get(i, 0))));
         }
     }
 
@@ -1101,9 +1523,23 @@ mod timing {
     //! `FS_MAP=/dir cargo test --lib raster_grid::timing -- --ignored --nocapture` times each
     //! pass of [`render_map`] on a map dumped there (`map_hdr.bin`: ellipsoid 15, extent 4, K 9,
     //! R 9, t 3, light 3, H, W, Hm, Wm as f64; `map_d.bin` f32 (Hm, Wm); `map_tex.bin` f32
-    //! (Hm, Wm, 3)), with `FS_THREADS` threads.
+    //! (Hm, Wm, 3)), with `FS_THREADS` threads. `FS_ONLY=1`: only the mean CPU time of
+    //! `render_map` over `FS_LOOPS` calls; `FS_DUMP=file`: writes its u8 and f32 images there
+    //! (to compare builds bitwise); `FS_STATS=1`: how many pixel centres the candidate cells'
+    //! boxes hold.
     use super::*;
     use crate::ellipsoid::Extent;
+
+    /// CPU time of every thread of the process so far (Linux's schedstat, in ns).
+    fn cpu_ms() -> f64 {
+        let mut ns = 0u64;
+        for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+            if let Ok(s) = std::fs::read_to_string(task.path().join("schedstat")) {
+                ns += s.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+            }
+        }
+        ns as f64 * 1e-6
+    }
 
     #[test]
     #[ignore]
@@ -1125,31 +1561,82 @@ mod timing {
         let loops = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
+            if std::env::var("FS_ONLY").is_ok() {
+                // Mean CPU time of render_map alone (schedstat counts in scheduler ticks, so
+                // only a total over many calls is precise).
+                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let c0 = cpu_ms();
+                for _ in 0..loops {
+                    let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                }
+                eprintln!("render_map mean CPU {:.2} ms over {loops} calls, {threads} threads", (cpu_ms() - c0) / loops as f64);
+                return;
+            }
             let texs = tex.as_slice().unwrap();
             let mut best = [f64::INFINITY; 5];
             let mut drawn = 0;
+            let mut cpu_best = f64::INFINITY;
+            let mut cpu_stage = [f64::INFINITY; 5];
             for _ in 0..loops {
                 let t0 = std::time::Instant::now();
+                let k0 = cpu_ms();
                 let s = surface(&e, &g, d.view(), None, &opts);
+                let k1 = cpu_ms();
                 let t1 = std::time::Instant::now();
-                let (proj, _) = project(&s, &cam, opts.near);
+                let (proj, bounds) = project(&s, &cam, opts.near);
+                let k2 = cpu_ms();
                 let t2 = std::time::Instant::now();
+                let lists = candidates(&s, &bounds, cam.width, cam.height);
+                let k3 = cpu_ms();
+                drop(lists);
                 let keys = visibility(&s, &proj, &cam);
+                let k4 = cpu_ms();
                 let t3 = std::time::Instant::now();
                 let mut out = vec![0u8; cam.height * cam.width * 3];
+                let k5 = cpu_ms();
                 shade::<u8>(&s, &proj, &keys, &cam, texs, &shading, &mut out, cam.width * 3, 0, 0);
+                let k6 = cpu_ms();
+                for (b, t) in cpu_stage.iter_mut().zip([k1 - k0, k2 - k1, k3 - k2, k4 - k3, k6 - k5]) {
+                    *b = b.min(t);
+                }
                 let t4 = std::time::Instant::now();
+                let c0 = cpu_ms();
                 let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
                 let t5 = std::time::Instant::now();
+                cpu_best = cpu_best.min(cpu_ms() - c0);
                 for (b, t) in best.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4]) {
                     *b = b.min(t.as_secs_f64() * 1e3);
                 }
                 drawn = keys.iter().filter(|&&k| k != EMPTY).count();
+                if std::env::var("FS_STATS").is_ok() {
+                    let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
+                    let lists = candidates(&s, &bounds, cam.width, cam.height);
+                    let mut hist = [0usize; 6];
+                    let mw = s.w;
+                    for l in lists.iter().flatten().flatten() {
+                        let c = *l as usize;
+                        let (cy, cx) = (c / (mw - 1), c % (mw - 1));
+                        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
+                        let b = box_of(&box_of(&bounds[i], &bounds[i + 1]), &box_of(&bounds[j], &bounds[j + 1]));
+                        let n = ((b[0] + b[1] + 1).max(0) * (b[2] + b[3] + 1).max(0)) as usize;
+                        hist[n.min(5)] += 1;
+                    }
+                    eprintln!("candidate entries by box pixel count (0..5+): {hist:?}");
+                }
+            }
+            if let Ok(path) = std::env::var("FS_DUMP") {
+                let a = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let b = render_map::<f32>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
+                let mut bytes: Vec<u8> = a.iter().copied().collect();
+                bytes.extend(b.iter().flat_map(|v| v.to_le_bytes()));
+                std::fs::write(path, bytes).unwrap();
             }
             eprintln!(
                 "threads {threads}: surface {:.2} project {:.2} visibility {:.2} shade {:.2} ms; render_map {:.2} ms; drawn {drawn}",
                 best[0], best[1], best[2], best[3], best[4]
             );
+            eprintln!("render_map CPU (all threads) best {cpu_best:.2} ms");
+            eprintln!("CPU per stage: surface {:.2} project {:.2} candidates {:.2} visibility (with bounds and candidates) {:.2} shade {:.2} ms", cpu_stage[0], cpu_stage[1], cpu_stage[2], cpu_stage[3], cpu_stage[4]);
         });
     }
 }
