@@ -169,7 +169,7 @@ def main() -> None:
     edged = both(ours_fn(edge=5.0), repeat)
     rows.append(("paper, edge 5 mm", *edged))
     default = both(ours_fn(edge=5.0, occlusion=5.0), repeat)
-    rows.append(("**paper, edge 5 mm + occlusion 5 mm (synthesize's default)**", *default))
+    rows.append(("**paper, edge 5 mm + occlusion 5 mm (the default's rules, float32 kernel: what --float32 runs)**", *default))
     rows.append(("paper, backward warp (new arrays)", *both(lambda: _core.synthesize_frames(maps, flows, weights), repeat)))
     rows.append(("crossfade baseline (no warp)", *both(ours_fn(warp="none"), repeat)))
     dom_fn = lambda: _core.synthesize_frames(maps, flows, dom, out=out, out_flow=out_flow)  # noqa: E731
