@@ -315,9 +315,9 @@ fn normal_at(
     }
 }
 
-/// [`map_normals`] of a row-major map `w` pixels wide, unbanded (the tests' reference for
-/// [`band_normals`]). Written as branch-free row loops (a
-/// missing neighbour is a select), so that they vectorise.
+/// [`map_normals`] of a row-major map `w` pixels wide, unbanded: the tests' reference for
+/// [`band_normals`]'s bands, halo rows and SIMD builds (both use [`normal_row`]; the
+/// arithmetic itself is checked against numpy's differences in tests/test_icp_kernel.py).
 #[cfg(test)]
 fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]> {
     let h = map.len() / w;
@@ -338,37 +338,42 @@ fn normals_of(map: &[f32], w: usize, e: &Ellipsoid, rays: &Rays) -> Vec<[f32; 3]
         }
     });
     let [px, py, pz] = &pts;
-    let c = e.centre;
     let mut out = vec![[f32::NAN; 3]; h * w];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        // Rows without a neighbour above or below read their own row, flagged missing.
-        let (up, has_up) = if y > 0 { (y - 1, true) } else { (y, false) };
-        let (down, has_down) = if y + 1 < h { (y + 1, true) } else { (y, false) };
         let span = |r: usize| r * w..(r + 1) * w;
-        let (cx, cy, cz) = (&px[span(y)], &py[span(y)], &pz[span(y)]);
-        let (ux, uy, uz) = (&px[span(up)], &py[span(up)], &pz[span(up)]);
-        let (dx, dy, dz) = (&px[span(down)], &py[span(down)], &pz[span(down)]);
-        let edge = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| {
-            let p = [cx[x], cy[x], cz[x]];
-            let (r, l) = ([cx[right], cy[right], cz[right]], [cx[left], cy[left], cz[left]]);
-            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
-            normal_at(p, c, (r, has_right), (l, has_left), (d, has_down), (u, has_up))
-        };
-        if w == 1 {
-            row[0] = edge(0, 0, false, 0, false);
-            return;
-        }
-        row[0] = edge(0, 0, false, 1, true);
-        // The interior, written out so that it inlines and vectorises.
-        for x in 1..w - 1 {
-            let p = [cx[x], cy[x], cz[x]];
-            let (r, l) = ([cx[x + 1], cy[x + 1], cz[x + 1]], [cx[x - 1], cy[x - 1], cz[x - 1]]);
-            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
-            row[x] = normal_at(p, c, (r, true), (l, true), (d, has_down), (u, has_up));
-        }
-        row[w - 1] = edge(w - 1, w - 2, true, w - 1, false);
+        let rows = |r: usize| [&px[span(r)], &py[span(r)], &pz[span(r)]];
+        normal_row(row, e.centre, rows(y), (rows(y.saturating_sub(1)), y > 0), (rows((y + 1).min(h - 1)), y + 1 < h));
     });
     out
+}
+
+/// The normals of one row of surface points `cur` (one slice per coordinate), from it and
+/// the rows above and below, each flagged whether it exists (a missing row is given as any
+/// row of the map, e.g. `cur`, and not read as a neighbour).
+#[inline(always)]
+fn normal_row(row: &mut [[f32; 3]], c: [f64; 3], cur: [&[f64]; 3], up: ([&[f64]; 3], bool), down: ([&[f64]; 3], bool)) {
+    let w = row.len();
+    let ([cx, cy, cz], [ux, uy, uz], [dx, dy, dz]) = (cur, up.0, down.0);
+    let (has_up, has_down) = (up.1, down.1);
+    let edge = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| {
+        let p = [cx[x], cy[x], cz[x]];
+        let (r, l) = ([cx[right], cy[right], cz[right]], [cx[left], cy[left], cz[left]]);
+        let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
+        normal_at(p, c, (r, has_right), (l, has_left), (d, has_down), (u, has_up))
+    };
+    if w == 1 {
+        row[0] = edge(0, 0, false, 0, false);
+        return;
+    }
+    row[0] = edge(0, 0, false, 1, true);
+    // The interior, written out so that it inlines and vectorises.
+    for x in 1..w - 1 {
+        let p = [cx[x], cy[x], cz[x]];
+        let (r, l) = ([cx[x + 1], cy[x + 1], cz[x + 1]], [cx[x - 1], cy[x - 1], cz[x - 1]]);
+        let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
+        row[x] = normal_at(p, c, (r, true), (l, true), (d, has_down), (u, has_up));
+    }
+    row[w - 1] = edge(w - 1, w - 2, true, w - 1, false);
 }
 
 /// A NaN-aware separable Gaussian of standard deviation `sigma` pixels over a row-major map
@@ -574,31 +579,9 @@ fn band_body(input: &BandInput, y0: usize, y1: usize, sc: &mut BandScratch) -> u
     sc.normal.resize((y1 - y0) * w, [0.0; 3]);
     for y in y0..y1 {
         let row = &mut sc.normal[(y - y0) * w..(y - y0 + 1) * w];
-        let (up, has_up) = if y > 0 { (y - 1, true) } else { (y, false) };
-        let (down, has_down) = if y + 1 < h { (y + 1, true) } else { (y, false) };
         let span = |r: usize| (r - p0) * w..(r - p0 + 1) * w;
-        let (cx, cy, cz) = (&px[span(y)], &py[span(y)], &pz[span(y)]);
-        let (ux, uy, uz) = (&px[span(up)], &py[span(up)], &pz[span(up)]);
-        let (dx, dy, dz) = (&px[span(down)], &py[span(down)], &pz[span(down)]);
-        let edge = |x: usize, left: usize, has_left: bool, right: usize, has_right: bool| {
-            let p = [cx[x], cy[x], cz[x]];
-            let (r, l) = ([cx[right], cy[right], cz[right]], [cx[left], cy[left], cz[left]]);
-            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
-            normal_at(p, c, (r, has_right), (l, has_left), (d, has_down), (u, has_up))
-        };
-        if w == 1 {
-            row[0] = edge(0, 0, false, 0, false);
-            continue;
-        }
-        row[0] = edge(0, 0, false, 1, true);
-        // The interior, written out so that it inlines and vectorises.
-        for x in 1..w - 1 {
-            let p = [cx[x], cy[x], cz[x]];
-            let (r, l) = ([cx[x + 1], cy[x + 1], cz[x + 1]], [cx[x - 1], cy[x - 1], cz[x - 1]]);
-            let (d, u) = ([dx[x], dy[x], dz[x]], [ux[x], uy[x], uz[x]]);
-            row[x] = normal_at(p, c, (r, true), (l, true), (d, has_down), (u, has_up));
-        }
-        row[w - 1] = edge(w - 1, w - 2, true, w - 1, false);
+        let rows = |r: usize| [&px[span(r)], &py[span(r)], &pz[span(r)]];
+        normal_row(row, c, rows(y), (rows(if y > 0 { y - 1 } else { y }), y > 0), (rows(if y + 1 < h { y + 1 } else { y }), y + 1 < h));
     }
     y0 - p0
 }
