@@ -31,11 +31,7 @@ fn fuse_maps<'py>(
     confidences: &Bound<'py, PyAny>,
     combine: &str,
 ) -> PyResult<Maps<'py>> {
-    let combine = match combine {
-        "max" => Combine::Max,
-        "sum" => Combine::Sum,
-        other => return Err(PyValueError::new_err(format!("combine: expected 'max' or 'sum', got {other:?}"))),
-    };
+    let combine = parse_combine(combine)?;
     let d = arrays::array::<f32, numpy::Ix3>(displacements, "displacements", "(K, H, W)")?;
     let c = arrays::array::<f32, numpy::Ix3>(confidences, "confidences", "(K, H, W)")?;
     let (d, c) = (d.as_array(), c.as_array());
@@ -46,4 +42,13 @@ fn fuse_maps<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fuse_maps, m)?)?;
     Ok(())
+}
+
+/// The `combine` argument of the fusing bindings.
+pub(super) fn parse_combine(combine: &str) -> PyResult<Combine> {
+    match combine {
+        "max" => Ok(Combine::Max),
+        "sum" => Ok(Combine::Sum),
+        other => Err(PyValueError::new_err(format!("combine: expected 'max' or 'sum', got {other:?}"))),
+    }
 }

@@ -5,7 +5,6 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use super::arrays;
-use crate::fusion::Combine;
 use crate::mapping::{fused_mesh_displacement, mesh_displacement, points_displacement, MeshRef, SplatOptions};
 
 type Maps<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>);
@@ -89,11 +88,7 @@ fn displacement_maps_fused<'py>(
     confidences: Option<Vec<Option<Bound<'py, PyAny>>>>,
     combine: &str,
 ) -> PyResult<Maps<'py>> {
-    let combine = match combine {
-        "max" => Combine::Max,
-        "sum" => Combine::Sum,
-        other => return Err(PyValueError::new_err(format!("combine: expected 'max' or 'sum', got {other:?}"))),
-    };
+    let combine = super::fusion::parse_combine(combine)?;
     let e = arrays::ellipsoid(ellipsoid)?;
     let g = arrays::grid(extent, shape)?;
     if faces.len() != vertices.len() {
