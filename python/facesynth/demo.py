@@ -401,20 +401,15 @@ def run_pipeline_demo(
         methods={"paper": {"method": "paper"}, "paper, literal eqs. 6-9": {"method": "paper", "occlusion": None},
                  "crossfade": {"method": "crossfade"}, "nearest": {"method": "nearest"}}))  # fmt: skip
 
-    # Registration against the true poses: relative motion from frame 0, both ways expressed.
-    true_poses = np.load(capture / "truth" / "poses.npy")
-    rot, trans = [], []
-    for i in range(len(video)):
-        # x_ref = P_i x_rig(i) for every frame, so frame i registered to frame 0 is P_0^-1 P_i.
-        truth_rel = np.linalg.inv(true_poses[0]) @ true_poses[i]
-        delta = np.linalg.inv(truth_rel) @ video.pose(i)
-        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0)))
-        rot.append(angle)
-        trans.append(float(np.linalg.norm(delta[:3, 3])))
-    rms = float(np.median([r.rms for r in results]))
+    # Registration against the true poses: x_ref = P_i x_rig(i) for every frame, so frame i
+    # registered to frame 0 is P_0^-1 P_i; in frame 0's gauge and in the best one (ATE).
     from .register import pose_errors
 
-    ate = pose_errors(video.poses, np.linalg.inv(true_poses[0]) @ true_poses, gauge="best").summary()
+    true_poses = np.load(capture / "truth" / "poses.npy")
+    true_rel = np.linalg.inv(true_poses[0]) @ true_poses
+    first = pose_errors(video.poses, true_rel, gauge="first").summary()
+    ate = pose_errors(video.poses, true_rel, gauge="best").summary()
+    rms = float(np.median([r.rms for r in results]))
 
     # Shape of the middle frame against the rig's true surface of that frame (trimesh proximity).
     truth = CaptureTruth(capture)
@@ -438,8 +433,8 @@ def run_pipeline_demo(
         meshes=meshes,
         frames=len(video),
         shape=video.shape,
-        rotation_error_deg=float(np.median(rot)),
-        translation_error_mm=float(np.median(trans)),
+        rotation_error_deg=first["rotation_median_deg"],
+        translation_error_mm=first["translation_median_mm"],
         registration_rms_mm=rms,
         shape_median_mm=float(np.median(dist)),
         shape_p95_mm=float(np.percentile(dist, 95)),
