@@ -283,7 +283,7 @@ def run_pipeline_demo(
     new_text: str = SENTENCE_TEXT,
     seed: int = 0,
     shape: tuple[int, int] = (256, 256),
-    camera_size: tuple[int, int] = (288, 360),
+    camera_size: tuple[int, int] = (576, 720),
     view_size: tuple[int, int] = (240, 320),
     overwrite: bool = False,
     progress: bool = True,
@@ -318,7 +318,9 @@ def run_pipeline_demo(
     shape : tuple of 2 ints, keyword-only
         Map size (H, W).
     camera_size : tuple of 2 ints, keyword-only
-        (H, W) of the rig's cameras (PAL is 576 x 720; half of it keeps the demo short).
+        (H, W) of the rig's cameras: PAL, as the paper's rig. Smaller cameras make the demo
+        shorter and its maps noisier (at 288 x 360 the registration error in the best gauge is
+        about twice as large: each frame's map is about 0.05 degree off instead of 0.02).
     view_size : tuple of 2 ints, keyword-only
         (H, W) of each rendered view.
     overwrite : bool, keyword-only
