@@ -395,7 +395,12 @@ def test_rotation_of_maps_built_from_a_capture(built_registration):
 def test_trajectory_of_maps_built_from_a_capture(built_registration):
     """The issue's bounds on the whole trajectory in the best gauge (the absolute trajectory
     error, with the one rigid transform that best aligns the estimate to the truth removed),
-    and on the gauge-free error of each frame's motion from the previous one (RPE)."""
+    and on the gauge-free error of each frame's motion from the previous one (RPE).
+
+    The best gauge is the project's reading of "against the rig's true poses" (it is the
+    TUM RGB-D benchmark's, and it measures what the later stages need: how well the frames
+    agree with one another). Frame 0's gauge also charges every frame with frame 0's own map
+    error, which no registration can remove (the strict xfail above)."""
     poses, _results, truth = built_registration
     best = facesynth.pose_errors(poses, np.stack(truth), gauge="best").summary()
     assert best["rotation_median_deg"] <= 0.05 and best["translation_median_mm"] <= 0.1, best
