@@ -445,7 +445,10 @@ def test_built_video_opens_in_opencv_and_trimesh(built: facesynth.Video3D, rig_c
 def test_provenance_records_inputs_settings_and_version(built: facesynth.Video3D, rig_capture: Path) -> None:
     entry = built.provenance[-1]
     assert entry["stage"] == "build" and entry["facesynth_version"] == facesynth.__version__
-    assert entry["inputs"]["capture"] == str(rig_capture.resolve())
+    assert "capture" not in entry["inputs"] and "workers" not in entry["settings"] and "seconds" not in entry
+    run = built.run_log[-1]  # the run's facts are in the run log instead
+    assert run["stage"] == "build" and run["provenance"] == len(built.provenance) - 1
+    assert run["capture"] == str(rig_capture.resolve()) and run["workers"] == 2 and run["seconds"] > 0
     assert entry["settings"]["shape"] == [512, 512] and entry["settings"]["centre_unit"] == "unit1"
     assert entry["ellipsoid_source"].startswith("fitted")
     for record in entry["frames"]:

@@ -135,7 +135,53 @@ def test_poses_times_transcript_provenance(tmp_path, ellipsoid):
     entry = loaded.provenance[-1]
     assert entry["stage"] == "register" and entry["settings"] == {"iterations": 30, "trim": 0.1}
     assert entry["inputs"] == ["capture"] and entry["rms_mm"] == 0.48
-    assert entry["facesynth_version"] == facesynth.__version__ and entry["time"].endswith("+00:00")
+    assert entry["facesynth_version"] == facesynth.__version__ and "time" not in entry
+
+
+def test_run_facts_go_to_the_run_log_not_meta(tmp_path, ellipsoid):
+    import datetime as dt
+    import socket
+
+    v = _video(tmp_path, ellipsoid, frames=1)
+    assert v.run_log == [] and not (v.path / "log.jsonl").exists()
+    before = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    with v.batch():
+        v.add_provenance("build", {"shape": [12, 16]}, {"rig.json": "sha256:00"}, run={"seconds": 2.5, "workers": 3})
+        v.add_provenance("register", {"trim": 1.0}, ["."], run={"video": str(v.path.resolve())}, rms_mm=0.4)
+        assert not (v.path / "log.jsonl").exists()  # held back with meta.json
+    v.log_run("batch", {"batch_stage": "library", "seconds": 0.5})
+    after = dt.datetime.now(dt.timezone.utc)
+    text = (v.path / "log.jsonl").read_text(encoding="utf-8")
+    lines = [json.loads(line) for line in text.splitlines()]
+    assert text.endswith("\n") and lines == Video3D.load(v.path).run_log
+    assert [(x["stage"], x["provenance"]) for x in lines] == [("build", 0), ("register", 1), ("batch", None)]
+    assert lines[0]["seconds"] == 2.5 and lines[0]["workers"] == 3 and lines[1]["video"] == str(v.path.resolve())
+    for x in lines:
+        assert before <= dt.datetime.fromisoformat(x["time"]) <= after
+        assert x["host"] == socket.gethostname() and x["threads"] == facesynth.get_num_threads()
+        assert x["facesynth_version"] == facesynth.__version__
+    # meta.json holds no run fact.
+    meta = (v.path / "meta.json").read_text(encoding="utf-8")
+    for fact in ('"time": "', "seconds", "workers", "host", str(v.path.resolve())):
+        assert fact not in meta
+    # Appending keeps the old lines (a torn last line stays on its own line, and is skipped).
+    with open(v.path / "log.jsonl", "a", encoding="utf-8") as f:
+        f.write('{"stage": "to')
+    v.add_provenance("filter", {})
+    again = Video3D.load(v.path).run_log
+    assert again[:3] == lines and again[3]["stage"] == "filter" and again[3]["provenance"] == 2
+    # A failed batch leaves the log as it was.
+    with pytest.raises(RuntimeError), v.batch():
+        v.add_provenance("segment", {}, run={"seconds": 1.0})
+        raise RuntimeError("stop")
+    assert Video3D.load(v.path).run_log == again
+    with pytest.raises(ValueError, match="run"):
+        v.add_provenance("x", {}, run={"f": object()})
+    with pytest.raises(ValueError, match="host"):
+        v.add_provenance("x", {}, run={"host": "elsewhere"})
+    with pytest.raises(ValueError, match="stage"):
+        v.log_run("", {})
+    assert Video3D.load(v.path).run_log == again and len(Video3D.load(v.path).provenance) == 3
 
 
 def test_segments(tmp_path, ellipsoid):

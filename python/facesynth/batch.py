@@ -25,7 +25,9 @@ version; each later stage's hash covers its upstream stage's hash and its own se
 defaults of the stage function included (so changing a default changes the hash). A stage
 whose hash is already recorded is skipped. Register and filter change the video's frames in
 place, so redoing them with other settings (or after a newer build) rebuilds the video
-first.
+first. The facts of each run (seconds, threads, the capture's absolute path, the time) go to
+the video's run log, ``log.jsonl`` (see :mod:`facesynth.video`), library runs included, and
+the summary's seconds of a stage that is up to date are read from there.
 
 **Atomic.** Build writes a new video beside the old one and swaps the folders. Register,
 filter and segment first take a hard-linked snapshot of the video (cheap: every facesynth
@@ -45,9 +47,11 @@ previous stage is done, deeper stages first. With ``scheduler`` (an address such
 ``tcp://10.0.0.5:8786``), an existing Dask distributed cluster gets the whole graph, one
 task per person and stage depending on the person's previous stage; the corpus and ``OUT``
 must then be on a file system every worker sees at the same path. Outputs are bitwise the
-same whatever the executor or worker count: each stage is deterministic and every kernel
-gives the same result for any thread count; the number of facesynth threads per task only
-changes speed (default: the cores divided by the tasks run at once).
+same whatever the executor, worker count or working directory, meta.json and library.json
+included (only the run logs, ``batch.log`` and the summary's times and paths differ): each
+stage is deterministic and every kernel gives the same result for any thread count; the
+number of facesynth threads per task only changes speed (default: the cores divided by the
+tasks run at once).
 
 Examples
 --------
@@ -524,11 +528,15 @@ def recorded_hashes(video: str | os.PathLike[str]) -> dict[str, str]:
     return out
 
 
-def _batch_entry(meta: Mapping[str, Any], stage: str) -> dict[str, Any]:
-    for entry in reversed(meta.get("provenance") or []):
-        if isinstance(entry, dict) and entry.get("stage") == "batch" and (entry.get("settings") or {}).get("stage") == stage:
-            return entry
-    return {}
+def _logged_seconds(video: Path, stage: str) -> float | None:
+    """The seconds of the last batch run of ``stage``, from the video's run log."""
+    from .video import LOG_NAME, _read_log
+
+    for line in reversed(_read_log(video / LOG_NAME)):
+        if line.get("stage") == "batch" and line.get("batch_stage") == stage:
+            seconds = line.get("seconds")
+            return float(seconds) if isinstance(seconds, (int, float)) else None
+    return None
 
 
 def _latest(meta: Mapping[str, Any], stage: str) -> dict[str, Any]:
@@ -545,8 +553,7 @@ def _stage_metrics(stage: str, video: Path) -> dict[str, Any]:
         meta = json.loads((video / name).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-    entry = _batch_entry(meta, stage)
-    metrics: dict[str, Any] = {"seconds": entry.get("seconds")}
+    metrics: dict[str, Any] = {"seconds": _logged_seconds(video, stage)}
     if stage == "build":
         records = _latest(meta, "build").get("frames") or []
         metrics["frames"] = len(meta.get("frames") or [])
@@ -663,14 +670,15 @@ def _run_stage(job: StageJob, record: dict[str, Any], threads: int) -> str:
     have = recorded_hashes(person.video)
     options = {**_BATCH_DEFAULTS.get(stage, {}), **getattr(settings, stage)}
 
-    def entry(video: Any, seconds: float, **extra: Any) -> None:
+    def run_facts(seconds: float) -> dict[str, Any]:
+        return {"batch_stage": stage, "capture": str(person.capture), "seconds": round(seconds, 3), "threads": threads}
+
+    def entry(video: Any, seconds: float) -> None:
         video.add_provenance(
             "batch",
             {"stage": stage, "hash": hashes[stage], "settings": settings.stage(stage)},
-            {"capture": str(person.capture), "capture_digest": record["digest"]},
-            seconds=round(seconds, 3),
-            threads=threads,
-            **extra,
+            {"capture_digest": record["digest"]},
+            run=run_facts(seconds),
         )
 
     if stage == "build":
@@ -717,11 +725,11 @@ def _run_stage(job: StageJob, record: dict[str, Any], threads: int) -> str:
         lib.provenance.append({
             "stage": "batch",
             "settings": {"stage": stage, "hash": hashes[stage], "settings": settings.stage(stage)},
-            "inputs": {"capture": str(person.capture), "capture_digest": record["digest"]},
-            "seconds": round(time.perf_counter() - t0, 3),
-            "threads": threads,
+            "inputs": {"capture_digest": record["digest"]},
         })  # fmt: skip
         lib.save(video.library_path, overwrite=True)
+        # The library's run facts go to the video's run log (library/ is replaced whole).
+        video.log_run("batch", run_facts(time.perf_counter() - t0))
         return "ran"
 
     with _snapshot(person.video), video.batch():

@@ -646,19 +646,21 @@ def build_video(
         with video.batch():
             if cap.audio_path is not None:
                 video.set_audio_file(cap.audio_path)
-            inputs: dict[str, Any] = {"capture": str(cap.path.resolve()), "rig.json": file_digest(cap.path / "rig.json")}
+            inputs: dict[str, Any] = {"rig.json": file_digest(cap.path / "rig.json")}
             for name in ("audio.wav", "transcript.txt"):
                 if (cap.path / name).is_file():
                     inputs[name] = file_digest(cap.path / name)
             video.add_provenance(
                 "build",
-                {**_settings_dict(settings), "centre_unit": cap.rig.units[centre_index].name, "workers": int(workers)},
+                {**_settings_dict(settings), "centre_unit": cap.rig.units[centre_index].name},
                 inputs,
                 ellipsoid_source="fitted to frame %d" % good[0] if fitted else "given",
                 colour=colour_source,
                 frames=records,
-                skipped=sorted(skipped, key=lambda s: s["frame"]),
-                seconds=round(_time.perf_counter() - started, 3),
+                skipped=sorted(({**s, "reason": _capture_relative(s["reason"], cap.path)} for s in skipped),
+                               key=lambda s: s["frame"]),
+                run={"capture": str(cap.path.resolve()), "workers": int(workers),
+                     "seconds": round(_time.perf_counter() - started, 3)},
             )
     except BaseException:
         if not existed:
@@ -666,6 +668,15 @@ def build_video(
         raise
     log.info("built %d frames of %s into %s (%d skipped)", len(records), cap.path, target, len(skipped))
     return Video3D.load(target)
+
+
+def _capture_relative(text: str, root: Path) -> str:
+    """``text`` with the capture's own path taken out of the file names it quotes, so that
+    meta.json does not depend on where the capture is or on the working directory."""
+    for prefix in sorted({str(root.resolve()), os.path.abspath(root), str(root)}, key=len, reverse=True):
+        if prefix not in ("", "."):
+            text = text.replace(prefix + os.sep, "")
+    return text
 
 
 def _resolve_centre(cap: RawCapture, centre: int | str | None) -> int:

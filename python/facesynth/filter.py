@@ -340,7 +340,8 @@ def filter_video(
                 "min_weight": float(min_weight),
                 "fill_method": "moving least squares, quadric, weights d^-4 (Wang & Oliveira 2003)",
             },
-            inputs=[str(video.path)],
+            inputs=["."],
+            run={"video": str(video.path.resolve())},
             filled_pixels=filled_px,
         )
     if bar:

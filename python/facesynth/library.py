@@ -391,7 +391,7 @@ class VisemeLibrary:
             "facesynth_version": _core.__version__,
             "settings": {"choice": choice, "neutral_frame": neutral_frame, "flow_options": options,
                          "occurrence": "longest segment, ties by first"},
-            "inputs": [str(video.path)],
+            "inputs": _video_inputs(video, segments),
         }]  # fmt: skip
         return cls.from_visemes(visemes, ellipsoid=video.ellipsoid, sources=sources, provenance=prov)
 
@@ -509,6 +509,18 @@ class VisemeLibrary:
                        sources=sources, provenance=meta.get("provenance") or [])  # fmt: skip
         except ValueError as err:
             raise FormatError(f"{folder}: {err}") from None
+
+
+def _video_inputs(video: Any, segments: Any) -> dict[str, str]:
+    """The library's inputs by content: the video's meta.json as on disk (it records every
+    stage that made the frames) and the segments used, not the video's path."""
+    import hashlib
+
+    from .capture import file_digest
+
+    text = json.dumps(segments.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return {"meta.json": file_digest(video.path / "meta.json"),
+            "segments": "sha256:" + hashlib.sha256(text.encode()).hexdigest()}  # fmt: skip
 
 
 def _stack(name: str, a: Any, ndim: int, tail: tuple[int, ...] | None) -> NDArray[np.float32]:

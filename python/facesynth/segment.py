@@ -1018,5 +1018,9 @@ def segment_video(
     data.update({"fps": video.fps, "frames": seg.frame_ranges(video.fps, times=times if len(times) else None), "audio": audio_path.name})
     with video.batch():
         video.set_segments(data)
-        video.add_provenance("segment", settings, inputs=[audio_path.name], method=seg.method, info=seg.info)
+        from .capture import file_digest
+
+        video.add_provenance("segment", settings, inputs={audio_path.name: file_digest(audio_path)}, method=seg.method,
+                             info=seg.info,
+                             run={"audio": str(audio_path.resolve())})
     return seg

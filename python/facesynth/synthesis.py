@@ -573,6 +573,8 @@ def synthesize(
         t0 = time.perf_counter()
         video.set_audio(samples, int(sr))
         video.set_segments(segments.to_dict())
+        from .capture import file_digest
+
         video.add_provenance(
             "synth",
             {"method": method, "warp": mode, "fps": fps, "lead": lead, "lead_time": lead_time,
@@ -583,7 +585,8 @@ def synthesize(
                            "displacements differ by more than occlusion_mm, the most weighted viseme (equal "
                            "weights: the front surface) instead of the blend"},
             inputs={"library": library.provenance[0].get("inputs") if library.provenance else None,
-                    "audio": str(audio) if isinstance(audio, (str, os.PathLike)) else "array"},
+                    "audio": file_digest(audio) if isinstance(audio, (str, os.PathLike)) else "array"},
+            run={"audio": str(Path(audio).resolve())} if isinstance(audio, (str, os.PathLike)) else None,
             frames=len(weights), visemes=len(timeline.visemes),
         )  # fmt: skip
     clock["write"] += time.perf_counter() - t0

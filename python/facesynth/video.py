@@ -8,12 +8,27 @@ Layout::
       audio.wav          optional
       segments.json      optional (phones and visemes with times; the segment stage)
       library/           optional (visemes with their flows; the library stage)
+      log.jsonl          the run log (see below; may be missing)
 
 ``meta.json`` holds ``resolution`` [H, W], ``fps``, ``units`` ("mm"), the ``ellipsoid``
 (:meth:`facesynth.Ellipsoid.to_dict`), ``frames`` (a list of ``{"index", "file", "time",
 "pose"}``; ``pose`` a 4x4 nested list), ``audio`` (file name or null), ``transcript``
 (text or null) and ``provenance`` (one entry per stage run: ``{"stage",
-"facesynth_version", "settings", "inputs", "time", ...}``).
+"facesynth_version", "settings", "inputs", ...}``).
+
+Reproducibility: the same inputs and settings give byte-identical files, whatever the thread
+or worker count, the working directory and the time. So the provenance holds only what
+determines the output: the stage, the facesynth version, the settings that change the
+result, the inputs named relative to the video or by content hash (``"sha256:<hex>"``), and
+results such as an RMS. The facts of a run (when, on which host, with how many threads and
+workers, in how many seconds, from which absolute paths) go to ``log.jsonl`` instead, the
+run log: one JSON object a line, oldest first, appended (the file is rewritten atomically
+with the new line, in the same commit as meta.json) and never read by any stage. Each line
+is ``{"stage", "time" (ISO 8601, UTC), "host", "threads" (facesynth's thread count),
+"facesynth_version", "provenance" (the index of the provenance entry it belongs to, or
+null), ...}`` plus the stage's own facts (``seconds``, ``workers``, ``capture``...). Read it
+with :attr:`Video3D.run_log`. A video made again by ``create(..., overwrite=True)`` starts a
+new log.
 
 Frame channels: ``D`` the displacement in mm along each pixel's ray (NaN: no data), ``W``
 the confidence in [0, 1], ``R``, ``G``, ``B`` the texture, linear RGB, nominally in [0, 1].
@@ -41,6 +56,7 @@ import json
 import math
 import os
 import shutil
+import socket
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -77,6 +93,10 @@ def _frame_file(index: int) -> str:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+#: The run log's file name inside a 3D video folder (see the module notes).
+LOG_NAME = "log.jsonl"
 
 
 def _float_array(name: str, value: Any, shape: tuple[int, ...], text: str) -> NDArray[np.float32]:
@@ -398,6 +418,25 @@ class Video3D:
     def provenance(self) -> list[dict[str, Any]]:
         """A copy of the provenance entries, oldest first."""
         return copy.deepcopy(list(self._meta.get("provenance", [])))
+
+    @property
+    def run_log(self) -> list[dict[str, Any]]:
+        """The run log (``log.jsonl``): one dict per stage run, oldest first.
+
+        Run facts only (time, host, threads, workers, seconds, absolute paths); see the
+        module notes. Empty if there is no log; a line that is not a JSON object is skipped.
+
+        Examples
+        --------
+        >>> import numpy as np, tempfile
+        >>> e = Ellipsoid([0, 0, 0], np.eye(3), [75, 115, 95])
+        >>> v = Video3D.create(tempfile.mkdtemp() + "/v", ellipsoid=e, shape=(2, 3))
+        >>> v.add_provenance("register", {"iterations": 30}, run={"seconds": 1.5})
+        >>> line = v.run_log[-1]
+        >>> line["stage"], line["provenance"], line["seconds"], "time" in v.provenance[-1]
+        ('register', 0, 1.5, False)
+        """
+        return _read_log(self._log_path())
 
     @property
     def meta(self) -> dict[str, Any]:
@@ -962,20 +1001,30 @@ class Video3D:
         stage: str,
         settings: Mapping[str, Any] | None = None,
         inputs: Sequence[str] | Mapping[str, Any] | None = None,
+        *,
+        run: Mapping[str, Any] | None = None,
         **extra: Any,
     ) -> None:
         """Records that a stage ran on this video, with what settings and inputs.
+
+        The entry goes into meta.json's provenance, and a line of run facts into the run
+        log (:attr:`run_log`), in one commit. Only what determines the output belongs in
+        ``settings``, ``inputs`` and ``extra``; the facts of this run belong in ``run``.
 
         Parameters
         ----------
         stage : str
             E.g. "build", "register".
         settings : mapping, optional
-            The stage's parameters (JSON-ready).
+            The stage's parameters that change its result (JSON-ready).
         inputs : sequence or mapping, optional
-            What it read (paths, hashes...).
+            What it read, named relative to the video or by content hash (not by an
+            absolute path).
+        run : mapping, optional, keyword-only
+            Facts of this run for the run log (e.g. ``{"seconds": 2.5, "workers": 4}``);
+            the time, host and thread count are added.
         **extra
-            More JSON-ready fields (e.g. ``rms_mm=0.48``).
+            More JSON-ready fields of the result (e.g. ``rms_mm=0.48``).
 
         Raises
         ------
@@ -998,14 +1047,79 @@ class Video3D:
             "facesynth_version": _core.__version__,
             "settings": _json_ready("settings", dict(settings or {})),
             "inputs": _json_ready("inputs", list(inputs) if isinstance(inputs, (list, tuple)) else inputs),
-            "time": _now(),
         }
         for key, value in extra.items():
             if key in entry:
                 raise ValueError(f"{key}: is set by add_provenance itself")
             entry[key] = _json_ready(key, value)
-        with self._transaction():
-            self._meta.setdefault("provenance", []).append(entry)
+        facts = _json_ready("run", dict(run or {}))
+        with self._transaction() as staged:
+            provenance = self._meta.setdefault("provenance", [])
+            provenance.append(entry)
+            self._append_log(staged, stage, facts, len(provenance) - 1)
+
+    def log_run(self, stage: str, facts: Mapping[str, Any] | None = None) -> None:
+        """Appends a line of run facts to the run log, with no provenance entry.
+
+        For a stage whose provenance is kept elsewhere (the library stage's, in
+        ``library/library.json``). The time, host and thread count are added.
+
+        Parameters
+        ----------
+        stage : str
+            E.g. "batch".
+        facts : mapping, optional
+            JSON-ready facts of the run (seconds, threads, absolute paths...).
+
+        Raises
+        ------
+        ValueError
+            If ``stage`` is empty or a fact is not JSON-ready.
+
+        Examples
+        --------
+        >>> import numpy as np, tempfile
+        >>> e = Ellipsoid([0, 0, 0], np.eye(3), [75, 115, 95])
+        >>> v = Video3D.create(tempfile.mkdtemp() + "/v", ellipsoid=e, shape=(2, 3))
+        >>> v.log_run("library", {"seconds": 0.25})
+        >>> v.run_log[-1]["seconds"], v.run_log[-1]["provenance"], v.provenance
+        (0.25, None, [])
+        """
+        if not isinstance(stage, str) or not stage:
+            raise ValueError(f"stage: expected a non-empty string, got {stage!r}")
+        facts = _json_ready("facts", dict(facts or {}))
+        with self._transaction() as staged:
+            self._append_log(staged, stage, facts, None)
+
+    def _log_path(self) -> Path:
+        return self._path / LOG_NAME
+
+    def _append_log(self, staged: _atomic.Staged, stage: str, facts: dict[str, Any], index: int | None) -> None:
+        """Stages the run log with one more line (the old lines, or the lines staged so far)."""
+        line: dict[str, Any] = {
+            "stage": stage,
+            "time": _now(),
+            "host": socket.gethostname(),
+            "threads": int(_core.get_num_threads()),
+            "facesynth_version": _core.__version__,
+            "provenance": index,
+        }
+        for key, value in facts.items():
+            if key in line:
+                raise ValueError(f"run: {key} is set by the run log itself")
+            line[key] = value
+        target = self._log_path()
+        pending = staged.staged(target)
+        source = pending if pending is not None and pending.exists() else target
+        try:
+            old = source.read_bytes()
+        except FileNotFoundError:
+            old = b""
+        if old and not old.endswith(b"\n"):
+            old += b"\n"  # a torn last line (an old crash) stays on a line of its own
+        text = _atomic.to_json(line, indent=None).encode()
+        temp = staged.path_for(target)
+        temp.write_bytes(old + text)
 
     # ---------------------------------------------------------------------------------
     # Previews
@@ -1080,6 +1194,22 @@ class Video3D:
                 _core.write_png(path, image)
                 written.append(path)
         return written
+
+
+def _read_log(path: Path) -> list[dict[str, Any]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    lines: list[dict[str, Any]] = []
+    for raw in text.splitlines():
+        try:
+            value = json.loads(raw)
+        except ValueError:
+            continue
+        if isinstance(value, dict):
+            lines.append(value)
+    return lines
 
 
 def _valid_range(d: NDArray[np.float32]) -> tuple[float, float]:
