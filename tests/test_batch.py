@@ -64,19 +64,20 @@ def dask_run(corpus, tmp_path_factory):
 
 
 def outputs(video: Path) -> dict[str, str]:
-    """SHA-256 of every output file that must be bitwise reproducible, plus the parsed
-    parts of meta.json and library.json that must be equal (poses, times, viseme sources)."""
+    """SHA-256 of every output file, meta.json and library.json included: all must be
+    bitwise reproducible except the run log (log.jsonl), which holds the run's facts."""
     found = {}
     for path in sorted(video.rglob("*")):
         rel = path.relative_to(video).as_posix()
-        if path.is_file() and path.name not in ("meta.json", "library.json") and not path.name.startswith("."):
+        if path.is_file() and rel != "log.jsonl" and not path.name.startswith("."):
             found[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
-    meta = json.loads((video / "meta.json").read_text())
-    found["meta.json:frames"] = json.dumps(meta["frames"])
-    found["meta.json:ellipsoid"] = json.dumps(meta["ellipsoid"])
-    lib = json.loads((video / "library" / "library.json").read_text())
-    found["library.json:visemes"] = json.dumps(lib["visemes"])
+    assert "meta.json" in found and "library/library.json" in found
     return found
+
+
+def batch_runs(video: Path) -> dict[str, dict]:
+    """The run-log line of each stage's last batch run in a person's video."""
+    return {line["batch_stage"]: line for line in facesynth.Video3D.load(video).run_log if line["stage"] == "batch"}
 
 
 def batch_entries(video: Path) -> dict[str, dict]:
@@ -142,9 +143,11 @@ def test_dask_cluster_gives_bitwise_the_same_outputs(local_run, dask_run):
         assert a.keys() == b.keys() and len(a) > FRAMES + 17
         assert [k for k in a if a[k] != b[k]] == [], name
     # The two runs used different thread counts per task (1 locally with 2 workers, 2 on the
-    # cluster's single-threaded workers): their records say so.
-    threads = {e["threads"] for r in (local_run, dask_run) for e in batch_entries(Path(r[GOOD[0]].video)).values()}
-    assert threads == {1, 2}
+    # cluster's single-threaded workers): their run logs say so.
+    for run, threads in ((local_run, 1), (dask_run, 2)):
+        lines = batch_runs(Path(run[GOOD[0]].video))
+        assert sorted(lines) == sorted(STAGES) and {x["threads"] for x in lines.values()} == {threads}
+        assert {x["capture"] for x in lines.values()} == {run[GOOD[0]].capture}
 
 
 def test_rerun_skips_every_finished_stage(corpus, local_run):
@@ -155,7 +158,8 @@ def test_rerun_skips_every_finished_stage(corpus, local_run):
     assert [p.person for p in again.failed] == [CORRUPT]
     for name in GOOD:
         assert again[name].ran == [] and again[name].up_to_date == list(STAGES)
-        # The summary still shows the seconds each stage took when it ran.
+        # The summary still shows the seconds each stage took when it ran (from the run log).
+        assert again[name].seconds == {s: batch_runs(Path(again[name].video))[s]["seconds"] for s in STAGES}
         assert all(again[name].seconds[s] is not None for s in STAGES)
     assert {p: p.stat().st_mtime_ns for p in video.rglob("*") if p.is_file()} == stamps
 
@@ -211,8 +215,11 @@ def test_killed_batch_resumes_without_redoing_finished_stages(corpus, local_run,
 
     # A changed library setting redoes the library only.
     changed = dataclasses.replace(SETTINGS, library={"choice": "strongest"})
+    logged = facesynth.Video3D.load(out / names[0] / "video").run_log
     third = run_batch(corpus, out=out, settings=changed, people=names[:1])
     assert third[names[0]].ran == ["library"]
+    after = facesynth.Video3D.load(out / names[0] / "video").run_log
+    assert after[:-1] == logged and after[-1]["batch_stage"] == "library"  # appended, the old lines kept
     lib = facesynth.VisemeLibrary.load(out / names[0] / "video")
     assert {s.get("choice") for s in lib.sources if s.get("fallback") is None} <= {"strongest", "neutral"}
 

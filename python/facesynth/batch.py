@@ -671,7 +671,8 @@ def _run_stage(job: StageJob, record: dict[str, Any], threads: int) -> str:
     options = {**_BATCH_DEFAULTS.get(stage, {}), **getattr(settings, stage)}
 
     def run_facts(seconds: float) -> dict[str, Any]:
-        return {"batch_stage": stage, "capture": str(person.capture), "seconds": round(seconds, 3), "threads": threads}
+        # The run log adds the thread count (set above for this task) itself.
+        return {"batch_stage": stage, "capture": str(person.capture), "seconds": round(seconds, 3)}
 
     def entry(video: Any, seconds: float) -> None:
         video.add_provenance(
@@ -1013,6 +1014,7 @@ def _run_local(
     cpus = os.cpu_count() or 1
     per_task = max(1, cpus // workers)
     jobs = {k: (j if j.threads else dataclasses.replace(j, threads=per_task)) for k, j in jobs.items()}
+    per_task = next(iter(jobs.values())).threads or per_task if jobs else per_task
     ready: list[tuple[int, int, str, dict[str, Any] | None]] = [(0, i, p.name, None) for i, p in enumerate(people)]
     order = {p.name: i for i, p in enumerate(people)}
     running: dict[Future[dict[str, Any]], tuple[str, int]] = {}
