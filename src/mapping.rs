@@ -1440,23 +1440,3 @@ mod tests {
         assert!(worst < 0.02, "worst error {worst} mm");
     }
 }
-
-#[cfg(test)]
-mod profile {
-    use super::*;
-    use crate::ellipsoid::Extent;
-
-    /// A face-sized 100k-triangle grid mesh mapped once: run under a profiler with
-    /// `cargo test --release profile -- --ignored`.
-    #[test]
-    #[ignore]
-    fn face_grid_once() {
-        let (v, f) = super::tests::grid_patch(224, |lon, lat| 95.0 + 5.0 * (3.0 * lon).sin() * (2.0 * lat).cos());
-        let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-        let e = Ellipsoid::new([0.0; 3], id, [75.0, 100.0, 95.0]).unwrap();
-        let g = Grid::new(Extent::new(-100f64.to_radians(), 100f64.to_radians(), -75f64.to_radians(), 70f64.to_radians()).unwrap(), 512, 512).unwrap();
-        let t = std::time::Instant::now();
-        let (d, _) = mesh_displacement(&e, &g, v.view(), f.view(), None).unwrap();
-        eprintln!("{:?}, {} hits", t.elapsed(), d.iter().filter(|x| x.is_finite()).count());
-    }
-}

@@ -1139,6 +1139,51 @@ pub fn sample_texture(uv: ArrayView3<f32>, texture: ArrayView3<f32>) -> Result<A
     Ok(out)
 }
 
+/// Internals of [`rasterize`] for the profiling harness `examples/profile_render.rs`; not
+/// part of the supported API (hidden from the docs, may change with any release).
+#[doc(hidden)]
+pub mod profiling {
+    use ndarray::ArrayView2;
+
+    use super::{bin_triangles, check_mesh, project_vertices, ray_table, Camera, Options, BAND};
+    use crate::error::Result;
+
+    /// What the binning pass of [`super::rasterize`] leaves for the raster pass.
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    pub struct BinStats {
+        /// Triangle boxes kept (counted once, in the band of their first row).
+        pub boxes: u64,
+        /// Box entries over all bands (a box spanning two bands counts twice).
+        pub entries: usize,
+        /// Rows of boxes the raster pass visits, and pixels it tests.
+        pub rows: u64,
+        pub tests: u64,
+        /// The lens's curvature bound that pads each box (pixels).
+        pub curvature: f64,
+    }
+
+    /// Bins `faces` as [`super::rasterize`] does and counts the work left to draw them.
+    pub fn bin_stats(vertices: ArrayView2<f64>, faces: ArrayView2<i32>, camera: &Camera, options: &Options) -> Result<BinStats> {
+        check_mesh(vertices, faces)?;
+        let table = ray_table(camera);
+        let verts = project_vertices(vertices.as_standard_layout().as_slice().expect("standard layout"), camera, options, &table);
+        let bins = bin_triangles(faces.as_standard_layout().as_slice().expect("standard layout"), &verts, camera, options, &table);
+        let (mut boxes, mut rows, mut tests) = (0u64, 0u64, 0u64);
+        for chunk in &bins {
+            for (band, pair) in chunk.start.windows(2).enumerate() {
+                for b in &chunk.boxes[pair[0] as usize..pair[1] as usize] {
+                    let (r0, r1) = ((b.bbox[2] as usize).max(band * BAND), (b.bbox[3] as usize).min(band * BAND + BAND - 1));
+                    boxes += u64::from(b.bbox[2] as usize >= band * BAND);
+                    rows += (r1 + 1 - r0) as u64;
+                    tests += (r1 + 1 - r0) as u64 * (b.bbox[1] - b.bbox[0] + 1) as u64;
+                }
+            }
+        }
+        let entries = bins.iter().map(|c| c.boxes.len()).sum();
+        Ok(BinStats { boxes, entries, rows, tests, curvature: table.curvature })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1260,98 +1305,5 @@ mod tests {
         let f = array![[0, 0, 1]];
         assert!(rasterize(v.view(), f.view(), &cam, &Options::default()).is_err());
         assert!(Camera::new([[0.0; 3]; 3], &[], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [0.0; 3], (4, 4)).is_err());
-    }
-}
-
-#[cfg(test)]
-mod timing {
-    //! `cargo test --lib render::timing -- --ignored --nocapture` times the rasteriser on a
-    //! curved grid at PAL (`FS_LOOPS` calls, `FS_THREADS` threads); with `FS_MESH=/dir`, also
-    //! on a mesh dumped there as `verts.bin` (f64 N x 3), `faces.bin` (i32 M x 3) and
-    //! `cam.bin` (K 9, dist 8, R 9, t 3, H, W as f64).
-    use super::*;
-
-    fn env(name: &str, default: usize) -> usize {
-        std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
-    }
-
-    fn report(name: &str, verts: ArrayView2<f64>, faces: ArrayView2<i32>, cam: &Camera) {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(env("FS_THREADS", 1)).build().unwrap();
-        pool.install(|| {
-            let opts = Options::default();
-            let mut r = rasterize(verts, faces, cam, &opts).unwrap();
-            let mut best = f64::INFINITY;
-            for _ in 0..env("FS_LOOPS", 20) {
-                let t = std::time::Instant::now();
-                r = rasterize(verts, faces, cam, &opts).unwrap();
-                best = best.min(t.elapsed().as_secs_f64());
-            }
-            let table = ray_table(cam);
-            let vs = project_vertices(verts.as_standard_layout().as_slice().unwrap(), cam, &opts, &table);
-            let bins = bin_triangles(faces.as_standard_layout().as_slice().unwrap(), &vs, cam, &opts, &table);
-            let (mut boxes, mut rows, mut tests) = (0u64, 0u64, 0u64);
-            for chunk in &bins {
-                for (band, pair) in chunk.start.windows(2).enumerate() {
-                    for b in &chunk.boxes[pair[0] as usize..pair[1] as usize] {
-                        let (r0, r1) = ((b.bbox[2] as usize).max(band * BAND), (b.bbox[3] as usize).min(band * BAND + BAND - 1));
-                        boxes += u64::from(b.bbox[2] as usize >= band * BAND);
-                        rows += (r1 + 1 - r0) as u64;
-                        tests += (r1 + 1 - r0) as u64 * (b.bbox[1] - b.bbox[0] + 1) as u64;
-                    }
-                }
-            }
-            let entries: usize = bins.iter().map(|c| c.boxes.len()).sum();
-            let drawn = r.triangle.iter().filter(|&&t| t >= 0).count();
-            eprintln!(
-                "{name}: {} faces, rasterize {:.2} ms; boxes {boxes} (band entries {entries}) rows {rows} tests {tests} drawn {drawn} curvature {:.1}",
-                faces.nrows(), best * 1e3, table.curvature
-            );
-        });
-    }
-
-    #[test]
-    #[ignore]
-    fn time_raster() {
-        let cam = Camera::new(
-            [[1343.0, 0.0, 360.0], [0.0, 1343.0, 288.0], [0.0, 0.0, 1.0]],
-            &[-0.1, 0.05, 0.0, 0.0, 0.0],
-            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-            [0.0, 0.0, 0.0],
-            (576, 720),
-        )
-        .unwrap();
-        let n = 225;
-        let mut v = Vec::new();
-        for i in 0..n {
-            for j in 0..n {
-                let x = -130.0 + 260.0 * j as f64 / (n - 1) as f64;
-                let y = -130.0 + 260.0 * i as f64 / (n - 1) as f64;
-                v.extend_from_slice(&[x, y, 700.0 + 0.001 * (x * x + y * y)]);
-            }
-        }
-        let mut f = Vec::new();
-        for i in 0..n - 1 {
-            for j in 0..n - 1 {
-                let a = (i * n + j) as i32;
-                f.extend_from_slice(&[a, a + n as i32, a + 1, a + 1, a + n as i32, a + n as i32 + 1]);
-            }
-        }
-        let verts = Array2::from_shape_vec((n * n, 3), v).unwrap();
-        let faces = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
-        if std::env::var("FS_MESH_ONLY").is_err() {
-            report("grid", verts.view(), faces.view(), &cam);
-        }
-        let Ok(dir) = std::env::var("FS_MESH") else { return };
-        let read = |name: &str| std::fs::read(format!("{dir}/{name}")).unwrap();
-        let f64s = |b: Vec<u8>| b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
-        let v = f64s(read("verts.bin"));
-        let f: Vec<i32> = read("faces.bin").chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect();
-        let c = f64s(read("cam.bin"));
-        let k = [[c[0], c[1], c[2]], [c[3], c[4], c[5]], [c[6], c[7], c[8]]];
-        let r = [[c[17], c[18], c[19]], [c[20], c[21], c[22]], [c[23], c[24], c[25]]];
-        let cam = Camera::new(k, &c[9..17], r, [c[26], c[27], c[28]], (c[29] as usize, c[30] as usize)).unwrap();
-        let verts = Array2::from_shape_vec((v.len() / 3, 3), v).unwrap();
-        let faces = Array2::from_shape_vec((f.len() / 3, 3), f).unwrap();
-        report(&dir, verts.view(), faces.view(), &cam);
     }
 }

@@ -1132,6 +1132,22 @@ pub fn blend_corrected_into(
     Ok(())
 }
 
+/// Internals of [`camera_texture`] for the profiling harness `examples/profile_texture.rs`;
+/// not part of the supported API (hidden from the docs, may change with any release).
+#[doc(hidden)]
+pub mod profiling {
+    use super::{zbuffer_stride, zbuffer_window, Camera, Surface, Window};
+
+    /// The z-buffer that [`super::camera_texture`] draws for `surface` (every triangle,
+    /// facing or not) into the window of `camera`'s image that the projected map reaches,
+    /// with the mesh stride it chooses: `(stride, depth)`, `None` if the map misses the image.
+    pub fn zbuffer(surface: &Surface, projected: &[[f32; 3]], camera: &Camera, max_extent: f64) -> Option<(usize, Vec<f32>)> {
+        let stride = zbuffer_stride(surface, projected);
+        let window = Window::of(projected, camera.width, camera.height)?;
+        Some((stride, zbuffer_window(window, projected, None, surface.height, surface.width, stride, max_extent)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1337,62 +1353,3 @@ mod tests {
     }
 }
 
-
-#[cfg(test)]
-mod timing {
-    use super::*;
-    use std::time::Instant;
-
-    fn read(path: &str) -> Vec<u8> {
-        std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"))
-    }
-
-    fn best<T>(mut f: impl FnMut() -> T) -> (std::time::Duration, T) {
-        let mut out = f();
-        let mut best = std::time::Duration::MAX;
-        for _ in 0..15 {
-            let t = Instant::now();
-            out = f();
-            best = best.min(t.elapsed());
-        }
-        (best, out)
-    }
-
-    /// `FACESYNTH_TIMING_DATA=dir cargo test --release --lib timing -- --ignored --nocapture`:
-    /// where a camera's time goes, one thread, best of 15, on a frame dumped from Python
-    /// (td_D.bin 512x512 f32, td_E.bin ellipsoid 15 + extent 4 f64, td_C.bin cameras 3x29
-    /// f64, td_I{k}.bin 576x720x3 u8).
-    #[test]
-    #[ignore]
-    fn stage_timings() {
-        let Some(dir) = std::env::var_os("FACESYNTH_TIMING_DATA") else { return };
-        let dir = dir.into_string().unwrap();
-        let f64s = |b: Vec<u8>| b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
-        let d: Vec<f32> = read(&format!("{dir}/td_D.bin")).chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
-        let d = Array2::from_shape_vec((512, 512), d).unwrap();
-        let ev = f64s(read(&format!("{dir}/td_E.bin")));
-        let e = Ellipsoid::from_packed(&ev[..15]).unwrap();
-        let g = Grid::new(crate::ellipsoid::Extent::new(ev[15], ev[16], ev[17], ev[18]).unwrap(), 512, 512).unwrap();
-        let cv = f64s(read(&format!("{dir}/td_C.bin")));
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        pool.install(|| {
-            let (ts, surf) = best(|| surface(&e, &g, d.view()).unwrap());
-            eprintln!("surface {ts:?}");
-            for k in 0..3 {
-                let cam = Camera::from_packed(&cv[k * 29..(k + 1) * 29], 720, 576).unwrap();
-                let img = Array3::from_shape_vec((576, 720, 3), read(&format!("{dir}/td_I{k}.bin"))).unwrap();
-                let (tp, proj) = best(|| project_surface(&surf, &cam));
-                let stride = zbuffer_stride(&surf, &proj);
-                let window = Window::of(&proj, 720, 576).unwrap();
-                let (tz, _) = best(|| zbuffer_window(window, &proj, None, 512, 512, stride, 256.0));
-                let plain = TextureSettings { edge_ramp: 0.0, ..TextureSettings::default() };
-                let (t0, _) = best(|| camera_texture(&surf, img.view(), &cam, &plain).unwrap());
-                let (t1, _) = best(|| camera_texture(&surf, img.view(), &cam, &TextureSettings::default()).unwrap());
-                let (ta, _) = best(|| (Array3::<f32>::zeros((512, 512, 3)), Array2::<f32>::zeros((512, 512)), Array2::<f32>::zeros((512, 512))));
-                let mask: Vec<bool> = surf.valid.clone();
-                let (te, _) = best(|| distance_transform(&mask, 512, 512));
-                eprintln!("camera {k}: project {tp:?} zbuffer {tz:?} (stride {stride}) camera without ramp {t0:?} with {t1:?} alloc {ta:?} edt(full map) {te:?}");
-            }
-        });
-    }
-}
