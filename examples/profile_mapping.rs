@@ -12,33 +12,7 @@
 
 use facesynth::ellipsoid::{Ellipsoid, Extent, Grid};
 use facesynth::mapping::mesh_displacement;
-use ndarray::Array2;
-
-/// An `n` x `n` grid of vertices over longitudes -80..80 and latitudes 60..-60 degrees at
-/// `radius(lon, lat)` mm from the origin, two triangles per quad.
-fn grid_patch(n: usize, radius: impl Fn(f64, f64) -> f64) -> (Array2<f64>, Array2<i64>) {
-    let mut v = Array2::<f64>::zeros((n * n, 3));
-    for i in 0..n {
-        for j in 0..n {
-            let lon = (-80.0 + 160.0 * j as f64 / (n - 1) as f64).to_radians();
-            let lat = (60.0 - 120.0 * i as f64 / (n - 1) as f64).to_radians();
-            let r = radius(lon, lat);
-            let u = [lat.cos() * lon.sin(), lat.sin(), lat.cos() * lon.cos()];
-            for k in 0..3 {
-                v[[i * n + j, k]] = r * u[k];
-            }
-        }
-    }
-    let mut f = Vec::with_capacity(6 * (n - 1) * (n - 1));
-    for i in 0..n - 1 {
-        for j in 0..n - 1 {
-            let (a, b, c, d) = (i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1);
-            f.extend([a, c, b, b, c, d].map(|x| x as i64));
-        }
-    }
-    let faces = Array2::from_shape_vec((f.len() / 3, 3), f).expect("whole triangles");
-    (v, faces)
-}
+use facesynth::mapping::profiling::grid_patch;
 
 fn main() -> facesynth::Result<()> {
     let (v, f) = grid_patch(224, |lon, lat| 95.0 + 5.0 * (3.0 * lon).sin() * (2.0 * lat).cos());

@@ -1157,10 +1157,43 @@ pub fn points_displacement(
     Ok((d, w))
 }
 
+/// Test meshes shared by this module's tests and the profiling harness
+/// `examples/profile_mapping.rs`; not part of the supported API (hidden from the docs).
+#[doc(hidden)]
+pub mod profiling {
+    use ndarray::Array2;
+
+    /// An n x n grid mesh over lon +-80, lat +-60 degrees at `radius(lon, lat)` (radians) round
+    /// the origin: 2 (n - 1)^2 faces.
+    pub fn grid_patch(n: usize, radius: impl Fn(f64, f64) -> f64) -> (Array2<f64>, Array2<i64>) {
+        let mut v = Array2::<f64>::zeros((n * n, 3));
+        for i in 0..n {
+            for j in 0..n {
+                let lon = (-80.0 + 160.0 * j as f64 / (n - 1) as f64).to_radians();
+                let lat = (60.0 - 120.0 * i as f64 / (n - 1) as f64).to_radians();
+                let r = radius(lon, lat);
+                let u = [lat.cos() * lon.sin(), lat.sin(), lat.cos() * lon.cos()];
+                for k in 0..3 {
+                    v[[i * n + j, k]] = r * u[k];
+                }
+            }
+        }
+        let mut f = Vec::new();
+        for i in 0..n - 1 {
+            for j in 0..n - 1 {
+                let (a, b, c, d) = (i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1);
+                f.extend([a, c, b, b, c, d].map(|x| x as i64));
+            }
+        }
+        (v, Array2::from_shape_vec((f.len() / 3, 3), f).expect("whole triangles"))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::ellipsoid::Extent;
+    use super::profiling::grid_patch;
     use ndarray::{arr2, Array1, ShapeBuilder};
 
     const ID: [[f64; 3]; 3] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -1231,31 +1264,6 @@ mod tests {
     /// A grid mesh over part of a sphere of radius `r` round the origin: 2 (n - 1)^2 faces.
     fn sphere_patch(n: usize, r: f64) -> (Array2<f64>, Array2<i64>) {
         grid_patch(n, |_, _| r)
-    }
-
-    /// An n x n grid mesh over lon +-80, lat +-60 degrees at `radius(lon, lat)` (radians) round
-    /// the origin: 2 (n - 1)^2 faces.
-    pub(super) fn grid_patch(n: usize, radius: impl Fn(f64, f64) -> f64) -> (Array2<f64>, Array2<i64>) {
-        let mut v = Array2::<f64>::zeros((n * n, 3));
-        for i in 0..n {
-            for j in 0..n {
-                let lon = (-80.0 + 160.0 * j as f64 / (n - 1) as f64).to_radians();
-                let lat = (60.0 - 120.0 * i as f64 / (n - 1) as f64).to_radians();
-                let r = radius(lon, lat);
-                let u = [lat.cos() * lon.sin(), lat.sin(), lat.cos() * lon.cos()];
-                for k in 0..3 {
-                    v[[i * n + j, k]] = r * u[k];
-                }
-            }
-        }
-        let mut f = Vec::new();
-        for i in 0..n - 1 {
-            for j in 0..n - 1 {
-                let (a, b, c, d) = (i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1);
-                f.extend([a, c, b, b, c, d].map(|x| x as i64));
-            }
-        }
-        (v, Array2::from_shape_vec((f.len() / 3, 3), f).unwrap())
     }
 
     /// The confidence taken at the hit (from the scan's edge-plane values) against the

@@ -75,6 +75,26 @@ pub(crate) fn ceil_fast(x: f64) -> f64 {
     if t < x { t + 1.0 } else { t }
 }
 
+/// Checks that `r` is a rotation: orthonormal rows (to 1e-6) and determinant +1. Both
+/// cameras, this module's and [`crate::texture::Camera`], take their extrinsics through it.
+pub(crate) fn require_rotation(name: &str, r: &[[f64; 3]; 3]) -> Result<()> {
+    for i in 0..3 {
+        for j in 0..3 {
+            let d: f64 = (0..3).map(|m| r[i][m] * r[j][m]).sum();
+            let expected = if i == j { 1.0 } else { 0.0 };
+            if (d - expected).abs() > 1e-6 {
+                return Err(Error::invalid(name, "must be a rotation matrix (orthonormal rows)"));
+            }
+        }
+    }
+    let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+    if det < 0.0 {
+        return Err(Error::invalid(name, "must be a proper rotation (determinant +1), not a reflection"));
+    }
+    Ok(())
+}
+
 impl Camera {
     /// Builds a camera, checking every number: `k` (3, 3) upper triangular with positive
     /// focal lengths, `dist` of 0, 4, 5 or 8 coefficients, `rotation` a rotation matrix.
@@ -101,21 +121,7 @@ impl Camera {
                 format!("expected 0, 4, 5 or 8 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6]]), got {}", dist.len()),
             ));
         }
-        for i in 0..3 {
-            for j in 0..3 {
-                let d: f64 = (0..3).map(|m| rotation[i][m] * rotation[j][m]).sum();
-                let expected = if i == j { 1.0 } else { 0.0 };
-                if (d - expected).abs() > 1e-6 {
-                    return Err(Error::invalid("R", "must be a rotation matrix (orthonormal rows)"));
-                }
-            }
-        }
-        let det = rotation[0][0] * (rotation[1][1] * rotation[2][2] - rotation[1][2] * rotation[2][1])
-            - rotation[0][1] * (rotation[1][0] * rotation[2][2] - rotation[1][2] * rotation[2][0])
-            + rotation[0][2] * (rotation[1][0] * rotation[2][1] - rotation[1][1] * rotation[2][0]);
-        if det < 0.0 {
-            return Err(Error::invalid("R", "must be a proper rotation (determinant +1)"));
-        }
+        require_rotation("R", &rotation)?;
         let (height, width) = size;
         if height == 0 || width == 0 || height > 1 << 15 || width > 1 << 15 {
             return Err(Error::invalid("size", format!("(H, W) must be within 1..32768, got {size:?}")));

@@ -65,20 +65,7 @@ impl Camera {
                 format!("expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {k:?}"),
             ));
         }
-        for i in 0..3 {
-            for j in 0..3 {
-                let d: f64 = (0..3).map(|m| r[i][m] * r[j][m]).sum();
-                let expected = if i == j { 1.0 } else { 0.0 };
-                if (d - expected).abs() > 1e-6 {
-                    return Err(Error::invalid("R", "must be a rotation matrix (orthonormal rows)"));
-                }
-            }
-        }
-        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
-            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
-        if det < 0.0 {
-            return Err(Error::invalid("R", "must be a rotation (determinant +1), not a reflection"));
-        }
+        crate::render::require_rotation("R", &r)?;
         if width == 0 || height == 0 {
             return Err(Error::invalid("size", format!("image size must be positive, got ({width}, {height})")));
         }
@@ -1197,7 +1184,11 @@ mod tests {
         let bad_k = [[-1.0, 0.0, 1.0], [0.0, 800.0, 1.0], [0.0, 0.0, 1.0]];
         assert!(Camera::new(bad_k, [0.0; 8], identity(), [0.0; 3], 10, 10).is_err());
         let reflect = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
-        assert!(Camera::new(k, [0.0; 8], reflect, [0.0; 3], 10, 10).is_err());
+        let err = Camera::new(k, [0.0; 8], reflect, [0.0; 3], 10, 10).unwrap_err().to_string();
+        assert!(err.contains('R') && err.contains("determinant"), "{err}");
+        let scaled = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let err = Camera::new(k, [0.0; 8], scaled, [0.0; 3], 10, 10).unwrap_err().to_string();
+        assert!(err.contains('R') && err.contains("orthonormal"), "{err}");
         assert!(Camera::from_packed(&[0.0; 10], 10, 10).is_err());
     }
 
