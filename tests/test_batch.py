@@ -273,3 +273,14 @@ def test_settings_hashes_follow_the_stage_chain():
         h = batch.stage_hashes("a" * 64, s)
         assert {k for k in STAGES if h[k] != base[k]} == downstream[stage], stage
     assert batch.stage_hashes("b" * 64, SETTINGS)["build"] != base["build"]
+
+
+def test_stage_seconds_come_from_the_run_log_or_an_older_videos_provenance(tmp_path):
+    meta = {"provenance": [{"stage": "batch", "settings": {"stage": "build"}, "seconds": 2.5}]}
+    # A video written before the run log: its batch entry still held the seconds.
+    assert batch._logged_seconds(tmp_path, meta, "build") == 2.5
+    assert batch._logged_seconds(tmp_path, meta, "filter") is None
+    lines = [{"stage": "batch", "batch_stage": "build", "seconds": 1.0}, {"stage": "build", "seconds": 9.0},
+             {"stage": "batch", "batch_stage": "build", "seconds": 1.5}]  # fmt: skip
+    (tmp_path / "log.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    assert batch._logged_seconds(tmp_path, meta, "build") == 1.5  # the last batch run of the stage

@@ -528,15 +528,22 @@ def recorded_hashes(video: str | os.PathLike[str]) -> dict[str, str]:
     return out
 
 
-def _logged_seconds(video: Path, stage: str) -> float | None:
-    """The seconds of the last batch run of ``stage``, from the video's run log."""
+def _logged_seconds(video: Path, meta: Mapping[str, Any], stage: str) -> float | None:
+    """The seconds of the last batch run of ``stage``, from the video's run log (or, for a
+    video written before there was one, from its batch provenance entry)."""
     from .video import LOG_NAME, _read_log
 
+    seconds: Any = None
     for line in reversed(_read_log(video / LOG_NAME)):
         if line.get("stage") == "batch" and line.get("batch_stage") == stage:
             seconds = line.get("seconds")
-            return float(seconds) if isinstance(seconds, (int, float)) else None
-    return None
+            break
+    else:
+        for entry in reversed(meta.get("provenance") or []):
+            if isinstance(entry, dict) and entry.get("stage") == "batch" and (entry.get("settings") or {}).get("stage") == stage:
+                seconds = entry.get("seconds")
+                break
+    return float(seconds) if isinstance(seconds, (int, float)) and not isinstance(seconds, bool) else None
 
 
 def _latest(meta: Mapping[str, Any], stage: str) -> dict[str, Any]:
@@ -553,7 +560,7 @@ def _stage_metrics(stage: str, video: Path) -> dict[str, Any]:
         meta = json.loads((video / name).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-    metrics: dict[str, Any] = {"seconds": _logged_seconds(video, stage)}
+    metrics: dict[str, Any] = {"seconds": _logged_seconds(video, meta, stage)}
     if stage == "build":
         records = _latest(meta, "build").get("frames") or []
         metrics["frames"] = len(meta.get("frames") or [])
