@@ -25,6 +25,7 @@
 //! the same order (no fused multiply-add), so they give the same bits (tested). The large
 //! buffers are kept between calls (see [`Scratch`]).
 
+use std::mem::MaybeUninit;
 use std::sync::{Mutex, OnceLock};
 
 use ndarray::{Array3, ArrayView2, ArrayView3};
@@ -235,7 +236,7 @@ const SURFACE_BAND: usize = 16;
 
 #[cfg(test)]
 fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions) -> Surface {
-    surface_in(e, g, d, confidence, options, &mut Scratch::default(), &[], &mut [], &mut [])
+    surface_in(e, g, d, confidence, options, &mut Scratch::default(), &[], &mut [], &mut [], None)
 }
 
 /// The surface, in buffers taken from `scratch`; also every vertex projected into each of
@@ -252,7 +253,9 @@ fn surface_in(
     cams: &[Camera],
     proj: &mut [Vec<Projected>],
     bounds: &mut [Vec<Bounds>],
+    clock: Option<&Clock>,
 ) -> Surface {
+    let t0 = Clock::now(clock);
     let (h, w) = d.dim();
     let (cw, ch) = (w - 1, h - 1);
     let d = d.as_standard_layout();
@@ -310,6 +313,7 @@ fn surface_in(
             }
         }
     });
+    let t0 = Clock::lap(clock, Pass::Positions, t0);
     let mut cells = reuse(std::mem::take(&mut scratch.cells), ch * cw);
     let avx2 = simd_available();
     cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
@@ -329,6 +333,7 @@ fn surface_in(
     // cell it is the bottom-right corner of, then bottom-left, top-right, top-left; kinds in
     // increasing order; absent kinds add an exact zero), so the normals agree bitwise. A band
     // of rows computes each cell row's cross products once.
+    let t0 = Clock::lap(clock, Pass::Cells, t0);
     let mut normal = reuse(std::mem::take(&mut scratch.normal), h * w);
     let position = [px, py, pz];
     let avx2 = simd_available();
@@ -336,6 +341,7 @@ fn surface_in(
         let y0 = band * SURFACE_BAND;
         normal_band(&position, &cells, &valid, w, h, centre, y0, nrows, avx2);
     });
+    Clock::lap(clock, Pass::Normals, t0);
     Surface { h, w, position, valid, cells, normal }
 }
 
@@ -351,22 +357,24 @@ fn simd_available() -> bool {
     }
 }
 
-/// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
-/// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
-/// addition, so a vertex on the border sums nothing for it) at index 0 and `w`, the cells
-/// beyond the border.
+/// One cell row's cross products, structure of arrays: `c[t * 3 + axis][1 + cx]` for the
+/// cell's first triangle (`t = 0`: kind 0 or 2) and second (`t = 1`: kind 1 or 3), `+0.0`
+/// for an absent one, and `-0.0` at index 0 and `w`, the cells beyond the border; `a[1 + cx]`
+/// whether the cell is split along TL-BR (kinds 0 and 1). A cell holds the kinds of one
+/// diagonal only, so two cross products per cell are all `map_to_mesh` sums for it.
 struct CrossRow {
     c: Vec<Vec<f64>>,
+    a: Vec<bool>,
 }
 
 impl CrossRow {
     fn new(w: usize) -> Self {
-        let mut c = vec![vec![0.0; w + 1]; 12];
+        let mut c = vec![vec![0.0; w + 1]; 6];
         for k in &mut c {
             k[0] = -0.0;
             k[w] = -0.0;
         }
-        CrossRow { c }
+        CrossRow { c, a: vec![false; w + 1] }
     }
 
     fn clear(&mut self) {
@@ -391,7 +399,8 @@ fn right(v: &[f64], n: usize) -> &[f64] {
     &v[1..=n]
 }
 
-/// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
+/// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays): the
+/// same operations as `map_to_mesh` for each present kind, on corners picked by the diagonal.
 #[inline(always)]
 fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut CrossRow) {
     let cw = cells.len();
@@ -399,49 +408,67 @@ fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut 
     let (trx, try_, trz) = (right(top[0], cw), right(top[1], cw), right(top[2], cw));
     let (blx, bly, blz) = (left(bottom[0], cw), left(bottom[1], cw), left(bottom[2], cw));
     let (brx, bry, brz) = (right(bottom[0], cw), right(bottom[1], cw), right(bottom[2], cw));
-    for (kind, rows) in out.c.chunks_mut(3).enumerate() {
-        let [ox, oy, oz] = rows else { unreachable!() };
-        let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
-        for x in 0..cw {
-            let tl = [tlx[x], tly[x], tlz[x]];
-            let tr = [trx[x], try_[x], trz[x]];
-            let bl = [blx[x], bly[x], blz[x]];
-            let br = [brx[x], bry[x], brz[x]];
-            let k = match kind {
-                0 => cross(sub(bl, tl), sub(br, tl)),
-                1 => cross(sub(br, tl), sub(tr, tl)),
-                2 => cross(sub(bl, tl), sub(tr, tl)),
-                _ => cross(sub(bl, tr), sub(br, tr)),
-            };
-            let present = cells[x] & (1 << kind) != 0;
-            ox[x] = if present { k[0] } else { 0.0 };
-            oy[x] = if present { k[1] } else { 0.0 };
-            oz[x] = if present { k[2] } else { 0.0 };
-        }
+    let [c0, c1, c2, c3, c4, c5] = &mut out.c[..] else { unreachable!() };
+    let (o0, o1, o2) = (&mut c0[1..=cw], &mut c1[1..=cw], &mut c2[1..=cw]);
+    let (o3, o4, o5) = (&mut c3[1..=cw], &mut c4[1..=cw], &mut c5[1..=cw]);
+    let diag = &mut out.a[1..=cw];
+    for x in 0..cw {
+        let tl = [tlx[x], tly[x], tlz[x]];
+        let tr = [trx[x], try_[x], trz[x]];
+        let bl = [blx[x], bly[x], blz[x]];
+        let br = [brx[x], bry[x], brz[x]];
+        let m = cells[x];
+        let a = m & 0b11 != 0;
+        // Kind 0: (bl - tl) x (br - tl); kind 2: (bl - tl) x (tr - tl).
+        let first = cross(sub(bl, tl), sub(if a { br } else { tr }, tl));
+        // Kind 1: (br - tl) x (tr - tl); kind 3: (bl - tr) x (br - tr).
+        let (p, q, r) = if a { (br, tl, tr) } else { (bl, tr, br) };
+        let second = cross(sub(p, q), sub(r, q));
+        let (has1, has2) = (m & 0b0101 != 0, m & 0b1010 != 0);
+        o0[x] = if has1 { first[0] } else { 0.0 };
+        o1[x] = if has1 { first[1] } else { 0.0 };
+        o2[x] = if has1 { first[2] } else { 0.0 };
+        o3[x] = if has2 { second[0] } else { 0.0 };
+        o4[x] = if has2 { second[1] } else { 0.0 };
+        o5[x] = if has2 { second[2] } else { 0.0 };
+        diag[x] = a;
+    }
+}
+
+/// `v` if `keep`, else `+0.0`.
+#[inline(always)]
+fn kept(keep: bool, v: f64) -> f64 {
+    if keep {
+        v
+    } else {
+        0.0
     }
 }
 
 /// The unit normals of one map row from the cross products of the cell rows above and
 /// below it, summed in `map_to_mesh`'s order (see [`surface`]), `sum` scratch of three rows.
 /// Returns whether a valid vertex summed to zero (its normal is then left for the caller).
+///
+/// `map_to_mesh` adds an exact `+0.0` for each absent kind, to a sum that starts at `+0.0`
+/// and so is never `-0.0`: an identity, which leaves out here the kinds of the other diagonal.
 #[inline(always)]
 fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec<f64>; 3], out: &mut [[f32; 3]]) -> bool {
     let w = out.len();
     let (a, b) = (&above.c, &below.c);
+    let (aal, aar) = (&above.a[..w], &above.a[1..=w]);
+    let (bal, bar) = (&below.a[..w], &below.a[1..=w]);
     // Cell x - 1 is at index x (`l`), cell x at index x + 1 (`r`).
     let l = |v| left(v, w);
     let r = |v| right(v, w);
     for (axis, s) in sum.iter_mut().enumerate() {
         let s = &mut s[..w];
-        let (a0l, a1l, a3l) = (l(&a[axis]), l(&a[3 + axis]), l(&a[9 + axis]));
-        let (a0r, a2r, a3r) = (r(&a[axis]), r(&a[6 + axis]), r(&a[9 + axis]));
-        let (b1l, b2l, b3l) = (l(&b[3 + axis]), l(&b[6 + axis]), l(&b[9 + axis]));
-        let (b0r, b1r, b2r) = (r(&b[axis]), r(&b[3 + axis]), r(&b[6 + axis]));
+        let (a1l, a2l, a1r, a2r) = (l(&a[axis]), l(&a[3 + axis]), r(&a[axis]), r(&a[3 + axis]));
+        let (b1l, b2l, b1r, b2r) = (l(&b[axis]), l(&b[3 + axis]), r(&b[axis]), r(&b[3 + axis]));
         for x in 0..w {
-            // bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2, 3;
-            // top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
-            let t = 0.0 + a0l[x] + a1l[x] + a3l[x] + a0r[x] + a2r[x] + a3r[x];
-            s[x] = t + b1l[x] + b2l[x] + b3l[x] + b0r[x] + b1r[x] + b2r[x];
+            // Bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2,
+            // 3; top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
+            let t = 0.0 + kept(aal[x], a1l[x]) + a2l[x] + a1r[x] + kept(!aar[x], a2r[x]);
+            s[x] = t + kept(!bal[x], b1l[x]) + b2l[x] + b1r[x] + kept(bar[x], b2r[x]);
         }
     }
     let (sx, sy, sz) = (&sum[0][..w], &sum[1][..w], &sum[2][..w]);
@@ -809,15 +836,31 @@ fn candidates_into(s: &Surface, bounds: &[Bounds], w: usize, h: usize, lists: &m
     });
 }
 
+/// For [`divide`] by `n` (> 0, a map's width).
+#[inline]
+fn reciprocal(n: usize) -> u128 {
+    (u64::MAX / n as u64) as u128 + 1
+}
+
+/// `i / n` for `i` < 2^32 and `n` < 2^16 as a multiply by `inv = reciprocal(n)`: exact over
+/// that range (the error of the reciprocal, under `n / 2^64` per unit, stays below `1 / n`),
+/// and several times cheaper than a division.
+#[inline(always)]
+fn divide(i: usize, inv: u128) -> usize {
+    ((i as u128 * inv) >> 64) as usize
+}
+
 /// Draws the triangles of `cells` into `keys` (image rows `rows`, inclusive): per pixel
 /// `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
 fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells: impl Iterator<Item = &'a u32>, w: usize, rows: (i32, i32), keys: &mut [u64]) {
     let (cw, mw) = (s.w - 1, s.w);
+    let inv_cw = reciprocal(cw);
     let last_c = w as i32 - 1;
     for &cell in cells {
         let cell = cell as usize;
         let m = s.cells[cell];
-        let (cy, cx) = (cell / cw, cell % cw);
+        let cy = divide(cell, inv_cw);
+        let cx = cell - cy * cw;
         let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
         let b = [bounds[i], bounds[i + 1], bounds[j], bounds[j + 1]];
         let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
@@ -1095,16 +1138,14 @@ fn shade<P: Pixel>(
     cam: &Camera,
     texture: &[f32],
     shading: &Shading,
-    out: &mut [P],
+    out: &mut [MaybeUninit<P>],
     stride: usize,
     col0: usize,
     row0: usize,
 ) {
     let w = cam.width;
     let cw = s.w - 1;
-    // cell / cw as a multiply: exact for cell < 2^32 and cw < 2^16 (the error of the
-    // reciprocal, under cw / 2^64 per unit, stays below 1 / cw over that range).
-    let inv_cw = (u64::MAX / cw as u64) as u128 + 1;
+    let inv_cw = reciprocal(cw);
     let (tw, th) = (s.w, s.h);
     let light = shading.light.map(|l| [l[0] as f32, l[1] as f32, l[2] as f32]);
     let avx2 = simd_available();
@@ -1117,14 +1158,14 @@ fn shade<P: Pixel>(
         let mut n = 0;
         for (c, (&key, px)) in keys.iter().zip(row.chunks_exact_mut(3)).enumerate() {
             if key == EMPTY {
-                px[0] = P::BACKGROUND;
-                px[1] = P::BACKGROUND;
-                px[2] = P::BACKGROUND;
+                px[0].write(P::BACKGROUND);
+                px[1].write(P::BACKGROUND);
+                px[2].write(P::BACKGROUND);
                 continue;
             }
             let id = key as u32 as usize;
             let (cell, kind) = (id / 4, id % 4);
-            let cy = ((cell as u128 * inv_cw) >> 64) as usize;
+            let cy = divide(cell, inv_cw);
             let cx = cell - cy * cw;
             let o = &offsets[kind];
             let i0 = (cy + o[0].0) * s.w + cx + o[0].1;
@@ -1164,7 +1205,7 @@ fn shade<P: Pixel>(
                 let top = texel(t00) * (1.0 - fx) + texel(t01) * fx;
                 let bottom = texel(t10) * (1.0 - fx) + texel(t11) * fx;
                 let albedo = top * (1.0 - fy) + bottom * fy;
-                *o = P::from_linear(albedo * lambert, table);
+                o.write(P::from_linear(albedo * lambert, table));
             }
         }
     }
@@ -1186,6 +1227,85 @@ pub fn render_map<P: Pixel>(
     cameras: &[Camera],
     shading: &Shading,
     options: &MapOptions,
+) -> Result<Array3<P>> {
+    render_map_in(e, g, d, confidence, texture, cameras, shading, options, None)
+}
+
+/// The passes of [`render_map`], for [`render_map_profiled`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pass {
+    /// Vertex positions, with their projection into each view.
+    Positions,
+    /// The triangles of each cell.
+    Cells,
+    /// Vertex normals.
+    Normals,
+    /// The per-band lists of candidate cells.
+    Candidates,
+    /// Drawing the candidates into the bands' z-buffers.
+    Visibility,
+    /// Shading the drawn pixels.
+    Shading,
+}
+
+impl Pass {
+    /// Every pass, in the order they run.
+    pub const ALL: [Pass; 6] = [Pass::Positions, Pass::Cells, Pass::Normals, Pass::Candidates, Pass::Visibility, Pass::Shading];
+}
+
+/// Time spent in each [`Pass`] (summed over the threads for the per-band passes).
+#[derive(Default)]
+struct Clock {
+    ns: [std::sync::atomic::AtomicU64; 6],
+}
+
+impl Clock {
+    #[inline]
+    fn now(clock: Option<&Clock>) -> Option<std::time::Instant> {
+        clock.map(|_| std::time::Instant::now())
+    }
+
+    /// Adds the time since `t0` to `pass`; returns now.
+    #[inline]
+    fn lap(clock: Option<&Clock>, pass: Pass, t0: Option<std::time::Instant>) -> Option<std::time::Instant> {
+        let (Some(c), Some(t0)) = (clock, t0) else { return None };
+        let t = std::time::Instant::now();
+        c.ns[pass as usize].fetch_add((t - t0).as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
+        Some(t)
+    }
+}
+
+/// [`render_map`], also returning the seconds spent in each of [`Pass::ALL`] (wall time of
+/// the whole-map passes; thread time summed over the bands for candidates' drawing and
+/// shading). With one thread (a rayon pool of one) the figures add up to the call's CPU
+/// time; for `examples/profile_render_map.rs`.
+#[allow(clippy::too_many_arguments)]
+pub fn render_map_profiled<P: Pixel>(
+    e: &Ellipsoid,
+    g: &Grid,
+    d: ArrayView2<f32>,
+    confidence: Option<ArrayView2<f32>>,
+    texture: ArrayView3<f32>,
+    cameras: &[Camera],
+    shading: &Shading,
+    options: &MapOptions,
+) -> Result<(Array3<P>, [f64; 6])> {
+    let clock = Clock::default();
+    let img = render_map_in(e, g, d, confidence, texture, cameras, shading, options, Some(&clock))?;
+    Ok((img, clock.ns.each_ref().map(|n| n.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9)))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn render_map_in<P: Pixel>(
+    e: &Ellipsoid,
+    g: &Grid,
+    d: ArrayView2<f32>,
+    confidence: Option<ArrayView2<f32>>,
+    texture: ArrayView3<f32>,
+    cameras: &[Camera],
+    shading: &Shading,
+    options: &MapOptions,
+    clock: Option<&Clock>,
 ) -> Result<Array3<P>> {
     let (hm, wm) = d.dim();
     if (hm, wm) != (g.height, g.width) {
@@ -1233,27 +1353,35 @@ pub fn render_map<P: Pixel>(
     let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
     proj.resize_with(views, Vec::new);
     bounds.resize_with(views, Vec::new);
-    let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds);
-    let mut out = Array3::<P>::from_elem((h, w * views, 3), P::BACKGROUND);
+    let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds, clock);
+    // Every value is written by the shading of its view's band (the background too).
+    let mut out = Array3::<P>::uninit((h, w * views, 3));
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
     let mut keys = reuse(std::mem::take(&mut scratch.keys), h * w);
     for (v, cam) in cameras.iter().enumerate() {
         let (proj, bounds) = (&proj[v], &bounds[v]);
+        let t0 = Clock::now(clock);
         candidates_into(&s, bounds, w, h, &mut lists);
+        Clock::lap(clock, Pass::Candidates, t0);
         // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
         // the bands are disjoint, so the image does not depend on the number of threads.
         out_slice.par_chunks_mut(VIEW_BAND * stride).zip(keys.par_chunks_mut(VIEW_BAND * w)).enumerate().for_each(|(band, (out, keys))| {
             let row0 = band * VIEW_BAND;
             let n = out.len() / stride;
+            let t0 = Clock::now(clock);
             keys.fill(EMPTY);
             visibility_band(&s, proj, bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
+            let t0 = Clock::lap(clock, Pass::Visibility, t0);
             shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0);
+            Clock::lap(clock, Pass::Shading, t0);
         });
     }
     (scratch.proj, scratch.bounds, scratch.lists, scratch.keys) = (proj, bounds, lists, keys);
     scratch.give(s);
-    Ok(out)
+    // SAFETY: the bands of rows cover the image and each band's shading writes all three
+    // values of every pixel of its rows in each view, and the views cover the columns.
+    Ok(unsafe { out.assume_init() })
 }
 
 #[cfg(test)]
@@ -1263,6 +1391,151 @@ mod tests {
     use crate::mesh::{linear_to_srgb8, map_to_mesh, MeshOptions};
     use crate::render::{rasterize, Options};
     use ndarray::{Array2, Array3};
+
+    /// The normal pass as it was before it left out the absent kinds' zeros (four cross
+    /// products per cell), kept as the reference of the present one's bits.
+    mod four_kinds {
+        use super::super::{cross, sub, Soa};
+
+        /// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
+        /// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
+        /// addition, so a vertex on the border sums nothing for it) at index 0 and `w`, the cells
+        /// beyond the border.
+        struct CrossRow {
+            c: Vec<Vec<f64>>,
+        }
+
+        impl CrossRow {
+            fn new(w: usize) -> Self {
+                let mut c = vec![vec![0.0; w + 1]; 12];
+                for k in &mut c {
+                    k[0] = -0.0;
+                    k[w] = -0.0;
+                }
+                CrossRow { c }
+            }
+
+            fn clear(&mut self) {
+                for k in &mut self.c {
+                    let n = k.len();
+                    k[1..n - 1].iter_mut().for_each(|v| *v = 0.0);
+                }
+            }
+        }
+
+        /// Map row `y` of `position` (of width `w`).
+        #[inline(always)]
+        fn soa_row(position: &Soa, y: usize, w: usize) -> [&[f64]; 3] {
+            [&position[0][y * w..(y + 1) * w], &position[1][y * w..(y + 1) * w], &position[2][y * w..(y + 1) * w]]
+        }
+
+        fn left(v: &[f64], n: usize) -> &[f64] {
+            &v[..n]
+        }
+
+        fn right(v: &[f64], n: usize) -> &[f64] {
+            &v[1..=n]
+        }
+
+        /// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
+        #[inline(always)]
+        fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut CrossRow) {
+            let cw = cells.len();
+            let (tlx, tly, tlz) = (left(top[0], cw), left(top[1], cw), left(top[2], cw));
+            let (trx, try_, trz) = (right(top[0], cw), right(top[1], cw), right(top[2], cw));
+            let (blx, bly, blz) = (left(bottom[0], cw), left(bottom[1], cw), left(bottom[2], cw));
+            let (brx, bry, brz) = (right(bottom[0], cw), right(bottom[1], cw), right(bottom[2], cw));
+            for (kind, rows) in out.c.chunks_mut(3).enumerate() {
+                let [ox, oy, oz] = rows else { unreachable!() };
+                let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
+                for x in 0..cw {
+                    let tl = [tlx[x], tly[x], tlz[x]];
+                    let tr = [trx[x], try_[x], trz[x]];
+                    let bl = [blx[x], bly[x], blz[x]];
+                    let br = [brx[x], bry[x], brz[x]];
+                    let k = match kind {
+                        0 => cross(sub(bl, tl), sub(br, tl)),
+                        1 => cross(sub(br, tl), sub(tr, tl)),
+                        2 => cross(sub(bl, tl), sub(tr, tl)),
+                        _ => cross(sub(bl, tr), sub(br, tr)),
+                    };
+                    let present = cells[x] & (1 << kind) != 0;
+                    ox[x] = if present { k[0] } else { 0.0 };
+                    oy[x] = if present { k[1] } else { 0.0 };
+                    oz[x] = if present { k[2] } else { 0.0 };
+                }
+            }
+        }
+
+        /// The unit normals of one map row from the cross products of the cell rows above and
+        /// below it, summed in `map_to_mesh`'s order (see [`surface`]), `sum` scratch of three rows.
+        /// Returns whether a valid vertex summed to zero (its normal is then left for the caller).
+        #[inline(always)]
+        fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec<f64>; 3], out: &mut [[f32; 3]]) -> bool {
+            let w = out.len();
+            let (a, b) = (&above.c, &below.c);
+            // Cell x - 1 is at index x (`l`), cell x at index x + 1 (`r`).
+            let l = |v| left(v, w);
+            let r = |v| right(v, w);
+            for (axis, s) in sum.iter_mut().enumerate() {
+                let s = &mut s[..w];
+                let (a0l, a1l, a3l) = (l(&a[axis]), l(&a[3 + axis]), l(&a[9 + axis]));
+                let (a0r, a2r, a3r) = (r(&a[axis]), r(&a[6 + axis]), r(&a[9 + axis]));
+                let (b1l, b2l, b3l) = (l(&b[3 + axis]), l(&b[6 + axis]), l(&b[9 + axis]));
+                let (b0r, b1r, b2r) = (r(&b[axis]), r(&b[3 + axis]), r(&b[6 + axis]));
+                for x in 0..w {
+                    // bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2, 3;
+                    // top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
+                    let t = 0.0 + a0l[x] + a1l[x] + a3l[x] + a0r[x] + a2r[x] + a3r[x];
+                    s[x] = t + b1l[x] + b2l[x] + b3l[x] + b0r[x] + b1r[x] + b2r[x];
+                }
+            }
+            let (sx, sy, sz) = (&sum[0][..w], &sum[1][..w], &sum[2][..w]);
+            let valid = &valid[..w];
+            let mut degenerate = false;
+            for x in 0..w {
+                let n = [sx[x], sy[x], sz[x]];
+                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                let (ok, nonzero) = (valid[x], len > 0.0);
+                degenerate |= ok & !nonzero;
+                out[x] = if ok & nonzero { [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32] } else { [0.0; 3] };
+            }
+            degenerate
+        }
+
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        pub fn normal_band_body(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+            let (cw, ch) = (w - 1, h - 1);
+            let mut above = CrossRow::new(w);
+            let mut below = CrossRow::new(w);
+            let mut sum = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
+            if y0 >= 1 {
+                cross_row_soa(soa_row(position, y0 - 1, w), soa_row(position, y0, w), &cells[(y0 - 1) * cw..y0 * cw], &mut above);
+            }
+            for (dy, nrow) in nrows.chunks_mut(w).enumerate() {
+                let y = y0 + dy;
+                if y < ch {
+                    cross_row_soa(soa_row(position, y, w), soa_row(position, y + 1, w), &cells[y * cw..(y + 1) * cw], &mut below);
+                } else {
+                    below.clear();
+                }
+                if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
+                    for (x, out) in nrow.iter_mut().enumerate() {
+                        if valid[y * w + x] && *out == [0.0; 3] {
+                            let i = y * w + x;
+                            let p = sub([position[0][i], position[1][i], position[2][i]], centre);
+                            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                            *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
+                        }
+                    }
+                }
+                std::mem::swap(&mut above, &mut below);
+            }
+        }
+
+
+    }
 
     fn setup(n: usize) -> (Ellipsoid, Grid, Array2<f32>, Array3<f32>) {
         let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -1369,6 +1642,50 @@ mod tests {
         assert!(coverage_differs <= drawn / 1000, "{coverage_differs}");
         // Only the f32 vertex positions of the grid path can move a pixel across an edge.
         assert!(same as f64 > 0.995 * drawn as f64, "{same} of {drawn}");
+    }
+
+    #[test]
+    fn normals_are_those_of_the_four_kind_sums_bitwise() {
+        // Holes (vertices with one, two or no valid neighbours), depth steps and noise that
+        // cut cells to one triangle or none, both diagonals, and whole maps of each kind.
+        let (e, g, mut d, _) = setup(67);
+        let mut x = 0x1234_5678_u32;
+        for v in d.iter_mut() {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            match x % 23 {
+                0 => *v = f32::NAN,
+                1 => *v += 7.0,
+                2 => *v -= 0.1 * (x % 97) as f32,
+                _ => {}
+            }
+        }
+        for (y, x) in [(10, 9), (10, 11), (9, 10), (11, 10), (9, 9), (11, 11), (9, 11), (11, 9)] {
+            d[[y, x]] = f32::NAN;
+        }
+        let flat = Array2::from_elem((40, 50), 90.0f32);
+        let (e2, g2) = (e, Grid::new(Extent::new(-0.5, 0.5, -0.4, 0.4).unwrap(), 40, 50).unwrap());
+        for (e, g, d) in [(&e, &g, d.view()), (&e2, &g2, flat.view())] {
+            let s = surface(e, g, d, None, &MapOptions::default());
+            let (w, h) = (s.w, s.h);
+            let kinds: Vec<u32> = s.cells.iter().map(|m| m.count_ones()).collect();
+            if d.len() > 2000 {
+                assert!(kinds.contains(&0) && kinds.contains(&1) && kinds.contains(&2));
+                assert!(s.cells.contains(&0b11) && s.cells.contains(&0b1100));
+            }
+            for band in 0..h.div_ceil(SURFACE_BAND) {
+                let y0 = band * SURFACE_BAND;
+                let rows = (h - y0).min(SURFACE_BAND);
+                let mut reference = vec![[0f32; 3]; rows * w];
+                four_kinds::normal_band_body(&s.position, &s.cells, &s.valid, w, h, e.centre, y0, &mut reference);
+                for avx2 in [false, simd_available()] {
+                    let mut a = vec![[0f32; 3]; rows * w];
+                    normal_band(&s.position, &s.cells, &s.valid, w, h, e.centre, y0, &mut a, avx2);
+                    assert!(a.iter().flatten().zip(reference.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+                }
+            }
+        }
     }
 
     #[test]
@@ -1515,128 +1832,5 @@ mod tests {
                 assert_eq!(counts[r * w + c], 1, "pixel ({r}, {c})");
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod timing {
-    //! `FS_MAP=/dir cargo test --lib raster_grid::timing -- --ignored --nocapture` times each
-    //! pass of [`render_map`] on a map dumped there (`map_hdr.bin`: ellipsoid 15, extent 4, K 9,
-    //! R 9, t 3, light 3, H, W, Hm, Wm as f64; `map_d.bin` f32 (Hm, Wm); `map_tex.bin` f32
-    //! (Hm, Wm, 3)), with `FS_THREADS` threads. `FS_ONLY=1`: only the mean CPU time of
-    //! `render_map` over `FS_LOOPS` calls; `FS_DUMP=file`: writes its u8 and f32 images there
-    //! (to compare builds bitwise); `FS_STATS=1`: how many pixel centres the candidate cells'
-    //! boxes hold.
-    use super::*;
-    use crate::ellipsoid::Extent;
-
-    /// CPU time of every thread of the process so far (Linux's schedstat, in ns).
-    fn cpu_ms() -> f64 {
-        let mut ns = 0u64;
-        for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
-            if let Ok(s) = std::fs::read_to_string(task.path().join("schedstat")) {
-                ns += s.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
-            }
-        }
-        ns as f64 * 1e-6
-    }
-
-    #[test]
-    #[ignore]
-    fn time_render_map() {
-        let Ok(dir) = std::env::var("FS_MAP") else { return };
-        let read = |name: &str| std::fs::read(format!("{dir}/{name}")).unwrap();
-        let h: Vec<f64> = read("map_hdr.bin").chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-        let f32s = |b: Vec<u8>| b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
-        let (hm, wm) = (h[45] as usize, h[46] as usize);
-        let d = ndarray::Array2::from_shape_vec((hm, wm), f32s(read("map_d.bin"))).unwrap();
-        let tex = Array3::from_shape_vec((hm, wm, 3), f32s(read("map_tex.bin"))).unwrap();
-        let e = Ellipsoid::from_packed(&h[..15]).unwrap();
-        let g = Grid::new(Extent::new(h[15], h[16], h[17], h[18]).unwrap(), hm, wm).unwrap();
-        let m = |o: usize| [[h[o], h[o + 1], h[o + 2]], [h[o + 3], h[o + 4], h[o + 5]], [h[o + 6], h[o + 7], h[o + 8]]];
-        let cam = Camera::new(m(19), &[], m(28), [h[37], h[38], h[39]], (h[43] as usize, h[44] as usize)).unwrap();
-        let shading = Shading { light: Some([h[40], h[41], h[42]]), ambient: 0.25 };
-        let opts = MapOptions::default();
-        let threads = std::env::var("FS_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-        let loops = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| {
-            if std::env::var("FS_ONLY").is_ok() {
-                // Mean CPU time of render_map alone (schedstat counts in scheduler ticks, so
-                // only a total over many calls is precise).
-                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let c0 = cpu_ms();
-                for _ in 0..loops {
-                    let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                }
-                eprintln!("render_map mean CPU {:.2} ms over {loops} calls, {threads} threads", (cpu_ms() - c0) / loops as f64);
-                return;
-            }
-            let texs = tex.as_slice().unwrap();
-            let mut best = [f64::INFINITY; 5];
-            let mut drawn = 0;
-            let mut cpu_best = f64::INFINITY;
-            let mut cpu_stage = [f64::INFINITY; 5];
-            for _ in 0..loops {
-                let t0 = std::time::Instant::now();
-                let k0 = cpu_ms();
-                let s = surface(&e, &g, d.view(), None, &opts);
-                let k1 = cpu_ms();
-                let t1 = std::time::Instant::now();
-                let (proj, bounds) = project(&s, &cam, opts.near);
-                let k2 = cpu_ms();
-                let t2 = std::time::Instant::now();
-                let lists = candidates(&s, &bounds, cam.width, cam.height);
-                let k3 = cpu_ms();
-                drop(lists);
-                let keys = visibility(&s, &proj, &cam);
-                let k4 = cpu_ms();
-                let t3 = std::time::Instant::now();
-                let mut out = vec![0u8; cam.height * cam.width * 3];
-                let k5 = cpu_ms();
-                shade::<u8>(&s, &proj, &keys, &cam, texs, &shading, &mut out, cam.width * 3, 0, 0);
-                let k6 = cpu_ms();
-                for (b, t) in cpu_stage.iter_mut().zip([k1 - k0, k2 - k1, k3 - k2, k4 - k3, k6 - k5]) {
-                    *b = b.min(t);
-                }
-                let t4 = std::time::Instant::now();
-                let c0 = cpu_ms();
-                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let t5 = std::time::Instant::now();
-                cpu_best = cpu_best.min(cpu_ms() - c0);
-                for (b, t) in best.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4]) {
-                    *b = b.min(t.as_secs_f64() * 1e3);
-                }
-                drawn = keys.iter().filter(|&&k| k != EMPTY).count();
-                if std::env::var("FS_STATS").is_ok() {
-                    let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
-                    let lists = candidates(&s, &bounds, cam.width, cam.height);
-                    let mut hist = [0usize; 6];
-                    let mw = s.w;
-                    for l in lists.iter().flatten().flatten() {
-                        let c = *l as usize;
-                        let (cy, cx) = (c / (mw - 1), c % (mw - 1));
-                        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
-                        let b = box_of(&box_of(&bounds[i], &bounds[i + 1]), &box_of(&bounds[j], &bounds[j + 1]));
-                        let n = ((b[0] + b[1] + 1).max(0) * (b[2] + b[3] + 1).max(0)) as usize;
-                        hist[n.min(5)] += 1;
-                    }
-                    eprintln!("candidate entries by box pixel count (0..5+): {hist:?}");
-                }
-            }
-            if let Ok(path) = std::env::var("FS_DUMP") {
-                let a = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let b = render_map::<f32>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let mut bytes: Vec<u8> = a.iter().copied().collect();
-                bytes.extend(b.iter().flat_map(|v| v.to_le_bytes()));
-                std::fs::write(path, bytes).unwrap();
-            }
-            eprintln!(
-                "threads {threads}: surface {:.2} project {:.2} visibility {:.2} shade {:.2} ms; render_map {:.2} ms; drawn {drawn}",
-                best[0], best[1], best[2], best[3], best[4]
-            );
-            eprintln!("render_map CPU (all threads) best {cpu_best:.2} ms");
-            eprintln!("CPU per stage: surface {:.2} project {:.2} candidates {:.2} visibility (with bounds and candidates) {:.2} shade {:.2} ms", cpu_stage[0], cpu_stage[1], cpu_stage[2], cpu_stage[3], cpu_stage[4]);
-        });
     }
 }
