@@ -66,11 +66,11 @@ fn scene(views: usize) -> Scene {
     Scene { e, g, d, tex, cams, shading }
 }
 
-fn run<P: Pixel>(s: &Scene, loops: usize) -> (Array3<P>, [f64; 6], f64, f64) {
+fn run<P: Pixel>(s: &Scene, loops: usize) -> (Array3<P>, [f64; 5], f64, f64) {
     let opts = MapOptions::default();
     let call = || render_map_profiled::<P>(&s.e, &s.g, s.d.view(), None, s.tex.view(), &s.cams, &s.shading, &opts).unwrap();
     let (mut img, _) = call();
-    let mut best = [f64::INFINITY; 6];
+    let mut best = [f64::INFINITY; 5];
     let mut cpu = Vec::with_capacity(loops);
     for _ in 0..loops {
         let c0 = cpu_ms();

@@ -14,10 +14,11 @@
 //! tested there, at pixel centres `(c, r)` (OpenCV's convention), with the same canonical
 //! edge functions and top-left rule as [`crate::render`]: shared edges are drawn once.
 //! Visibility keeps per pixel the smallest `(depth as f32, triangle)` pair, which does not
-//! depend on the order triangles are visited in. One pass lists, per band of image rows, the
-//! cells whose box holds a pixel centre of that band; each band is then drawn into its own
-//! z-buffer and shaded, so the image is the same for any number of threads. A cell whose box
-//! holds one pixel centre (most of them) is tested at that centre without branches.
+//! depend on the order triangles are visited in: tasks of cell rows draw the cells whose box
+//! holds a pixel centre into their thread's z-buffer of the whole view, and each band of image
+//! rows is shaded from the smallest key of each pixel over the buffers, so the image is the
+//! same for any number of threads. A cell whose box holds one pixel centre (most of them) is
+//! tested at that centre without branches.
 //! Shading gathers each row's drawn pixels in chunks of [`LANES`] and does their arithmetic
 //! at once. The cell, normal, projection (done in the position pass, while the positions are
 //! in cache) and shading passes are written without branches over structure-of-arrays rows
@@ -103,8 +104,8 @@ struct Scratch {
     /// Per view.
     proj: Vec<Vec<Projected>>,
     bounds: Vec<Vec<Bounds>>,
-    keys: Vec<u64>,
-    lists: Vec<Vec<Vec<u32>>>,
+    /// One z-buffer per thread.
+    keys: Vec<Vec<u64>>,
 }
 
 /// Buffers of finished calls; a call takes one (or makes a fresh one) and gives it back.
@@ -790,51 +791,10 @@ fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize,
     draw_band::<K>(q, &b, id, keys, w, (0, hf as i32));
 }
 
-/// Image rows per task of a view: drawn into its own z-buffer, then shaded.
+/// Image rows per task of a view's shading.
 const VIEW_BAND: usize = 16;
-/// Cell rows per task of [`candidates`].
+/// Cell rows per task of a view's visibility.
 const CELL_CHUNK: usize = 16;
-
-/// Per task of cell rows, per band of [`VIEW_BAND`] image rows: the cells whose pixel box
-/// (the box of their corners, within the image of `w` x `h` pixels) holds a pixel centre of
-/// the band. The others (most cells of a dense map) hold none in their triangles either.
-#[cfg(test)]
-fn candidates(s: &Surface, bounds: &[Bounds], w: usize, h: usize) -> Vec<Vec<Vec<u32>>> {
-    let mut lists = Vec::new();
-    candidates_into(s, bounds, w, h, &mut lists);
-    lists
-}
-
-/// [`candidates`] into `lists` (resized; the lists' memory is reused).
-fn candidates_into(s: &Surface, bounds: &[Bounds], w: usize, h: usize, lists: &mut Vec<Vec<Vec<u32>>>) {
-    let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
-    let bands = h.div_ceil(VIEW_BAND);
-    let (last_c, last_r) = (w as i32 - 1, h as i32 - 1);
-    lists.resize_with(ch.div_ceil(CELL_CHUNK), Vec::new);
-    lists.par_iter_mut().enumerate().for_each(|(chunk, lists)| {
-        lists.resize_with(bands, Vec::new);
-        lists.iter_mut().for_each(Vec::clear);
-        for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
-            let cells = &s.cells[cy * cw..(cy + 1) * cw];
-            let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
-            for (cx, &m) in cells.iter().enumerate() {
-                if m == 0 {
-                    continue;
-                }
-                let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
-                let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
-                let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
-                if c0 > c1 || r0 > r1 {
-                    continue;
-                }
-                let cell = (cy * cw + cx) as u32;
-                for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
-                    list.push(cell);
-                }
-            }
-        }
-    });
-}
 
 /// For [`divide`] by `n` (> 0, a map's width).
 #[inline]
@@ -850,55 +810,63 @@ fn divide(i: usize, inv: u128) -> usize {
     ((i as u128 * inv) >> 64) as usize
 }
 
-/// Draws the triangles of `cells` into `keys` (image rows `rows`, inclusive): per pixel
-/// `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
-fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells: impl Iterator<Item = &'a u32>, w: usize, rows: (i32, i32), keys: &mut [u64]) {
+/// Draws the triangles of cell rows `cy0..cy1` into `keys`, the z-buffer of the whole view
+/// (`w` x `h`): per pixel the smallest `(depth bits << 32) | triangle`, [`EMPTY`] where
+/// nothing. Only the cells whose box holds a pixel centre of the image are drawn (the others,
+/// most cells of a dense map, hold none in their triangles either).
+#[allow(clippy::too_many_arguments)]
+fn visibility_cells(s: &Surface, proj: &[Projected], bounds: &[Bounds], cy0: usize, cy1: usize, w: usize, h: usize, keys: &mut [u64]) {
     let (cw, mw) = (s.w - 1, s.w);
-    let inv_cw = reciprocal(cw);
-    let last_c = w as i32 - 1;
-    for &cell in cells {
-        let cell = cell as usize;
-        let m = s.cells[cell];
-        let cy = divide(cell, inv_cw);
-        let cx = cell - cy * cw;
-        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
-        let b = [bounds[i], bounds[i + 1], bounds[j], bounds[j + 1]];
-        let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
-        let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
-        let id = (cell * 4) as u64;
-        let bx = box_of(&box_of(&b[0], &b[1]), &box_of(&b[2], &b[3]));
-        let (c0, c1) = ((-bx[1]).max(0), bx[0].min(last_c));
-        let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
-        if c0 == c1 && r0 == r1 {
-            // One pixel centre in the cell's box, so in each triangle's box at most that one.
-            let mut k = EMPTY;
+    let (last_c, rows) = (w as i32 - 1, (0, h as i32 - 1));
+    for cy in cy0..cy1 {
+        let cells = &s.cells[cy * cw..(cy + 1) * cw];
+        let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
+        for (cx, &m) in cells.iter().enumerate() {
+            if m == 0 {
+                continue;
+            }
+            let b = [top[cx], top[cx + 1], bottom[cx], bottom[cx + 1]];
+            let bx = box_of(&box_of(&b[0], &b[1]), &box_of(&b[2], &b[3]));
+            let (c0, c1) = ((-bx[1]).max(0), bx[0].min(last_c));
+            let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
+            if c0 > c1 || r0 > r1 {
+                continue;
+            }
+            let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
+            let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
+            let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
+            let id = ((cy * cw + cx) * 4) as u64;
+            if c0 == c1 && r0 == r1 {
+                // One pixel centre in the cell's box, so in each triangle's box at most that one.
+                let mut k = EMPTY;
+                if m & 1 != 0 && front[0] && front[2] && front[3] {
+                    k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
+                }
+                if m & 2 != 0 && front[0] && front[3] && front[1] {
+                    k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
+                }
+                if m & 4 != 0 && front[0] && front[2] && front[1] {
+                    k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
+                }
+                if m & 8 != 0 && front[1] && front[2] && front[3] {
+                    k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
+                }
+                let slot = &mut keys[r0 as usize * w + c0 as usize];
+                *slot = (*slot).min(k);
+                continue;
+            }
             if m & 1 != 0 && front[0] && front[2] && front[3] {
-                k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
+                draw_band::<0>(&q, &b, id, keys, w, rows);
             }
             if m & 2 != 0 && front[0] && front[3] && front[1] {
-                k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
+                draw_band::<1>(&q, &b, id + 1, keys, w, rows);
             }
             if m & 4 != 0 && front[0] && front[2] && front[1] {
-                k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
+                draw_band::<2>(&q, &b, id + 2, keys, w, rows);
             }
             if m & 8 != 0 && front[1] && front[2] && front[3] {
-                k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
+                draw_band::<3>(&q, &b, id + 3, keys, w, rows);
             }
-            let slot = &mut keys[(r0 - rows.0) as usize * w + c0 as usize];
-            *slot = (*slot).min(k);
-            continue;
-        }
-        if m & 1 != 0 && front[0] && front[2] && front[3] {
-            draw_band::<0>(&q, &b, id, keys, w, rows);
-        }
-        if m & 2 != 0 && front[0] && front[3] && front[1] {
-            draw_band::<1>(&q, &b, id + 1, keys, w, rows);
-        }
-        if m & 4 != 0 && front[0] && front[2] && front[1] {
-            draw_band::<2>(&q, &b, id + 2, keys, w, rows);
-        }
-        if m & 8 != 0 && front[1] && front[2] && front[3] {
-            draw_band::<3>(&q, &b, id + 3, keys, w, rows);
         }
     }
 }
@@ -908,13 +876,8 @@ fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells
 fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
     let (h, w) = (cam.height, cam.width);
     let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
-    let lists = candidates(s, &bounds, w, h);
     let mut keys = vec![EMPTY; h * w];
-    for (band, k) in keys.chunks_mut(VIEW_BAND * w).enumerate() {
-        let r0 = band * VIEW_BAND;
-        let rows = (r0 as i32, (r0 + k.len() / w) as i32 - 1);
-        visibility_band(s, proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, rows, k);
-    }
+    visibility_cells(s, proj, &bounds, 0, s.h - 1, w, h, &mut keys);
     keys
 }
 
@@ -1240,9 +1203,7 @@ pub enum Pass {
     Cells,
     /// Vertex normals.
     Normals,
-    /// The per-band lists of candidate cells.
-    Candidates,
-    /// Drawing the candidates into the bands' z-buffers.
+    /// Drawing the cells into the z-buffers.
     Visibility,
     /// Shading the drawn pixels.
     Shading,
@@ -1250,13 +1211,13 @@ pub enum Pass {
 
 impl Pass {
     /// Every pass, in the order they run.
-    pub const ALL: [Pass; 6] = [Pass::Positions, Pass::Cells, Pass::Normals, Pass::Candidates, Pass::Visibility, Pass::Shading];
+    pub const ALL: [Pass; 5] = [Pass::Positions, Pass::Cells, Pass::Normals, Pass::Visibility, Pass::Shading];
 }
 
 /// Time spent in each [`Pass`] (summed over the threads for the per-band passes).
 #[derive(Default)]
 struct Clock {
-    ns: [std::sync::atomic::AtomicU64; 6],
+    ns: [std::sync::atomic::AtomicU64; 5],
 }
 
 impl Clock {
@@ -1276,8 +1237,8 @@ impl Clock {
 }
 
 /// [`render_map`], also returning the seconds spent in each of [`Pass::ALL`] (wall time of
-/// the whole-map passes; thread time summed over the bands for candidates' drawing and
-/// shading). With one thread (a rayon pool of one) the figures add up to the call's CPU
+/// the whole-map passes; thread time summed over the tasks for visibility and shading).
+/// With one thread (a rayon pool of one) the figures add up to the call's CPU
 /// time; for `examples/profile_render_map.rs`.
 #[allow(clippy::too_many_arguments)]
 pub fn render_map_profiled<P: Pixel>(
@@ -1289,7 +1250,7 @@ pub fn render_map_profiled<P: Pixel>(
     cameras: &[Camera],
     shading: &Shading,
     options: &MapOptions,
-) -> Result<(Array3<P>, [f64; 6])> {
+) -> Result<(Array3<P>, [f64; 5])> {
     let clock = Clock::default();
     let img = render_map_in(e, g, d, confidence, texture, cameras, shading, options, Some(&clock))?;
     Ok((img, clock.ns.each_ref().map(|n| n.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9)))
@@ -1350,7 +1311,7 @@ fn render_map_in<P: Pixel>(
     let tex = tex.as_slice().expect("standard layout");
     let mut scratch = Scratch::take();
     let views = cameras.len();
-    let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
+    let (mut proj, mut bounds) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds));
     proj.resize_with(views, Vec::new);
     bounds.resize_with(views, Vec::new);
     let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds, clock);
@@ -1358,26 +1319,62 @@ fn render_map_in<P: Pixel>(
     let mut out = Array3::<P>::uninit((h, w * views, 3));
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
-    let mut keys = reuse(std::mem::take(&mut scratch.keys), h * w);
+    // One z-buffer of the whole view per thread: each task of cell rows draws into its
+    // thread's, and each pixel's key is the smallest of the buffers', which does not depend
+    // on which cells went to which buffer (so neither on the number of threads).
+    let mut zbuffers = std::mem::take(&mut scratch.keys);
+    zbuffers.resize_with(rayon::current_num_threads().max(1), Vec::new);
+    let zbuffers: Vec<Mutex<(bool, Vec<u64>)>> = zbuffers.into_iter().map(|k| Mutex::new((false, reuse(k, h * w)))).collect();
+    let cell_rows = s.h - 1;
     for (v, cam) in cameras.iter().enumerate() {
         let (proj, bounds) = (&proj[v], &bounds[v]);
-        let t0 = Clock::now(clock);
-        candidates_into(&s, bounds, w, h, &mut lists);
-        Clock::lap(clock, Pass::Candidates, t0);
-        // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
-        // the bands are disjoint, so the image does not depend on the number of threads.
-        out_slice.par_chunks_mut(VIEW_BAND * stride).zip(keys.par_chunks_mut(VIEW_BAND * w)).enumerate().for_each(|(band, (out, keys))| {
-            let row0 = band * VIEW_BAND;
-            let n = out.len() / stride;
+        (0..cell_rows.div_ceil(CELL_CHUNK)).into_par_iter().for_each(|chunk| {
             let t0 = Clock::now(clock);
-            keys.fill(EMPTY);
-            visibility_band(&s, proj, bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
-            let t0 = Clock::lap(clock, Pass::Visibility, t0);
+            let slot = rayon::current_thread_index().unwrap_or(0) % zbuffers.len();
+            let mut z = zbuffers[slot].lock().unwrap_or_else(|e| e.into_inner());
+            let (used, keys) = &mut *z;
+            if !*used {
+                keys.fill(EMPTY);
+                *used = true;
+            }
+            let cy0 = chunk * CELL_CHUNK;
+            visibility_cells(&s, proj, bounds, cy0, (cy0 + CELL_CHUNK).min(cell_rows), w, h, keys);
+            Clock::lap(clock, Pass::Visibility, t0);
+        });
+        let guards: Vec<_> = zbuffers.iter().map(|z| z.lock().unwrap_or_else(|e| e.into_inner())).collect();
+        let used: Vec<&[u64]> = guards.iter().filter(|g| g.0).map(|g| &g.1[..]).collect();
+        // Each band of rows is shaded from the smallest key of each pixel; the bands are
+        // disjoint.
+        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each(|(band, out)| {
+            let t0 = Clock::now(clock);
+            let row0 = band * VIEW_BAND;
+            let span = row0 * w..(row0 + out.len() / stride) * w;
+            let merged: Vec<u64>;
+            let keys = match &used[..] {
+                [] => {
+                    merged = vec![EMPTY; span.len()];
+                    &merged[..]
+                }
+                [one] => &one[span],
+                [first, rest @ ..] => {
+                    let mut m = first[span.clone()].to_vec();
+                    for other in rest {
+                        m.iter_mut().zip(&other[span.clone()]).for_each(|(a, &b)| *a = (*a).min(b));
+                    }
+                    merged = m;
+                    &merged[..]
+                }
+            };
             shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0);
             Clock::lap(clock, Pass::Shading, t0);
         });
+        drop(used);
+        for mut g in guards {
+            g.0 = false;
+        }
     }
-    (scratch.proj, scratch.bounds, scratch.lists, scratch.keys) = (proj, bounds, lists, keys);
+    (scratch.proj, scratch.bounds) = (proj, bounds);
+    scratch.keys = zbuffers.into_iter().map(|z| z.into_inner().unwrap_or_else(|e| e.into_inner()).1).collect();
     scratch.give(s);
     // SAFETY: the bands of rows cover the image and each band's shading writes all three
     // values of every pixel of its rows in each view, and the views cover the columns.
