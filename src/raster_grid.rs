@@ -232,6 +232,73 @@ fn cell_row(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32
     }
 }
 
+/// The ellipsoid's numbers for one map row of [`position_row`]: radii, axes, centre and the
+/// sine and cosine of the row's latitude.
+struct Basis {
+    r: [f64; 3],
+    a: [[f64; 3]; 3],
+    centre: [f64; 3],
+    sp: f64,
+    cp: f64,
+}
+
+/// [`position_row`], its AVX2 build when `avx2` (the same operations, the same bits).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn position_row_dispatch(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], conf: Option<&[f32]>, min_conf: f32, sin_lon: &[f64], cos_lon: &[f64], b: &Basis, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { position_row_avx2(o, ok, d, conf, min_conf, sin_lon, cos_lon, b) };
+            return;
+        }
+    }
+    let _ = avx2;
+    position_row(o, ok, d, conf, min_conf, sin_lon, cos_lon, b);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn position_row_avx2(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], conf: Option<&[f32]>, min_conf: f32, sin_lon: &[f64], cos_lon: &[f64], b: &Basis) {
+    position_row(o, ok, d, conf, min_conf, sin_lon, cos_lon, b);
+}
+
+/// One map row's vertices `c + D v` (0 where there is none) and whether each exists, without
+/// branches (every vertex is computed, then kept or zeroed), so that it vectorises.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn position_row(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], conf: Option<&[f32]>, min_conf: f32, sin_lon: &[f64], cos_lon: &[f64], b: &Basis) {
+    match conf {
+        Some(c) => position_body(o, ok, d, |x| c[x] >= min_conf, sin_lon, cos_lon, b),
+        None => position_body(o, ok, d, |_| true, sin_lon, cos_lon, b),
+    }
+}
+
+#[inline(always)]
+fn position_body(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], confident: impl Fn(usize) -> bool, sin_lon: &[f64], cos_lon: &[f64], b: &Basis) {
+    let n = ok.len();
+    let [ox, oy, oz] = o;
+    let (ox, oy, oz, d, sin_lon, cos_lon) = (&mut ox[..n], &mut oy[..n], &mut oz[..n], &d[..n], &sin_lon[..n], &cos_lon[..n]);
+    let (r, a, centre, sp, cp) = (b.r, b.a, b.centre, b.sp, b.cp);
+    for x in 0..n {
+        let dv = d[x];
+        let good = dv.is_finite() & (dv > 0.0) & confident(x);
+        ok[x] = good;
+        // The same operations as map_to_mesh, so the vertices agree bitwise.
+        let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
+        let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
+        let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
+        let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
+        let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
+        let p = [centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2];
+        ox[x] = if good { p[0] } else { 0.0 };
+        oy[x] = if good { p[1] } else { 0.0 };
+        oz[x] = if good { p[2] } else { 0.0 };
+    }
+}
+
 /// Rows of the map per task of the surface pass.
 const SURFACE_BAND: usize = 16;
 
@@ -289,26 +356,9 @@ fn surface_in(
             let y = bi * SURFACE_BAND + dy;
             let (sp, cp) = g.lat(y as f64).sin_cos();
             let drow = &d[y * w..(y + 1) * w];
-            for x in 0..w {
-                let dv = drow[x];
-                let confident = match conf {
-                    Some(c) => c[y * w + x] >= min_conf,
-                    None => true,
-                };
-                let good = dv.is_finite() && dv > 0.0 && confident;
-                ok[x] = good;
-                if good {
-                    // The same operations as map_to_mesh, so the vertices agree bitwise.
-                    let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
-                    let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
-                    let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
-                    let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
-                    let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
-                    (ox[x], oy[x], oz[x]) = (centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2);
-                } else {
-                    (ox[x], oy[x], oz[x]) = (0.0, 0.0, 0.0);
-                }
-            }
+            let crow = conf.map(|c| &c[y * w..(y + 1) * w]);
+            let basis = Basis { r, a, centre, sp, cp };
+            position_row_dispatch([ox, oy, oz], ok, drow, crow, min_conf, &sin_lon, &cos_lon, &basis, avx2);
             for ((p, b), cam) in views.iter_mut().zip(cams) {
                 project_dispatch(&mut p[dy * w..(dy + 1) * w], &mut b[dy * w..(dy + 1) * w], [ox, oy, oz], cam, near, avx2);
             }
@@ -1724,6 +1774,25 @@ mod tests {
             normal_band(&s.position, &s.cells, &valid, w, h, e.centre, y0, &mut b, false);
             assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert!(a.iter().zip(&s.normal[y0 * w..]).all(|(x, y)| x == y));
+        }
+        // Vertices, with holes, non-positive and infinite displacements and low confidence.
+        let r0: Vec<f32> = d.row(10).iter().enumerate().map(|(x, &v)| [v, -1.0, 0.0, f32::INFINITY, v][x % 5]).collect();
+        let conf: Vec<f32> = (0..r0.len()).map(|x| (x % 7) as f32 / 6.0).collect();
+        let (sin_lon, cos_lon): (Vec<f64>, Vec<f64>) = (0..r0.len()).map(|x| g.lon(x as f64).sin_cos()).unzip();
+        let (sp, cp) = g.lat(10.0).sin_cos();
+        let basis = Basis { r: e.radii, a: e.axes, centre: e.centre, sp, cp };
+        for c in [None, Some(&conf[..])] {
+            let n = r0.len();
+            let (mut p1, mut p2) = ([vec![0.0; n], vec![0.0; n], vec![0.0; n]], [vec![0.0; n], vec![0.0; n], vec![0.0; n]]);
+            let (mut k1, mut k2) = (vec![false; n], vec![false; n]);
+            let [a0, a1, a2] = &mut p1;
+            position_row_dispatch([a0, a1, a2], &mut k1, &r0, c, 0.5, &sin_lon, &cos_lon, &basis, false);
+            let [b0, b1, b2] = &mut p2;
+            position_row_dispatch([b0, b1, b2], &mut k2, &r0, c, 0.5, &sin_lon, &cos_lon, &basis, true);
+            assert_eq!(k1, k2);
+            assert!(p1.iter().flatten().zip(p2.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(k1.contains(&true) && k1.contains(&false));
+            assert!(k1.iter().zip(&p1[2]).all(|(&k, &z)| k || z == 0.0));
         }
         // Cells, with the hole's and the depth step's cuts.
         let dv = d.as_slice().unwrap();
