@@ -860,14 +860,123 @@ fn divide(i: usize, inv: u128) -> usize {
     ((i as u128 * inv) >> 64) as usize
 }
 
+/// Cells whose box holds one pixel centre, split along one diagonal (`A`: TL-BR, kinds 0
+/// and 1; else TR-BL, kinds 2 and 3), gathered in [`LANES`] lanes (structure of arrays) so
+/// that their [`pixel_key`]s are computed at once.
+struct Singles<const A: bool> {
+    n: usize,
+    /// Corner `k`'s pixel position and 1 / z at `q[3 * k + axis]`.
+    q: [[f32; LANES]; 12],
+    /// Corner `k`'s [`Bounds`] at `b[4 * k + i]`.
+    b: [[i32; LANES]; 16],
+    c: [i32; LANES],
+    r: [i32; LANES],
+    id: [u64; LANES],
+    /// Whether each of the diagonal's two kinds is present and in front of the camera.
+    draw: [[bool; LANES]; 2],
+}
+
+impl<const A: bool> Singles<A> {
+    fn new() -> Self {
+        Singles { n: 0, q: [[0.0; LANES]; 12], b: [[0; LANES]; 16], c: [0; LANES], r: [0; LANES], id: [0; LANES], draw: [[false; LANES]; 2] }
+    }
+
+    /// Adds a cell (corners `q`, `b`, triangle ids from `id`, pixel centre `(c, r)`); draws
+    /// the lanes into `keys` (of width `w`) when they are full.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn push(&mut self, q: &[Projected; 4], b: &[Bounds; 4], id: u64, c: i32, r: i32, draw: [bool; 2], keys: &mut [u64], w: usize, avx2: bool) {
+        let l = self.n;
+        for k in 0..4 {
+            for axis in 0..3 {
+                self.q[3 * k + axis][l] = q[k][axis];
+            }
+            for i in 0..4 {
+                self.b[4 * k + i][l] = b[k][i];
+            }
+        }
+        (self.c[l], self.r[l], self.id[l], self.draw[0][l], self.draw[1][l]) = (c, r, id, draw[0], draw[1]);
+        self.n += 1;
+        if self.n == LANES {
+            self.flush(keys, w, avx2);
+        }
+    }
+
+    /// Draws the gathered cells into `keys` (lanes past `n` are computed and dropped).
+    fn flush(&mut self, keys: &mut [u64], w: usize, avx2: bool) {
+        let mut k = [EMPTY; LANES];
+        singles_keys(self, &mut k, avx2);
+        for l in 0..self.n {
+            let slot = &mut keys[self.r[l] as usize * w + self.c[l] as usize];
+            *slot = (*slot).min(k[l]);
+        }
+        self.n = 0;
+    }
+}
+
+/// [`singles_keys_body`], its AVX2 build when `avx2` (the same operations, the same bits).
+#[inline(always)]
+fn singles_keys<const A: bool>(s: &Singles<A>, out: &mut [u64; LANES], avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { singles_keys_avx2(s, out) };
+            return;
+        }
+    }
+    let _ = avx2;
+    singles_keys_body(s, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn singles_keys_avx2<const A: bool>(s: &Singles<A>, out: &mut [u64; LANES]) {
+    singles_keys_body(s, out);
+}
+
+/// Per lane, the smallest key of the cell's drawn triangles at its pixel centre, as
+/// [`visibility_cells`] finds it one cell at a time.
+#[inline(always)]
+fn singles_keys_body<const A: bool>(s: &Singles<A>, out: &mut [u64; LANES]) {
+    for l in 0..LANES {
+        let (sq, sb) = (&s.q, &s.b);
+        let q: [Projected; 4] = [
+            [sq[0][l], sq[1][l], sq[2][l]],
+            [sq[3][l], sq[4][l], sq[5][l]],
+            [sq[6][l], sq[7][l], sq[8][l]],
+            [sq[9][l], sq[10][l], sq[11][l]],
+        ];
+        let b: [Bounds; 4] = [
+            [sb[0][l], sb[1][l], sb[2][l], sb[3][l]],
+            [sb[4][l], sb[5][l], sb[6][l], sb[7][l]],
+            [sb[8][l], sb[9][l], sb[10][l], sb[11][l]],
+            [sb[12][l], sb[13][l], sb[14][l], sb[15][l]],
+        ];
+        let (c, r, id) = (s.c[l], s.r[l], s.id[l]);
+        let (k0, k1) = if A {
+            (pixel_key::<0>(&q, &b, id, c, r), pixel_key::<1>(&q, &b, id + 1, c, r))
+        } else {
+            (pixel_key::<2>(&q, &b, id + 2, c, r), pixel_key::<3>(&q, &b, id + 3, c, r))
+        };
+        let k0 = if s.draw[0][l] { k0 } else { EMPTY };
+        let k1 = if s.draw[1][l] { k1 } else { EMPTY };
+        out[l] = k0.min(k1);
+    }
+}
+
 /// Draws the triangles of cell rows `cy0..cy1` into `keys`, the z-buffer of the whole view
 /// (`w` x `h`): per pixel the smallest `(depth bits << 32) | triangle`, [`EMPTY`] where
 /// nothing. Only the cells whose box holds a pixel centre of the image are drawn (the others,
-/// most cells of a dense map, hold none in their triangles either).
+/// most cells of a dense map, hold none in their triangles either); those whose box holds one
+/// (most of the rest) are gathered and tested at once when `BATCH` (else one at a time,
+/// which the tests compare with).
 #[allow(clippy::too_many_arguments)]
-fn visibility_cells(s: &Surface, proj: &[Projected], bounds: &[Bounds], cy0: usize, cy1: usize, w: usize, h: usize, keys: &mut [u64]) {
+fn visibility_cells<const BATCH: bool>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cy0: usize, cy1: usize, w: usize, h: usize, keys: &mut [u64]) {
     let (cw, mw) = (s.w - 1, s.w);
     let (last_c, rows) = (w as i32 - 1, (0, h as i32 - 1));
+    let avx2 = simd_available();
+    let (mut along, mut across) = (Singles::<true>::new(), Singles::<false>::new());
     for cy in cy0..cy1 {
         let cells = &s.cells[cy * cw..(cy + 1) * cw];
         let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
@@ -886,39 +995,56 @@ fn visibility_cells(s: &Surface, proj: &[Projected], bounds: &[Bounds], cy0: usi
             let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
             let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
             let id = ((cy * cw + cx) * 4) as u64;
+            let draw = [
+                m & 1 != 0 && front[0] && front[2] && front[3],
+                m & 2 != 0 && front[0] && front[3] && front[1],
+                m & 4 != 0 && front[0] && front[2] && front[1],
+                m & 8 != 0 && front[1] && front[2] && front[3],
+            ];
             if c0 == c1 && r0 == r1 {
                 // One pixel centre in the cell's box, so in each triangle's box at most that one.
+                if BATCH && (m & 0b11 == 0 || m & 0b1100 == 0) {
+                    // (A cell holds the kinds of one diagonal only, so this is every cell.)
+                    if m & 0b11 != 0 {
+                        along.push(&q, &b, id, c0, r0, [draw[0], draw[1]], keys, w, avx2);
+                    } else {
+                        across.push(&q, &b, id, c0, r0, [draw[2], draw[3]], keys, w, avx2);
+                    }
+                    continue;
+                }
                 let mut k = EMPTY;
-                if m & 1 != 0 && front[0] && front[2] && front[3] {
+                if draw[0] {
                     k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
                 }
-                if m & 2 != 0 && front[0] && front[3] && front[1] {
+                if draw[1] {
                     k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
                 }
-                if m & 4 != 0 && front[0] && front[2] && front[1] {
+                if draw[2] {
                     k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
                 }
-                if m & 8 != 0 && front[1] && front[2] && front[3] {
+                if draw[3] {
                     k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
                 }
                 let slot = &mut keys[r0 as usize * w + c0 as usize];
                 *slot = (*slot).min(k);
                 continue;
             }
-            if m & 1 != 0 && front[0] && front[2] && front[3] {
+            if draw[0] {
                 draw_band::<0>(&q, &b, id, keys, w, rows);
             }
-            if m & 2 != 0 && front[0] && front[3] && front[1] {
+            if draw[1] {
                 draw_band::<1>(&q, &b, id + 1, keys, w, rows);
             }
-            if m & 4 != 0 && front[0] && front[2] && front[1] {
+            if draw[2] {
                 draw_band::<2>(&q, &b, id + 2, keys, w, rows);
             }
-            if m & 8 != 0 && front[1] && front[2] && front[3] {
+            if draw[3] {
                 draw_band::<3>(&q, &b, id + 3, keys, w, rows);
             }
         }
     }
+    along.flush(keys, w, avx2);
+    across.flush(keys, w, avx2);
 }
 
 /// The z-buffer of one whole view.
@@ -927,7 +1053,7 @@ fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
     let (h, w) = (cam.height, cam.width);
     let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
     let mut keys = vec![EMPTY; h * w];
-    visibility_cells(s, proj, &bounds, 0, s.h - 1, w, h, &mut keys);
+    visibility_cells::<true>(s, proj, &bounds, 0, s.h - 1, w, h, &mut keys);
     keys
 }
 
@@ -1155,6 +1281,7 @@ fn shade<P: Pixel>(
     stride: usize,
     col0: usize,
     row0: usize,
+    r: &mut ShadeRow,
 ) {
     let w = cam.width;
     let cw = s.w - 1;
@@ -1165,7 +1292,7 @@ fn shade<P: Pixel>(
     let table = srgb_table();
     // Per kind: the (dy, dx) of its three corners.
     let offsets: [[(usize, usize); 3]; 4] = [0, 1, 2, 3].map(|k| KINDS[k].map(|c| CORNERS[c as usize]));
-    let mut r = ShadeRow::new(w);
+    debug_assert!(r.input.len() * LANES >= w);
     for (i, (row, keys)) in out.chunks_mut(stride).zip(keys.chunks(w)).enumerate() {
         let row = &mut row[col0 * 3..(col0 + w) * 3];
         let mut n = 0;
@@ -1199,7 +1326,7 @@ fn shade<P: Pixel>(
             n += 1;
         }
         r.n = n;
-        shade_math(&mut r, (row0 + i) as f64, tw, th, light, shading.ambient, avx2);
+        shade_math(r, (row0 + i) as f64, tw, th, light, shading.ambient, avx2);
         for j in 0..n {
             let (x0, y0) = (r.get(j, 0) as usize, r.get(j, 1) as usize);
             let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
@@ -1388,14 +1515,14 @@ fn render_map_in<P: Pixel>(
                 *used = true;
             }
             let cy0 = chunk * CELL_CHUNK;
-            visibility_cells(&s, proj, bounds, cy0, (cy0 + CELL_CHUNK).min(cell_rows), w, h, keys);
+            visibility_cells::<true>(&s, proj, bounds, cy0, (cy0 + CELL_CHUNK).min(cell_rows), w, h, keys);
             Clock::lap(clock, Pass::Visibility, t0);
         });
         let guards: Vec<_> = zbuffers.iter().map(|z| z.lock().unwrap_or_else(|e| e.into_inner())).collect();
         let used: Vec<&[u64]> = guards.iter().filter(|g| g.0).map(|g| &g.1[..]).collect();
         // Each band of rows is shaded from the smallest key of each pixel; the bands are
         // disjoint.
-        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each(|(band, out)| {
+        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each_init(|| ShadeRow::new(w), |r, (band, out)| {
             let t0 = Clock::now(clock);
             let row0 = band * VIEW_BAND;
             let span = row0 * w..(row0 + out.len() / stride) * w;
@@ -1415,7 +1542,7 @@ fn render_map_in<P: Pixel>(
                     &merged[..]
                 }
             };
-            shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0);
+            shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0, r);
             Clock::lap(clock, Pass::Shading, t0);
         });
         drop(used);
@@ -1731,6 +1858,30 @@ mod tests {
                     normal_band(&s.position, &s.cells, &s.valid, w, h, e.centre, y0, &mut a, avx2);
                     assert!(a.iter().flatten().zip(reference.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn gathered_single_pixel_cells_give_the_keys_of_one_at_a_time() {
+        // Maps from a few cells a pixel to a few pixels a cell, with holes and cuts, from the
+        // front and from the side (where most cells are under a pixel and back-facing).
+        for n in [40, 150, 333] {
+            let (e, g, d, _) = setup(n);
+            let s = surface(&e, &g, d.view(), None, &MapOptions::default());
+            let (sa, ca) = 1.2f64.sin_cos();
+            let rot = [[ca, 0.0, -sa], [0.0, -1.0, 0.0], [-sa, 0.0, -ca]];
+            let position = [1.0 + 600.0 * sa, 2.0, 3.0 + 600.0 * ca];
+            let t = [0, 1, 2].map(|i| -(rot[i][0] * position[0] + rot[i][1] * position[1] + rot[i][2] * position[2]));
+            let side = Camera::new([[300.0, 0.0, 79.5], [0.0, 300.0, 59.5], [0.0, 0.0, 1.0]], &[], rot, t, (120, 160)).unwrap();
+            for cam in [camera(), side] {
+                let (proj, bounds) = project(&s, &cam, 1.0);
+                let (w, h) = (cam.width, cam.height);
+                let (mut a, mut b) = (vec![EMPTY; w * h], vec![EMPTY; w * h]);
+                visibility_cells::<true>(&s, &proj, &bounds, 0, s.h - 1, w, h, &mut a);
+                visibility_cells::<false>(&s, &proj, &bounds, 0, s.h - 1, w, h, &mut b);
+                assert_eq!(a, b);
+                assert!(a.iter().filter(|&&k| k != EMPTY).count() > 2000);
             }
         }
     }
