@@ -4,9 +4,9 @@
 //!
 //! `cargo run --release --example profile_render_map -- [--threads N] [--loops N] [--views N] [--float]`
 //!
-//! Prints the best time of each pass over the loops (see `render_map_profiled`), the best
-//! and median CPU time of the whole call (all threads of the process, from Linux's
-//! schedstat), and a hash of the image, so that two builds can be compared bitwise.
+//! Prints the best time of each pass over the loops (see `render_map_profiled`), the mean
+//! CPU time of the whole call (all threads of the process, from Linux's schedstat), its best
+//! wall time, and a hash of the image, so that two builds can be compared bitwise.
 
 use facesynth::ellipsoid::{Ellipsoid, Extent, Grid};
 use facesynth::raster_grid::{render_map_profiled, MapOptions, Pass, Pixel, Shading};
@@ -66,23 +66,26 @@ fn scene(views: usize) -> Scene {
     Scene { e, g, d, tex, cams, shading }
 }
 
+/// The image, the best time of each pass, the mean CPU time of a call and its best wall time
+/// (ms) over `loops` calls after one untimed call.
 fn run<P: Pixel>(s: &Scene, loops: usize) -> (Array3<P>, [f64; 5], f64, f64) {
     let opts = MapOptions::default();
     let call = || render_map_profiled::<P>(&s.e, &s.g, s.d.view(), None, s.tex.view(), &s.cams, &s.shading, &opts).unwrap();
     let (mut img, _) = call();
     let mut best = [f64::INFINITY; 5];
-    let mut cpu = Vec::with_capacity(loops);
+    let mut wall = f64::INFINITY;
+    // schedstat advances in scheduler ticks on some kernels: only the total is precise.
+    let c0 = cpu_ms();
     for _ in 0..loops {
-        let c0 = cpu_ms();
+        let t0 = std::time::Instant::now();
         let (out, times) = call();
-        cpu.push(cpu_ms() - c0);
+        wall = wall.min(t0.elapsed().as_secs_f64() * 1e3);
         for (b, t) in best.iter_mut().zip(times) {
             *b = b.min(t * 1e3);
         }
         img = out;
     }
-    cpu.sort_by(f64::total_cmp);
-    (img, best, cpu[0], cpu[cpu.len() / 2])
+    (img, best, (cpu_ms() - c0) / loops as f64, wall)
 }
 
 fn main() {
@@ -94,13 +97,13 @@ fn main() {
     let float = args.iter().any(|a| a == "--float");
     let s = scene(views);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-    let (best, cpu0, cpu_med, hash) = pool.install(|| {
+    let (best, cpu, wall, hash) = pool.install(|| {
         if float {
-            let (img, best, c0, cm) = run::<f32>(&s, loops);
-            (best, c0, cm, fnv(img.iter().flat_map(|v| v.to_le_bytes())))
+            let (img, best, cpu, wall) = run::<f32>(&s, loops);
+            (best, cpu, wall, fnv(img.iter().flat_map(|v| v.to_le_bytes())))
         } else {
-            let (img, best, c0, cm) = run::<u8>(&s, loops);
-            (best, c0, cm, fnv(img.iter().copied()))
+            let (img, best, cpu, wall) = run::<u8>(&s, loops);
+            (best, cpu, wall, fnv(img.iter().copied()))
         }
     });
     let kind = if float { "linear f32" } else { "sRGB8" };
@@ -109,5 +112,5 @@ fn main() {
         println!("  {:<12} {t:7.3}", format!("{pass:?}"));
     }
     println!("  sum          {:7.3}", best.iter().sum::<f64>());
-    println!("render_map CPU ms: best {cpu0:.2}, median {cpu_med:.2}; image hash {hash:016x}");
+    println!("render_map: mean CPU {cpu:.2} ms (all threads), best wall {wall:.2} ms; image hash {hash:016x}");
 }

@@ -860,6 +860,9 @@ fn divide(i: usize, inv: u128) -> usize {
     ((i as u128 * inv) >> 64) as usize
 }
 
+/// The most pixel centres in the box of a cell whose pixels are drawn by [`Singles`].
+const SMALL_BOX: i32 = 4;
+
 /// Cells whose box holds one pixel centre, split along one diagonal (`A`: TL-BR, kinds 0
 /// and 1; else TR-BL, kinds 2 and 3), gathered in [`LANES`] lanes (structure of arrays) so
 /// that their [`pixel_key`]s are computed at once.
@@ -1001,17 +1004,23 @@ fn visibility_cells<const BATCH: bool>(s: &Surface, proj: &[Projected], bounds: 
                 m & 4 != 0 && front[0] && front[2] && front[1],
                 m & 8 != 0 && front[1] && front[2] && front[3],
             ];
+            // A few pixel centres in the cell's box: each is a lane ([`pixel_key`] gives what
+            // draw_band writes at any centre of the image). (A cell holds the kinds of one
+            // diagonal only, so the second test holds for every cell.)
+            if BATCH && (c1 - c0 + 1) * (r1 - r0 + 1) <= SMALL_BOX && (m & 0b11 == 0 || m & 0b1100 == 0) {
+                for r in r0..=r1 {
+                    for c in c0..=c1 {
+                        if m & 0b11 != 0 {
+                            along.push(&q, &b, id, c, r, [draw[0], draw[1]], keys, w, avx2);
+                        } else {
+                            across.push(&q, &b, id, c, r, [draw[2], draw[3]], keys, w, avx2);
+                        }
+                    }
+                }
+                continue;
+            }
             if c0 == c1 && r0 == r1 {
                 // One pixel centre in the cell's box, so in each triangle's box at most that one.
-                if BATCH && (m & 0b11 == 0 || m & 0b1100 == 0) {
-                    // (A cell holds the kinds of one diagonal only, so this is every cell.)
-                    if m & 0b11 != 0 {
-                        along.push(&q, &b, id, c0, r0, [draw[0], draw[1]], keys, w, avx2);
-                    } else {
-                        across.push(&q, &b, id, c0, r0, [draw[2], draw[3]], keys, w, avx2);
-                    }
-                    continue;
-                }
                 let mut k = EMPTY;
                 if draw[0] {
                     k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
