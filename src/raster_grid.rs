@@ -890,12 +890,12 @@ impl<const A: bool> Singles<A> {
     #[allow(clippy::too_many_arguments)]
     fn push(&mut self, q: &[Projected; 4], b: &[Bounds; 4], id: u64, c: i32, r: i32, draw: [bool; 2], keys: &mut [u64], w: usize, avx2: bool) {
         let l = self.n;
-        for k in 0..4 {
-            for axis in 0..3 {
-                self.q[3 * k + axis][l] = q[k][axis];
+        for (k, (q, b)) in q.iter().zip(b).enumerate() {
+            for (axis, &v) in q.iter().enumerate() {
+                self.q[3 * k + axis][l] = v;
             }
-            for i in 0..4 {
-                self.b[4 * k + i][l] = b[k][i];
+            for (i, &v) in b.iter().enumerate() {
+                self.b[4 * k + i][l] = v;
             }
         }
         (self.c[l], self.r[l], self.id[l], self.draw[0][l], self.draw[1][l]) = (c, r, id, draw[0], draw[1]);
