@@ -1400,7 +1400,7 @@ impl Pass {
     pub const ALL: [Pass; 5] = [Pass::Positions, Pass::Cells, Pass::Normals, Pass::Visibility, Pass::Shading];
 }
 
-/// Time spent in each [`Pass`] (summed over the threads for the per-band passes).
+/// Time spent in each [`Pass`] (summed over the tasks for visibility and shading).
 #[derive(Default)]
 struct Clock {
     ns: [std::sync::atomic::AtomicU64; 5],
@@ -1424,7 +1424,7 @@ impl Clock {
 
 /// [`render_map`], also returning the seconds spent in each of [`Pass::ALL`] (wall time of
 /// the whole-map passes; thread time summed over the tasks for visibility and shading).
-/// With one thread (a rayon pool of one) the figures add up to the call's CPU
+/// With one thread (a rayon pool of one) the figures nearly add up to the call's CPU
 /// time; for `examples/profile_render_map.rs`.
 #[allow(clippy::too_many_arguments)]
 pub fn render_map_profiled<P: Pixel>(
