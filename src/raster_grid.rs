@@ -14,10 +14,11 @@
 //! tested there, at pixel centres `(c, r)` (OpenCV's convention), with the same canonical
 //! edge functions and top-left rule as [`crate::render`]: shared edges are drawn once.
 //! Visibility keeps per pixel the smallest `(depth as f32, triangle)` pair, which does not
-//! depend on the order triangles are visited in. One pass lists, per band of image rows, the
-//! cells whose box holds a pixel centre of that band; each band is then drawn into its own
-//! z-buffer and shaded, so the image is the same for any number of threads. A cell whose box
-//! holds one pixel centre (most of them) is tested at that centre without branches.
+//! depend on the order triangles are visited in: tasks of cell rows draw the cells whose box
+//! holds a pixel centre into their thread's z-buffer of the whole view, and each band of image
+//! rows is shaded from the smallest key of each pixel over the buffers, so the image is the
+//! same for any number of threads. A cell whose box holds one pixel centre (most of them) is
+//! tested at that centre without branches.
 //! Shading gathers each row's drawn pixels in chunks of [`LANES`] and does their arithmetic
 //! at once. The cell, normal, projection (done in the position pass, while the positions are
 //! in cache) and shading passes are written without branches over structure-of-arrays rows
@@ -25,6 +26,7 @@
 //! the same order (no fused multiply-add), so they give the same bits (tested). The large
 //! buffers are kept between calls (see [`Scratch`]).
 
+use std::mem::MaybeUninit;
 use std::sync::{Mutex, OnceLock};
 
 use ndarray::{Array3, ArrayView2, ArrayView3};
@@ -102,8 +104,8 @@ struct Scratch {
     /// Per view.
     proj: Vec<Vec<Projected>>,
     bounds: Vec<Vec<Bounds>>,
-    keys: Vec<u64>,
-    lists: Vec<Vec<Vec<u32>>>,
+    /// One z-buffer per thread.
+    keys: Vec<Vec<u64>>,
 }
 
 /// Buffers of finished calls; a call takes one (or makes a fresh one) and gives it back.
@@ -230,12 +232,79 @@ fn cell_row(row: &mut [u8], top: &[bool], bottom: &[bool], dt: &[f32], db: &[f32
     }
 }
 
+/// The ellipsoid's numbers for one map row of [`position_row`]: radii, axes, centre and the
+/// sine and cosine of the row's latitude.
+struct Basis {
+    r: [f64; 3],
+    a: [[f64; 3]; 3],
+    centre: [f64; 3],
+    sp: f64,
+    cp: f64,
+}
+
+/// [`position_row`], its AVX2 build when `avx2` (the same operations, the same bits).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn position_row_dispatch(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], conf: Option<&[f32]>, min_conf: f32, sin_lon: &[f64], cos_lon: &[f64], b: &Basis, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { position_row_avx2(o, ok, d, conf, min_conf, sin_lon, cos_lon, b) };
+            return;
+        }
+    }
+    let _ = avx2;
+    position_row(o, ok, d, conf, min_conf, sin_lon, cos_lon, b);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn position_row_avx2(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], conf: Option<&[f32]>, min_conf: f32, sin_lon: &[f64], cos_lon: &[f64], b: &Basis) {
+    position_row(o, ok, d, conf, min_conf, sin_lon, cos_lon, b);
+}
+
+/// One map row's vertices `c + D v` (0 where there is none) and whether each exists, without
+/// branches (every vertex is computed, then kept or zeroed), so that it vectorises.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn position_row(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], conf: Option<&[f32]>, min_conf: f32, sin_lon: &[f64], cos_lon: &[f64], b: &Basis) {
+    match conf {
+        Some(c) => position_body(o, ok, d, |x| c[x] >= min_conf, sin_lon, cos_lon, b),
+        None => position_body(o, ok, d, |_| true, sin_lon, cos_lon, b),
+    }
+}
+
+#[inline(always)]
+fn position_body(o: [&mut [f64]; 3], ok: &mut [bool], d: &[f32], confident: impl Fn(usize) -> bool, sin_lon: &[f64], cos_lon: &[f64], b: &Basis) {
+    let n = ok.len();
+    let [ox, oy, oz] = o;
+    let (ox, oy, oz, d, sin_lon, cos_lon) = (&mut ox[..n], &mut oy[..n], &mut oz[..n], &d[..n], &sin_lon[..n], &cos_lon[..n]);
+    let (r, a, centre, sp, cp) = (b.r, b.a, b.centre, b.sp, b.cp);
+    for x in 0..n {
+        let dv = d[x];
+        let good = dv.is_finite() & (dv > 0.0) & confident(x);
+        ok[x] = good;
+        // The same operations as map_to_mesh, so the vertices agree bitwise.
+        let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
+        let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
+        let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
+        let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
+        let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
+        let p = [centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2];
+        ox[x] = if good { p[0] } else { 0.0 };
+        oy[x] = if good { p[1] } else { 0.0 };
+        oz[x] = if good { p[2] } else { 0.0 };
+    }
+}
+
 /// Rows of the map per task of the surface pass.
 const SURFACE_BAND: usize = 16;
 
 #[cfg(test)]
 fn surface(e: &Ellipsoid, g: &Grid, d: ArrayView2<f32>, confidence: Option<ArrayView2<f32>>, options: &MapOptions) -> Surface {
-    surface_in(e, g, d, confidence, options, &mut Scratch::default(), &[], &mut [], &mut [])
+    surface_in(e, g, d, confidence, options, &mut Scratch::default(), &[], &mut [], &mut [], None)
 }
 
 /// The surface, in buffers taken from `scratch`; also every vertex projected into each of
@@ -252,7 +321,9 @@ fn surface_in(
     cams: &[Camera],
     proj: &mut [Vec<Projected>],
     bounds: &mut [Vec<Bounds>],
+    clock: Option<&Clock>,
 ) -> Surface {
+    let t0 = Clock::now(clock);
     let (h, w) = d.dim();
     let (cw, ch) = (w - 1, h - 1);
     let d = d.as_standard_layout();
@@ -285,31 +356,15 @@ fn surface_in(
             let y = bi * SURFACE_BAND + dy;
             let (sp, cp) = g.lat(y as f64).sin_cos();
             let drow = &d[y * w..(y + 1) * w];
-            for x in 0..w {
-                let dv = drow[x];
-                let confident = match conf {
-                    Some(c) => c[y * w + x] >= min_conf,
-                    None => true,
-                };
-                let good = dv.is_finite() && dv > 0.0 && confident;
-                ok[x] = good;
-                if good {
-                    // The same operations as map_to_mesh, so the vertices agree bitwise.
-                    let l = [r[0] * cp * sin_lon[x], r[1] * sp, r[2] * cp * cos_lon[x]];
-                    let v0 = l[0] * a[0][0] + l[1] * a[1][0] + l[2] * a[2][0];
-                    let v1 = l[0] * a[0][1] + l[1] * a[1][1] + l[2] * a[2][1];
-                    let v2 = l[0] * a[0][2] + l[1] * a[1][2] + l[2] * a[2][2];
-                    let scale = dv as f64 / (v0 * v0 + v1 * v1 + v2 * v2).sqrt();
-                    (ox[x], oy[x], oz[x]) = (centre[0] + scale * v0, centre[1] + scale * v1, centre[2] + scale * v2);
-                } else {
-                    (ox[x], oy[x], oz[x]) = (0.0, 0.0, 0.0);
-                }
-            }
+            let crow = conf.map(|c| &c[y * w..(y + 1) * w]);
+            let basis = Basis { r, a, centre, sp, cp };
+            position_row_dispatch([ox, oy, oz], ok, drow, crow, min_conf, &sin_lon, &cos_lon, &basis, avx2);
             for ((p, b), cam) in views.iter_mut().zip(cams) {
                 project_dispatch(&mut p[dy * w..(dy + 1) * w], &mut b[dy * w..(dy + 1) * w], [ox, oy, oz], cam, near, avx2);
             }
         }
     });
+    let t0 = Clock::lap(clock, Pass::Positions, t0);
     let mut cells = reuse(std::mem::take(&mut scratch.cells), ch * cw);
     let avx2 = simd_available();
     cells.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
@@ -329,6 +384,7 @@ fn surface_in(
     // cell it is the bottom-right corner of, then bottom-left, top-right, top-left; kinds in
     // increasing order; absent kinds add an exact zero), so the normals agree bitwise. A band
     // of rows computes each cell row's cross products once.
+    let t0 = Clock::lap(clock, Pass::Cells, t0);
     let mut normal = reuse(std::mem::take(&mut scratch.normal), h * w);
     let position = [px, py, pz];
     let avx2 = simd_available();
@@ -336,6 +392,7 @@ fn surface_in(
         let y0 = band * SURFACE_BAND;
         normal_band(&position, &cells, &valid, w, h, centre, y0, nrows, avx2);
     });
+    Clock::lap(clock, Pass::Normals, t0);
     Surface { h, w, position, valid, cells, normal }
 }
 
@@ -351,22 +408,24 @@ fn simd_available() -> bool {
     }
 }
 
-/// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
-/// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
-/// addition, so a vertex on the border sums nothing for it) at index 0 and `w`, the cells
-/// beyond the border.
+/// One cell row's cross products, structure of arrays: `c[t * 3 + axis][1 + cx]` for the
+/// cell's first triangle (`t = 0`: kind 0 or 2) and second (`t = 1`: kind 1 or 3), `+0.0`
+/// for an absent one, and `-0.0` at index 0 and `w`, the cells beyond the border; `a[1 + cx]`
+/// whether the cell is split along TL-BR (kinds 0 and 1). A cell holds the kinds of one
+/// diagonal only, so two cross products per cell are all `map_to_mesh` sums for it.
 struct CrossRow {
     c: Vec<Vec<f64>>,
+    a: Vec<bool>,
 }
 
 impl CrossRow {
     fn new(w: usize) -> Self {
-        let mut c = vec![vec![0.0; w + 1]; 12];
+        let mut c = vec![vec![0.0; w + 1]; 6];
         for k in &mut c {
             k[0] = -0.0;
             k[w] = -0.0;
         }
-        CrossRow { c }
+        CrossRow { c, a: vec![false; w + 1] }
     }
 
     fn clear(&mut self) {
@@ -391,7 +450,8 @@ fn right(v: &[f64], n: usize) -> &[f64] {
     &v[1..=n]
 }
 
-/// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
+/// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays): the
+/// same operations as `map_to_mesh` for each present kind, on corners picked by the diagonal.
 #[inline(always)]
 fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut CrossRow) {
     let cw = cells.len();
@@ -399,49 +459,67 @@ fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut 
     let (trx, try_, trz) = (right(top[0], cw), right(top[1], cw), right(top[2], cw));
     let (blx, bly, blz) = (left(bottom[0], cw), left(bottom[1], cw), left(bottom[2], cw));
     let (brx, bry, brz) = (right(bottom[0], cw), right(bottom[1], cw), right(bottom[2], cw));
-    for (kind, rows) in out.c.chunks_mut(3).enumerate() {
-        let [ox, oy, oz] = rows else { unreachable!() };
-        let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
-        for x in 0..cw {
-            let tl = [tlx[x], tly[x], tlz[x]];
-            let tr = [trx[x], try_[x], trz[x]];
-            let bl = [blx[x], bly[x], blz[x]];
-            let br = [brx[x], bry[x], brz[x]];
-            let k = match kind {
-                0 => cross(sub(bl, tl), sub(br, tl)),
-                1 => cross(sub(br, tl), sub(tr, tl)),
-                2 => cross(sub(bl, tl), sub(tr, tl)),
-                _ => cross(sub(bl, tr), sub(br, tr)),
-            };
-            let present = cells[x] & (1 << kind) != 0;
-            ox[x] = if present { k[0] } else { 0.0 };
-            oy[x] = if present { k[1] } else { 0.0 };
-            oz[x] = if present { k[2] } else { 0.0 };
-        }
+    let [c0, c1, c2, c3, c4, c5] = &mut out.c[..] else { unreachable!() };
+    let (o0, o1, o2) = (&mut c0[1..=cw], &mut c1[1..=cw], &mut c2[1..=cw]);
+    let (o3, o4, o5) = (&mut c3[1..=cw], &mut c4[1..=cw], &mut c5[1..=cw]);
+    let diag = &mut out.a[1..=cw];
+    for x in 0..cw {
+        let tl = [tlx[x], tly[x], tlz[x]];
+        let tr = [trx[x], try_[x], trz[x]];
+        let bl = [blx[x], bly[x], blz[x]];
+        let br = [brx[x], bry[x], brz[x]];
+        let m = cells[x];
+        let a = m & 0b11 != 0;
+        // Kind 0: (bl - tl) x (br - tl); kind 2: (bl - tl) x (tr - tl).
+        let first = cross(sub(bl, tl), sub(if a { br } else { tr }, tl));
+        // Kind 1: (br - tl) x (tr - tl); kind 3: (bl - tr) x (br - tr).
+        let (p, q, r) = if a { (br, tl, tr) } else { (bl, tr, br) };
+        let second = cross(sub(p, q), sub(r, q));
+        let (has1, has2) = (m & 0b0101 != 0, m & 0b1010 != 0);
+        o0[x] = if has1 { first[0] } else { 0.0 };
+        o1[x] = if has1 { first[1] } else { 0.0 };
+        o2[x] = if has1 { first[2] } else { 0.0 };
+        o3[x] = if has2 { second[0] } else { 0.0 };
+        o4[x] = if has2 { second[1] } else { 0.0 };
+        o5[x] = if has2 { second[2] } else { 0.0 };
+        diag[x] = a;
+    }
+}
+
+/// `v` if `keep`, else `+0.0`.
+#[inline(always)]
+fn kept(keep: bool, v: f64) -> f64 {
+    if keep {
+        v
+    } else {
+        0.0
     }
 }
 
 /// The unit normals of one map row from the cross products of the cell rows above and
 /// below it, summed in `map_to_mesh`'s order (see [`surface`]), `sum` scratch of three rows.
 /// Returns whether a valid vertex summed to zero (its normal is then left for the caller).
+///
+/// `map_to_mesh` adds an exact `+0.0` for each absent kind, to a sum that starts at `+0.0`
+/// and so is never `-0.0`: an identity, which leaves out here the kinds of the other diagonal.
 #[inline(always)]
 fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec<f64>; 3], out: &mut [[f32; 3]]) -> bool {
     let w = out.len();
     let (a, b) = (&above.c, &below.c);
+    let (aal, aar) = (&above.a[..w], &above.a[1..=w]);
+    let (bal, bar) = (&below.a[..w], &below.a[1..=w]);
     // Cell x - 1 is at index x (`l`), cell x at index x + 1 (`r`).
     let l = |v| left(v, w);
     let r = |v| right(v, w);
     for (axis, s) in sum.iter_mut().enumerate() {
         let s = &mut s[..w];
-        let (a0l, a1l, a3l) = (l(&a[axis]), l(&a[3 + axis]), l(&a[9 + axis]));
-        let (a0r, a2r, a3r) = (r(&a[axis]), r(&a[6 + axis]), r(&a[9 + axis]));
-        let (b1l, b2l, b3l) = (l(&b[3 + axis]), l(&b[6 + axis]), l(&b[9 + axis]));
-        let (b0r, b1r, b2r) = (r(&b[axis]), r(&b[3 + axis]), r(&b[6 + axis]));
+        let (a1l, a2l, a1r, a2r) = (l(&a[axis]), l(&a[3 + axis]), r(&a[axis]), r(&a[3 + axis]));
+        let (b1l, b2l, b1r, b2r) = (l(&b[axis]), l(&b[3 + axis]), r(&b[axis]), r(&b[3 + axis]));
         for x in 0..w {
-            // bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2, 3;
-            // top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
-            let t = 0.0 + a0l[x] + a1l[x] + a3l[x] + a0r[x] + a2r[x] + a3r[x];
-            s[x] = t + b1l[x] + b2l[x] + b3l[x] + b0r[x] + b1r[x] + b2r[x];
+            // Bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2,
+            // 3; top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
+            let t = 0.0 + kept(aal[x], a1l[x]) + a2l[x] + a1r[x] + kept(!aar[x], a2r[x]);
+            s[x] = t + kept(!bal[x], b1l[x]) + b2l[x] + b1r[x] + kept(bar[x], b2r[x]);
         }
     }
     let (sx, sy, sz) = (&sum[0][..w], &sum[1][..w], &sum[2][..w]);
@@ -763,101 +841,219 @@ fn draw<const K: usize>(q: &[Projected; 4], id: u64, keys: &mut [u64], w: usize,
     draw_band::<K>(q, &b, id, keys, w, (0, hf as i32));
 }
 
-/// Image rows per task of a view: drawn into its own z-buffer, then shaded.
+/// Image rows per task of a view's shading.
 const VIEW_BAND: usize = 16;
-/// Cell rows per task of [`candidates`].
+/// Cell rows per task of a view's visibility.
 const CELL_CHUNK: usize = 16;
 
-/// Per task of cell rows, per band of [`VIEW_BAND`] image rows: the cells whose pixel box
-/// (the box of their corners, within the image of `w` x `h` pixels) holds a pixel centre of
-/// the band. The others (most cells of a dense map) hold none in their triangles either.
-#[cfg(test)]
-fn candidates(s: &Surface, bounds: &[Bounds], w: usize, h: usize) -> Vec<Vec<Vec<u32>>> {
-    let mut lists = Vec::new();
-    candidates_into(s, bounds, w, h, &mut lists);
-    lists
+/// For [`divide`] by `n` (> 0, a map's width).
+#[inline]
+fn reciprocal(n: usize) -> u128 {
+    (u64::MAX / n as u64) as u128 + 1
 }
 
-/// [`candidates`] into `lists` (resized; the lists' memory is reused).
-fn candidates_into(s: &Surface, bounds: &[Bounds], w: usize, h: usize, lists: &mut Vec<Vec<Vec<u32>>>) {
-    let (cw, ch, mw) = (s.w - 1, s.h - 1, s.w);
-    let bands = h.div_ceil(VIEW_BAND);
-    let (last_c, last_r) = (w as i32 - 1, h as i32 - 1);
-    lists.resize_with(ch.div_ceil(CELL_CHUNK), Vec::new);
-    lists.par_iter_mut().enumerate().for_each(|(chunk, lists)| {
-        lists.resize_with(bands, Vec::new);
-        lists.iter_mut().for_each(Vec::clear);
-        for cy in chunk * CELL_CHUNK..((chunk + 1) * CELL_CHUNK).min(ch) {
-            let cells = &s.cells[cy * cw..(cy + 1) * cw];
-            let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
-            for (cx, &m) in cells.iter().enumerate() {
-                if m == 0 {
-                    continue;
-                }
-                let b = box_of(&box_of(&top[cx], &top[cx + 1]), &box_of(&bottom[cx], &bottom[cx + 1]));
-                let (c0, c1) = ((-b[1]).max(0), b[0].min(last_c));
-                let (r0, r1) = ((-b[3]).max(0), b[2].min(last_r));
-                if c0 > c1 || r0 > r1 {
-                    continue;
-                }
-                let cell = (cy * cw + cx) as u32;
-                for list in &mut lists[r0 as usize / VIEW_BAND..=r1 as usize / VIEW_BAND] {
-                    list.push(cell);
-                }
-            }
-        }
-    });
+/// `i / n` for `i` < 2^32 and `n` < 2^16 as a multiply by `inv = reciprocal(n)`: exact over
+/// that range (the error of the reciprocal, under `n / 2^64` per unit, stays below `1 / n`),
+/// and several times cheaper than a division.
+#[inline(always)]
+fn divide(i: usize, inv: u128) -> usize {
+    ((i as u128 * inv) >> 64) as usize
 }
 
-/// Draws the triangles of `cells` into `keys` (image rows `rows`, inclusive): per pixel
-/// `(depth bits << 32) | triangle`, [`EMPTY`] where nothing.
-fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells: impl Iterator<Item = &'a u32>, w: usize, rows: (i32, i32), keys: &mut [u64]) {
-    let (cw, mw) = (s.w - 1, s.w);
-    let last_c = w as i32 - 1;
-    for &cell in cells {
-        let cell = cell as usize;
-        let m = s.cells[cell];
-        let (cy, cx) = (cell / cw, cell % cw);
-        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
-        let b = [bounds[i], bounds[i + 1], bounds[j], bounds[j + 1]];
-        let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
-        let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
-        let id = (cell * 4) as u64;
-        let bx = box_of(&box_of(&b[0], &b[1]), &box_of(&b[2], &b[3]));
-        let (c0, c1) = ((-bx[1]).max(0), bx[0].min(last_c));
-        let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
-        if c0 == c1 && r0 == r1 {
-            // One pixel centre in the cell's box, so in each triangle's box at most that one.
-            let mut k = EMPTY;
-            if m & 1 != 0 && front[0] && front[2] && front[3] {
-                k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
+/// The most pixel centres in the box of a cell whose pixels are drawn by [`Singles`].
+const SMALL_BOX: i32 = 4;
+
+/// Cells whose box holds one pixel centre, split along one diagonal (`A`: TL-BR, kinds 0
+/// and 1; else TR-BL, kinds 2 and 3), gathered in [`LANES`] lanes (structure of arrays) so
+/// that their [`pixel_key`]s are computed at once.
+struct Singles<const A: bool> {
+    n: usize,
+    /// Corner `k`'s pixel position and 1 / z at `q[3 * k + axis]`.
+    q: [[f32; LANES]; 12],
+    /// Corner `k`'s [`Bounds`] at `b[4 * k + i]`.
+    b: [[i32; LANES]; 16],
+    c: [i32; LANES],
+    r: [i32; LANES],
+    id: [u64; LANES],
+    /// Whether each of the diagonal's two kinds is present and in front of the camera.
+    draw: [[bool; LANES]; 2],
+}
+
+impl<const A: bool> Singles<A> {
+    fn new() -> Self {
+        Singles { n: 0, q: [[0.0; LANES]; 12], b: [[0; LANES]; 16], c: [0; LANES], r: [0; LANES], id: [0; LANES], draw: [[false; LANES]; 2] }
+    }
+
+    /// Adds a cell (corners `q`, `b`, triangle ids from `id`, pixel centre `(c, r)`); draws
+    /// the lanes into `keys` (of width `w`) when they are full.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn push(&mut self, q: &[Projected; 4], b: &[Bounds; 4], id: u64, c: i32, r: i32, draw: [bool; 2], keys: &mut [u64], w: usize, avx2: bool) {
+        let l = self.n;
+        for (k, (q, b)) in q.iter().zip(b).enumerate() {
+            for (axis, &v) in q.iter().enumerate() {
+                self.q[3 * k + axis][l] = v;
             }
-            if m & 2 != 0 && front[0] && front[3] && front[1] {
-                k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
+            for (i, &v) in b.iter().enumerate() {
+                self.b[4 * k + i][l] = v;
             }
-            if m & 4 != 0 && front[0] && front[2] && front[1] {
-                k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
-            }
-            if m & 8 != 0 && front[1] && front[2] && front[3] {
-                k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
-            }
-            let slot = &mut keys[(r0 - rows.0) as usize * w + c0 as usize];
-            *slot = (*slot).min(k);
-            continue;
         }
-        if m & 1 != 0 && front[0] && front[2] && front[3] {
-            draw_band::<0>(&q, &b, id, keys, w, rows);
-        }
-        if m & 2 != 0 && front[0] && front[3] && front[1] {
-            draw_band::<1>(&q, &b, id + 1, keys, w, rows);
-        }
-        if m & 4 != 0 && front[0] && front[2] && front[1] {
-            draw_band::<2>(&q, &b, id + 2, keys, w, rows);
-        }
-        if m & 8 != 0 && front[1] && front[2] && front[3] {
-            draw_band::<3>(&q, &b, id + 3, keys, w, rows);
+        (self.c[l], self.r[l], self.id[l], self.draw[0][l], self.draw[1][l]) = (c, r, id, draw[0], draw[1]);
+        self.n += 1;
+        if self.n == LANES {
+            self.flush(keys, w, avx2);
         }
     }
+
+    /// Draws the gathered cells into `keys` (lanes past `n` are computed and dropped).
+    fn flush(&mut self, keys: &mut [u64], w: usize, avx2: bool) {
+        let mut k = [EMPTY; LANES];
+        singles_keys(self, &mut k, avx2);
+        for l in 0..self.n {
+            let slot = &mut keys[self.r[l] as usize * w + self.c[l] as usize];
+            *slot = (*slot).min(k[l]);
+        }
+        self.n = 0;
+    }
+}
+
+/// [`singles_keys_body`], its AVX2 build when `avx2` (the same operations, the same bits).
+#[inline(always)]
+fn singles_keys<const A: bool>(s: &Singles<A>, out: &mut [u64; LANES], avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx2 {
+            // SAFETY: simd_available checked that the CPU has AVX2.
+            unsafe { singles_keys_avx2(s, out) };
+            return;
+        }
+    }
+    let _ = avx2;
+    singles_keys_body(s, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn singles_keys_avx2<const A: bool>(s: &Singles<A>, out: &mut [u64; LANES]) {
+    singles_keys_body(s, out);
+}
+
+/// Per lane, the smallest key of the cell's drawn triangles at its pixel centre, as
+/// [`visibility_cells`] finds it one cell at a time.
+#[inline(always)]
+fn singles_keys_body<const A: bool>(s: &Singles<A>, out: &mut [u64; LANES]) {
+    for l in 0..LANES {
+        let (sq, sb) = (&s.q, &s.b);
+        let q: [Projected; 4] = [
+            [sq[0][l], sq[1][l], sq[2][l]],
+            [sq[3][l], sq[4][l], sq[5][l]],
+            [sq[6][l], sq[7][l], sq[8][l]],
+            [sq[9][l], sq[10][l], sq[11][l]],
+        ];
+        let b: [Bounds; 4] = [
+            [sb[0][l], sb[1][l], sb[2][l], sb[3][l]],
+            [sb[4][l], sb[5][l], sb[6][l], sb[7][l]],
+            [sb[8][l], sb[9][l], sb[10][l], sb[11][l]],
+            [sb[12][l], sb[13][l], sb[14][l], sb[15][l]],
+        ];
+        let (c, r, id) = (s.c[l], s.r[l], s.id[l]);
+        let (k0, k1) = if A {
+            (pixel_key::<0>(&q, &b, id, c, r), pixel_key::<1>(&q, &b, id + 1, c, r))
+        } else {
+            (pixel_key::<2>(&q, &b, id + 2, c, r), pixel_key::<3>(&q, &b, id + 3, c, r))
+        };
+        let k0 = if s.draw[0][l] { k0 } else { EMPTY };
+        let k1 = if s.draw[1][l] { k1 } else { EMPTY };
+        out[l] = k0.min(k1);
+    }
+}
+
+/// Draws the triangles of cell rows `cy0..cy1` into `keys`, the z-buffer of the whole view
+/// (`w` x `h`): per pixel the smallest `(depth bits << 32) | triangle`, [`EMPTY`] where
+/// nothing. Only the cells whose box holds a pixel centre of the image are drawn (the others,
+/// most cells of a dense map, hold none in their triangles either); those whose box holds one
+/// (most of the rest) are gathered and tested at once when `BATCH` (else one at a time,
+/// which the tests compare with).
+#[allow(clippy::too_many_arguments)]
+fn visibility_cells<const BATCH: bool>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cy0: usize, cy1: usize, w: usize, h: usize, keys: &mut [u64]) {
+    let (cw, mw) = (s.w - 1, s.w);
+    let (last_c, rows) = (w as i32 - 1, (0, h as i32 - 1));
+    let avx2 = simd_available();
+    let (mut along, mut across) = (Singles::<true>::new(), Singles::<false>::new());
+    for cy in cy0..cy1 {
+        let cells = &s.cells[cy * cw..(cy + 1) * cw];
+        let (top, bottom) = (&bounds[cy * mw..(cy + 1) * mw], &bounds[(cy + 1) * mw..(cy + 2) * mw]);
+        for (cx, &m) in cells.iter().enumerate() {
+            if m == 0 {
+                continue;
+            }
+            let b = [top[cx], top[cx + 1], bottom[cx], bottom[cx + 1]];
+            let bx = box_of(&box_of(&b[0], &b[1]), &box_of(&b[2], &b[3]));
+            let (c0, c1) = ((-bx[1]).max(0), bx[0].min(last_c));
+            let (r0, r1) = ((-bx[3]).max(rows.0), bx[2].min(rows.1));
+            if c0 > c1 || r0 > r1 {
+                continue;
+            }
+            let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
+            let q = [proj[i], proj[i + 1], proj[j], proj[j + 1]];
+            let front = [q[0][2] > 0.0, q[1][2] > 0.0, q[2][2] > 0.0, q[3][2] > 0.0];
+            let id = ((cy * cw + cx) * 4) as u64;
+            let draw = [
+                m & 1 != 0 && front[0] && front[2] && front[3],
+                m & 2 != 0 && front[0] && front[3] && front[1],
+                m & 4 != 0 && front[0] && front[2] && front[1],
+                m & 8 != 0 && front[1] && front[2] && front[3],
+            ];
+            // A few pixel centres in the cell's box: each is a lane ([`pixel_key`] gives what
+            // draw_band writes at any centre of the image). (A cell holds the kinds of one
+            // diagonal only, so the second test holds for every cell.)
+            if BATCH && (c1 - c0 + 1) * (r1 - r0 + 1) <= SMALL_BOX && (m & 0b11 == 0 || m & 0b1100 == 0) {
+                for r in r0..=r1 {
+                    for c in c0..=c1 {
+                        if m & 0b11 != 0 {
+                            along.push(&q, &b, id, c, r, [draw[0], draw[1]], keys, w, avx2);
+                        } else {
+                            across.push(&q, &b, id, c, r, [draw[2], draw[3]], keys, w, avx2);
+                        }
+                    }
+                }
+                continue;
+            }
+            if c0 == c1 && r0 == r1 {
+                // One pixel centre in the cell's box, so in each triangle's box at most that one.
+                let mut k = EMPTY;
+                if draw[0] {
+                    k = k.min(pixel_key::<0>(&q, &b, id, c0, r0));
+                }
+                if draw[1] {
+                    k = k.min(pixel_key::<1>(&q, &b, id + 1, c0, r0));
+                }
+                if draw[2] {
+                    k = k.min(pixel_key::<2>(&q, &b, id + 2, c0, r0));
+                }
+                if draw[3] {
+                    k = k.min(pixel_key::<3>(&q, &b, id + 3, c0, r0));
+                }
+                let slot = &mut keys[r0 as usize * w + c0 as usize];
+                *slot = (*slot).min(k);
+                continue;
+            }
+            if draw[0] {
+                draw_band::<0>(&q, &b, id, keys, w, rows);
+            }
+            if draw[1] {
+                draw_band::<1>(&q, &b, id + 1, keys, w, rows);
+            }
+            if draw[2] {
+                draw_band::<2>(&q, &b, id + 2, keys, w, rows);
+            }
+            if draw[3] {
+                draw_band::<3>(&q, &b, id + 3, keys, w, rows);
+            }
+        }
+    }
+    along.flush(keys, w, avx2);
+    across.flush(keys, w, avx2);
 }
 
 /// The z-buffer of one whole view.
@@ -865,13 +1061,8 @@ fn visibility_band<'a>(s: &Surface, proj: &[Projected], bounds: &[Bounds], cells
 fn visibility(s: &Surface, proj: &[Projected], cam: &Camera) -> Vec<u64> {
     let (h, w) = (cam.height, cam.width);
     let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
-    let lists = candidates(s, &bounds, w, h);
     let mut keys = vec![EMPTY; h * w];
-    for (band, k) in keys.chunks_mut(VIEW_BAND * w).enumerate() {
-        let r0 = band * VIEW_BAND;
-        let rows = (r0 as i32, (r0 + k.len() / w) as i32 - 1);
-        visibility_band(s, proj, &bounds, lists.iter().flat_map(|l| &l[band]), w, rows, k);
-    }
+    visibility_cells::<true>(s, proj, &bounds, 0, s.h - 1, w, h, &mut keys);
     keys
 }
 
@@ -1095,36 +1286,35 @@ fn shade<P: Pixel>(
     cam: &Camera,
     texture: &[f32],
     shading: &Shading,
-    out: &mut [P],
+    out: &mut [MaybeUninit<P>],
     stride: usize,
     col0: usize,
     row0: usize,
+    r: &mut ShadeRow,
 ) {
     let w = cam.width;
     let cw = s.w - 1;
-    // cell / cw as a multiply: exact for cell < 2^32 and cw < 2^16 (the error of the
-    // reciprocal, under cw / 2^64 per unit, stays below 1 / cw over that range).
-    let inv_cw = (u64::MAX / cw as u64) as u128 + 1;
+    let inv_cw = reciprocal(cw);
     let (tw, th) = (s.w, s.h);
     let light = shading.light.map(|l| [l[0] as f32, l[1] as f32, l[2] as f32]);
     let avx2 = simd_available();
     let table = srgb_table();
     // Per kind: the (dy, dx) of its three corners.
     let offsets: [[(usize, usize); 3]; 4] = [0, 1, 2, 3].map(|k| KINDS[k].map(|c| CORNERS[c as usize]));
-    let mut r = ShadeRow::new(w);
+    debug_assert!(r.input.len() * LANES >= w);
     for (i, (row, keys)) in out.chunks_mut(stride).zip(keys.chunks(w)).enumerate() {
         let row = &mut row[col0 * 3..(col0 + w) * 3];
         let mut n = 0;
         for (c, (&key, px)) in keys.iter().zip(row.chunks_exact_mut(3)).enumerate() {
             if key == EMPTY {
-                px[0] = P::BACKGROUND;
-                px[1] = P::BACKGROUND;
-                px[2] = P::BACKGROUND;
+                px[0].write(P::BACKGROUND);
+                px[1].write(P::BACKGROUND);
+                px[2].write(P::BACKGROUND);
                 continue;
             }
             let id = key as u32 as usize;
             let (cell, kind) = (id / 4, id % 4);
-            let cy = ((cell as u128 * inv_cw) >> 64) as usize;
+            let cy = divide(cell, inv_cw);
             let cx = cell - cy * cw;
             let o = &offsets[kind];
             let i0 = (cy + o[0].0) * s.w + cx + o[0].1;
@@ -1145,7 +1335,7 @@ fn shade<P: Pixel>(
             n += 1;
         }
         r.n = n;
-        shade_math(&mut r, (row0 + i) as f64, tw, th, light, shading.ambient, avx2);
+        shade_math(r, (row0 + i) as f64, tw, th, light, shading.ambient, avx2);
         for j in 0..n {
             let (x0, y0) = (r.get(j, 0) as usize, r.get(j, 1) as usize);
             let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
@@ -1164,7 +1354,7 @@ fn shade<P: Pixel>(
                 let top = texel(t00) * (1.0 - fx) + texel(t01) * fx;
                 let bottom = texel(t10) * (1.0 - fx) + texel(t11) * fx;
                 let albedo = top * (1.0 - fy) + bottom * fy;
-                *o = P::from_linear(albedo * lambert, table);
+                o.write(P::from_linear(albedo * lambert, table));
             }
         }
     }
@@ -1186,6 +1376,83 @@ pub fn render_map<P: Pixel>(
     cameras: &[Camera],
     shading: &Shading,
     options: &MapOptions,
+) -> Result<Array3<P>> {
+    render_map_in(e, g, d, confidence, texture, cameras, shading, options, None)
+}
+
+/// The passes of [`render_map`], for [`render_map_profiled`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pass {
+    /// Vertex positions, with their projection into each view.
+    Positions,
+    /// The triangles of each cell.
+    Cells,
+    /// Vertex normals.
+    Normals,
+    /// Drawing the cells into the z-buffers.
+    Visibility,
+    /// Shading the drawn pixels.
+    Shading,
+}
+
+impl Pass {
+    /// Every pass, in the order they run.
+    pub const ALL: [Pass; 5] = [Pass::Positions, Pass::Cells, Pass::Normals, Pass::Visibility, Pass::Shading];
+}
+
+/// Time spent in each [`Pass`] (summed over the tasks for visibility and shading).
+#[derive(Default)]
+struct Clock {
+    ns: [std::sync::atomic::AtomicU64; 5],
+}
+
+impl Clock {
+    #[inline]
+    fn now(clock: Option<&Clock>) -> Option<std::time::Instant> {
+        clock.map(|_| std::time::Instant::now())
+    }
+
+    /// Adds the time since `t0` to `pass`; returns now.
+    #[inline]
+    fn lap(clock: Option<&Clock>, pass: Pass, t0: Option<std::time::Instant>) -> Option<std::time::Instant> {
+        let (Some(c), Some(t0)) = (clock, t0) else { return None };
+        let t = std::time::Instant::now();
+        c.ns[pass as usize].fetch_add((t - t0).as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
+        Some(t)
+    }
+}
+
+/// [`render_map`], also returning the seconds spent in each of [`Pass::ALL`] (wall time of
+/// the whole-map passes; thread time summed over the tasks for visibility and shading).
+/// With one thread (a rayon pool of one) the figures nearly add up to the call's CPU
+/// time; for `examples/profile_render_map.rs`.
+#[allow(clippy::too_many_arguments)]
+pub fn render_map_profiled<P: Pixel>(
+    e: &Ellipsoid,
+    g: &Grid,
+    d: ArrayView2<f32>,
+    confidence: Option<ArrayView2<f32>>,
+    texture: ArrayView3<f32>,
+    cameras: &[Camera],
+    shading: &Shading,
+    options: &MapOptions,
+) -> Result<(Array3<P>, [f64; 5])> {
+    let clock = Clock::default();
+    let img = render_map_in(e, g, d, confidence, texture, cameras, shading, options, Some(&clock))?;
+    Ok((img, clock.ns.each_ref().map(|n| n.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9)))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn render_map_in<P: Pixel>(
+    e: &Ellipsoid,
+    g: &Grid,
+    d: ArrayView2<f32>,
+    confidence: Option<ArrayView2<f32>>,
+    texture: ArrayView3<f32>,
+    cameras: &[Camera],
+    shading: &Shading,
+    options: &MapOptions,
+    clock: Option<&Clock>,
 ) -> Result<Array3<P>> {
     let (hm, wm) = d.dim();
     if (hm, wm) != (g.height, g.width) {
@@ -1230,30 +1497,74 @@ pub fn render_map<P: Pixel>(
     let tex = tex.as_slice().expect("standard layout");
     let mut scratch = Scratch::take();
     let views = cameras.len();
-    let (mut proj, mut bounds, mut lists) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds), std::mem::take(&mut scratch.lists));
+    let (mut proj, mut bounds) = (std::mem::take(&mut scratch.proj), std::mem::take(&mut scratch.bounds));
     proj.resize_with(views, Vec::new);
     bounds.resize_with(views, Vec::new);
-    let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds);
-    let mut out = Array3::<P>::from_elem((h, w * views, 3), P::BACKGROUND);
+    let s = surface_in(e, g, d, confidence, options, &mut scratch, cameras, &mut proj, &mut bounds, clock);
+    // Every value is written by the shading of its view's band (the background too).
+    let mut out = Array3::<P>::uninit((h, w * views, 3));
     let stride = w * views * 3;
     let out_slice = out.as_slice_mut().expect("fresh array is contiguous");
-    let mut keys = reuse(std::mem::take(&mut scratch.keys), h * w);
+    // One z-buffer of the whole view per thread: each task of cell rows draws into its
+    // thread's, and each pixel's key is the smallest of the buffers', which does not depend
+    // on which cells went to which buffer (so neither on the number of threads).
+    let mut zbuffers = std::mem::take(&mut scratch.keys);
+    zbuffers.resize_with(rayon::current_num_threads().max(1), Vec::new);
+    let zbuffers: Vec<Mutex<(bool, Vec<u64>)>> = zbuffers.into_iter().map(|k| Mutex::new((false, reuse(k, h * w)))).collect();
+    let cell_rows = s.h - 1;
     for (v, cam) in cameras.iter().enumerate() {
         let (proj, bounds) = (&proj[v], &bounds[v]);
-        candidates_into(&s, bounds, w, h, &mut lists);
-        // Each band of rows is drawn into its own z-buffer and shaded while it is in cache;
-        // the bands are disjoint, so the image does not depend on the number of threads.
-        out_slice.par_chunks_mut(VIEW_BAND * stride).zip(keys.par_chunks_mut(VIEW_BAND * w)).enumerate().for_each(|(band, (out, keys))| {
-            let row0 = band * VIEW_BAND;
-            let n = out.len() / stride;
-            keys.fill(EMPTY);
-            visibility_band(&s, proj, bounds, lists.iter().flat_map(|l| &l[band]), w, (row0 as i32, (row0 + n) as i32 - 1), keys);
-            shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0);
+        (0..cell_rows.div_ceil(CELL_CHUNK)).into_par_iter().for_each(|chunk| {
+            let t0 = Clock::now(clock);
+            let slot = rayon::current_thread_index().unwrap_or(0) % zbuffers.len();
+            let mut z = zbuffers[slot].lock().unwrap_or_else(|e| e.into_inner());
+            let (used, keys) = &mut *z;
+            if !*used {
+                keys.fill(EMPTY);
+                *used = true;
+            }
+            let cy0 = chunk * CELL_CHUNK;
+            visibility_cells::<true>(&s, proj, bounds, cy0, (cy0 + CELL_CHUNK).min(cell_rows), w, h, keys);
+            Clock::lap(clock, Pass::Visibility, t0);
         });
+        let guards: Vec<_> = zbuffers.iter().map(|z| z.lock().unwrap_or_else(|e| e.into_inner())).collect();
+        let used: Vec<&[u64]> = guards.iter().filter(|g| g.0).map(|g| &g.1[..]).collect();
+        // Each band of rows is shaded from the smallest key of each pixel; the bands are
+        // disjoint.
+        out_slice.par_chunks_mut(VIEW_BAND * stride).enumerate().for_each_init(|| ShadeRow::new(w), |r, (band, out)| {
+            let t0 = Clock::now(clock);
+            let row0 = band * VIEW_BAND;
+            let span = row0 * w..(row0 + out.len() / stride) * w;
+            let merged: Vec<u64>;
+            let keys = match &used[..] {
+                [] => {
+                    merged = vec![EMPTY; span.len()];
+                    &merged[..]
+                }
+                [one] => &one[span],
+                [first, rest @ ..] => {
+                    let mut m = first[span.clone()].to_vec();
+                    for other in rest {
+                        m.iter_mut().zip(&other[span.clone()]).for_each(|(a, &b)| *a = (*a).min(b));
+                    }
+                    merged = m;
+                    &merged[..]
+                }
+            };
+            shade(&s, proj, keys, cam, tex, shading, out, stride, v * w, row0, r);
+            Clock::lap(clock, Pass::Shading, t0);
+        });
+        drop(used);
+        for mut g in guards {
+            g.0 = false;
+        }
     }
-    (scratch.proj, scratch.bounds, scratch.lists, scratch.keys) = (proj, bounds, lists, keys);
+    (scratch.proj, scratch.bounds) = (proj, bounds);
+    scratch.keys = zbuffers.into_iter().map(|z| z.into_inner().unwrap_or_else(|e| e.into_inner()).1).collect();
     scratch.give(s);
-    Ok(out)
+    // SAFETY: the bands of rows cover the image and each band's shading writes all three
+    // values of every pixel of its rows in each view, and the views cover the columns.
+    Ok(unsafe { out.assume_init() })
 }
 
 #[cfg(test)]
@@ -1263,6 +1574,151 @@ mod tests {
     use crate::mesh::{linear_to_srgb8, map_to_mesh, MeshOptions};
     use crate::render::{rasterize, Options};
     use ndarray::{Array2, Array3};
+
+    /// The normal pass as it was before it left out the absent kinds' zeros (four cross
+    /// products per cell), kept as the reference of the present one's bits.
+    mod four_kinds {
+        use super::super::{cross, sub, Soa};
+
+        /// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
+        /// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
+        /// addition, so a vertex on the border sums nothing for it) at index 0 and `w`, the cells
+        /// beyond the border.
+        struct CrossRow {
+            c: Vec<Vec<f64>>,
+        }
+
+        impl CrossRow {
+            fn new(w: usize) -> Self {
+                let mut c = vec![vec![0.0; w + 1]; 12];
+                for k in &mut c {
+                    k[0] = -0.0;
+                    k[w] = -0.0;
+                }
+                CrossRow { c }
+            }
+
+            fn clear(&mut self) {
+                for k in &mut self.c {
+                    let n = k.len();
+                    k[1..n - 1].iter_mut().for_each(|v| *v = 0.0);
+                }
+            }
+        }
+
+        /// Map row `y` of `position` (of width `w`).
+        #[inline(always)]
+        fn soa_row(position: &Soa, y: usize, w: usize) -> [&[f64]; 3] {
+            [&position[0][y * w..(y + 1) * w], &position[1][y * w..(y + 1) * w], &position[2][y * w..(y + 1) * w]]
+        }
+
+        fn left(v: &[f64], n: usize) -> &[f64] {
+            &v[..n]
+        }
+
+        fn right(v: &[f64], n: usize) -> &[f64] {
+            &v[1..=n]
+        }
+
+        /// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
+        #[inline(always)]
+        fn cross_row_soa(top: [&[f64]; 3], bottom: [&[f64]; 3], cells: &[u8], out: &mut CrossRow) {
+            let cw = cells.len();
+            let (tlx, tly, tlz) = (left(top[0], cw), left(top[1], cw), left(top[2], cw));
+            let (trx, try_, trz) = (right(top[0], cw), right(top[1], cw), right(top[2], cw));
+            let (blx, bly, blz) = (left(bottom[0], cw), left(bottom[1], cw), left(bottom[2], cw));
+            let (brx, bry, brz) = (right(bottom[0], cw), right(bottom[1], cw), right(bottom[2], cw));
+            for (kind, rows) in out.c.chunks_mut(3).enumerate() {
+                let [ox, oy, oz] = rows else { unreachable!() };
+                let (ox, oy, oz) = (&mut ox[1..=cw], &mut oy[1..=cw], &mut oz[1..=cw]);
+                for x in 0..cw {
+                    let tl = [tlx[x], tly[x], tlz[x]];
+                    let tr = [trx[x], try_[x], trz[x]];
+                    let bl = [blx[x], bly[x], blz[x]];
+                    let br = [brx[x], bry[x], brz[x]];
+                    let k = match kind {
+                        0 => cross(sub(bl, tl), sub(br, tl)),
+                        1 => cross(sub(br, tl), sub(tr, tl)),
+                        2 => cross(sub(bl, tl), sub(tr, tl)),
+                        _ => cross(sub(bl, tr), sub(br, tr)),
+                    };
+                    let present = cells[x] & (1 << kind) != 0;
+                    ox[x] = if present { k[0] } else { 0.0 };
+                    oy[x] = if present { k[1] } else { 0.0 };
+                    oz[x] = if present { k[2] } else { 0.0 };
+                }
+            }
+        }
+
+        /// The unit normals of one map row from the cross products of the cell rows above and
+        /// below it, summed in `map_to_mesh`'s order (see [`surface`]), `sum` scratch of three rows.
+        /// Returns whether a valid vertex summed to zero (its normal is then left for the caller).
+        #[inline(always)]
+        fn normal_row(above: &CrossRow, below: &CrossRow, valid: &[bool], sum: &mut [Vec<f64>; 3], out: &mut [[f32; 3]]) -> bool {
+            let w = out.len();
+            let (a, b) = (&above.c, &below.c);
+            // Cell x - 1 is at index x (`l`), cell x at index x + 1 (`r`).
+            let l = |v| left(v, w);
+            let r = |v| right(v, w);
+            for (axis, s) in sum.iter_mut().enumerate() {
+                let s = &mut s[..w];
+                let (a0l, a1l, a3l) = (l(&a[axis]), l(&a[3 + axis]), l(&a[9 + axis]));
+                let (a0r, a2r, a3r) = (r(&a[axis]), r(&a[6 + axis]), r(&a[9 + axis]));
+                let (b1l, b2l, b3l) = (l(&b[3 + axis]), l(&b[6 + axis]), l(&b[9 + axis]));
+                let (b0r, b1r, b2r) = (r(&b[axis]), r(&b[3 + axis]), r(&b[6 + axis]));
+                for x in 0..w {
+                    // bottom-right corner of cell x - 1: kinds 0, 1, 3; bottom-left of cell x: 0, 2, 3;
+                    // top-right of the cell below-left: 1, 2, 3; top-left of the cell below: 0, 1, 2.
+                    let t = 0.0 + a0l[x] + a1l[x] + a3l[x] + a0r[x] + a2r[x] + a3r[x];
+                    s[x] = t + b1l[x] + b2l[x] + b3l[x] + b0r[x] + b1r[x] + b2r[x];
+                }
+            }
+            let (sx, sy, sz) = (&sum[0][..w], &sum[1][..w], &sum[2][..w]);
+            let valid = &valid[..w];
+            let mut degenerate = false;
+            for x in 0..w {
+                let n = [sx[x], sy[x], sz[x]];
+                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                let (ok, nonzero) = (valid[x], len > 0.0);
+                degenerate |= ok & !nonzero;
+                out[x] = if ok & nonzero { [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32] } else { [0.0; 3] };
+            }
+            degenerate
+        }
+
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        pub fn normal_band_body(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
+            let (cw, ch) = (w - 1, h - 1);
+            let mut above = CrossRow::new(w);
+            let mut below = CrossRow::new(w);
+            let mut sum = [vec![0.0; w], vec![0.0; w], vec![0.0; w]];
+            if y0 >= 1 {
+                cross_row_soa(soa_row(position, y0 - 1, w), soa_row(position, y0, w), &cells[(y0 - 1) * cw..y0 * cw], &mut above);
+            }
+            for (dy, nrow) in nrows.chunks_mut(w).enumerate() {
+                let y = y0 + dy;
+                if y < ch {
+                    cross_row_soa(soa_row(position, y, w), soa_row(position, y + 1, w), &cells[y * cw..(y + 1) * cw], &mut below);
+                } else {
+                    below.clear();
+                }
+                if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
+                    for (x, out) in nrow.iter_mut().enumerate() {
+                        if valid[y * w + x] && *out == [0.0; 3] {
+                            let i = y * w + x;
+                            let p = sub([position[0][i], position[1][i], position[2][i]], centre);
+                            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                            *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
+                        }
+                    }
+                }
+                std::mem::swap(&mut above, &mut below);
+            }
+        }
+
+
+    }
 
     fn setup(n: usize) -> (Ellipsoid, Grid, Array2<f32>, Array3<f32>) {
         let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -1372,6 +1828,74 @@ mod tests {
     }
 
     #[test]
+    fn normals_are_those_of_the_four_kind_sums_bitwise() {
+        // Holes (vertices with one, two or no valid neighbours), depth steps and noise that
+        // cut cells to one triangle or none, both diagonals, and whole maps of each kind.
+        let (e, g, mut d, _) = setup(67);
+        let mut x = 0x1234_5678_u32;
+        for v in d.iter_mut() {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            match x % 23 {
+                0 => *v = f32::NAN,
+                1 => *v += 7.0,
+                2 => *v -= 0.1 * (x % 97) as f32,
+                _ => {}
+            }
+        }
+        for (y, x) in [(10, 9), (10, 11), (9, 10), (11, 10), (9, 9), (11, 11), (9, 11), (11, 9)] {
+            d[[y, x]] = f32::NAN;
+        }
+        let flat = Array2::from_elem((40, 50), 90.0f32);
+        let (e2, g2) = (e, Grid::new(Extent::new(-0.5, 0.5, -0.4, 0.4).unwrap(), 40, 50).unwrap());
+        for (e, g, d) in [(&e, &g, d.view()), (&e2, &g2, flat.view())] {
+            let s = surface(e, g, d, None, &MapOptions::default());
+            let (w, h) = (s.w, s.h);
+            let kinds: Vec<u32> = s.cells.iter().map(|m| m.count_ones()).collect();
+            if d.len() > 2000 {
+                assert!(kinds.contains(&0) && kinds.contains(&1) && kinds.contains(&2));
+                assert!(s.cells.contains(&0b11) && s.cells.contains(&0b1100));
+            }
+            for band in 0..h.div_ceil(SURFACE_BAND) {
+                let y0 = band * SURFACE_BAND;
+                let rows = (h - y0).min(SURFACE_BAND);
+                let mut reference = vec![[0f32; 3]; rows * w];
+                four_kinds::normal_band_body(&s.position, &s.cells, &s.valid, w, h, e.centre, y0, &mut reference);
+                for avx2 in [false, simd_available()] {
+                    let mut a = vec![[0f32; 3]; rows * w];
+                    normal_band(&s.position, &s.cells, &s.valid, w, h, e.centre, y0, &mut a, avx2);
+                    assert!(a.iter().flatten().zip(reference.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gathered_single_pixel_cells_give_the_keys_of_one_at_a_time() {
+        // Maps from a few cells a pixel to a few pixels a cell, with holes and cuts, from the
+        // front and from the side (where most cells are under a pixel and back-facing).
+        for n in [40, 150, 333] {
+            let (e, g, d, _) = setup(n);
+            let s = surface(&e, &g, d.view(), None, &MapOptions::default());
+            let (sa, ca) = 1.2f64.sin_cos();
+            let rot = [[ca, 0.0, -sa], [0.0, -1.0, 0.0], [-sa, 0.0, -ca]];
+            let position = [1.0 + 600.0 * sa, 2.0, 3.0 + 600.0 * ca];
+            let t = [0, 1, 2].map(|i| -(rot[i][0] * position[0] + rot[i][1] * position[1] + rot[i][2] * position[2]));
+            let side = Camera::new([[300.0, 0.0, 79.5], [0.0, 300.0, 59.5], [0.0, 0.0, 1.0]], &[], rot, t, (120, 160)).unwrap();
+            for cam in [camera(), side] {
+                let (proj, bounds) = project(&s, &cam, 1.0);
+                let (w, h) = (cam.width, cam.height);
+                let (mut a, mut b) = (vec![EMPTY; w * h], vec![EMPTY; w * h]);
+                visibility_cells::<true>(&s, &proj, &bounds, 0, s.h - 1, w, h, &mut a);
+                visibility_cells::<false>(&s, &proj, &bounds, 0, s.h - 1, w, h, &mut b);
+                assert_eq!(a, b);
+                assert!(a.iter().filter(|&&k| k != EMPTY).count() > 2000);
+            }
+        }
+    }
+
+    #[test]
     fn same_image_for_any_thread_count() {
         let (e, g, d, t) = setup(64);
         let cams = [camera(), camera()];
@@ -1410,6 +1934,25 @@ mod tests {
             normal_band(&s.position, &s.cells, &valid, w, h, e.centre, y0, &mut b, false);
             assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
             assert!(a.iter().zip(&s.normal[y0 * w..]).all(|(x, y)| x == y));
+        }
+        // Vertices, with holes, non-positive and infinite displacements and low confidence.
+        let r0: Vec<f32> = d.row(10).iter().enumerate().map(|(x, &v)| [v, -1.0, 0.0, f32::INFINITY, v][x % 5]).collect();
+        let conf: Vec<f32> = (0..r0.len()).map(|x| (x % 7) as f32 / 6.0).collect();
+        let (sin_lon, cos_lon): (Vec<f64>, Vec<f64>) = (0..r0.len()).map(|x| g.lon(x as f64).sin_cos()).unzip();
+        let (sp, cp) = g.lat(10.0).sin_cos();
+        let basis = Basis { r: e.radii, a: e.axes, centre: e.centre, sp, cp };
+        for c in [None, Some(&conf[..])] {
+            let n = r0.len();
+            let (mut p1, mut p2) = ([vec![0.0; n], vec![0.0; n], vec![0.0; n]], [vec![0.0; n], vec![0.0; n], vec![0.0; n]]);
+            let (mut k1, mut k2) = (vec![false; n], vec![false; n]);
+            let [a0, a1, a2] = &mut p1;
+            position_row_dispatch([a0, a1, a2], &mut k1, &r0, c, 0.5, &sin_lon, &cos_lon, &basis, false);
+            let [b0, b1, b2] = &mut p2;
+            position_row_dispatch([b0, b1, b2], &mut k2, &r0, c, 0.5, &sin_lon, &cos_lon, &basis, true);
+            assert_eq!(k1, k2);
+            assert!(p1.iter().flatten().zip(p2.iter().flatten()).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(k1.contains(&true) && k1.contains(&false));
+            assert!(k1.iter().zip(&p1[2]).all(|(&k, &z)| k || z == 0.0));
         }
         // Cells, with the hole's and the depth step's cuts.
         let dv = d.as_slice().unwrap();
@@ -1515,128 +2058,5 @@ mod tests {
                 assert_eq!(counts[r * w + c], 1, "pixel ({r}, {c})");
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod timing {
-    //! `FS_MAP=/dir cargo test --lib raster_grid::timing -- --ignored --nocapture` times each
-    //! pass of [`render_map`] on a map dumped there (`map_hdr.bin`: ellipsoid 15, extent 4, K 9,
-    //! R 9, t 3, light 3, H, W, Hm, Wm as f64; `map_d.bin` f32 (Hm, Wm); `map_tex.bin` f32
-    //! (Hm, Wm, 3)), with `FS_THREADS` threads. `FS_ONLY=1`: only the mean CPU time of
-    //! `render_map` over `FS_LOOPS` calls; `FS_DUMP=file`: writes its u8 and f32 images there
-    //! (to compare builds bitwise); `FS_STATS=1`: how many pixel centres the candidate cells'
-    //! boxes hold.
-    use super::*;
-    use crate::ellipsoid::Extent;
-
-    /// CPU time of every thread of the process so far (Linux's schedstat, in ns).
-    fn cpu_ms() -> f64 {
-        let mut ns = 0u64;
-        for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
-            if let Ok(s) = std::fs::read_to_string(task.path().join("schedstat")) {
-                ns += s.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
-            }
-        }
-        ns as f64 * 1e-6
-    }
-
-    #[test]
-    #[ignore]
-    fn time_render_map() {
-        let Ok(dir) = std::env::var("FS_MAP") else { return };
-        let read = |name: &str| std::fs::read(format!("{dir}/{name}")).unwrap();
-        let h: Vec<f64> = read("map_hdr.bin").chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-        let f32s = |b: Vec<u8>| b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
-        let (hm, wm) = (h[45] as usize, h[46] as usize);
-        let d = ndarray::Array2::from_shape_vec((hm, wm), f32s(read("map_d.bin"))).unwrap();
-        let tex = Array3::from_shape_vec((hm, wm, 3), f32s(read("map_tex.bin"))).unwrap();
-        let e = Ellipsoid::from_packed(&h[..15]).unwrap();
-        let g = Grid::new(Extent::new(h[15], h[16], h[17], h[18]).unwrap(), hm, wm).unwrap();
-        let m = |o: usize| [[h[o], h[o + 1], h[o + 2]], [h[o + 3], h[o + 4], h[o + 5]], [h[o + 6], h[o + 7], h[o + 8]]];
-        let cam = Camera::new(m(19), &[], m(28), [h[37], h[38], h[39]], (h[43] as usize, h[44] as usize)).unwrap();
-        let shading = Shading { light: Some([h[40], h[41], h[42]]), ambient: 0.25 };
-        let opts = MapOptions::default();
-        let threads = std::env::var("FS_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-        let loops = std::env::var("FS_LOOPS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| {
-            if std::env::var("FS_ONLY").is_ok() {
-                // Mean CPU time of render_map alone (schedstat counts in scheduler ticks, so
-                // only a total over many calls is precise).
-                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let c0 = cpu_ms();
-                for _ in 0..loops {
-                    let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                }
-                eprintln!("render_map mean CPU {:.2} ms over {loops} calls, {threads} threads", (cpu_ms() - c0) / loops as f64);
-                return;
-            }
-            let texs = tex.as_slice().unwrap();
-            let mut best = [f64::INFINITY; 5];
-            let mut drawn = 0;
-            let mut cpu_best = f64::INFINITY;
-            let mut cpu_stage = [f64::INFINITY; 5];
-            for _ in 0..loops {
-                let t0 = std::time::Instant::now();
-                let k0 = cpu_ms();
-                let s = surface(&e, &g, d.view(), None, &opts);
-                let k1 = cpu_ms();
-                let t1 = std::time::Instant::now();
-                let (proj, bounds) = project(&s, &cam, opts.near);
-                let k2 = cpu_ms();
-                let t2 = std::time::Instant::now();
-                let lists = candidates(&s, &bounds, cam.width, cam.height);
-                let k3 = cpu_ms();
-                drop(lists);
-                let keys = visibility(&s, &proj, &cam);
-                let k4 = cpu_ms();
-                let t3 = std::time::Instant::now();
-                let mut out = vec![0u8; cam.height * cam.width * 3];
-                let k5 = cpu_ms();
-                shade::<u8>(&s, &proj, &keys, &cam, texs, &shading, &mut out, cam.width * 3, 0, 0);
-                let k6 = cpu_ms();
-                for (b, t) in cpu_stage.iter_mut().zip([k1 - k0, k2 - k1, k3 - k2, k4 - k3, k6 - k5]) {
-                    *b = b.min(t);
-                }
-                let t4 = std::time::Instant::now();
-                let c0 = cpu_ms();
-                let _ = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let t5 = std::time::Instant::now();
-                cpu_best = cpu_best.min(cpu_ms() - c0);
-                for (b, t) in best.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4]) {
-                    *b = b.min(t.as_secs_f64() * 1e3);
-                }
-                drawn = keys.iter().filter(|&&k| k != EMPTY).count();
-                if std::env::var("FS_STATS").is_ok() {
-                    let bounds: Vec<Bounds> = proj.iter().map(|&p| bounds_of(p)).collect();
-                    let lists = candidates(&s, &bounds, cam.width, cam.height);
-                    let mut hist = [0usize; 6];
-                    let mw = s.w;
-                    for l in lists.iter().flatten().flatten() {
-                        let c = *l as usize;
-                        let (cy, cx) = (c / (mw - 1), c % (mw - 1));
-                        let (i, j) = (cy * mw + cx, (cy + 1) * mw + cx);
-                        let b = box_of(&box_of(&bounds[i], &bounds[i + 1]), &box_of(&bounds[j], &bounds[j + 1]));
-                        let n = ((b[0] + b[1] + 1).max(0) * (b[2] + b[3] + 1).max(0)) as usize;
-                        hist[n.min(5)] += 1;
-                    }
-                    eprintln!("candidate entries by box pixel count (0..5+): {hist:?}");
-                }
-            }
-            if let Ok(path) = std::env::var("FS_DUMP") {
-                let a = render_map::<u8>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let b = render_map::<f32>(&e, &g, d.view(), None, tex.view(), std::slice::from_ref(&cam), &shading, &opts).unwrap();
-                let mut bytes: Vec<u8> = a.iter().copied().collect();
-                bytes.extend(b.iter().flat_map(|v| v.to_le_bytes()));
-                std::fs::write(path, bytes).unwrap();
-            }
-            eprintln!(
-                "threads {threads}: surface {:.2} project {:.2} visibility {:.2} shade {:.2} ms; render_map {:.2} ms; drawn {drawn}",
-                best[0], best[1], best[2], best[3], best[4]
-            );
-            eprintln!("render_map CPU (all threads) best {cpu_best:.2} ms");
-            eprintln!("CPU per stage: surface {:.2} project {:.2} candidates {:.2} visibility (with bounds and candidates) {:.2} shade {:.2} ms", cpu_stage[0], cpu_stage[1], cpu_stage[2], cpu_stage[3], cpu_stage[4]);
-        });
     }
 }
