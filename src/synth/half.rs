@@ -437,8 +437,10 @@ mod simd {
                                 _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
                             }
                         }
+                        // Tap 00's first half, from the viseme's plane (< i32::MAX: `usable`).
                         let mut idx = Lanes([0i32; 8]);
-                        _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
+                        _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, _mm256_slli_epi32::<2>(i00));
+                        let rb = rest.wrapping_add(base.wrapping_mul(REST));
                         // Lanes that take their own pixel or the nearest tap: their four channels
                         // one by one, and their pairs from those.
                         let special = still | near;
@@ -458,9 +460,9 @@ mod simd {
                                 } else if near & (1 << q) != 0 {
                                     load_ph4(rest.wrapping_add(base.wrapping_add(inear.0[q] as usize).wrapping_mul(REST)))
                                 } else {
-                                    let t = base.wrapping_add(idx.0[q] as usize);
-                                    let top = _mm256_mul_ps(load_ph8(rest.wrapping_add(t.wrapping_mul(REST))), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
-                                    let bot = _mm256_mul_ps(load_ph8(rest.wrapping_add(t.wrapping_add(w).wrapping_mul(REST))), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
+                                    let t = rb.wrapping_add(idx.0[q] as usize);
+                                    let top = _mm256_mul_ps(load_ph8(t), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
+                                    let bot = _mm256_mul_ps(load_ph8(t.wrapping_add(row_step)), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
                                     let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
                                     let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
                                     _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
@@ -476,7 +478,7 @@ mod simd {
                             // Tap k of both pixels as [a | b], times the weights permuted to
                             // match: the per-pixel sums above, in the same order.
                             // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
-                            let (ta, tb) = (rest.wrapping_add(base.wrapping_add(idx.0[qa] as usize).wrapping_mul(REST)), rest.wrapping_add(base.wrapping_add(idx.0[qb] as usize).wrapping_mul(REST)));
+                            let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
                             let (a0, b0) = (load_ph8(ta), load_ph8(tb));
                             let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
                             let sel = sels[j];
@@ -503,7 +505,11 @@ mod simd {
                 if fr.layered {
                     lo = _mm256_min_ps(lo, d);
                     hi = _mm256_max_ps(hi, d);
-                    if fr.is_top(n) {
+                    if fr.is_top(n) && fr.tops & ((1u64 << n) - 1) == 0 {
+                        // The first candidate: no choice yet in any lane (the blend below takes it everywhere).
+                        best_d = d;
+                        best = pairs;
+                    } else if fr.is_top(n) {
                         // super::occluder per lane: no choice yet, or a front surface.
                         let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
                         best_d = _mm256_blendv_ps(best_d, d, m);
@@ -516,10 +522,17 @@ mod simd {
             // NaN in a sample of any viseme makes its lane's blend NaN (the weights are finite
             // and > 0), and so does inf - inf: the reference path redoes those lanes, which is
             // what it would give anyway.
-            dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(acc_d, acc_d)) & 0xff) as u32;
-            for (j, a) in acc.iter().enumerate() {
-                let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*a, *a));
-                dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
+            let nan_d = _mm256_cmp_ps::<_CMP_UNORD_Q>(acc_d, acc_d);
+            let nan_any = _mm256_or_ps(
+                nan_d,
+                _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(acc[0], acc[1]), _mm256_cmp_ps::<_CMP_UNORD_Q>(acc[2], acc[3])),
+            );
+            if _mm256_movemask_ps(nan_any) != 0 {
+                dirty |= (_mm256_movemask_ps(nan_d) & 0xff) as u32;
+                for (j, a) in acc.iter().enumerate() {
+                    let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*a, *a));
+                    dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
+                }
             }
             if dirty == 0xff {
                 pixels(fr, y, x..x + 8, drow, rrow, frow.as_deref_mut());
@@ -536,9 +549,11 @@ mod simd {
             if fr.layered {
                 // super::takes_top per lane.
                 let take = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(hi, lo), occv), _mm256_cmp_ps::<_CMP_ORD_Q>(best_d, best_d));
-                d = _mm256_blendv_ps(d, best_d, take);
-                for j in 0..4 {
-                    out[j] = _mm256_blendv_ps(out[j], best[j], _mm256_permutevar8x32_ps(take, sels[j]));
+                if _mm256_movemask_ps(take) != 0 {
+                    d = _mm256_blendv_ps(d, best_d, take);
+                    for j in 0..4 {
+                        out[j] = _mm256_blendv_ps(out[j], best[j], _mm256_permutevar8x32_ps(take, sels[j]));
+                    }
                 }
             }
             _mm256_maskstore_ps(drow.as_mut_ptr().wrapping_add(x), all, d);
