@@ -249,7 +249,15 @@ fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow
     #[cfg(target_arch = "x86_64")]
     if fast && simd::usable(fr) {
         // SAFETY: `usable` checked AVX2, F16C, H, W >= 2 and the index range.
-        unsafe { simd::row::<T>(fr, y, drow, rrow, frow) };
+        unsafe {
+            // Two visemes (a frame between two) is the common case: its own copy, the viseme
+            // loop unrolled.
+            if fr.act.len() == 2 {
+                simd::row::<T, 2>(fr, y, drow, rrow, frow)
+            } else {
+                simd::row::<T, 0>(fr, y, drow, rrow, frow)
+            }
+        };
         return;
     }
     let _ = fast;
@@ -316,7 +324,8 @@ mod simd {
     /// values; `drow` is row `y` (W values), `rrow` its four channels (4 W), `frow` its
     /// field (2 W).
     #[target_feature(enable = "avx2,f16c")]
-    pub unsafe fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
+    /// `K`: the number of visemes if it is known (`fr.act.len() == K`), 0 for any.
+    pub unsafe fn row<T: RestElem, const K: usize>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
         let (h, w) = (fr.h, fr.w);
         let plane = h * w;
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
@@ -326,7 +335,7 @@ mod simd {
         let yv = _mm256_set1_ps(y as f32);
         let (wi, onei) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(1));
         let all = _mm256_set1_epi32(-1);
-        let act = fr.act;
+        let act = if K > 0 { &fr.act[..K] } else { fr.act };
         let edge = fr.blend.edge;
         let edged = edge.is_finite();
         let edgev = _mm256_set1_ps(edge);
