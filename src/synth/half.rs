@@ -370,7 +370,10 @@ mod simd {
             let mut dirty = 0u32;
             let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
             let (mut best_d, mut best) = (_mm256_set1_ps(f32::NAN), [zero; 4]);
-            for (n, &(i, wt)) in act.iter().enumerate() {
+            // One viseme's samples into the blend (a macro so that two visemes are two copies).
+            macro_rules! viseme {
+                ($n:expr, $i:expr, $wt:expr) => {{
+                let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
                 let base = i.wrapping_mul(plane);
                 let own = base.wrapping_add(p);
                 let mut pairs = [zero; 4];
@@ -526,6 +529,15 @@ mod simd {
                             best[j] = _mm256_blendv_ps(best[j], pairs[j], _mm256_permutevar8x32_ps(m, sels[j]));
                         }
                     }
+                }
+                }};
+            }
+            if K == 2 {
+                viseme!(0, act[0].0, act[0].1);
+                viseme!(1, act[1].0, act[1].1);
+            } else {
+                for (n, &(i, wt)) in act.iter().enumerate() {
+                    viseme!(n, i, wt);
                 }
             }
             // NaN in a sample of any viseme makes its lane's blend NaN (the weights are finite
