@@ -354,6 +354,7 @@ mod simd {
         let mut x = 0usize;
         while x + 8 <= w {
             let p = y * w + x;
+            let xs = _mm256_add_ps(_mm256_set1_ps(x as f32), lanes);
             let (mut fa, mut fb) = (zero, zero);
             for &(i, wt) in act {
                 let f = fl.wrapping_add(i.wrapping_mul(plane).wrapping_add(p) << 1);
@@ -376,7 +377,7 @@ mod simd {
                 let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
                 let base = i.wrapping_mul(plane);
                 let own = base.wrapping_add(p);
-                let mut pairs = [zero; 4];
+                let mut pairs: [__m256; 4];
                 let still = if fr.warping {
                     let f = fl.wrapping_add(own << 1);
                     let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
@@ -391,9 +392,13 @@ mod simd {
                 };
                 let d = match still {
                     None => {
-                        for (j, pr) in pairs.iter_mut().enumerate() {
-                            *pr = load_ph8(rest.wrapping_add(own.wrapping_add(2 * j).wrapping_mul(REST)));
-                        }
+                        let own_rest = rest.wrapping_add(own.wrapping_mul(REST));
+                        pairs = [
+                            load_ph8(own_rest),
+                            load_ph8(own_rest.wrapping_add(2 * REST)),
+                            load_ph8(own_rest.wrapping_add(4 * REST)),
+                            load_ph8(own_rest.wrapping_add(6 * REST)),
+                        ];
                         load8(depth.wrapping_add(own))
                     }
                     Some((dx, dy, still)) => {
@@ -403,7 +408,7 @@ mod simd {
                             _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
                         );
                         dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                        let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
+                        let sx = _mm256_sub_ps(xs, dx);
                         let sy = _mm256_sub_ps(yv, dy);
                         // f32::clamp (a NaN position becomes the far edge: a valid index).
                         let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
@@ -456,8 +461,30 @@ mod simd {
                         // Lanes that take their own pixel or the nearest tap: their four channels
                         // one by one, and their pairs from those.
                         let special = still | near;
-                        let mut rq = [_mm_setzero_ps(); 8];
-                        if special != 0 {
+                        // Pixel pair j's bilinear sample of the four channels.
+                        macro_rules! pair {
+                            ($j:expr) => {{
+                            let j: usize = $j;
+                            let (qa, qb) = (2 * j, 2 * j + 1);
+                            // Tap k of both pixels as [a | b], times the weights permuted to
+                            // match: the per-pixel sums above, in the same order.
+                            // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
+                            let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
+                            let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                            let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
+                            let sel = sels[j];
+                            let s = _mm256_add_ps(
+                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                            );
+                            let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
+                            _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)))
+                            }};
+                        }
+                        if special == 0 {
+                            pairs = [pair!(0), pair!(1), pair!(2), pair!(3)];
+                        } else {
+                            let mut rq = [_mm_setzero_ps(); 8];
                             let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
                             _mm256_store_ps(a00.0.as_mut_ptr(), w00);
                             _mm256_store_ps(a01.0.as_mut_ptr(), w01);
@@ -480,26 +507,11 @@ mod simd {
                                     _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
                                 };
                             }
-                        }
-                        for (j, pr) in pairs.iter_mut().enumerate() {
-                            let (qa, qb) = (2 * j, 2 * j + 1);
-                            if (special >> qa) & 3 != 0 {
-                                *pr = _mm256_setr_m128(rq[qa], rq[qb]);
-                                continue;
+                            pairs = [zero; 4];
+                            for (j, pr) in pairs.iter_mut().enumerate() {
+                                let (qa, qb) = (2 * j, 2 * j + 1);
+                                *pr = if (special >> qa) & 3 != 0 { _mm256_setr_m128(rq[qa], rq[qb]) } else { pair!(j) };
                             }
-                            // Tap k of both pixels as [a | b], times the weights permuted to
-                            // match: the per-pixel sums above, in the same order.
-                            // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
-                            let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
-                            let (a0, b0) = (load_ph8(ta), load_ph8(tb));
-                            let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
-                            let sel = sels[j];
-                            let s = _mm256_add_ps(
-                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
-                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
-                            );
-                            let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
-                            *pr = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)));
                         }
                         if still != 0 {
                             let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(still), bits), _mm256_setzero_si256()));
