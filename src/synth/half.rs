@@ -348,6 +348,9 @@ mod simd {
             let (a, b) = (2 * j as i32, 2 * j as i32 + 1);
             _mm256_setr_epi32(a, a, a, a, b, b, b, b)
         });
+        // Opaque, so that each spread is one `vpermps` with the index in a register (a
+        // constant index becomes two shuffles).
+        let sels = std::hint::black_box(sels);
         let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
         let row_step = w * REST;
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
