@@ -250,9 +250,11 @@ fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow
     if fast && simd::usable(fr) {
         // SAFETY: `usable` checked AVX2, F16C, H, W >= 2 and the index range.
         unsafe {
-            // Two visemes (a frame between two) is the common case: its own copy, the viseme
-            // loop unrolled.
-            if fr.act.len() == 2 {
+            // One viseme (a frame at a viseme) and two (a frame between two) are the common
+            // cases: their own copies, the viseme loop unrolled.
+            if fr.act.len() == 1 {
+                simd::row::<T, 1>(fr, y, drow, rrow, frow)
+            } else if fr.act.len() == 2 {
                 simd::row::<T, 2>(fr, y, drow, rrow, frow)
             } else {
                 simd::row::<T, 0>(fr, y, drow, rrow, frow)
@@ -547,7 +549,9 @@ mod simd {
                 }
                 }};
             }
-            if K == 2 {
+            if K == 1 {
+                viseme!(0, act[0].0, act[0].1);
+            } else if K == 2 {
                 viseme!(0, act[0].0, act[0].1);
                 viseme!(1, act[1].0, act[1].1);
             } else {
