@@ -8,8 +8,9 @@ method does (weights from a real timeline of equation 6). Prints ms a frame (wal
 ``--threads``, and CPU time on one thread, which a loaded machine inflates less), frames per
 second and ratios (theirs / ours: > 1 means facesynth is faster). Target: <= 1 ms a frame on
 2 cores by synthesize()'s default rules (edge and occlusion 5 mm); the row marked "what
-synthesize(half=True) runs" is the kernel call `facesynth synth` makes (the float16 library
-is made once per library and is not in that row: its time is printed below the table).
+synthesize(half=True) runs" is the kernel call `facesynth synth` makes (W and texture written
+as float16 and stored as they are; the float16 library is made once per library and is not
+in that row: its time is printed below the table).
 
 Then the whole path from a new WAV to its 3D video: the rig's voice says a sentence, and
 :func:`facesynth.synthesize` aligns it (pocketsphinx, with the transcript), makes the frames
@@ -194,10 +195,10 @@ def main() -> None:
     half_rows = [
         ("half library, backward warp, f16 out", half_fn()),
         ("half library, edge 5 mm, f16 out + W rule", half_fn(edge=5.0, confidence=True)),
-        ("**half library, edge + occlusion 5 mm, f16 out + W rule (the default's rules)**",
+        ("**half library, edge + occlusion 5 mm, f16 out + W rule (the default's rules: what synthesize(half=True) runs)**",
          half_fn(edge=5.0, occlusion=5.0, confidence=True)),
         ("half library, edge 5 mm, f32 out", half_fn(out_r32, edge=5.0, confidence=True)),
-        ("**half library, edge + occlusion 5 mm, f32 out + W rule (what synthesize(half=True) runs)**",
+        ("half library, edge + occlusion 5 mm, f32 out + W rule (the writer rounding W, T)",
          half_fn(out_r32, edge=5.0, occlusion=5.0, confidence=True)),
         ("half library, edge 5 mm, f16 out + F^t", half_fn(edge=5.0, confidence=True, out_flow=out_flow)),
         ("half library, crossfade (no warp), f16 out", half_fn(warp="none", confidence=True)),
@@ -222,11 +223,11 @@ def main() -> None:
     errors(maps, flows, weights, depth, rest16, flows16, ref)
     print(f"half library made once by _core.synthesis_half_library: {pack_cpu * 1e3:.1f} CPU ms ({len(maps)} visemes)")
     names = [r[0] for r in rows]
-    half_default = rows[names.index(half_rows[2][0])][1:]
-    runs = rows[names.index(half_rows[4][0])][1:]
+    runs = rows[names.index(half_rows[2][0])][1:]
+    f32_out = rows[names.index(half_rows[4][0])][1:]
     targets = (("paper, backward", ours), ("default (edge + occlusion 5 mm), float32 kernel (--float32)", default),
-               ("half library, default's rules, f16 out", half_default),
-               ("half library, default's rules, f32 out (what synthesize(half=True) and `facesynth synth` run)", runs))
+               ("half library, default's rules, f16 out (what synthesize(half=True) and `facesynth synth` run)", runs),
+               ("half library, default's rules, f32 out", f32_out))
     for name, (t, _) in targets:
         print(f"target <= 1 ms a frame on {args.threads} threads, {name}: {'met' if t <= 1e-3 else 'NOT met'} ({t * 1e3:.3f} ms)")
     if not args.no_path:

@@ -236,6 +236,30 @@ pub fn encode_exr(channels: &[(&str, ArrayView2<'_, f32>)], options: ExrOptions)
 /// float16 when `half[i]`, else float32 (`options.half` is not used). The format allows
 /// mixed sample types in one part; OpenEXR, OpenCV and [`decode_exr`] read them.
 pub fn encode_exr_mixed(channels: &[(&str, ArrayView2<'_, f32>)], half: &[bool], options: ExrOptions) -> Result<Vec<u8>> {
+    let planes: Vec<(&str, Plane<'_>)> = channels.iter().map(|(n, v)| (*n, Plane::Single(v.view()))).collect();
+    encode_exr_planes(&planes, half, options)
+}
+
+/// The samples of one channel: float32, or float16 (a synthesised frame's W and texture).
+#[derive(Clone)]
+pub enum Plane<'a> {
+    Single(ArrayView2<'a, f32>),
+    Half(ArrayView2<'a, f16>),
+}
+
+impl Plane<'_> {
+    fn dim(&self) -> (usize, usize) {
+        match self {
+            Plane::Single(v) => v.dim(),
+            Plane::Half(v) => v.dim(),
+        }
+    }
+}
+
+/// [`encode_exr_mixed`] over float32 or float16 planes. A float16 plane stored as float16
+/// is its bits as they are (no rounding: the same file as its float32 widening rounded),
+/// stored as float32 it is widened (exactly).
+pub fn encode_exr_planes(channels: &[(&str, Plane<'_>)], half: &[bool], options: ExrOptions) -> Result<Vec<u8>> {
     let ExrOptions { compression, zip_level, .. } = options;
     if !(1..=9).contains(&zip_level) {
         return Err(Error::invalid("zip_level", format!("expected 1 to 9, got {zip_level}")));
@@ -259,7 +283,7 @@ pub fn encode_exr_mixed(channels: &[(&str, ArrayView2<'_, f32>)], half: &[bool],
                 format!("channel {name:?} has shape {:?}, expected ({h}, {w}) like {:?}", view.dim(), first.0),
             ));
         }
-        named.push((exr_text(name)?, view.view(), is_half));
+        named.push((exr_text(name)?, view.clone(), is_half));
     }
     named.sort_by(|a, b| a.0.bytes().cmp(b.0.bytes()));
     for pair in named.windows(2) {
@@ -298,7 +322,10 @@ pub fn encode_exr_mixed(channels: &[(&str, ArrayView2<'_, f32>)], half: &[bool],
             for y in y0..y0 + rows {
                 for (_, view, is_half) in &named {
                     let (line, tail) = rest.split_at_mut(w * if *is_half { 2 } else { 4 });
-                    encode_samples(view.row(y), *is_half, little, line);
+                    match view {
+                        Plane::Single(v) => encode_samples(v.row(y), *is_half, little, line),
+                        Plane::Half(v) => encode_half_samples(v.row(y), *is_half, little, line),
+                    }
                     rest = tail;
                 }
             }
@@ -500,6 +527,19 @@ fn encode_samples(row: ndarray::ArrayView1<'_, f32>, half: bool, little: bool, d
         }
     } else {
         for (d, &v) in dst.chunks_exact_mut(4).zip(row.iter()) {
+            d.copy_from_slice(&if little { v.to_le_bytes() } else { v.to_ne_bytes() });
+        }
+    }
+}
+
+fn encode_half_samples(row: ndarray::ArrayView1<'_, f16>, half: bool, little: bool, dst: &mut [u8]) {
+    if half {
+        for (d, &h) in dst.chunks_exact_mut(2).zip(row.iter()) {
+            d.copy_from_slice(&if little { h.to_le_bytes() } else { h.to_ne_bytes() });
+        }
+    } else {
+        for (d, &h) in dst.chunks_exact_mut(4).zip(row.iter()) {
+            let v = h.to_f32();
             d.copy_from_slice(&if little { v.to_le_bytes() } else { v.to_ne_bytes() });
         }
     }
@@ -720,6 +760,27 @@ mod tests {
         }
         assert!(back[0].1[[2, 3]].is_nan());
         assert!(back[0].1[[4, 4]].is_infinite());
+    }
+
+    #[test]
+    fn half_planes_are_the_rounded_float_planes() {
+        let mut d = plane(19, 13, 4);
+        d[[3, 2]] = f32::NAN;
+        d[[1, 1]] = -0.0;
+        d[[2, 5]] = 1e-6;
+        let r = plane(19, 13, 5).mapv(|v| v / 200.0 + 0.5);
+        let (d16, r16) = (d.mapv(f16::from_f32), r.mapv(f16::from_f32));
+        for compression in [ExrCompression::None, ExrCompression::Zip, ExrCompression::Piz, ExrCompression::Rle] {
+            let options = ExrOptions::new(compression, false);
+            let want = encode_exr_mixed(&[("R", r.view()), ("D", d.view())], &[true, true], options).unwrap();
+            let got = encode_exr_planes(&[("R", Plane::Half(r16.view())), ("D", Plane::Half(d16.view()))], &[true, true], options).unwrap();
+            assert_eq!(want, got, "{compression:?}");
+            // A float16 plane stored as float32 is widened.
+            let wide = encode_exr_planes(&[("D", Plane::Half(d16.view()))], &[false], options).unwrap();
+            assert_eq!(decode_exr_info(Path::new("x.exr"), &wide).unwrap().channels, vec![("D".to_string(), "float")]);
+            let back = decode_exr(Path::new("x.exr"), &wide).unwrap();
+            assert!(back[0].1.iter().zip(d16.iter()).all(|(a, b)| a.to_bits() == b.to_f32().to_bits() || (a.is_nan() && b.is_nan())));
+        }
     }
 
     #[test]

@@ -539,12 +539,14 @@ def synthesize(
     # is below the storage's own.
     halved = _half_library(library) if half and mode != "forward" else None
     # Two sets of buffers: the writers read one while the kernel fills the other (float16
-    # library: D (T, H, W) and W R G B (T, H, W, 4), float32 for the writer to round once).
+    # library: D (T, H, W) float32 and W R G B (T, H, W, 4) float16, rounded once by the
+    # kernel as the writer would round them, and stored as they are).
+    buffers: list[tuple[NDArray[np.float32], NDArray[Any]]]
     if halved is None:
         buffers = [(np.empty((size,) + packed.shape[1:], np.float32), np.empty((size, h, w, 2), np.float32))
                    for _ in range(2)]  # fmt: skip
     else:
-        buffers = [(np.empty((size, h, w), np.float32), np.empty((size, h, w, 4), np.float32)) for _ in range(2)]
+        buffers = [(np.empty((size, h, w), np.float32), np.empty((size, h, w, 4), np.float16)) for _ in range(2)]
     pending: list[list[Any]] = [[], []]
     with video.frame_writer(workers=workers, half=half, compression=compression) as writer:
         for c, s in enumerate(bar):

@@ -79,13 +79,16 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-def _float_array(name: str, value: Any, shape: tuple[int, ...], text: str) -> NDArray[np.float32]:
+def _float_array(name: str, value: Any, shape: tuple[int, ...], text: str) -> NDArray[np.floating[Any]]:
+    """``value`` checked, as float32; float16 as it is (written without a float32 copy)."""
     if not isinstance(value, np.ndarray):
         raise ValueError(f"{name}: expected a numpy array of shape {text}, got {type(value).__name__}")
     if value.dtype.kind != "f":
         raise ValueError(f"{name}: expected a float32 (or float64) array, got {value.dtype}")
     if value.shape != shape:
         raise ValueError(f"{name}: expected shape {text} = {shape}, got {value.shape}")
+    if value.dtype == np.float16:
+        return value
     return np.asarray(value, dtype=np.float32)
 
 
@@ -756,7 +759,8 @@ class Video3D:
         half : bool, optional
             Store the confidence and texture (W, R, G, B) as float16, rounded to nearest (at
             most 2.5e-4 off in [0, 1]), D stays float32; the file is about a quarter of the
-            size and quicker to write, and reads back as float32 like any other.
+            size and quicker to write, and reads back as float32 like any other. float16
+            arrays are stored as they are (no float32 copy; float16 D is widened exactly).
 
         Raises
         ------
@@ -827,7 +831,7 @@ class Video3D:
                 raise failed
 
     def _frame_entry(self, i: int, displacement: Any, confidence: Any, texture: Any, time: float | None,
-                     pose: ArrayLike | None, check: bool = True) -> tuple[dict[str, Any], list[tuple[str, NDArray[np.float32]]]]:  # fmt: skip
+                     pose: ArrayLike | None, check: bool = True) -> tuple[dict[str, Any], list[tuple[str, NDArray[np.floating[Any]]]]]:  # fmt: skip
         """Checks a frame for :meth:`write_frame`: its meta.json entry and its channels (the
         values too unless ``check`` is False: then :func:`_check_values` is the caller's)."""
         n = len(self)
@@ -1138,7 +1142,7 @@ class FrameWriter:
         return future
 
 
-def _check_values(d: NDArray[np.float32], c: NDArray[np.float32], texture: Sequence[NDArray[np.float32]]) -> None:
+def _check_values(d: NDArray[np.floating[Any]], c: NDArray[np.floating[Any]], texture: Sequence[NDArray[np.floating[Any]]]) -> None:
     """The value rules of :meth:`Video3D.write_frame` (``texture``: the (H, W, 3) array, or its planes)."""
     if np.isinf(d).any():
         raise ValueError("displacement: must not contain inf (use NaN for no data)")
@@ -1150,7 +1154,7 @@ def _check_values(d: NDArray[np.float32], c: NDArray[np.float32], texture: Seque
         raise ValueError("texture: must not contain inf")
 
 
-def _checked_write(path: Path, channels: list[tuple[str, NDArray[np.float32]]], half: Sequence[str] | None,
+def _checked_write(path: Path, channels: list[tuple[str, NDArray[np.floating[Any]]]], half: Sequence[str] | None,
                    compression: str) -> None:  # fmt: skip
     """A writer thread's job: the value checks (numpy releases the GIL), then the file."""
     _check_values(channels[0][1], channels[1][1], [p for _, p in channels[2:]])

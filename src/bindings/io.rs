@@ -22,8 +22,10 @@ use crate::io::{self as kernel, ExrCompression, ExrOptions, PngPixels};
 /// path : str or os.PathLike
 ///     Target file.
 /// channels : dict or sequence of (str, ndarray)
-///     Channel name -> float32 array of shape (H, W); every channel the same shape.
-///     Names are non-empty Latin-1 text, unique. NaN and inf are stored as they are.
+///     Channel name -> float32 (or float16) array of shape (H, W); every channel the same
+///     shape. Names are non-empty Latin-1 text, unique. NaN and inf are stored as they
+///     are. A float16 channel stored as half is its values as they are (no rounding),
+///     stored as float32 it is widened exactly.
 /// compression : {'zip', 'piz', 'zips', 'rle', 'none'}, optional
 ///     Lossless block compression (default 'zip', 16-line deflate as OpenCV writes).
 /// half : bool or sequence of str, optional
@@ -38,7 +40,7 @@ use crate::io::{self as kernel, ExrCompression, ExrOptions, PngPixels};
 /// Raises
 /// ------
 /// TypeError
-///     If a channel is not a float32 numpy array.
+///     If a channel is not a float32 or float16 numpy array.
 /// ValueError
 ///     If channels are missing, misnamed, duplicated or of different shapes.
 /// OSError
@@ -64,22 +66,39 @@ fn write_exr(
             .map_err(|_| PyTypeError::new_err("channels: expected a dict or a sequence of (name, array) pairs"))?
             .collect::<PyResult<_>>()?
     };
-    let mut owned: Vec<(String, PyReadonlyArray2<'_, f32>)> = Vec::with_capacity(pairs.len());
+    let mut owned: Vec<(String, Channel<'_>)> = Vec::with_capacity(pairs.len());
     for (i, pair) in pairs.iter().enumerate() {
         let (name, array): (String, Bound<'_, PyAny>) = pair.extract().map_err(|_| {
             PyTypeError::new_err(format!("channels[{i}]: expected a (name, array) pair, got {}", pair.get_type().name().map(|n| n.to_string()).unwrap_or_default()))
         })?;
         let label = format!("channels['{name}']");
-        let readonly = arrays::array::<f32, numpy::Ix2>(&array, &label, "(H, W)")?;
-        owned.push((name, readonly));
+        // float16 as it is (a synthesised frame's W and texture); anything else as float32.
+        let channel = match array.cast::<numpy::PyArray2<half::f16>>() {
+            Ok(a) => Channel::Half(a.try_readonly().map_err(|e| PyValueError::new_err(format!("{label}: {e}")))?),
+            Err(_) => Channel::Single(arrays::array::<f32, numpy::Ix2>(&array, &label, "(H, W)")?),
+        };
+        owned.push((name, channel));
     }
     let flags = half_flags(half, &owned.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>())?;
-    let views: Vec<(&str, numpy::ndarray::ArrayView2<'_, f32>)> =
-        owned.iter().map(|(n, a)| (n.as_str(), a.as_array())).collect();
+    let views: Vec<(&str, kernel::Plane<'_>)> = owned
+        .iter()
+        .map(|(n, a)| {
+            (n.as_str(), match a {
+                Channel::Single(a) => kernel::Plane::Single(a.as_array()),
+                Channel::Half(a) => kernel::Plane::Half(a.as_array()),
+            })
+        })
+        .collect();
     // Encoding runs in the pool; the file is written and synced outside it (still without
     // the GIL), so a worker never waits on the disk while other kernels could use it.
-    let bytes = super::run(py, move || kernel::encode_exr_mixed(&views, &flags, options))?;
+    let bytes = super::run(py, move || kernel::encode_exr_planes(&views, &flags, options))?;
     py.detach(move || kernel::write_atomic(&path, &bytes)).map_err(PyErr::from)
+}
+
+/// A channel of `write_exr` as given.
+enum Channel<'py> {
+    Single(PyReadonlyArray2<'py, f32>),
+    Half(PyReadonlyArray2<'py, half::f16>),
 }
 
 /// `half` of `write_exr` as one flag per channel: None/False none, True all, or names.
