@@ -75,7 +75,7 @@ from typing import Any as _Any
 
 def write_exr(
     path: str | _os.PathLike[str],
-    channels: _Mapping[str, NDArray[np.float32]] | _Sequence[tuple[str, NDArray[np.float32]]],
+    channels: _Mapping[str, NDArray[np.float32] | NDArray[np.float16]] | _Sequence[tuple[str, NDArray[np.float32] | NDArray[np.float16]]],
     *,
     compression: str = "zip",
     half: bool | _Sequence[str] | None = None,
