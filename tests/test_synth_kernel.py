@@ -178,3 +178,63 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="out_rest"):
         _core.synthesize_frames_half(depth, rest, flows, w, out_depth=np.empty((t, h, wd), np.float32),
                                      out_rest=np.empty((t, h, wd + 1, 4), np.float16))  # fmt: skip
+
+
+def _banded_library(n=4, h=48, w=70, seed=2):
+    """No-data bands as captured libraries have them: D NaN with W, T still finite (left and
+    bottom bands, a block in one viseme only), D and T NaN (top band), -0.0 and negative
+    texture values, fields that are whole pixels in places (taps of weight 0) and reach the
+    borders."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w]
+    depth = np.empty((n, h, w), np.float32)
+    rest = rng.uniform(-0.05, 1.05, (n, h, w, 4)).astype(np.float32)
+    rest[rest < 0.02] = -0.0
+    flows = np.empty((n, h, w, 2), np.float32)
+    for i in range(n):
+        depth[i] = np.where((x + 3 * i) % 13 < 5, 125.0, 100.0) + np.sin(0.2 * x + 0.3 * y + i)
+        f = np.stack([2.7 * np.sin(0.09 * y + i), 1.9 * np.cos(0.05 * x - i)], -1)
+        flows[i] = 0 if i == 0 else np.where((x > 30)[..., None], np.round(f), f)
+    depth[:, :, :17] = np.nan
+    depth[:, 36:, :] = np.nan
+    depth[2, 10:20, 40:55] = np.nan
+    depth[:, :4, :] = np.nan
+    rest[:, :4, :, 1:] = np.nan
+    return depth, rest.astype(np.float16), flows.astype(np.float16)
+
+
+BAND_WEIGHTS = np.array([[0, 1, 0, 0], [0.5, 0.5, 0, 0], [0, 0.3, 0.7, 0], [0.2, 0, 0.3, 0.5], [0, 0, 0, 1],
+                         [0.6, 0, 0, 0.4]], np.float32)  # fmt: skip
+
+
+@pytest.mark.parametrize("blend", BLENDS + [{"edge": 5.0, "occlusion": 5.0}])
+@pytest.mark.parametrize("warp", ["backward", "none"])
+def test_no_data_bands_are_bitwise_the_reference_path(blend, warp):
+    """The SIMD path finishes lanes whose D is NaN in every viseme (rest finite) itself: the
+    same bits as the scalar reference path and the float32 kernel, with 1 and 2 threads."""
+    depth, rest, flows = _banded_library()
+    maps, flows32 = _packed(depth, rest, flows)
+    t, (n, h, w) = len(BAND_WEIGHTS), depth.shape
+    runs = []
+    for simd, threads in [(True, 1), (True, 2), (False, 1)]:
+        facesynth.set_num_threads(threads)
+        try:
+            for dtype in (np.float32, np.float16):
+                out = (np.empty((t, h, w), np.float32), np.empty((t, h, w, 4), dtype), np.empty((t, h, w, 2), np.float32))
+                for confidence in (False, True):
+                    runs.append((simd, threads, dtype, confidence, _core.synthesize_frames_half(
+                        depth, rest, flows, BAND_WEIGHTS, warp=warp, confidence=confidence, simd=simd, out_depth=out[0].copy(),
+                        out_rest=out[1].copy(), out_flow=out[2].copy(), **blend)))  # fmt: skip
+        finally:
+            facesynth.set_num_threads(0)
+    ref = {(dt, c): r for s, th, dt, c, r in runs if not s}
+    for simd, threads, dtype, confidence, got in runs:
+        want = ref[(dtype, confidence)]
+        assert all(_same(a, b) for a, b in zip(got, want)), (simd, threads, dtype, confidence)
+    want, want_f = _core.synthesize_frames(maps, flows32, BAND_WEIGHTS, warp=warp, **blend)
+    d, r, f = ref[(np.float32, False)]
+    assert _same(d, want[..., 0]) and _same(r, want[..., 1:]) and _same(f, want_f)
+    # The bands reach the output: D NaN there with finite texture (W 0 with the W rule).
+    band = np.isnan(d) & np.isfinite(r[..., 1])
+    assert band.mean() > 0.3
+    assert np.all(ref[(np.float32, True)][1][..., 0][band] == 0)

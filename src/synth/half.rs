@@ -310,6 +310,13 @@ mod simd {
         _mm256_castsi256_ps(_mm256_lddqu_si256(p as *const __m256i))
     }
 
+    /// The lanes whose bit is set in `m` (bit q: lane q), all ones.
+    #[inline(always)]
+    unsafe fn lane_mask(m: u32) -> __m256 {
+        let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(m as i32), bits), _mm256_setzero_si256()))
+    }
+
     /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
     #[inline(always)]
     unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
@@ -353,7 +360,11 @@ mod simd {
         // Opaque, so that each spread is one `vpermps` with the index in a register (a
         // constant index becomes two shuffles).
         let sels = std::hint::black_box(sels);
-        let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        let nanv = _mm256_set1_ps(f32::NAN);
+        let minw = _mm256_set1_ps(crate::synth::MIN_WEIGHT);
+        let nearly_one = _mm256_set1_ps(1.0 - 1e-6);
+        // Channel 0 (W) of each pixel of a pair.
+        let first = _mm256_castsi256_ps(_mm256_setr_epi32(-1, 0, 0, 0, -1, 0, 0, 0));
         let row_step = w * REST;
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
         let mut x = 0usize;
@@ -376,6 +387,10 @@ mod simd {
             let mut dirty = 0u32;
             let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
             let (mut best_d, mut best) = (_mm256_set1_ps(f32::NAN), [zero; 4]);
+            // Lanes where a viseme's sample has no D (every tap NaN) but the rest has data
+            // (a library's no-data bands): in every viseme they are finished here, D NaN and
+            // the rest blended as the reference path blends it; in some only, they go there.
+            let (mut band_all, mut band_any) = (0xffu32, 0u32);
             // One viseme's samples into the blend (a macro so that two visemes are two copies).
             macro_rules! viseme {
                 ($n:expr, $i:expr, $wt:expr) => {{
@@ -383,6 +398,7 @@ mod simd {
                 let base = i.wrapping_mul(plane);
                 let own = base.wrapping_add(p);
                 let mut pairs: [__m256; 4];
+                let mut band = 0u32;
                 let still = if fr.warping {
                     let f = fl.wrapping_add(own << 1);
                     let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
@@ -404,7 +420,9 @@ mod simd {
                             load_ph8(own_rest.wrapping_add(4 * REST)),
                             load_ph8(own_rest.wrapping_add(6 * REST)),
                         ];
-                        load8(depth.wrapping_add(own))
+                        let own_d = load8(depth.wrapping_add(own));
+                        band = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & 0xff) as u32;
+                        own_d
                     }
                     Some((dx, dy, still)) => {
                         let inf = _mm256_set1_ps(f32::INFINITY);
@@ -438,10 +456,18 @@ mod simd {
                         let mut d = bil;
                         let mut near = 0i32;
                         let mut inear = Lanes([0i32; 8]);
+                        // Lanes with NaN taps (or inf - inf) go to the reference path (the edge
+                        // rule leaves NaN taps out of the span), unless every D tap is NaN.
+                        let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
+                        let anyn = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
+                        if anyn != 0 {
+                            let n0 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d00, d00), _mm256_cmp_ps::<_CMP_UNORD_Q>(d01, d01));
+                            let n1 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d10, d10), _mm256_cmp_ps::<_CMP_UNORD_Q>(d11, d11));
+                            band = (_mm256_movemask_ps(_mm256_and_ps(n0, n1)) as u32) & anyn;
+                            dirty |= anyn & !band;
+                        }
+                        let sband = band;
                         if edged {
-                            let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
-                            // The scalar rule leaves NaN taps out of the span: those lanes go there.
-                            dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
                             let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
                             let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
                             let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
@@ -486,6 +512,33 @@ mod simd {
                             _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)))
                             }};
                         }
+                        // Pixel pair j's sample of the four channels with the NaN rule of
+                        // `super::super::sample_taps` (which a NaN D sends every channel
+                        // through): taps of weight 0 left out, the weights renormalised.
+                        macro_rules! renorm {
+                            ($j:expr) => {{
+                                let j: usize = $j;
+                                let (qa, qb) = (2 * j, 2 * j + 1);
+                                let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
+                                let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                                let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
+                                let sel = sels[j];
+                                let taps = [
+                                    (_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                    (_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                                    (_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)),
+                                    (_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)),
+                                ];
+                                let (mut s, mut ws) = (zero, zero);
+                                for (t, wt) in taps {
+                                    let m = _mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero);
+                                    s = _mm256_blendv_ps(s, _mm256_add_ps(s, _mm256_mul_ps(wt, t)), m);
+                                    ws = _mm256_blendv_ps(ws, _mm256_add_ps(ws, wt), m);
+                                }
+                                let r = _mm256_blendv_ps(nanv, _mm256_div_ps(s, ws), _mm256_cmp_ps::<_CMP_GE_OQ>(ws, minw));
+                                _mm256_blendv_ps(r, s, _mm256_cmp_ps::<_CMP_GE_OQ>(ws, nearly_one))
+                            }};
+                        }
                         if special == 0 {
                             pairs = [pair!(0), pair!(1), pair!(2), pair!(3)];
                         } else {
@@ -518,14 +571,26 @@ mod simd {
                                 *pr = if (special >> qa) & 3 != 0 { _mm256_setr_m128(rq[qa], rq[qb]) } else { pair!(j) };
                             }
                         }
+                        if sband != 0 {
+                            let bm = lane_mask(sband);
+                            for (j, pr) in pairs.iter_mut().enumerate() {
+                                if (sband >> (2 * j)) & 3 != 0 {
+                                    *pr = _mm256_blendv_ps(*pr, renorm!(j), _mm256_permutevar8x32_ps(bm, sels[j]));
+                                }
+                            }
+                        }
                         if still != 0 {
-                            let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(still), bits), _mm256_setzero_si256()));
-                            _mm256_blendv_ps(d, load8(depth.wrapping_add(own)), sv)
+                            let sv = lane_mask(still as u32);
+                            let own_d = load8(depth.wrapping_add(own));
+                            band |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & still) as u32;
+                            _mm256_blendv_ps(d, own_d, sv)
                         } else {
                             d
                         }
                     }
                 };
+                band_all &= band;
+                band_any |= band;
                 let wv = _mm256_set1_ps(wt);
                 acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
                 for j in 0..4 {
@@ -567,8 +632,9 @@ mod simd {
                 nan_d,
                 _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(acc[0], acc[1]), _mm256_cmp_ps::<_CMP_UNORD_Q>(acc[2], acc[3])),
             );
+            dirty |= band_any & !band_all;
             if _mm256_movemask_ps(nan_any) != 0 {
-                dirty |= (_mm256_movemask_ps(nan_d) & 0xff) as u32;
+                dirty |= (_mm256_movemask_ps(nan_d) as u32) & !band_all;
                 for (j, a) in acc.iter().enumerate() {
                     let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*a, *a));
                     dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
@@ -596,12 +662,22 @@ mod simd {
                     }
                 }
             }
+            // The band lanes: D the reference path's NaN (whatever NaN the library holds), and
+            // with `confidence` W 0.
+            let banded = band_all & !dirty & 0xff;
+            let bm = lane_mask(banded);
+            if banded != 0 {
+                d = _mm256_blendv_ps(d, nanv, bm);
+            }
             _mm256_maskstore_ps(drow.as_mut_ptr().wrapping_add(x), all, d);
             for (j, o) in out.iter().enumerate() {
                 let mut o = *o;
                 if fr.confidence {
                     // f32::clamp of each pixel's channel 0 (maxps returns its second operand on ties).
                     o = _mm256_blend_ps::<0x11>(o, _mm256_min_ps(one, _mm256_max_ps(zero, o)));
+                    if banded != 0 {
+                        o = _mm256_andnot_ps(_mm256_and_ps(_mm256_permutevar8x32_ps(bm, sels[j]), first), o);
+                    }
                 }
                 T::store8(rrow.as_mut_ptr().wrapping_add((x + 2 * j) * REST), o);
             }
