@@ -186,6 +186,10 @@ def main() -> None:
     pack_cpu = time.process_time() - t0
     assert np.array_equal(rest16, maps[..., 1:].astype(np.float16)) and np.array_equal(flows16, flows.astype(np.float16))
     out_d = np.empty((n_frames, size, size), np.float32)
+    # A captured library's no-data bands (D NaN, W and texture still there): left and bottom.
+    banded = depth.copy()
+    banded[:, :, : size * 140 // 512] = np.nan
+    banded[:, size * 400 // 512 :, :] = np.nan
     out_r16 = np.empty((n_frames, size, size, 4), np.float16)
     out_r32 = np.empty((n_frames, size, size, 4), np.float32)
 
@@ -202,6 +206,9 @@ def main() -> None:
          half_fn(out_r32, edge=5.0, occlusion=5.0, confidence=True)),
         ("half library, edge 5 mm, f16 out + F^t", half_fn(edge=5.0, confidence=True, out_flow=out_flow)),
         ("half library, crossfade (no warp), f16 out", half_fn(warp="none", confidence=True)),
+        ("half library, default's rules, f16 out, no-data bands (D NaN in 43 % of pixels, W T finite)",
+         lambda: _core.synthesize_frames_half(banded, rest16, flows16, weights, out_depth=out_d, out_rest=out_r16,
+                                              edge=5.0, occlusion=5.0, confidence=True)),  # fmt: skip
     ]
     for name, fn in half_rows:
         rows.append((name, *both(fn, repeat)))
