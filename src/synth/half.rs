@@ -22,7 +22,13 @@
 //! NaN is looked for once a block, in the blends (a NaN sample of any viseme makes its
 //! lane's blend NaN), and the row is written for the dev profile too: wrapping index
 //! arithmetic, stores and float16 conversions that are single instructions (`facesynth
-//! synth` and `synthesize(half=True)` run this kernel).
+//! synth` and `synthesize(half=True)` run this kernel, writing the four channels as
+//! float16). Frames of one and of two visemes (at a viseme, between two: nearly all) have
+//! their own copies of the row with the viseme loop unrolled (fewer spills). A pixel whose D
+//! has no data in every viseme while its other channels have (a captured library's no-data
+//! bands, D NaN and W, T finite) is finished by the SIMD row too, by [`pixel`]'s rules
+//! (every D tap NaN sends the sample through the NaN rule of `sample_taps`: weights of
+//! taps with data, renormalised); only the bands' edges, where some taps have D, go there.
 //!
 //! With `confidence`, channel 1 (the first float16 channel) is made what a frame stores: 0
 //! where it or D is NaN, else clamped to [0, 1].
@@ -394,224 +400,224 @@ mod simd {
             // One viseme's samples into the blend (a macro so that two visemes are two copies).
             macro_rules! viseme {
                 ($n:expr, $i:expr, $wt:expr) => {{
-                let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
-                let base = i.wrapping_mul(plane);
-                let own = base.wrapping_add(p);
-                let mut pairs: [__m256; 4];
-                let mut band = 0u32;
-                let still = if fr.warping {
-                    let f = fl.wrapping_add(own << 1);
-                    let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
-                    let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
-                    if s != 0xff {
-                        Some((dx, dy, s))
+                    let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
+                    let base = i.wrapping_mul(plane);
+                    let own = base.wrapping_add(p);
+                    let mut pairs: [__m256; 4];
+                    let mut band = 0u32;
+                    let still = if fr.warping {
+                        let f = fl.wrapping_add(own << 1);
+                        let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
+                        let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
+                        if s != 0xff {
+                            Some((dx, dy, s))
+                        } else {
+                            None
+                        }
                     } else {
                         None
-                    }
-                } else {
-                    None
-                };
-                let d = match still {
-                    None => {
-                        let own_rest = rest.wrapping_add(own.wrapping_mul(REST));
-                        pairs = [
-                            load_ph8(own_rest),
-                            load_ph8(own_rest.wrapping_add(2 * REST)),
-                            load_ph8(own_rest.wrapping_add(4 * REST)),
-                            load_ph8(own_rest.wrapping_add(6 * REST)),
-                        ];
-                        let own_d = load8(depth.wrapping_add(own));
-                        band = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & 0xff) as u32;
-                        own_d
-                    }
-                    Some((dx, dy, still)) => {
-                        let inf = _mm256_set1_ps(f32::INFINITY);
-                        let finite = _mm256_and_ps(
-                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
-                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
-                        );
-                        dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                        let sx = _mm256_sub_ps(xs, dx);
-                        let sy = _mm256_sub_ps(yv, dy);
-                        // f32::clamp (a NaN position becomes the far edge: a valid index).
-                        let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
-                        let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
-                        let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                        let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                        let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                        let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                        let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                        let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
-                        // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
-                        let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
-                        let g = depth.wrapping_add(base);
-                        let d00 = _mm256_i32gather_ps::<4>(g, i00);
-                        let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
-                        let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
-                        let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
-                        let bil = _mm256_add_ps(
-                            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
-                            _mm256_mul_ps(w11, d11),
-                        );
-                        let mut d = bil;
-                        let mut near = 0i32;
-                        let mut inear = Lanes([0i32; 8]);
-                        // Lanes with NaN taps (or inf - inf) go to the reference path (the edge
-                        // rule leaves NaN taps out of the span), unless every D tap is NaN.
-                        let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
-                        let anyn = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
-                        if anyn != 0 {
-                            let n0 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d00, d00), _mm256_cmp_ps::<_CMP_UNORD_Q>(d01, d01));
-                            let n1 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d10, d10), _mm256_cmp_ps::<_CMP_UNORD_Q>(d11, d11));
-                            band = (_mm256_movemask_ps(_mm256_and_ps(n0, n1)) as u32) & anyn;
-                            dirty |= anyn & !band;
-                        }
-                        let sband = band;
-                        if edged {
-                            let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
-                            let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
-                            let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
-                            near = _mm256_movemask_ps(far) & !still & 0xff;
-                            if near != 0 {
-                                let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
-                                let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
-                                let up = _mm256_blendv_ps(d01, d00, lx);
-                                let down = _mm256_blendv_ps(d11, d10, lx);
-                                d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
-                                let off = _mm256_add_epi32(
-                                    _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
-                                    _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
-                                );
-                                _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
-                            }
-                        }
-                        // Tap 00's first half, from the viseme's plane (< i32::MAX: `usable`).
-                        let mut idx = Lanes([0i32; 8]);
-                        _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, _mm256_slli_epi32::<2>(i00));
-                        let rb = rest.wrapping_add(base.wrapping_mul(REST));
-                        // Lanes that take their own pixel or the nearest tap: their four channels
-                        // one by one, and their pairs from those.
-                        let special = still | near;
-                        // Pixel pair j's bilinear sample of the four channels.
-                        macro_rules! pair {
-                            ($j:expr) => {{
-                            let j: usize = $j;
-                            let (qa, qb) = (2 * j, 2 * j + 1);
-                            // Tap k of both pixels as [a | b], times the weights permuted to
-                            // match: the per-pixel sums above, in the same order.
-                            // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
-                            let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
-                            let (a0, b0) = (load_ph8(ta), load_ph8(tb));
-                            let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
-                            let sel = sels[j];
-                            let s = _mm256_add_ps(
-                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
-                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
-                            );
-                            let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
-                            _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)))
-                            }};
-                        }
-                        // Pixel pair j's sample of the four channels with the NaN rule of
-                        // `super::super::sample_taps` (which a NaN D sends every channel
-                        // through): taps of weight 0 left out, the weights renormalised.
-                        macro_rules! renorm {
-                            ($j:expr) => {{
-                                let j: usize = $j;
-                                let (qa, qb) = (2 * j, 2 * j + 1);
-                                let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
-                                let (a0, b0) = (load_ph8(ta), load_ph8(tb));
-                                let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
-                                let sel = sels[j];
-                                let taps = [
-                                    (_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
-                                    (_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
-                                    (_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)),
-                                    (_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)),
-                                ];
-                                let (mut s, mut ws) = (zero, zero);
-                                for (t, wt) in taps {
-                                    let m = _mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero);
-                                    s = _mm256_blendv_ps(s, _mm256_add_ps(s, _mm256_mul_ps(wt, t)), m);
-                                    ws = _mm256_blendv_ps(ws, _mm256_add_ps(ws, wt), m);
-                                }
-                                let r = _mm256_blendv_ps(nanv, _mm256_div_ps(s, ws), _mm256_cmp_ps::<_CMP_GE_OQ>(ws, minw));
-                                _mm256_blendv_ps(r, s, _mm256_cmp_ps::<_CMP_GE_OQ>(ws, nearly_one))
-                            }};
-                        }
-                        if special == 0 {
-                            pairs = [pair!(0), pair!(1), pair!(2), pair!(3)];
-                        } else {
-                            let mut rq = [_mm_setzero_ps(); 8];
-                            let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
-                            _mm256_store_ps(a00.0.as_mut_ptr(), w00);
-                            _mm256_store_ps(a01.0.as_mut_ptr(), w01);
-                            _mm256_store_ps(a10.0.as_mut_ptr(), w10);
-                            _mm256_store_ps(a11.0.as_mut_ptr(), w11);
-                            for (q, r) in rq.iter_mut().enumerate() {
-                                if (special >> (q & !1)) & 3 == 0 {
-                                    continue;
-                                }
-                                *r = if still & (1 << q) != 0 {
-                                    load_ph4(rest.wrapping_add(own.wrapping_add(q).wrapping_mul(REST)))
-                                } else if near & (1 << q) != 0 {
-                                    load_ph4(rest.wrapping_add(base.wrapping_add(inear.0[q] as usize).wrapping_mul(REST)))
-                                } else {
-                                    let t = rb.wrapping_add(idx.0[q] as usize);
-                                    let top = _mm256_mul_ps(load_ph8(t), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
-                                    let bot = _mm256_mul_ps(load_ph8(t.wrapping_add(row_step)), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
-                                    let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
-                                    let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
-                                    _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
-                                };
-                            }
-                            pairs = [zero; 4];
-                            for (j, pr) in pairs.iter_mut().enumerate() {
-                                let (qa, qb) = (2 * j, 2 * j + 1);
-                                *pr = if (special >> qa) & 3 != 0 { _mm256_setr_m128(rq[qa], rq[qb]) } else { pair!(j) };
-                            }
-                        }
-                        if sband != 0 {
-                            let bm = lane_mask(sband);
-                            for (j, pr) in pairs.iter_mut().enumerate() {
-                                if (sband >> (2 * j)) & 3 != 0 {
-                                    *pr = _mm256_blendv_ps(*pr, renorm!(j), _mm256_permutevar8x32_ps(bm, sels[j]));
-                                }
-                            }
-                        }
-                        if still != 0 {
-                            let sv = lane_mask(still as u32);
+                    };
+                    let d = match still {
+                        None => {
+                            let own_rest = rest.wrapping_add(own.wrapping_mul(REST));
+                            pairs = [
+                                load_ph8(own_rest),
+                                load_ph8(own_rest.wrapping_add(2 * REST)),
+                                load_ph8(own_rest.wrapping_add(4 * REST)),
+                                load_ph8(own_rest.wrapping_add(6 * REST)),
+                            ];
                             let own_d = load8(depth.wrapping_add(own));
-                            band |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & still) as u32;
-                            _mm256_blendv_ps(d, own_d, sv)
-                        } else {
-                            d
+                            band = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & 0xff) as u32;
+                            own_d
+                        }
+                        Some((dx, dy, still)) => {
+                            let inf = _mm256_set1_ps(f32::INFINITY);
+                            let finite = _mm256_and_ps(
+                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
+                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
+                            );
+                            dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
+                            let sx = _mm256_sub_ps(xs, dx);
+                            let sy = _mm256_sub_ps(yv, dy);
+                            // f32::clamp (a NaN position becomes the far edge: a valid index).
+                            let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
+                            let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
+                            let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
+                            let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
+                            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+                            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+                            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+                            let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
+                            // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
+                            let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
+                            let g = depth.wrapping_add(base);
+                            let d00 = _mm256_i32gather_ps::<4>(g, i00);
+                            let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
+                            let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
+                            let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
+                            let bil = _mm256_add_ps(
+                                _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
+                                _mm256_mul_ps(w11, d11),
+                            );
+                            let mut d = bil;
+                            let mut near = 0i32;
+                            let mut inear = Lanes([0i32; 8]);
+                            // Lanes with NaN taps (or inf - inf) go to the reference path (the edge
+                            // rule leaves NaN taps out of the span), unless every D tap is NaN.
+                            let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
+                            let anyn = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
+                            if anyn != 0 {
+                                let n0 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d00, d00), _mm256_cmp_ps::<_CMP_UNORD_Q>(d01, d01));
+                                let n1 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d10, d10), _mm256_cmp_ps::<_CMP_UNORD_Q>(d11, d11));
+                                band = (_mm256_movemask_ps(_mm256_and_ps(n0, n1)) as u32) & anyn;
+                                dirty |= anyn & !band;
+                            }
+                            let sband = band;
+                            if edged {
+                                let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
+                                let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
+                                let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
+                                near = _mm256_movemask_ps(far) & !still & 0xff;
+                                if near != 0 {
+                                    let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
+                                    let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
+                                    let up = _mm256_blendv_ps(d01, d00, lx);
+                                    let down = _mm256_blendv_ps(d11, d10, lx);
+                                    d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
+                                    let off = _mm256_add_epi32(
+                                        _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
+                                        _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
+                                    );
+                                    _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
+                                }
+                            }
+                            // Tap 00's first half, from the viseme's plane (< i32::MAX: `usable`).
+                            let mut idx = Lanes([0i32; 8]);
+                            _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, _mm256_slli_epi32::<2>(i00));
+                            let rb = rest.wrapping_add(base.wrapping_mul(REST));
+                            // Lanes that take their own pixel or the nearest tap: their four channels
+                            // one by one, and their pairs from those.
+                            let special = still | near;
+                            // Pixel pair j's bilinear sample of the four channels.
+                            macro_rules! pair {
+                                ($j:expr) => {{
+                                    let j: usize = $j;
+                                    let (qa, qb) = (2 * j, 2 * j + 1);
+                                    // Tap k of both pixels as [a | b], times the weights permuted to
+                                    // match: the per-pixel sums above, in the same order.
+                                    // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
+                                    let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
+                                    let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                                    let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
+                                    let sel = sels[j];
+                                    let s = _mm256_add_ps(
+                                        _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                        _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                                    );
+                                    let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
+                                    _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)))
+                                }};
+                            }
+                            // Pixel pair j's sample of the four channels with the NaN rule of
+                            // `super::super::sample_taps` (which a NaN D sends every channel
+                            // through): taps of weight 0 left out, the weights renormalised.
+                            macro_rules! renorm {
+                                ($j:expr) => {{
+                                    let j: usize = $j;
+                                    let (qa, qb) = (2 * j, 2 * j + 1);
+                                    let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
+                                    let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                                    let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
+                                    let sel = sels[j];
+                                    let taps = [
+                                        (_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                        (_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                                        (_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)),
+                                        (_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)),
+                                    ];
+                                    let (mut s, mut ws) = (zero, zero);
+                                    for (t, wt) in taps {
+                                        let m = _mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero);
+                                        s = _mm256_blendv_ps(s, _mm256_add_ps(s, _mm256_mul_ps(wt, t)), m);
+                                        ws = _mm256_blendv_ps(ws, _mm256_add_ps(ws, wt), m);
+                                    }
+                                    let r = _mm256_blendv_ps(nanv, _mm256_div_ps(s, ws), _mm256_cmp_ps::<_CMP_GE_OQ>(ws, minw));
+                                    _mm256_blendv_ps(r, s, _mm256_cmp_ps::<_CMP_GE_OQ>(ws, nearly_one))
+                                }};
+                            }
+                            if special == 0 {
+                                pairs = [pair!(0), pair!(1), pair!(2), pair!(3)];
+                            } else {
+                                let mut rq = [_mm_setzero_ps(); 8];
+                                let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+                                _mm256_store_ps(a00.0.as_mut_ptr(), w00);
+                                _mm256_store_ps(a01.0.as_mut_ptr(), w01);
+                                _mm256_store_ps(a10.0.as_mut_ptr(), w10);
+                                _mm256_store_ps(a11.0.as_mut_ptr(), w11);
+                                for (q, r) in rq.iter_mut().enumerate() {
+                                    if (special >> (q & !1)) & 3 == 0 {
+                                        continue;
+                                    }
+                                    *r = if still & (1 << q) != 0 {
+                                        load_ph4(rest.wrapping_add(own.wrapping_add(q).wrapping_mul(REST)))
+                                    } else if near & (1 << q) != 0 {
+                                        load_ph4(rest.wrapping_add(base.wrapping_add(inear.0[q] as usize).wrapping_mul(REST)))
+                                    } else {
+                                        let t = rb.wrapping_add(idx.0[q] as usize);
+                                        let top = _mm256_mul_ps(load_ph8(t), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
+                                        let bot = _mm256_mul_ps(load_ph8(t.wrapping_add(row_step)), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
+                                        let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
+                                        let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
+                                        _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
+                                    };
+                                }
+                                pairs = [zero; 4];
+                                for (j, pr) in pairs.iter_mut().enumerate() {
+                                    let (qa, qb) = (2 * j, 2 * j + 1);
+                                    *pr = if (special >> qa) & 3 != 0 { _mm256_setr_m128(rq[qa], rq[qb]) } else { pair!(j) };
+                                }
+                            }
+                            if sband != 0 {
+                                let bm = lane_mask(sband);
+                                for (j, pr) in pairs.iter_mut().enumerate() {
+                                    if (sband >> (2 * j)) & 3 != 0 {
+                                        *pr = _mm256_blendv_ps(*pr, renorm!(j), _mm256_permutevar8x32_ps(bm, sels[j]));
+                                    }
+                                }
+                            }
+                            if still != 0 {
+                                let sv = lane_mask(still as u32);
+                                let own_d = load8(depth.wrapping_add(own));
+                                band |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & still) as u32;
+                                _mm256_blendv_ps(d, own_d, sv)
+                            } else {
+                                d
+                            }
+                        }
+                    };
+                    band_all &= band;
+                    band_any |= band;
+                    let wv = _mm256_set1_ps(wt);
+                    acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
+                    for j in 0..4 {
+                        acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
+                    }
+                    if fr.layered {
+                        lo = _mm256_min_ps(lo, d);
+                        hi = _mm256_max_ps(hi, d);
+                        if fr.is_top(n) && fr.tops & ((1u64 << n) - 1) == 0 {
+                            // The first candidate: no choice yet in any lane (the blend below takes it everywhere).
+                            best_d = d;
+                            best = pairs;
+                        } else if fr.is_top(n) {
+                            // super::occluder per lane: no choice yet, or a front surface.
+                            let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
+                            best_d = _mm256_blendv_ps(best_d, d, m);
+                            for j in 0..4 {
+                                best[j] = _mm256_blendv_ps(best[j], pairs[j], _mm256_permutevar8x32_ps(m, sels[j]));
+                            }
                         }
                     }
-                };
-                band_all &= band;
-                band_any |= band;
-                let wv = _mm256_set1_ps(wt);
-                acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
-                for j in 0..4 {
-                    acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
-                }
-                if fr.layered {
-                    lo = _mm256_min_ps(lo, d);
-                    hi = _mm256_max_ps(hi, d);
-                    if fr.is_top(n) && fr.tops & ((1u64 << n) - 1) == 0 {
-                        // The first candidate: no choice yet in any lane (the blend below takes it everywhere).
-                        best_d = d;
-                        best = pairs;
-                    } else if fr.is_top(n) {
-                        // super::occluder per lane: no choice yet, or a front surface.
-                        let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
-                        best_d = _mm256_blendv_ps(best_d, d, m);
-                        for j in 0..4 {
-                            best[j] = _mm256_blendv_ps(best[j], pairs[j], _mm256_permutevar8x32_ps(m, sels[j]));
-                        }
-                    }
-                }
                 }};
             }
             if K == 1 {
