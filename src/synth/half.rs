@@ -22,7 +22,13 @@
 //! NaN is looked for once a block, in the blends (a NaN sample of any viseme makes its
 //! lane's blend NaN), and the row is written for the dev profile too: wrapping index
 //! arithmetic, stores and float16 conversions that are single instructions (`facesynth
-//! synth` and `synthesize(half=True)` run this kernel).
+//! synth` and `synthesize(half=True)` run this kernel, writing the four channels as
+//! float16). Frames of one and of two visemes (at a viseme, between two: nearly all) have
+//! their own copies of the row with the viseme loop unrolled (fewer spills). A pixel whose D
+//! has no data in every viseme while its other channels have (a captured library's no-data
+//! bands, D NaN and W, T finite) is finished by the SIMD row too, by [`pixel`]'s rules
+//! (every D tap NaN sends the sample through the NaN rule of `sample_taps`: weights of
+//! taps with data, renormalised); only the bands' edges, where some taps have D, go there.
 //!
 //! With `confidence`, channel 1 (the first float16 channel) is made what a frame stores: 0
 //! where it or D is NaN, else clamped to [0, 1].
@@ -249,7 +255,17 @@ fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow
     #[cfg(target_arch = "x86_64")]
     if fast && simd::usable(fr) {
         // SAFETY: `usable` checked AVX2, F16C, H, W >= 2 and the index range.
-        unsafe { simd::row::<T>(fr, y, drow, rrow, frow) };
+        unsafe {
+            // One viseme (a frame at a viseme) and two (a frame between two) are the common
+            // cases: their own copies, the viseme loop unrolled.
+            if fr.act.len() == 1 {
+                simd::row::<T, 1>(fr, y, drow, rrow, frow)
+            } else if fr.act.len() == 2 {
+                simd::row::<T, 2>(fr, y, drow, rrow, frow)
+            } else {
+                simd::row::<T, 0>(fr, y, drow, rrow, frow)
+            }
+        };
         return;
     }
     let _ = fast;
@@ -300,6 +316,13 @@ mod simd {
         _mm256_castsi256_ps(_mm256_lddqu_si256(p as *const __m256i))
     }
 
+    /// The lanes whose bit is set in `m` (bit q: lane q), all ones.
+    #[inline(always)]
+    unsafe fn lane_mask(m: u32) -> __m256 {
+        let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(m as i32), bits), _mm256_setzero_si256()))
+    }
+
     /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
     #[inline(always)]
     unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
@@ -316,7 +339,8 @@ mod simd {
     /// values; `drow` is row `y` (W values), `rrow` its four channels (4 W), `frow` its
     /// field (2 W).
     #[target_feature(enable = "avx2,f16c")]
-    pub unsafe fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
+    /// `K`: the number of visemes if it is known (`fr.act.len() == K`), 0 for any.
+    pub unsafe fn row<T: RestElem, const K: usize>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
         let (h, w) = (fr.h, fr.w);
         let plane = h * w;
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
@@ -326,7 +350,7 @@ mod simd {
         let yv = _mm256_set1_ps(y as f32);
         let (wi, onei) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(1));
         let all = _mm256_set1_epi32(-1);
-        let act = fr.act;
+        let act = if K > 0 { &fr.act[..K] } else { fr.act };
         let edge = fr.blend.edge;
         let edged = edge.is_finite();
         let edgev = _mm256_set1_ps(edge);
@@ -339,12 +363,20 @@ mod simd {
             let (a, b) = (2 * j as i32, 2 * j as i32 + 1);
             _mm256_setr_epi32(a, a, a, a, b, b, b, b)
         });
-        let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        // Opaque, so that each spread is one `vpermps` with the index in a register (a
+        // constant index becomes two shuffles).
+        let sels = std::hint::black_box(sels);
+        let nanv = _mm256_set1_ps(f32::NAN);
+        let minw = _mm256_set1_ps(crate::synth::MIN_WEIGHT);
+        let nearly_one = _mm256_set1_ps(1.0 - 1e-6);
+        // Channel 0 (W) of each pixel of a pair.
+        let first = _mm256_castsi256_ps(_mm256_setr_epi32(-1, 0, 0, 0, -1, 0, 0, 0));
         let row_step = w * REST;
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
         let mut x = 0usize;
         while x + 8 <= w {
             let p = y * w + x;
+            let xs = _mm256_add_ps(_mm256_set1_ps(x as f32), lanes);
             let (mut fa, mut fb) = (zero, zero);
             for &(i, wt) in act {
                 let f = fl.wrapping_add(i.wrapping_mul(plane).wrapping_add(p) << 1);
@@ -361,165 +393,258 @@ mod simd {
             let mut dirty = 0u32;
             let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
             let (mut best_d, mut best) = (_mm256_set1_ps(f32::NAN), [zero; 4]);
-            for (n, &(i, wt)) in act.iter().enumerate() {
-                let base = i.wrapping_mul(plane);
-                let own = base.wrapping_add(p);
-                let mut pairs = [zero; 4];
-                let still = if fr.warping {
-                    let f = fl.wrapping_add(own << 1);
-                    let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
-                    let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
-                    if s != 0xff {
-                        Some((dx, dy, s))
+            // Lanes where a viseme's sample has no D (every tap NaN) but the rest has data
+            // (a library's no-data bands): in every viseme they are finished here, D NaN and
+            // the rest blended as the reference path blends it; in some only, they go there.
+            let (mut band_all, mut band_any) = (0xffu32, 0u32);
+            // One viseme's samples into the blend (a macro so that two visemes are two copies).
+            macro_rules! viseme {
+                ($n:expr, $i:expr, $wt:expr) => {{
+                    let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
+                    let base = i.wrapping_mul(plane);
+                    let own = base.wrapping_add(p);
+                    let mut pairs: [__m256; 4];
+                    let mut band = 0u32;
+                    let still = if fr.warping {
+                        let f = fl.wrapping_add(own << 1);
+                        let (dx, dy) = split(_mm256_sub_ps(load_ph8(f), fa), _mm256_sub_ps(load_ph8(f.wrapping_add(8)), fb));
+                        let s = _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(dx, zero), _mm256_cmp_ps::<_CMP_EQ_OQ>(dy, zero)));
+                        if s != 0xff {
+                            Some((dx, dy, s))
+                        } else {
+                            None
+                        }
                     } else {
                         None
-                    }
-                } else {
-                    None
-                };
-                let d = match still {
-                    None => {
-                        for (j, pr) in pairs.iter_mut().enumerate() {
-                            *pr = load_ph8(rest.wrapping_add(own.wrapping_add(2 * j).wrapping_mul(REST)));
+                    };
+                    let d = match still {
+                        None => {
+                            let own_rest = rest.wrapping_add(own.wrapping_mul(REST));
+                            pairs = [
+                                load_ph8(own_rest),
+                                load_ph8(own_rest.wrapping_add(2 * REST)),
+                                load_ph8(own_rest.wrapping_add(4 * REST)),
+                                load_ph8(own_rest.wrapping_add(6 * REST)),
+                            ];
+                            let own_d = load8(depth.wrapping_add(own));
+                            band = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & 0xff) as u32;
+                            own_d
                         }
-                        load8(depth.wrapping_add(own))
-                    }
-                    Some((dx, dy, still)) => {
-                        let inf = _mm256_set1_ps(f32::INFINITY);
-                        let finite = _mm256_and_ps(
-                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
-                            _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
-                        );
-                        dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                        let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
-                        let sy = _mm256_sub_ps(yv, dy);
-                        // f32::clamp (a NaN position becomes the far edge: a valid index).
-                        let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
-                        let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
-                        let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                        let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                        let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                        let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                        let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                        let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
-                        // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
-                        let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
-                        let g = depth.wrapping_add(base);
-                        let d00 = _mm256_i32gather_ps::<4>(g, i00);
-                        let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
-                        let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
-                        let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
-                        let bil = _mm256_add_ps(
-                            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
-                            _mm256_mul_ps(w11, d11),
-                        );
-                        let mut d = bil;
-                        let mut near = 0i32;
-                        let mut inear = Lanes([0i32; 8]);
-                        if edged {
-                            let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
-                            // The scalar rule leaves NaN taps out of the span: those lanes go there.
-                            dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
-                            let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
-                            let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
-                            let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
-                            near = _mm256_movemask_ps(far) & !still & 0xff;
-                            if near != 0 {
-                                let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
-                                let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
-                                let up = _mm256_blendv_ps(d01, d00, lx);
-                                let down = _mm256_blendv_ps(d11, d10, lx);
-                                d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
-                                let off = _mm256_add_epi32(
-                                    _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
-                                    _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
-                                );
-                                _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
-                            }
-                        }
-                        let mut idx = Lanes([0i32; 8]);
-                        _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
-                        // Lanes that take their own pixel or the nearest tap: their four channels
-                        // one by one, and their pairs from those.
-                        let special = still | near;
-                        let mut rq = [_mm_setzero_ps(); 8];
-                        if special != 0 {
-                            let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
-                            _mm256_store_ps(a00.0.as_mut_ptr(), w00);
-                            _mm256_store_ps(a01.0.as_mut_ptr(), w01);
-                            _mm256_store_ps(a10.0.as_mut_ptr(), w10);
-                            _mm256_store_ps(a11.0.as_mut_ptr(), w11);
-                            for (q, r) in rq.iter_mut().enumerate() {
-                                if (special >> (q & !1)) & 3 == 0 {
-                                    continue;
-                                }
-                                *r = if still & (1 << q) != 0 {
-                                    load_ph4(rest.wrapping_add(own.wrapping_add(q).wrapping_mul(REST)))
-                                } else if near & (1 << q) != 0 {
-                                    load_ph4(rest.wrapping_add(base.wrapping_add(inear.0[q] as usize).wrapping_mul(REST)))
-                                } else {
-                                    let t = base.wrapping_add(idx.0[q] as usize);
-                                    let top = _mm256_mul_ps(load_ph8(rest.wrapping_add(t.wrapping_mul(REST))), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
-                                    let bot = _mm256_mul_ps(load_ph8(rest.wrapping_add(t.wrapping_add(w).wrapping_mul(REST))), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
-                                    let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
-                                    let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
-                                    _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
-                                };
-                            }
-                        }
-                        for (j, pr) in pairs.iter_mut().enumerate() {
-                            let (qa, qb) = (2 * j, 2 * j + 1);
-                            if (special >> qa) & 3 != 0 {
-                                *pr = _mm256_setr_m128(rq[qa], rq[qb]);
-                                continue;
-                            }
-                            // Tap k of both pixels as [a | b], times the weights permuted to
-                            // match: the per-pixel sums above, in the same order.
-                            // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
-                            let (ta, tb) = (rest.wrapping_add(base.wrapping_add(idx.0[qa] as usize).wrapping_mul(REST)), rest.wrapping_add(base.wrapping_add(idx.0[qb] as usize).wrapping_mul(REST)));
-                            let (a0, b0) = (load_ph8(ta), load_ph8(tb));
-                            let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
-                            let sel = sels[j];
-                            let s = _mm256_add_ps(
-                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
-                                _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                        Some((dx, dy, still)) => {
+                            let inf = _mm256_set1_ps(f32::INFINITY);
+                            let finite = _mm256_and_ps(
+                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dx), inf),
+                                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
                             );
-                            let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
-                            *pr = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)));
+                            dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
+                            let sx = _mm256_sub_ps(xs, dx);
+                            let sy = _mm256_sub_ps(yv, dy);
+                            // f32::clamp (a NaN position becomes the far edge: a valid index).
+                            let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
+                            let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
+                            let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
+                            let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
+                            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+                            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+                            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+                            let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
+                            // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
+                            let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
+                            let g = depth.wrapping_add(base);
+                            let d00 = _mm256_i32gather_ps::<4>(g, i00);
+                            let d01 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, onei));
+                            let d10 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(i00, wi));
+                            let d11 = _mm256_i32gather_ps::<4>(g, _mm256_add_epi32(_mm256_add_epi32(i00, wi), onei));
+                            let bil = _mm256_add_ps(
+                                _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w00, d00), _mm256_mul_ps(w01, d01)), _mm256_mul_ps(w10, d10)),
+                                _mm256_mul_ps(w11, d11),
+                            );
+                            let mut d = bil;
+                            let mut near = 0i32;
+                            let mut inear = Lanes([0i32; 8]);
+                            // Lanes with NaN taps (or inf - inf) go to the reference path (the edge
+                            // rule leaves NaN taps out of the span), unless every D tap is NaN.
+                            let sum = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(d00, d01), d10), d11);
+                            let anyn = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(sum, sum)) & !still & 0xff) as u32;
+                            if anyn != 0 {
+                                let n0 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d00, d00), _mm256_cmp_ps::<_CMP_UNORD_Q>(d01, d01));
+                                let n1 = _mm256_and_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(d10, d10), _mm256_cmp_ps::<_CMP_UNORD_Q>(d11, d11));
+                                band = (_mm256_movemask_ps(_mm256_and_ps(n0, n1)) as u32) & anyn;
+                                dirty |= anyn & !band;
+                            }
+                            let sband = band;
+                            if edged {
+                                let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
+                                let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
+                                let far = _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
+                                near = _mm256_movemask_ps(far) & !still & 0xff;
+                                if near != 0 {
+                                    let lx = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, half);
+                                    let ly = _mm256_cmp_ps::<_CMP_LT_OQ>(ay, half);
+                                    let up = _mm256_blendv_ps(d01, d00, lx);
+                                    let down = _mm256_blendv_ps(d11, d10, lx);
+                                    d = _mm256_blendv_ps(bil, _mm256_blendv_ps(down, up, ly), far);
+                                    let off = _mm256_add_epi32(
+                                        _mm256_andnot_si256(_mm256_castps_si256(lx), onei),
+                                        _mm256_andnot_si256(_mm256_castps_si256(ly), wi),
+                                    );
+                                    _mm256_store_si256(inear.0.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(i00, off));
+                                }
+                            }
+                            // Tap 00's first half, from the viseme's plane (< i32::MAX: `usable`).
+                            let mut idx = Lanes([0i32; 8]);
+                            _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, _mm256_slli_epi32::<2>(i00));
+                            let rb = rest.wrapping_add(base.wrapping_mul(REST));
+                            // Lanes that take their own pixel or the nearest tap: their four channels
+                            // one by one, and their pairs from those.
+                            let special = still | near;
+                            // Pixel pair j's bilinear sample of the four channels.
+                            macro_rules! pair {
+                                ($j:expr) => {{
+                                    let j: usize = $j;
+                                    let (qa, qb) = (2 * j, 2 * j + 1);
+                                    // Tap k of both pixels as [a | b], times the weights permuted to
+                                    // match: the per-pixel sums above, in the same order.
+                                    // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
+                                    let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
+                                    let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                                    let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
+                                    let sel = sels[j];
+                                    let s = _mm256_add_ps(
+                                        _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                        _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                                    );
+                                    let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
+                                    _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)))
+                                }};
+                            }
+                            // Pixel pair j's sample of the four channels with the NaN rule of
+                            // `super::super::sample_taps` (which a NaN D sends every channel
+                            // through): taps of weight 0 left out, the weights renormalised.
+                            macro_rules! renorm {
+                                ($j:expr) => {{
+                                    let j: usize = $j;
+                                    let (qa, qb) = (2 * j, 2 * j + 1);
+                                    let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
+                                    let (a0, b0) = (load_ph8(ta), load_ph8(tb));
+                                    let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
+                                    let sel = sels[j];
+                                    let taps = [
+                                        (_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
+                                        (_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
+                                        (_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)),
+                                        (_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)),
+                                    ];
+                                    let (mut s, mut ws) = (zero, zero);
+                                    for (t, wt) in taps {
+                                        let m = _mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero);
+                                        s = _mm256_blendv_ps(s, _mm256_add_ps(s, _mm256_mul_ps(wt, t)), m);
+                                        ws = _mm256_blendv_ps(ws, _mm256_add_ps(ws, wt), m);
+                                    }
+                                    let r = _mm256_blendv_ps(nanv, _mm256_div_ps(s, ws), _mm256_cmp_ps::<_CMP_GE_OQ>(ws, minw));
+                                    _mm256_blendv_ps(r, s, _mm256_cmp_ps::<_CMP_GE_OQ>(ws, nearly_one))
+                                }};
+                            }
+                            if special == 0 {
+                                pairs = [pair!(0), pair!(1), pair!(2), pair!(3)];
+                            } else {
+                                let mut rq = [_mm_setzero_ps(); 8];
+                                let (mut a00, mut a01, mut a10, mut a11) = (Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]), Lanes([0f32; 8]));
+                                _mm256_store_ps(a00.0.as_mut_ptr(), w00);
+                                _mm256_store_ps(a01.0.as_mut_ptr(), w01);
+                                _mm256_store_ps(a10.0.as_mut_ptr(), w10);
+                                _mm256_store_ps(a11.0.as_mut_ptr(), w11);
+                                for (q, r) in rq.iter_mut().enumerate() {
+                                    if (special >> (q & !1)) & 3 == 0 {
+                                        continue;
+                                    }
+                                    *r = if still & (1 << q) != 0 {
+                                        load_ph4(rest.wrapping_add(own.wrapping_add(q).wrapping_mul(REST)))
+                                    } else if near & (1 << q) != 0 {
+                                        load_ph4(rest.wrapping_add(base.wrapping_add(inear.0[q] as usize).wrapping_mul(REST)))
+                                    } else {
+                                        let t = rb.wrapping_add(idx.0[q] as usize);
+                                        let top = _mm256_mul_ps(load_ph8(t), _mm256_setr_m128(_mm_set1_ps(a00.0[q]), _mm_set1_ps(a01.0[q])));
+                                        let bot = _mm256_mul_ps(load_ph8(t.wrapping_add(row_step)), _mm256_setr_m128(_mm_set1_ps(a10.0[q]), _mm_set1_ps(a11.0[q])));
+                                        let r = _mm_add_ps(_mm256_castps256_ps128(top), _mm256_extractf128_ps::<1>(top));
+                                        let r = _mm_add_ps(r, _mm256_castps256_ps128(bot));
+                                        _mm_add_ps(r, _mm256_extractf128_ps::<1>(bot))
+                                    };
+                                }
+                                pairs = [zero; 4];
+                                for (j, pr) in pairs.iter_mut().enumerate() {
+                                    let (qa, qb) = (2 * j, 2 * j + 1);
+                                    *pr = if (special >> qa) & 3 != 0 { _mm256_setr_m128(rq[qa], rq[qb]) } else { pair!(j) };
+                                }
+                            }
+                            if sband != 0 {
+                                let bm = lane_mask(sband);
+                                for (j, pr) in pairs.iter_mut().enumerate() {
+                                    if (sband >> (2 * j)) & 3 != 0 {
+                                        *pr = _mm256_blendv_ps(*pr, renorm!(j), _mm256_permutevar8x32_ps(bm, sels[j]));
+                                    }
+                                }
+                            }
+                            if still != 0 {
+                                let sv = lane_mask(still as u32);
+                                let own_d = load8(depth.wrapping_add(own));
+                                band |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(own_d, own_d)) & still) as u32;
+                                _mm256_blendv_ps(d, own_d, sv)
+                            } else {
+                                d
+                            }
                         }
-                        if still != 0 {
-                            let sv = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(still), bits), _mm256_setzero_si256()));
-                            _mm256_blendv_ps(d, load8(depth.wrapping_add(own)), sv)
-                        } else {
-                            d
+                    };
+                    band_all &= band;
+                    band_any |= band;
+                    let wv = _mm256_set1_ps(wt);
+                    acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
+                    for j in 0..4 {
+                        acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
+                    }
+                    if fr.layered {
+                        lo = _mm256_min_ps(lo, d);
+                        hi = _mm256_max_ps(hi, d);
+                        if fr.is_top(n) && fr.tops & ((1u64 << n) - 1) == 0 {
+                            // The first candidate: no choice yet in any lane (the blend below takes it everywhere).
+                            best_d = d;
+                            best = pairs;
+                        } else if fr.is_top(n) {
+                            // super::occluder per lane: no choice yet, or a front surface.
+                            let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
+                            best_d = _mm256_blendv_ps(best_d, d, m);
+                            for j in 0..4 {
+                                best[j] = _mm256_blendv_ps(best[j], pairs[j], _mm256_permutevar8x32_ps(m, sels[j]));
+                            }
                         }
                     }
-                };
-                let wv = _mm256_set1_ps(wt);
-                acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
-                for j in 0..4 {
-                    acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
-                }
-                if fr.layered {
-                    lo = _mm256_min_ps(lo, d);
-                    hi = _mm256_max_ps(hi, d);
-                    if fr.is_top(n) {
-                        // super::occluder per lane: no choice yet, or a front surface.
-                        let m = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(best_d, best_d), _mm256_cmp_ps::<_CMP_GT_OQ>(d, best_d));
-                        best_d = _mm256_blendv_ps(best_d, d, m);
-                        for j in 0..4 {
-                            best[j] = _mm256_blendv_ps(best[j], pairs[j], _mm256_permutevar8x32_ps(m, sels[j]));
-                        }
-                    }
+                }};
+            }
+            if K == 1 {
+                viseme!(0, act[0].0, act[0].1);
+            } else if K == 2 {
+                viseme!(0, act[0].0, act[0].1);
+                viseme!(1, act[1].0, act[1].1);
+            } else {
+                for (n, &(i, wt)) in act.iter().enumerate() {
+                    viseme!(n, i, wt);
                 }
             }
             // NaN in a sample of any viseme makes its lane's blend NaN (the weights are finite
             // and > 0), and so does inf - inf: the reference path redoes those lanes, which is
             // what it would give anyway.
-            dirty |= (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(acc_d, acc_d)) & 0xff) as u32;
-            for (j, a) in acc.iter().enumerate() {
-                let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*a, *a));
-                dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
+            let nan_d = _mm256_cmp_ps::<_CMP_UNORD_Q>(acc_d, acc_d);
+            let nan_any = _mm256_or_ps(
+                nan_d,
+                _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(acc[0], acc[1]), _mm256_cmp_ps::<_CMP_UNORD_Q>(acc[2], acc[3])),
+            );
+            dirty |= band_any & !band_all;
+            if _mm256_movemask_ps(nan_any) != 0 {
+                dirty |= (_mm256_movemask_ps(nan_d) as u32) & !band_all;
+                for (j, a) in acc.iter().enumerate() {
+                    let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*a, *a));
+                    dirty |= (((m & 0x0f != 0) as u32) << (2 * j)) | (((m & 0xf0 != 0) as u32) << (2 * j + 1));
+                }
             }
             if dirty == 0xff {
                 pixels(fr, y, x..x + 8, drow, rrow, frow.as_deref_mut());
@@ -536,10 +661,19 @@ mod simd {
             if fr.layered {
                 // super::takes_top per lane.
                 let take = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_sub_ps(hi, lo), occv), _mm256_cmp_ps::<_CMP_ORD_Q>(best_d, best_d));
-                d = _mm256_blendv_ps(d, best_d, take);
-                for j in 0..4 {
-                    out[j] = _mm256_blendv_ps(out[j], best[j], _mm256_permutevar8x32_ps(take, sels[j]));
+                if _mm256_movemask_ps(take) != 0 {
+                    d = _mm256_blendv_ps(d, best_d, take);
+                    for j in 0..4 {
+                        out[j] = _mm256_blendv_ps(out[j], best[j], _mm256_permutevar8x32_ps(take, sels[j]));
+                    }
                 }
+            }
+            // The band lanes: D the reference path's NaN (whatever NaN the library holds), and
+            // with `confidence` W 0.
+            let banded = band_all & !dirty & 0xff;
+            let bm = lane_mask(banded);
+            if banded != 0 {
+                d = _mm256_blendv_ps(d, nanv, bm);
             }
             _mm256_maskstore_ps(drow.as_mut_ptr().wrapping_add(x), all, d);
             for (j, o) in out.iter().enumerate() {
@@ -547,6 +681,9 @@ mod simd {
                 if fr.confidence {
                     // f32::clamp of each pixel's channel 0 (maxps returns its second operand on ties).
                     o = _mm256_blend_ps::<0x11>(o, _mm256_min_ps(one, _mm256_max_ps(zero, o)));
+                    if banded != 0 {
+                        o = _mm256_andnot_ps(_mm256_and_ps(_mm256_permutevar8x32_ps(bm, sels[j]), first), o);
+                    }
                 }
                 T::store8(rrow.as_mut_ptr().wrapping_add((x + 2 * j) * REST), o);
             }
