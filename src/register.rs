@@ -642,11 +642,117 @@ fn dot3(m: &[f64; 3], x: f64, y: f64, z: f64, o: f64) -> f64 {
     m[2].mul_add(z, m[1].mul_add(y, m[0].mul_add(x, o)))
 }
 
-/// What a lookup found for one moving point: the reference's unit normal and the signed
-/// distance `along` of the moved point from the reference surface along it (the residual);
-/// `[0, 0, 0, NaN]` where the point found no correspondence.
-type Found = [f32; 4];
-const NOT_FOUND: Found = [0.0, 0.0, 0.0, f32::NAN];
+/// What the lookups found for a block of [`LANES`] moving points, one array per component
+/// (so that the lane loops load and store whole vectors): for each point the reference's unit
+/// normal and the signed distance `along` of the moved point from the reference surface along
+/// it (the residual), `[nx, ny, nz, along][lane]`; `(0, 0, 0, NaN)` where the point found no
+/// correspondence.
+type Found = [[f32; LANES]; 4];
+/// One point's entries of a [`Found`] where it found no correspondence.
+const NOT_FOUND: [f32; 4] = [0.0, 0.0, 0.0, f32::NAN];
+/// A block of points none of which found a correspondence.
+const NONE_FOUND: Found = [[NOT_FOUND[0]; LANES], [NOT_FOUND[1]; LANES], [NOT_FOUND[2]; LANES], [NOT_FOUND[3]; LANES]];
+
+/// The residual of point `i` of the blocks `found`.
+#[inline(always)]
+fn along_of(found: &[Found], i: usize) -> f32 {
+    found[i / LANES][3][i % LANES]
+}
+
+/// Blocks per chunk of [`CHUNK`] points.
+const CHUNK_BLOCKS: usize = CHUNK / LANES;
+
+/// The four cells around each position of a block: `[tap][component][lane]`, the taps being
+/// cells `i`, `i + 1`, `i + w` and `i + w + 1` for `idx[lane] = i`, read as they are (no
+/// arithmetic: every path gives the same values).
+///
+/// # Safety
+/// `i + w + 1 < cells.len()` for every `i` of `idx`.
+#[inline(always)]
+unsafe fn cells_around<const SIMD: bool>(cells: &[[f32; 4]], idx: &[i32; LANES], w: usize) -> [[[f32; LANES]; 4]; 4] {
+    #[cfg(target_arch = "x86_64")]
+    if SIMD {
+        // SAFETY: the callers with SIMD run on CPUs with AVX2 (see `dispatch!`); bounds as
+        // required of the caller.
+        return unsafe { cells_around_avx(cells.as_ptr(), idx, w) };
+    }
+    let mut out = [[[0.0f32; LANES]; 4]; 4];
+    for l in 0..LANES {
+        let i = idx[l] as usize;
+        // SAFETY: i + w + 1 < cells.len() (required of the caller).
+        let taps = unsafe { [*cells.get_unchecked(i), *cells.get_unchecked(i + 1), *cells.get_unchecked(i + w), *cells.get_unchecked(i + w + 1)] };
+        for (t, tap) in taps.iter().enumerate() {
+            for c in 0..4 {
+                out[t][c][l] = tap[c];
+            }
+        }
+    }
+    out
+}
+
+/// [`cells_around`] with two 8-float loads per position (cells `i, i + 1` and `i + w,
+/// i + w + 1` are adjacent in the table) and two 8 x 8 transposes, instead of a gather per
+/// tap and component.
+///
+/// # Safety
+/// AVX present; `cells` valid for `i + w + 2` cells for every `i` of `idx`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+unsafe fn cells_around_avx(cells: *const [f32; 4], idx: &[i32; LANES], w: usize) -> [[[f32; LANES]; 4]; 4] {
+    use std::arch::x86_64::*;
+    const _: () = assert!(LANES == 8);
+    #[inline(always)]
+    unsafe fn transpose(r: [__m256; 8]) -> [__m256; 8] {
+        let t: [__m256; 8] = [
+            _mm256_unpacklo_ps(r[0], r[1]),
+            _mm256_unpackhi_ps(r[0], r[1]),
+            _mm256_unpacklo_ps(r[2], r[3]),
+            _mm256_unpackhi_ps(r[2], r[3]),
+            _mm256_unpacklo_ps(r[4], r[5]),
+            _mm256_unpackhi_ps(r[4], r[5]),
+            _mm256_unpacklo_ps(r[6], r[7]),
+            _mm256_unpackhi_ps(r[6], r[7]),
+        ];
+        // s[q]: component q (low half) and q + 4 (high half) of rows 0-3, then of rows 4-7.
+        let s: [__m256; 8] = [
+            _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+            _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
+            _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+            _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
+            _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+            _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
+            _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+            _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
+        ];
+        [
+            _mm256_permute2f128_ps::<0x20>(s[0], s[4]),
+            _mm256_permute2f128_ps::<0x20>(s[1], s[5]),
+            _mm256_permute2f128_ps::<0x20>(s[2], s[6]),
+            _mm256_permute2f128_ps::<0x20>(s[3], s[7]),
+            _mm256_permute2f128_ps::<0x31>(s[0], s[4]),
+            _mm256_permute2f128_ps::<0x31>(s[1], s[5]),
+            _mm256_permute2f128_ps::<0x31>(s[2], s[6]),
+            _mm256_permute2f128_ps::<0x31>(s[3], s[7]),
+        ]
+    }
+    let mut top = [_mm256_setzero_ps(); 8];
+    let mut bottom = [_mm256_setzero_ps(); 8];
+    for l in 0..LANES {
+        let p = cells.add(idx[l] as usize) as *const f32;
+        top[l] = _mm256_loadu_ps(p);
+        bottom[l] = _mm256_loadu_ps(p.add(4 * w));
+    }
+    let (top, bottom) = (transpose(top), transpose(bottom));
+    let mut out = [[[0.0f32; LANES]; 4]; 4];
+    for c in 0..4 {
+        _mm256_storeu_ps(out[0][c].as_mut_ptr(), top[c]);
+        _mm256_storeu_ps(out[1][c].as_mut_ptr(), top[4 + c]);
+        _mm256_storeu_ps(out[2][c].as_mut_ptr(), bottom[c]);
+        _mm256_storeu_ps(out[3][c].as_mut_ptr(), bottom[4 + c]);
+    }
+    out
+}
 
 /// Everything an iteration reads: the reference table, its grid and the moving points.
 struct Problem<'a> {
@@ -744,19 +850,21 @@ const PLANE_SUMS: usize = 29;
 /// Sums of Horn's method: weight, 3 of w q, 3 of w y, 9 of w q y^T, and the kept count.
 const HORN_SUMS: usize = 17;
 
-/// The lookups of the points `start..start + out.len()` under `pose` (`out.len()` a multiple
-/// of [`LANES`]). Padding points get a lookup too: [`Problem::lookups`] clears them.
+/// The lookups of the points `start..start + LANES out.len()` under `pose`, a block of
+/// [`LANES`] points per element of `out`. Padding points get a lookup too:
+/// [`Problem::lookups`] clears them. With `SIMD` (AVX2 present) the cells are read with
+/// vector loads (the same values).
 #[inline(always)]
-fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+fn lookup_body<const SIMD: bool>(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
     let (w, h) = (p.width, p.height);
     let (wmax, hmax) = ((w - 1) as f64, (h - 1) as f64);
     let (xlast, ylast) = ((w - 2) as f64, (h - 2) as f64);
     let (r, o, m, mo) = (&pose.r, &pose.o, &pose.m, &pose.mo);
     let cells = &p.cells[..w * h];
     let last = w * h - w - 2;
-    let (px, py, pz) = (&p.x[start..start + out.len()], &p.y[start..start + out.len()], &p.z[start..start + out.len()]);
-    for (b, block) in out.chunks_exact_mut(LANES).enumerate() {
-        let block: &mut [Found; LANES] = block.try_into().expect("chunks_exact");
+    let n_all = out.len() * LANES;
+    let (px, py, pz) = (&p.x[start..start + n_all], &p.y[start..start + n_all], &p.z[start..start + n_all]);
+    for (b, block) in out.iter_mut().enumerate() {
         let px: &[f64; LANES] = px[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let py: &[f64; LANES] = py[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let pz: &[f64; LANES] = pz[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
@@ -811,21 +919,18 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             dist[l] = d0.mul_add(d0, d1.mul_add(d1, d2 * d2)).sqrt();
         }
         // The four cells around each position (positions outside read cell 0).
-        let mut v = [[0.0f64; 4]; LANES];
-        for l in 0..LANES {
-            let i = idx[l] as usize;
-            // SAFETY: i <= last = w h - w - 2 (clamped above), so i + w + 1 < w h = cells.len().
-            let (t0, t1, t2, t3) = unsafe {
-                (*cells.get_unchecked(i), *cells.get_unchecked(i + 1), *cells.get_unchecked(i + w), *cells.get_unchecked(i + w + 1))
-            };
-            for c in 0..4 {
-                let (a, b) = (t0[c] as f64, t1[c] as f64);
-                v[l][c] = k[3][l].mul_add(t3[c] as f64, k[2][l].mul_add(t2[c] as f64, k[1][l].mul_add(b, k[0][l] * a)));
+        // SAFETY: i <= last = w h - w - 2 (clamped above), so i + w + 1 < w h = cells.len().
+        let t = unsafe { cells_around::<SIMD>(cells, &idx, w) };
+        let mut vc = [[0.0f64; LANES]; 4];
+        for c in 0..4 {
+            for l in 0..LANES {
+                let (a, b) = (t[0][c][l] as f64, t[1][c][l] as f64);
+                vc[c][l] = k[3][l].mul_add(t[3][c][l] as f64, k[2][l].mul_add(t[2][c][l] as f64, k[1][l].mul_add(b, k[0][l] * a)));
             }
         }
         let mut res = [[0.0f32; LANES]; 4];
         for l in 0..LANES {
-            let v = v[l];
+            let v = [vc[0][l], vc[1][l], vc[2][l], vc[3][l]];
             let len = v[1].mul_add(v[1], v[2].mul_add(v[2], v[3] * v[3])).sqrt();
             let dn = d[0][l].mul_add(v[1], d[1][l].mul_add(v[2], d[2][l] * v[3]));
             // The ray through the point meets the reference at distance D: the point's
@@ -841,22 +946,19 @@ fn lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
             }
             res[3][l] = if valid { along as f32 } else { NOT_FOUND[3] };
         }
-        for l in 0..LANES {
-            block[l] = [res[0][l], res[1][l], res[2][l], res[3][l]];
-        }
+        *block = res;
     }
 }
-/// Point-to-plane sums (see [`PLANE_SUMS`]) over the points `start..start + found.len()`,
+/// Point-to-plane sums (see [`PLANE_SUMS`]) over the points `start..start + LANES found.len()`,
 /// linearised about `mc` (relative to the ellipsoid's centre).
 #[inline(always)]
 fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS] {
     let mut acc = [[0.0f64; LANES]; PLANE_SUMS];
     let r = &pose.r;
     let oc = [pose.o[0] - mc[0], pose.o[1] - mc[1], pose.o[2] - mc[2]];
-    let n_all = found.len();
+    let n_all = found.len() * LANES;
     let (px, py, pz, pw) = (&p.x[start..start + n_all], &p.y[start..start + n_all], &p.z[start..start + n_all], &p.weight[start..start + n_all]);
-    for (b, block) in found.chunks_exact(LANES).enumerate() {
-        let block: &[Found; LANES] = block.try_into().expect("chunks_exact");
+    for (b, block) in found.iter().enumerate() {
         let px: &[f64; LANES] = px[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let py: &[f64; LANES] = py[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
         let pz: &[f64; LANES] = pz[b * LANES..(b + 1) * LANES].try_into().expect("LANES");
@@ -868,7 +970,7 @@ fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize,
         let mut kept = [0.0f64; LANES];
         for l in 0..LANES {
             let (x, y, z) = (px[l], py[l], pz[l]);
-            let f = block[l];
+            let f = [block[0][l], block[1][l], block[2][l], block[3][l]];
             let along = f[3] as f64;
             let res = along.abs();
             let w = wt.weight(res) * pw[l];
@@ -915,9 +1017,8 @@ fn plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize,
 fn horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS] {
     let mut acc = [[0.0f64; LANES]; HORN_SUMS];
     let (r, o) = (&pose.r, &pose.o);
-    for (b, block) in found.chunks_exact(LANES).enumerate() {
+    for (b, block) in found.iter().enumerate() {
         let base = start + b * LANES;
-        let block: &[Found; LANES] = block.try_into().expect("chunks_exact");
         let px: &[f64; LANES] = p.x[base..base + LANES].try_into().expect("LANES");
         let py: &[f64; LANES] = p.y[base..base + LANES].try_into().expect("LANES");
         let pz: &[f64; LANES] = p.z[base..base + LANES].try_into().expect("LANES");
@@ -928,7 +1029,7 @@ fn horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, 
         let mut kept = [0.0f64; LANES];
         for l in 0..LANES {
             let (qx, qy, qz) = (px[l], py[l], pz[l]);
-            let f = block[l];
+            let f = [block[0][l], block[1][l], block[2][l], block[3][l]];
             let along = f[3] as f64;
             let res = along.abs();
             let w = wt.weight(res) * pw[l];
@@ -998,6 +1099,10 @@ enum Simd {
 /// the same bits.
 macro_rules! dispatch {
     ($name:ident, $at:ident => $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        dispatch!($name, $at => $body, $body ($($arg: $ty),*) -> $ret);
+    };
+    // `$simd` on the AVX paths, `$body` on the scalar one (the same arithmetic).
+    ($name:ident, $at:ident => $simd:ident, $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
         #[inline]
         fn $name($($arg: $ty),*) -> $ret {
             $at(Simd::Wide, $($arg),*)
@@ -1008,11 +1113,11 @@ macro_rules! dispatch {
             {
                 #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2,fma")]
                 unsafe fn wide($($arg: $ty),*) -> $ret {
-                    $body($($arg),*)
+                    $simd($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn narrow($($arg: $ty),*) -> $ret {
-                    $body($($arg),*)
+                    $simd($($arg),*)
                 }
                 let narrow_ok = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
                 if max >= Simd::Wide
@@ -1035,7 +1140,15 @@ macro_rules! dispatch {
     };
 }
 
-dispatch!(lookup_chunk, lookup_at => lookup_body(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
+#[inline(always)]
+fn lookup_simd(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+    lookup_body::<true>(p, pose, start, out)
+}
+#[inline(always)]
+fn lookup_scalar(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+    lookup_body::<false>(p, pose, start, out)
+}
+dispatch!(lookup_chunk, lookup_at => lookup_simd, lookup_scalar(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
 dispatch!(plane_chunk, plane_at => plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS]);
 dispatch!(band_normals, band_at => band_body(input: &BandInput, y0: usize, y1: usize, sc: &mut BandScratch) -> usize);
 dispatch!(horn_chunk, horn_at => horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS]);
@@ -1060,25 +1173,32 @@ impl Problem<'_> {
     fn lookups(&self, t: &Transform, max_distance: f64, out: &mut Vec<Found>, ranks: &mut Ranks) {
         let pose = Pose::new(t, self.e);
         let chunks = self.x.len().div_ceil(CHUNK);
-        if out.len() != self.x.len() {
+        let blocks = self.x.len() / LANES;
+        if out.len() != blocks {
             // First touch of the pages in parallel (a serial fill would fault them all in on
             // one thread); every element is overwritten below.
             out.clear();
-            out.par_extend((0..self.x.len()).into_par_iter().map(|_| NOT_FOUND));
+            out.par_extend((0..blocks).into_par_iter().map(|_| NONE_FOUND));
         }
         ranks.hist.resize(chunks * KEYS, 0);
         ranks.within.resize(chunks, 0);
-        let parts = out.par_chunks_mut(CHUNK).zip(ranks.hist.par_chunks_mut(KEYS)).zip(ranks.within.par_iter_mut());
+        let parts = out.par_chunks_mut(CHUNK_BLOCKS).zip(ranks.hist.par_chunks_mut(KEYS)).zip(ranks.within.par_iter_mut());
         parts.enumerate().for_each(|(c, ((o, hist), within))| {
             lookup_chunk(self, &pose, c * CHUNK, o);
-            let real = self.n.saturating_sub(c * CHUNK).min(o.len());
-            o[real..].fill(NOT_FOUND);
+            let real = self.n.saturating_sub(c * CHUNK).min(o.len() * LANES);
+            for i in real..o.len() * LANES {
+                for (k, &v) in NOT_FOUND.iter().enumerate() {
+                    o[i / LANES][k][i % LANES] = v;
+                }
+            }
             hist.fill(0);
             let mut count = 0;
             for f in o.iter() {
-                let r = f[3].abs();
-                hist[key(r)] += 1;
-                count += usize::from(r as f64 <= max_distance);
+                for &a in &f[3] {
+                    let r = a.abs();
+                    hist[key(r)] += 1;
+                    count += usize::from(r as f64 <= max_distance);
+                }
             }
             *within = count;
         });
@@ -1092,11 +1212,11 @@ impl Problem<'_> {
         let mc = [m[0] - c[0], m[1] - c[1], m[2] - c[2]];
         match self.method {
             Method::PointToPlane => {
-                let s = chunked_sum(found.len(), |a, b| plane_chunk(self, &pose, mc, wt, a, &found[a..b]));
+                let s = chunked_sum(found.len() * LANES, |a, b| plane_chunk(self, &pose, mc, wt, a, &found[a / LANES..b / LANES]));
                 solve_point_to_plane(&s, m)
             }
             Method::PointToPoint => {
-                let s = chunked_sum(found.len(), |a, b| horn_chunk(self, &pose, mc, wt, a, &found[a..b]));
+                let s = chunked_sum(found.len() * LANES, |a, b| horn_chunk(self, &pose, mc, wt, a, &found[a / LANES..b / LANES]));
                 solve_point_to_point(&s, m)
             }
         }
@@ -1253,7 +1373,7 @@ struct Ranks {
 }
 
 impl Ranks {
-    /// The `k`-th smallest (from 0) of the residuals `|found[..][3]|` (their bit patterns,
+    /// The `k`-th smallest (from 0) of the residuals `|along|` of `found` (their bit patterns,
     /// which order as they do), `k` below their number: the histogram gives the key, a
     /// selection among the residuals of that key the value (exact, as a sort would).
     fn nth(&self, found: &[Found], k: usize) -> u32 {
@@ -1269,10 +1389,10 @@ impl Ranks {
         // The residuals of that key, chunk by chunk (skipping the chunks whose histogram has
         // none).
         let mut bin: Vec<u32> = found
-            .par_chunks(CHUNK)
+            .par_chunks(CHUNK_BLOCKS)
             .zip(self.hist.par_chunks(KEYS))
             .filter(|(_, hist)| hist[top] > 0)
-            .flat_map_iter(|(part, _)| part.iter().map(|f| f[3].abs()).filter(|&r| key(r) == top).map(f32::to_bits))
+            .flat_map_iter(|(part, _)| part.iter().flat_map(|f| f[3]).map(f32::abs).filter(|&r| key(r) == top).map(f32::to_bits))
             .collect();
         let (_, v, _) = bin.select_nth_unstable(k - below);
         *v
@@ -1625,8 +1745,8 @@ pub fn icp(
     let (cut, _, count) = cut_and_scale(&found, params, &mut ranks);
     let [sum, kept] = chunked_sum(n, |a, b| {
         let (mut sum, mut kept) = (0.0, 0.0);
-        for f in &found[a..b] {
-            let r = f[3].abs() as f64;
+        for i in a..b {
+            let r = along_of(&found, i).abs() as f64;
             if r <= cut {
                 sum += r * r;
                 kept += 1.0;
@@ -1969,14 +2089,14 @@ mod tests {
             method: Method::PointToPlane,
         };
         let pz = Pose::new(&out.transform, &e);
-        let bits = |v: &[Found]| v.iter().flat_map(|f| f.map(f32::to_bits)).collect::<Vec<_>>();
-        let mut a = vec![NOT_FOUND; n];
-        lookup_body(&p, &pz, 0, &mut a);
-        assert!(a.iter().filter(|f| f[3].is_finite()).count() > n / 2);
+        let bits = |v: &[Found]| v.iter().flat_map(|f| f.iter().flatten().map(|x| x.to_bits())).collect::<Vec<_>>();
+        let mut a = vec![NONE_FOUND; n / LANES];
+        lookup_body::<false>(&p, &pz, 0, &mut a);
+        assert!((0..n).filter(|&i| along_of(&a, i).is_finite()).count() > n / 2);
         let wt = Weigher::new(Loss::Huber(3.0), 10.0, 0.1);
         let mc = [1.0, 2.0, 80.0];
         for level in [Simd::Scalar, Simd::Narrow, Simd::Wide] {
-            let mut b = vec![NOT_FOUND; n];
+            let mut b = vec![NONE_FOUND; n / LANES];
             lookup_at(level, &p, &pz, 0, &mut b);
             assert_eq!(bits(&a), bits(&b), "lookups, {level:?}");
             let (plane, horn) = (plane_at(level, &p, &pz, mc, wt, 0, &a), horn_at(level, &p, &pz, mc, wt, 0, &a));

@@ -5,6 +5,8 @@ benchmark uses, bitwise for any thread count."""
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 import temporal_truth as tt
@@ -129,6 +131,37 @@ def test_registers_at_the_benchmark_size_as_well_as_open3d():
     theirs = reg.registration_icp(src, dst, 5.0, np.eye(4), reg.TransformationEstimationPointToPlane(), crit)
     t = np.asarray(theirs.transformation)
     assert ours[0] <= tt.rotation_error_deg(t, truth) and ours[1] <= tt.translation_error(t, truth)
+
+
+# SHA-1 of the transform's and the rms's float64 bytes, iterations and inliers, for the
+# benchmark's problem, recorded before the lookup read its cells with vector loads and stored
+# its results in blocks (speed work that must not change a bit).
+PINNED = {
+    "point_to_plane": ("94c792690a6d7d601d8d8496596fc2b504fc6b1d", 30, 104999, dict(max_iterations=30, tolerance=0.0)),
+    "point_to_point": (
+        "04fa10cc9038e468fd223f219d12a5ed7ee0f166",
+        30,
+        108609,
+        dict(max_iterations=30, tolerance=0.0, method="point_to_point"),
+    ),
+    "trimmed_tukey": ("fc09a9bef31ce555021e9cc322578be05dff6502", 12, 75328, dict(max_iterations=12, trim=0.7, loss="tukey")),
+    "default": ("f527de715e47861e87d872dc047c9e16595e0d85", 40, 104999, {}),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PINNED))
+def test_benchmark_problem_bits_are_pinned(case):
+    """The benchmark's problem gives bitwise the recorded result on 1 and 2 threads."""
+    digest, iterations, inliers, kwargs = PINNED[case]
+    e, D0, D1, _, mask = tt.benchmark_pair((432, 544))
+    try:
+        for n in (1, 2):
+            facesynth.set_num_threads(n)
+            r = facesynth.icp(D0, D1, ellipsoid=e, mask=mask, **kwargs)
+            got = hashlib.sha1(np.asarray(r.transform, np.float64).tobytes() + np.float64(r.rms).tobytes()).hexdigest()
+            assert (got, r.iterations, r.inliers) == (digest, iterations, inliers), f"{n} thread(s)"
+    finally:
+        facesynth.set_num_threads(0)
 
 
 def test_strided_maps_give_the_contiguous_result(pair):
