@@ -4,6 +4,8 @@ bad input, thread-count independence."""
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -191,6 +193,37 @@ def test_bitwise_identical_for_any_thread_count():
     finally:
         facesynth.set_num_threads(0)
     assert np.array_equal(outs[0], outs[1], equal_nan=True)
+
+
+def test_bench_size_output_bits_are_pinned():
+    """The benchmark's (50, 512, 512) stack (5% NaN, and without NaN), fresh and into out=,
+    and a small odd-sized stack at other sigmas: SHA-1s of the outputs recorded before the
+    speed work on the kernel (which must not change a bit), on 1 and 2 threads."""
+    rng = np.random.default_rng(1)
+    shape = (50, 512, 512)
+    clean = (100 + rng.normal(0, 0.5, shape)).astype(np.float32)
+    holed = clean.copy()
+    holed[rng.random(shape) < 0.05] = np.nan
+    small = holed[:17, :301, :203].copy()
+    sha = lambda a: hashlib.sha1(a.tobytes()).hexdigest()  # noqa: E731
+    cases = [
+        (holed, (1.0, 1.5, 1.5), "94619421d8a8a19d8e3a79390917e4109bc60fee"),
+        (clean, (1.0, 1.5, 1.5), "a6c2357b11e0322bfb3de644d51576f189165a99"),
+        (small, (0.0, 2.0, 0.7), "3384187f55db281ff7ce3ddd15d102f0a0962ad7"),
+        (small, (2.5, 0.0, 1.0), "b5763a522702a387e447e5fb5fe6b1f8a4247166"),
+        (small, (0.6, 3.1, 3.1), "0fa4bd298d284f6cd01914ad30e71ffdae2a57d0"),
+    ]
+    out = np.empty_like(holed)
+    try:
+        for n in (1, 2):
+            facesynth.set_num_threads(n)
+            for stack, sigma, digest in cases:
+                assert sha(facesynth.smooth(stack, sigma=sigma)) == digest, (n, sigma)
+            out.fill(7.0)
+            facesynth.smooth(holed, sigma=(1.0, 1.5, 1.5), out=out)
+            assert sha(out) == cases[0][2], n
+    finally:
+        facesynth.set_num_threads(0)
 
 
 def test_filter_video_and_command(tmp_path):
