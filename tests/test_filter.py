@@ -226,6 +226,32 @@ def test_bench_size_output_bits_are_pinned():
         facesynth.set_num_threads(0)
 
 
+@pytest.mark.parametrize("width", [208, 512])
+def test_output_layouts_give_the_same_bits(width):
+    """The temporal pass writes contiguous outputs itself (from each row's first vector
+    boundary on) and other layouts through a row buffer: outputs at several offsets from a
+    64-byte boundary, and a strided one, are bitwise the fresh output."""
+    rng = np.random.default_rng(5)
+    stack = (100 + rng.normal(0, 0.5, (10, 40, width))).astype(np.float32)
+    stack[rng.random(stack.shape) < 0.05] = np.nan
+    want = facesynth.smooth(stack, sigma=(1.0, 1.5, 1.5))
+    n = stack.size
+    for shift in (0, 1, 5, 12):
+        raw = np.full(n + 16, 3.0, np.float32)
+        out = raw[shift : shift + n].reshape(stack.shape)
+        facesynth.smooth(stack, sigma=(1.0, 1.5, 1.5), out=out)
+        assert np.array_equal(out, want, equal_nan=True), shift
+        assert (raw[:shift] == 3.0).all() and (raw[shift + n :] == 3.0).all()
+    wide = np.full(stack.shape[:2] + (width + 3,), 3.0, np.float32)
+    facesynth.smooth(stack, sigma=(1.0, 1.5, 1.5), out=wide[..., 1 : width + 1])
+    assert np.array_equal(wide[..., 1 : width + 1], want, equal_nan=True)
+    assert (wide[..., 0] == 3.0).all() and (wide[..., width + 1 :] == 3.0).all()
+    # And the clean path (no weight channel), against scipy.
+    clean = np.nan_to_num(stack, nan=100.0)
+    exact = ndimage.gaussian_filter(clean.astype(np.float64), (1.0, 1.5, 1.5), truncate=4.0)
+    assert np.abs(facesynth.smooth(clean, sigma=(1.0, 1.5, 1.5)) - exact).max() <= 1e-5
+
+
 def test_filter_video_and_command(tmp_path):
     import temporal_truth as tt
     from facesynth.cli import main

@@ -253,6 +253,24 @@ unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>
     dst_stride: usize,
 ) {
     let lanes = B::N;
+    let a = sums_acc::<B, C, O, PER>(k, sp, offs, c);
+    for o in 0..O {
+        for ch in 0..C {
+            for i in 0..PER {
+                B::store(dp[ch].wrapping_add(o * dst_stride + c + i * lanes), a[(o * C + ch) * PER + i]);
+            }
+        }
+    }
+}
+
+/// The sums of one block of [`weighted_sums`], in registers: `a[(o * C + ch) * PER + i]` is
+/// output `o`, channel `ch`, vector `i` from column `c` on.
+///
+/// # Safety
+/// As in [`weighted_sums`] (loads only).
+#[inline(always)]
+unsafe fn sums_acc<B: Lanes, const C: usize, const O: usize, const PER: usize>(k: &[f32], sp: [*const f32; C], offs: &[usize], c: usize) -> [B::V; 16] {
+    let lanes = B::N;
     let mut a = [B::splat(0.0); 16];
     for_each_tap!(O, k.len(), (j, lo, hi, inside) => {
         let off = offs[j];
@@ -267,10 +285,89 @@ unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>
             }
         }
     });
-    for o in 0..O {
-        for ch in 0..C {
-            for i in 0..PER {
-                B::store(dp[ch].wrapping_add(o * dst_stride + c + i * lanes), a[(o * C + ch) * PER + i]);
+    a
+}
+
+/// Output `o`'s vector `i` of a [`sums_acc`] block of `per` vectors: as [`output`].
+///
+/// # Safety
+/// The backend's features present.
+#[inline(always)]
+unsafe fn t_value<B: Lanes, const C: usize>(a: &[B::V; 16], o: usize, i: usize, per: usize, off: B::V, min_w: B::V) -> B::V {
+    let n = a[o * C * per + i];
+    if C == 1 {
+        B::add(n, off)
+    } else {
+        let d = a[(o * C + 1) * per + i];
+        B::select(B::ge(d, min_w), B::add(B::div(n, d), off), B::splat(f32::NAN))
+    }
+}
+
+/// The temporal pass fused with the division and the store: the output rows `out[o]` (`w`
+/// long each, all at the same offset from a vector boundary) of `O` consecutive frames from
+/// the smoothed value channel `src[0]` and, with `C = 2`, weight channel `src[1]` (taps as in
+/// [`weighted_sums`], then as [`output`]: bitwise what `weighted_sums` and [`finish_row`]
+/// give). The sums are formed at the output's vector boundaries, so that every full vector is
+/// a streaming store straight from the accumulators; the part before the first boundary and
+/// after the last are masked stores. Loads may reach one vector past a row's end (into the
+/// next row, or the padding after the ring): those lanes are not stored.
+#[inline(always)]
+fn fused_t_rows<B: Lanes, const C: usize, const O: usize>(
+    k: &[f32],
+    src: [&[f32]; C],
+    offs: &[usize],
+    w: usize,
+    offset: f32,
+    min_weight: f32,
+    out: [*mut f32; O],
+) {
+    let lanes = B::N;
+    let per = (B::ACC / (C * O)).max(1);
+    assert!(C * O <= 16 && (1..=2).contains(&C) && offs.len() == k.len() + O - 1 && w > 0);
+    assert!(src.iter().all(|s| offs.iter().all(|&o| o + w + lanes <= s.len())));
+    let align = 4 * lanes;
+    let head = ((align - out[0] as usize % align) % align / 4).min(w);
+    assert!(out.iter().all(|&p| p as usize % align == out[0] as usize % align));
+    let sp = src.map(|s| s.as_ptr());
+    // SAFETY: every vector loaded starts at src[ch][offs[j] + c] with c < w, so ends below
+    // offs[j] + w + N (asserted in bounds); stores within out[o][..w] (the caller's rows, `w`
+    // long): streams of whole vectors at c >= head with c + N <= w (aligned), masked stores of
+    // the first `head` and the last `w - c` lanes; features checked by the caller.
+    unsafe {
+        let (off, min_w) = (B::splat(offset), B::splat(min_weight));
+        let value = |a: &[B::V; 16], o: usize, i: usize, p: usize| t_value::<B, C>(a, o, i, p, off, min_w);
+        if head > 0 {
+            let a = sums_acc::<B, C, O, 1>(k, sp, offs, 0);
+            for o in 0..O {
+                B::store_part(out[o], value(&a, o, 0, 1), head);
+            }
+        }
+        let mut c = head;
+        macro_rules! blocks {
+            ($per:literal) => {
+                while c + $per * lanes <= w {
+                    let a = sums_acc::<B, C, O, $per>(k, sp, offs, c);
+                    for o in 0..O {
+                        for i in 0..$per {
+                            B::stream(out[o].wrapping_add(c + i * lanes), value(&a, o, i, $per));
+                        }
+                    }
+                    c += $per * lanes;
+                }
+            };
+        }
+        match per {
+            16 => blocks!(16),
+            8 => blocks!(8),
+            4 => blocks!(4),
+            2 => blocks!(2),
+            _ => {}
+        }
+        blocks!(1);
+        if c < w {
+            let a = sums_acc::<B, C, O, 1>(k, sp, offs, c);
+            for o in 0..O {
+                B::store_part(out[o].wrapping_add(c), value(&a, o, 0, 1), w - c);
             }
         }
     }
@@ -607,8 +704,9 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.line_num.resize(Y_BLOCK * line_len + 16, 0.0);
     sc.line_den.resize(Y_BLOCK * line_len + 16, 0.0);
     let (base_num, base_den) = (aligned_start(&sc.line_num), aligned_start(&sc.line_den));
-    sc.slot_num.resize(n_slots * slot_len, 0.0);
-    sc.slot_den.resize(n_slots * slot_len, 0.0);
+    // One vector of room after the ring for the fused temporal pass's loads.
+    sc.slot_num.resize(n_slots * slot_len + 16, 0.0);
+    sc.slot_den.resize(n_slots * slot_len + 16, 0.0);
     sc.slot_frame.clear();
     sc.slot_frame.resize(n_slots, None);
     sc.slot_clean.resize(n_slots, false);
@@ -626,6 +724,12 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.offs_raw.resize(halo, 0);
     // SAFETY of the mask constructors: features checked by the caller.
     let mut seen = unsafe { RowSeen::<B> { ordered: B::yes(), inf: B::no(), weight_ok: B::yes(), weight_inf: B::no() } };
+
+    // Rows contiguous, every row at the same offset from a vector boundary (strides in whole
+    // 64-byte units), strides non-negative: the temporal pass writes the output itself.
+    let (s0, s1) = (out.strides()[0], out.strides()[1]);
+    let fused = out.strides()[2] == 1 && s0 >= 0 && s1 >= 0 && s0 % 16 == 0 && s1 % 16 == 0;
+    let out_base = out.as_mut_ptr();
 
     let mut t = 0;
     while t < t_len {
@@ -726,6 +830,27 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
                     sc.slot_ones[k] = true;
                 }
             }
+        }
+        if fused {
+            let (off, mw, offs) = (job.offset, job.min_weight, &sc.offs_t[..]);
+            for r in 0..rows {
+                let (num, den) = (&sc.slot_num[r * st..], &sc.slot_den[r * st..]);
+                // SAFETY: frames t .. t + group and row r are within `out`, whose strides are
+                // non-negative (checked with `fused`): in bounds of its allocation.
+                let row = |p: usize| unsafe { out_base.offset((t + p) as isize * s0 + r as isize * s1) };
+                match (group, all_clean) {
+                    (4, true) => fused_t_rows::<B, 1, 4>(kt, [num], offs, w, off, mw, [row(0), row(1), row(2), row(3)]),
+                    (4, false) => fused_t_rows::<B, 2, 4>(kt, [num, den], offs, w, off, mw, [row(0), row(1), row(2), row(3)]),
+                    (3, true) => fused_t_rows::<B, 1, 3>(kt, [num], offs, w, off, mw, [row(0), row(1), row(2)]),
+                    (3, false) => fused_t_rows::<B, 2, 3>(kt, [num, den], offs, w, off, mw, [row(0), row(1), row(2)]),
+                    (2, true) => fused_t_rows::<B, 1, 2>(kt, [num], offs, w, off, mw, [row(0), row(1)]),
+                    (2, false) => fused_t_rows::<B, 2, 2>(kt, [num, den], offs, w, off, mw, [row(0), row(1)]),
+                    (_, true) => fused_t_rows::<B, 1, 1>(kt, [num], offs, w, off, mw, [row(0)]),
+                    (_, false) => fused_t_rows::<B, 2, 1>(kt, [num, den], offs, w, off, mw, [row(0)]),
+                }
+            }
+            t += group;
+            continue;
         }
         for r in 0..rows {
             let (num, den) = (&sc.slot_num[r * st..], &sc.slot_den[r * st..]);
