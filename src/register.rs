@@ -669,10 +669,10 @@ const CHUNK_BLOCKS: usize = CHUNK / LANES;
 /// # Safety
 /// `i + w + 1 < cells.len()` for every `i` of `idx`.
 #[inline(always)]
-unsafe fn cells_around<const SIMD: bool>(cells: &[[f32; 4]], idx: &[i32; LANES], w: usize) -> [[[f32; LANES]; 4]; 4] {
+unsafe fn cells_around<const LEVEL: u8>(cells: &[[f32; 4]], idx: &[i32; LANES], w: usize) -> [[[f32; LANES]; 4]; 4] {
     #[cfg(target_arch = "x86_64")]
-    if SIMD {
-        // SAFETY: the callers with SIMD run on CPUs with AVX2 (see `dispatch!`); bounds as
+    if LEVEL >= 1 {
+        // SAFETY: the callers with LEVEL >= 1 run on CPUs with AVX2 (see `dispatch!`); bounds as
         // required of the caller.
         return unsafe { cells_around_avx(cells.as_ptr(), idx, w) };
     }
@@ -690,6 +690,29 @@ unsafe fn cells_around<const SIMD: bool>(cells: &[[f32; 4]], idx: &[i32; LANES],
     out
 }
 
+/// The bilinear reads of a block at `idx` with tap weights `k` (see [`lookup_body`]).
+///
+/// # Safety
+/// As [`cells_around`]; `LEVEL` 2 only where AVX-512F is present.
+#[inline(always)]
+unsafe fn interpolated<const LEVEL: u8>(cells: &[[f32; 4]], idx: &[i32; LANES], w: usize, k: &[[f64; LANES]; 4]) -> [[f64; LANES]; 4] {
+    #[cfg(target_arch = "x86_64")]
+    if LEVEL >= 2 {
+        // SAFETY: LEVEL 2 runs on CPUs with AVX-512F (see `dispatch!`); bounds as required.
+        return unsafe { interpolated_avx512(cells.as_ptr(), idx, w, k) };
+    }
+    // SAFETY: as required of the caller.
+    let t = unsafe { cells_around::<LEVEL>(cells, idx, w) };
+    let mut vc = [[0.0f64; LANES]; 4];
+    for c in 0..4 {
+        for l in 0..LANES {
+            let (a, b) = (t[0][c][l] as f64, t[1][c][l] as f64);
+            vc[c][l] = k[3][l].mul_add(t[3][c][l] as f64, k[2][l].mul_add(t[2][c][l] as f64, k[1][l].mul_add(b, k[0][l] * a)));
+        }
+    }
+    vc
+}
+
 /// [`cells_around`] with two 8-float loads per position (cells `i, i + 1` and `i + w,
 /// i + w + 1` are adjacent in the table) and two 8 x 8 transposes, instead of a gather per
 /// tap and component.
@@ -700,6 +723,56 @@ unsafe fn cells_around<const SIMD: bool>(cells: &[[f32; 4]], idx: &[i32; LANES],
 #[target_feature(enable = "avx")]
 #[inline]
 unsafe fn cells_around_avx(cells: *const [f32; 4], idx: &[i32; LANES], w: usize) -> [[[f32; LANES]; 4]; 4] {
+    use std::arch::x86_64::*;
+    let (top, bottom) = transposed_cells(cells, idx, w);
+    let mut out = [[[0.0f32; LANES]; 4]; 4];
+    for c in 0..4 {
+        _mm256_storeu_ps(out[0][c].as_mut_ptr(), top[c]);
+        _mm256_storeu_ps(out[1][c].as_mut_ptr(), top[4 + c]);
+        _mm256_storeu_ps(out[2][c].as_mut_ptr(), bottom[c]);
+        _mm256_storeu_ps(out[3][c].as_mut_ptr(), bottom[4 + c]);
+    }
+    out
+}
+
+/// The bilinear reads of a block (see [`lookup_body`]): `v[c][lane] = k3 t3 + (k2 t2 +
+/// (k1 t1 + k0 t0))` per component `c` of the four cells `t` around each position, in fused
+/// multiply-adds, as whole 8-lane vectors (the compiler otherwise forms them per lane and
+/// reshuffles).
+///
+/// # Safety
+/// AVX-512F present; bounds as in [`cells_around`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx512f")]
+#[inline]
+unsafe fn interpolated_avx512(cells: *const [f32; 4], idx: &[i32; LANES], w: usize, k: &[[f64; LANES]; 4]) -> [[f64; LANES]; 4] {
+    use std::arch::x86_64::*;
+    let (top, bottom) = transposed_cells(cells, idx, w);
+    let kv = k.map(|kk| _mm512_loadu_pd(kk.as_ptr()));
+    let mut out = [[0.0f64; LANES]; 4];
+    for c in 0..4 {
+        let v = _mm512_mul_pd(kv[0], _mm512_cvtps_pd(top[c]));
+        let v = _mm512_fmadd_pd(kv[1], _mm512_cvtps_pd(top[4 + c]), v);
+        let v = _mm512_fmadd_pd(kv[2], _mm512_cvtps_pd(bottom[c]), v);
+        let v = _mm512_fmadd_pd(kv[3], _mm512_cvtps_pd(bottom[4 + c]), v);
+        _mm512_storeu_pd(out[c].as_mut_ptr(), v);
+    }
+    out
+}
+
+/// Cells `i, i + 1` (`top`) and `i + w, i + w + 1` (`bottom`) of every `i` of `idx`: two
+/// 8-float loads per position and two 8 x 8 transposes; vector `q` of either holds component
+/// `q` (`q < 4`: of the first cell, else of the second, component `q - 4`) of every lane.
+///
+/// # Safety
+/// AVX present (inlined into functions that enable it); bounds as in [`cells_around`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn transposed_cells(
+    cells: *const [f32; 4],
+    idx: &[i32; LANES],
+    w: usize,
+) -> ([std::arch::x86_64::__m256; 8], [std::arch::x86_64::__m256; 8]) {
     use std::arch::x86_64::*;
     const _: () = assert!(LANES == 8);
     #[inline(always)]
@@ -743,15 +816,7 @@ unsafe fn cells_around_avx(cells: *const [f32; 4], idx: &[i32; LANES], w: usize)
         top[l] = _mm256_loadu_ps(p);
         bottom[l] = _mm256_loadu_ps(p.add(4 * w));
     }
-    let (top, bottom) = (transpose(top), transpose(bottom));
-    let mut out = [[[0.0f32; LANES]; 4]; 4];
-    for c in 0..4 {
-        _mm256_storeu_ps(out[0][c].as_mut_ptr(), top[c]);
-        _mm256_storeu_ps(out[1][c].as_mut_ptr(), top[4 + c]);
-        _mm256_storeu_ps(out[2][c].as_mut_ptr(), bottom[c]);
-        _mm256_storeu_ps(out[3][c].as_mut_ptr(), bottom[4 + c]);
-    }
-    out
+    (transpose(top), transpose(bottom))
 }
 
 /// Everything an iteration reads: the reference table, its grid and the moving points.
@@ -852,10 +917,10 @@ const HORN_SUMS: usize = 17;
 
 /// The lookups of the points `start..start + LANES out.len()` under `pose`, a block of
 /// [`LANES`] points per element of `out`. Padding points get a lookup too:
-/// [`Problem::lookups`] clears them. With `SIMD` (AVX2 present) the cells are read with
-/// vector loads (the same values).
+/// [`Problem::lookups`] clears them. With `LEVEL` 1 (AVX2 present) the cells are read with
+/// vector loads, with 2 (AVX-512 too) also interpolated in whole vectors (the same values).
 #[inline(always)]
-fn lookup_body<const SIMD: bool>(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+fn lookup_body<const LEVEL: u8>(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
     let (w, h) = (p.width, p.height);
     let (wmax, hmax) = ((w - 1) as f64, (h - 1) as f64);
     let (xlast, ylast) = ((w - 2) as f64, (h - 2) as f64);
@@ -920,14 +985,7 @@ fn lookup_body<const SIMD: bool>(p: &Problem, pose: &Pose, start: usize, out: &m
         }
         // The four cells around each position (positions outside read cell 0).
         // SAFETY: i <= last = w h - w - 2 (clamped above), so i + w + 1 < w h = cells.len().
-        let t = unsafe { cells_around::<SIMD>(cells, &idx, w) };
-        let mut vc = [[0.0f64; LANES]; 4];
-        for c in 0..4 {
-            for l in 0..LANES {
-                let (a, b) = (t[0][c][l] as f64, t[1][c][l] as f64);
-                vc[c][l] = k[3][l].mul_add(t[3][c][l] as f64, k[2][l].mul_add(t[2][c][l] as f64, k[1][l].mul_add(b, k[0][l] * a)));
-            }
-        }
+        let vc = unsafe { interpolated::<LEVEL>(cells, &idx, w, &k) };
         let mut res = [[0.0f32; LANES]; 4];
         for l in 0..LANES {
             let v = [vc[0][l], vc[1][l], vc[2][l], vc[3][l]];
@@ -1103,6 +1161,10 @@ macro_rules! dispatch {
     };
     // `$simd` on the AVX paths, `$body` on the scalar one (the same arithmetic).
     ($name:ident, $at:ident => $simd:ident, $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        dispatch!($name, $at => $simd, $simd, $body ($($arg: $ty),*) -> $ret);
+    };
+    // `$wide` on the AVX-512 path, `$narrow` on the AVX2 one.
+    ($name:ident, $at:ident => $wide:ident, $narrow:ident, $body:ident ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
         #[inline]
         fn $name($($arg: $ty),*) -> $ret {
             $at(Simd::Wide, $($arg),*)
@@ -1113,11 +1175,11 @@ macro_rules! dispatch {
             {
                 #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2,fma")]
                 unsafe fn wide($($arg: $ty),*) -> $ret {
-                    $simd($($arg),*)
+                    $wide($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn narrow($($arg: $ty),*) -> $ret {
-                    $simd($($arg),*)
+                    $narrow($($arg),*)
                 }
                 let narrow_ok = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
                 if max >= Simd::Wide
@@ -1141,14 +1203,18 @@ macro_rules! dispatch {
 }
 
 #[inline(always)]
-fn lookup_simd(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
-    lookup_body::<true>(p, pose, start, out)
+fn lookup_wide(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+    lookup_body::<2>(p, pose, start, out)
+}
+#[inline(always)]
+fn lookup_narrow(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
+    lookup_body::<1>(p, pose, start, out)
 }
 #[inline(always)]
 fn lookup_scalar(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) {
-    lookup_body::<false>(p, pose, start, out)
+    lookup_body::<0>(p, pose, start, out)
 }
-dispatch!(lookup_chunk, lookup_at => lookup_simd, lookup_scalar(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
+dispatch!(lookup_chunk, lookup_at => lookup_wide, lookup_narrow, lookup_scalar(p: &Problem, pose: &Pose, start: usize, out: &mut [Found]) -> ());
 dispatch!(plane_chunk, plane_at => plane_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; PLANE_SUMS]);
 dispatch!(band_normals, band_at => band_body(input: &BandInput, y0: usize, y1: usize, sc: &mut BandScratch) -> usize);
 dispatch!(horn_chunk, horn_at => horn_body(p: &Problem, pose: &Pose, mc: [f64; 3], wt: Weigher, start: usize, found: &[Found]) -> [f64; HORN_SUMS]);
@@ -2091,7 +2157,7 @@ mod tests {
         let pz = Pose::new(&out.transform, &e);
         let bits = |v: &[Found]| v.iter().flat_map(|f| f.iter().flatten().map(|x| x.to_bits())).collect::<Vec<_>>();
         let mut a = vec![NONE_FOUND; n / LANES];
-        lookup_body::<false>(&p, &pz, 0, &mut a);
+        lookup_body::<0>(&p, &pz, 0, &mut a);
         assert!((0..n).filter(|&i| along_of(&a, i).is_finite()).count() > n / 2);
         let wt = Weigher::new(Loss::Huber(3.0), 10.0, 0.1);
         let mc = [1.0, 2.0, 80.0];
