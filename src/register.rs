@@ -22,7 +22,11 @@
 //! explicit `mul_add`s, correctly rounded on every path, so every path gives the same bits). The two angles of a point come from a polynomial
 //! arctangent accurate to 3e-12 rad (1e-9 of a pixel at 512 columns). Sums are formed per
 //! lane and per chunk of [`CHUNK`] points and combined in a fixed order, so results are
-//! bitwise identical for any number of threads.
+//! bitwise identical for any number of threads. The lookups are stored a block of [`LANES`]
+//! points at a time, one array per component, so that both passes load and store whole
+//! vectors; on the AVX paths the lookup reads a position's four cells with two loads (the
+//! cells `i, i + 1` and `i + w, i + w + 1` are adjacent in the table) and transposes them,
+//! rather than gathering every component, and on AVX-512 interpolates them in whole vectors.
 
 // Small fixed-size matrix code reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]

@@ -10,7 +10,11 @@
 //! frames whose strip has no NaN and no weights (it is 1 there), and an output frame whose
 //! every source frame is like that skips the division. Without weights and with rows a
 //! whole number of vectors long, the channels are not written out at all: the y pass reads
-//! the input rows and leaves NaN samples out with lane masks.
+//! the input rows and leaves NaN samples out with lane masks. Where the output's rows are
+//! contiguous at a common alignment (a fresh output, or any C-ordered out= whose row and frame
+//! strides are whole 64-byte units), the temporal pass divides and stores straight from its
+//! accumulators, from each row's first vector boundary on; otherwise it goes through a row
+//! buffer.
 
 use ndarray::{ArrayViewMut3, Axis};
 
