@@ -89,6 +89,8 @@ pub(super) struct Scratch {
     /// Where each row of the strip and halo starts in the input (the y pass reads it there).
     offs_raw: Vec<usize>,
     offs_x: Vec<usize>,
+    /// The x pass's border samples: see [`extension_sources`].
+    ext_src: Vec<usize>,
     offs_t: Vec<usize>,
     frames_t: Vec<usize>,
     /// The temporal pass of one row.
@@ -672,12 +674,21 @@ unsafe fn output<B: Lanes>(num: *const f32, den: Option<*const f32>, c: usize, o
     }
 }
 
-/// Fills `line[..r]` and `line[r + w .. 2 r + w]` from `line[r .. r + w]` by the border rule.
+/// Where [`extend_line`] takes each border sample of a line `w` long extended by `r` either
+/// side: `r` indices for `line[..r]`, then `r` for `line[r + w ..]` (all within `r .. r + w`).
+fn extension_sources(r: usize, w: usize, border: Border, out: &mut Vec<usize>) {
+    out.clear();
+    out.extend((0..r).map(|i| r + border.index(i as isize - r as isize, w)));
+    out.extend((0..r).map(|i| r + border.index((w + i) as isize, w)));
+}
+
+/// Fills `line[..r]` and `line[r + w .. 2 r + w]` from `line[r .. r + w]` by the border rule,
+/// whose source indices `src` ([`extension_sources`]) are worked out once per strip.
 #[inline(always)]
-fn extend_line(line: &mut [f32], r: usize, w: usize, border: Border) {
+fn extend_line(line: &mut [f32], r: usize, w: usize, src: &[usize]) {
     for i in 0..r {
-        line[i] = line[r + border.index(i as isize - r as isize, w)];
-        line[r + w + i] = line[r + border.index((w + i) as isize, w)];
+        line[i] = line[src[i]];
+        line[r + w + i] = line[src[r + i]];
     }
 }
 
@@ -722,6 +733,7 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.offs_y.extend((0..job.ky.len() + Y_BLOCK - 1).map(|j| j * st));
     sc.offs_x.clear();
     sc.offs_x.extend(0..job.kx.len());
+    extension_sources(rx, w, job.border, &mut sc.ext_src);
     // Without weights and with rows a whole number of vectors long, the y pass reads the
     // input itself: no converted copy of the strip is written and read back.
     let direct = job.weights.is_none() && st == w;
@@ -801,11 +813,11 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
                     // From the first border sample to the end of the line's room.
                     let (ln0, ld0) = (base_num + b * line_len + pad - rx, base_den + b * line_len + pad - rx);
                     let span = line_len - pad + rx;
-                    extend_line(&mut sc.line_num[ln0..ln0 + span], rx, w, job.border);
+                    extend_line(&mut sc.line_num[ln0..ln0 + span], rx, w, &sc.ext_src);
                     if clean {
                         x_pass::<B, 1>(&job.kx, [&sc.line_num[ln0..ln0 + span]], &sc.offs_x, st, [&mut sc.slot_num[at..at + st]]);
                     } else {
-                        extend_line(&mut sc.line_den[ld0..ld0 + span], rx, w, job.border);
+                        extend_line(&mut sc.line_den[ld0..ld0 + span], rx, w, &sc.ext_src);
                         x_pass::<B, 2>(
                             &job.kx,
                             [&sc.line_num[ln0..ln0 + span], &sc.line_den[ld0..ld0 + span]],
