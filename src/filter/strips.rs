@@ -10,7 +10,11 @@
 //! frames whose strip has no NaN and no weights (it is 1 there), and an output frame whose
 //! every source frame is like that skips the division. Without weights and with rows a
 //! whole number of vectors long, the channels are not written out at all: the y pass reads
-//! the input rows and leaves NaN samples out with lane masks.
+//! the input rows and leaves NaN samples out with lane masks. Where the output's rows are
+//! contiguous at a common alignment (a fresh output, or any C-ordered out= whose row and frame
+//! strides are whole 64-byte units), the temporal pass divides and stores straight from its
+//! accumulators, from each row's first vector boundary on; otherwise it goes through a row
+//! buffer.
 
 use ndarray::{ArrayViewMut3, Axis};
 
@@ -85,6 +89,8 @@ pub(super) struct Scratch {
     /// Where each row of the strip and halo starts in the input (the y pass reads it there).
     offs_raw: Vec<usize>,
     offs_x: Vec<usize>,
+    /// The x pass's border samples: see [`extension_sources`].
+    ext_src: Vec<usize>,
     offs_t: Vec<usize>,
     frames_t: Vec<usize>,
     /// The temporal pass of one row.
@@ -253,6 +259,24 @@ unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>
     dst_stride: usize,
 ) {
     let lanes = B::N;
+    let a = sums_acc::<B, C, O, PER>(k, sp, offs, c);
+    for o in 0..O {
+        for ch in 0..C {
+            for i in 0..PER {
+                B::store(dp[ch].wrapping_add(o * dst_stride + c + i * lanes), a[(o * C + ch) * PER + i]);
+            }
+        }
+    }
+}
+
+/// The sums of one block of [`weighted_sums`], in registers: `a[(o * C + ch) * PER + i]` is
+/// output `o`, channel `ch`, vector `i` from column `c` on.
+///
+/// # Safety
+/// As in [`weighted_sums`] (loads only).
+#[inline(always)]
+unsafe fn sums_acc<B: Lanes, const C: usize, const O: usize, const PER: usize>(k: &[f32], sp: [*const f32; C], offs: &[usize], c: usize) -> [B::V; 16] {
+    let lanes = B::N;
     let mut a = [B::splat(0.0); 16];
     for_each_tap!(O, k.len(), (j, lo, hi, inside) => {
         let off = offs[j];
@@ -267,10 +291,89 @@ unsafe fn sums_block<B: Lanes, const C: usize, const O: usize, const PER: usize>
             }
         }
     });
-    for o in 0..O {
-        for ch in 0..C {
-            for i in 0..PER {
-                B::store(dp[ch].wrapping_add(o * dst_stride + c + i * lanes), a[(o * C + ch) * PER + i]);
+    a
+}
+
+/// Output `o`'s vector `i` of a [`sums_acc`] block of `per` vectors: as [`output`].
+///
+/// # Safety
+/// The backend's features present.
+#[inline(always)]
+unsafe fn t_value<B: Lanes, const C: usize>(a: &[B::V; 16], o: usize, i: usize, per: usize, off: B::V, min_w: B::V) -> B::V {
+    let n = a[o * C * per + i];
+    if C == 1 {
+        B::add(n, off)
+    } else {
+        let d = a[(o * C + 1) * per + i];
+        B::select(B::ge(d, min_w), B::add(B::div(n, d), off), B::splat(f32::NAN))
+    }
+}
+
+/// The temporal pass fused with the division and the store: the output rows `out[o]` (`w`
+/// long each, all at the same offset from a vector boundary) of `O` consecutive frames from
+/// the smoothed value channel `src[0]` and, with `C = 2`, weight channel `src[1]` (taps as in
+/// [`weighted_sums`], then as [`output`]: bitwise what `weighted_sums` and [`finish_row`]
+/// give). The sums are formed at the output's vector boundaries, so that every full vector is
+/// a streaming store straight from the accumulators; the part before the first boundary and
+/// after the last are masked stores. Loads may reach one vector past a row's end (into the
+/// next row, or the padding after the ring): those lanes are not stored.
+#[inline(always)]
+fn fused_t_rows<B: Lanes, const C: usize, const O: usize>(
+    k: &[f32],
+    src: [&[f32]; C],
+    offs: &[usize],
+    w: usize,
+    offset: f32,
+    min_weight: f32,
+    out: [*mut f32; O],
+) {
+    let lanes = B::N;
+    let per = (B::ACC / (C * O)).max(1);
+    assert!(C * O <= 16 && (1..=2).contains(&C) && offs.len() == k.len() + O - 1 && w > 0);
+    assert!(src.iter().all(|s| offs.iter().all(|&o| o + w + lanes <= s.len())));
+    let align = 4 * lanes;
+    let head = ((align - out[0] as usize % align) % align / 4).min(w);
+    assert!(out.iter().all(|&p| p as usize % align == out[0] as usize % align));
+    let sp = src.map(|s| s.as_ptr());
+    // SAFETY: every vector loaded starts at src[ch][offs[j] + c] with c < w, so ends below
+    // offs[j] + w + N (asserted in bounds); stores within out[o][..w] (the caller's rows, `w`
+    // long): streams of whole vectors at c >= head with c + N <= w (aligned), masked stores of
+    // the first `head` and the last `w - c` lanes; features checked by the caller.
+    unsafe {
+        let (off, min_w) = (B::splat(offset), B::splat(min_weight));
+        let value = |a: &[B::V; 16], o: usize, i: usize, p: usize| t_value::<B, C>(a, o, i, p, off, min_w);
+        if head > 0 {
+            let a = sums_acc::<B, C, O, 1>(k, sp, offs, 0);
+            for o in 0..O {
+                B::store_part(out[o], value(&a, o, 0, 1), head);
+            }
+        }
+        let mut c = head;
+        macro_rules! blocks {
+            ($per:literal) => {
+                while c + $per * lanes <= w {
+                    let a = sums_acc::<B, C, O, $per>(k, sp, offs, c);
+                    for o in 0..O {
+                        for i in 0..$per {
+                            B::stream(out[o].wrapping_add(c + i * lanes), value(&a, o, i, $per));
+                        }
+                    }
+                    c += $per * lanes;
+                }
+            };
+        }
+        match per {
+            16 => blocks!(16),
+            8 => blocks!(8),
+            4 => blocks!(4),
+            2 => blocks!(2),
+            _ => {}
+        }
+        blocks!(1);
+        if c < w {
+            let a = sums_acc::<B, C, O, 1>(k, sp, offs, c);
+            for o in 0..O {
+                B::store_part(out[o].wrapping_add(c), value(&a, o, 0, 1), w - c);
             }
         }
     }
@@ -571,12 +674,21 @@ unsafe fn output<B: Lanes>(num: *const f32, den: Option<*const f32>, c: usize, o
     }
 }
 
-/// Fills `line[..r]` and `line[r + w .. 2 r + w]` from `line[r .. r + w]` by the border rule.
+/// Where [`extend_line`] takes each border sample of a line `w` long extended by `r` either
+/// side: `r` indices for `line[..r]`, then `r` for `line[r + w ..]` (all within `r .. r + w`).
+fn extension_sources(r: usize, w: usize, border: Border, out: &mut Vec<usize>) {
+    out.clear();
+    out.extend((0..r).map(|i| r + border.index(i as isize - r as isize, w)));
+    out.extend((0..r).map(|i| r + border.index((w + i) as isize, w)));
+}
+
+/// Fills `line[..r]` and `line[r + w .. 2 r + w]` from `line[r .. r + w]` by the border rule,
+/// whose source indices `src` ([`extension_sources`]) are worked out once per strip.
 #[inline(always)]
-fn extend_line(line: &mut [f32], r: usize, w: usize, border: Border) {
+fn extend_line(line: &mut [f32], r: usize, w: usize, src: &[usize]) {
     for i in 0..r {
-        line[i] = line[r + border.index(i as isize - r as isize, w)];
-        line[r + w + i] = line[r + border.index((w + i) as isize, w)];
+        line[i] = line[src[i]];
+        line[r + w + i] = line[src[r + i]];
     }
 }
 
@@ -607,8 +719,9 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.line_num.resize(Y_BLOCK * line_len + 16, 0.0);
     sc.line_den.resize(Y_BLOCK * line_len + 16, 0.0);
     let (base_num, base_den) = (aligned_start(&sc.line_num), aligned_start(&sc.line_den));
-    sc.slot_num.resize(n_slots * slot_len, 0.0);
-    sc.slot_den.resize(n_slots * slot_len, 0.0);
+    // One vector of room after the ring for the fused temporal pass's loads.
+    sc.slot_num.resize(n_slots * slot_len + 16, 0.0);
+    sc.slot_den.resize(n_slots * slot_len + 16, 0.0);
     sc.slot_frame.clear();
     sc.slot_frame.resize(n_slots, None);
     sc.slot_clean.resize(n_slots, false);
@@ -620,12 +733,19 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
     sc.offs_y.extend((0..job.ky.len() + Y_BLOCK - 1).map(|j| j * st));
     sc.offs_x.clear();
     sc.offs_x.extend(0..job.kx.len());
+    extension_sources(rx, w, job.border, &mut sc.ext_src);
     // Without weights and with rows a whole number of vectors long, the y pass reads the
     // input itself: no converted copy of the strip is written and read back.
     let direct = job.weights.is_none() && st == w;
     sc.offs_raw.resize(halo, 0);
     // SAFETY of the mask constructors: features checked by the caller.
     let mut seen = unsafe { RowSeen::<B> { ordered: B::yes(), inf: B::no(), weight_ok: B::yes(), weight_inf: B::no() } };
+
+    // Rows contiguous, every row at the same offset from a vector boundary (strides in whole
+    // 64-byte units), strides non-negative: the temporal pass writes the output itself.
+    let (s0, s1) = (out.strides()[0], out.strides()[1]);
+    let fused = out.strides()[2] == 1 && s0 >= 0 && s1 >= 0 && s0 % 16 == 0 && s1 % 16 == 0;
+    let out_base = out.as_mut_ptr();
 
     let mut t = 0;
     while t < t_len {
@@ -693,11 +813,11 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
                     // From the first border sample to the end of the line's room.
                     let (ln0, ld0) = (base_num + b * line_len + pad - rx, base_den + b * line_len + pad - rx);
                     let span = line_len - pad + rx;
-                    extend_line(&mut sc.line_num[ln0..ln0 + span], rx, w, job.border);
+                    extend_line(&mut sc.line_num[ln0..ln0 + span], rx, w, &sc.ext_src);
                     if clean {
                         x_pass::<B, 1>(&job.kx, [&sc.line_num[ln0..ln0 + span]], &sc.offs_x, st, [&mut sc.slot_num[at..at + st]]);
                     } else {
-                        extend_line(&mut sc.line_den[ld0..ld0 + span], rx, w, job.border);
+                        extend_line(&mut sc.line_den[ld0..ld0 + span], rx, w, &sc.ext_src);
                         x_pass::<B, 2>(
                             &job.kx,
                             [&sc.line_num[ln0..ln0 + span], &sc.line_den[ld0..ld0 + span]],
@@ -726,6 +846,27 @@ fn strip_with<B: Lanes>(job: &Job, y0: usize, mut out: ArrayViewMut3<f32>, sc: &
                     sc.slot_ones[k] = true;
                 }
             }
+        }
+        if fused {
+            let (off, mw, offs) = (job.offset, job.min_weight, &sc.offs_t[..]);
+            for r in 0..rows {
+                let (num, den) = (&sc.slot_num[r * st..], &sc.slot_den[r * st..]);
+                // SAFETY: frames t .. t + group and row r are within `out`, whose strides are
+                // non-negative (checked with `fused`): in bounds of its allocation.
+                let row = |p: usize| unsafe { out_base.offset((t + p) as isize * s0 + r as isize * s1) };
+                match (group, all_clean) {
+                    (4, true) => fused_t_rows::<B, 1, 4>(kt, [num], offs, w, off, mw, [row(0), row(1), row(2), row(3)]),
+                    (4, false) => fused_t_rows::<B, 2, 4>(kt, [num, den], offs, w, off, mw, [row(0), row(1), row(2), row(3)]),
+                    (3, true) => fused_t_rows::<B, 1, 3>(kt, [num], offs, w, off, mw, [row(0), row(1), row(2)]),
+                    (3, false) => fused_t_rows::<B, 2, 3>(kt, [num, den], offs, w, off, mw, [row(0), row(1), row(2)]),
+                    (2, true) => fused_t_rows::<B, 1, 2>(kt, [num], offs, w, off, mw, [row(0), row(1)]),
+                    (2, false) => fused_t_rows::<B, 2, 2>(kt, [num, den], offs, w, off, mw, [row(0), row(1)]),
+                    (_, true) => fused_t_rows::<B, 1, 1>(kt, [num], offs, w, off, mw, [row(0)]),
+                    (_, false) => fused_t_rows::<B, 2, 1>(kt, [num, den], offs, w, off, mw, [row(0)]),
+                }
+            }
+            t += group;
+            continue;
         }
         for r in 0..rows {
             let (num, den) = (&sc.slot_num[r * st..], &sc.slot_den[r * st..]);
