@@ -1578,7 +1578,7 @@ mod tests {
     /// The normal pass as it was before it left out the absent kinds' zeros (four cross
     /// products per cell), kept as the reference of the present one's bits.
     mod four_kinds {
-        use super::super::{cross, sub, Soa};
+        use super::super::{cross, left, right, soa_row, sub, Soa};
 
         /// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
         /// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
@@ -1604,20 +1604,6 @@ mod tests {
                     k[1..n - 1].iter_mut().for_each(|v| *v = 0.0);
                 }
             }
-        }
-
-        /// Map row `y` of `position` (of width `w`).
-        #[inline(always)]
-        fn soa_row(position: &Soa, y: usize, w: usize) -> [&[f64]; 3] {
-            [&position[0][y * w..(y + 1) * w], &position[1][y * w..(y + 1) * w], &position[2][y * w..(y + 1) * w]]
-        }
-
-        fn left(v: &[f64], n: usize) -> &[f64] {
-            &v[..n]
-        }
-
-        fn right(v: &[f64], n: usize) -> &[f64] {
-            &v[1..=n]
         }
 
         /// [`CrossRow`] of cell row with corner rows `top` and `bottom` (structure of arrays).
