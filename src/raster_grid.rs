@@ -558,6 +558,21 @@ unsafe fn normal_band_avx2(position: &Soa, cells: &[u8], valid: &[bool], w: usiz
     normal_band_body(position, cells, valid, w, h, centre, y0, nrows);
 }
 
+/// The normals of a row's valid vertices whose summed cross products were zero (`out` zero
+/// there): the direction from the ellipsoid's centre, as `map_to_mesh` gives them.
+/// `start` is the row's first vertex index in `position`.
+#[inline(always)]
+fn radial_fallback(position: &Soa, valid: &[bool], start: usize, centre: [f64; 3], out: &mut [[f32; 3]]) {
+    for (x, n) in out.iter_mut().enumerate() {
+        if valid[x] && *n == [0.0; 3] {
+            let i = start + x;
+            let p = sub([position[0][i], position[1][i], position[2][i]], centre);
+            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            *n = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
+        }
+    }
+}
+
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn normal_band_body(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: usize, centre: [f64; 3], y0: usize, nrows: &mut [[f32; 3]]) {
@@ -576,14 +591,7 @@ fn normal_band_body(position: &Soa, cells: &[u8], valid: &[bool], w: usize, h: u
             below.clear();
         }
         if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
-            for (x, out) in nrow.iter_mut().enumerate() {
-                if valid[y * w + x] && *out == [0.0; 3] {
-                    let i = y * w + x;
-                    let p = sub([position[0][i], position[1][i], position[2][i]], centre);
-                    let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-                    *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
-                }
-            }
+            radial_fallback(position, &valid[y * w..(y + 1) * w], y * w, centre, nrow);
         }
         std::mem::swap(&mut above, &mut below);
     }
@@ -1578,7 +1586,7 @@ mod tests {
     /// The normal pass as it was before it left out the absent kinds' zeros (four cross
     /// products per cell), kept as the reference of the present one's bits.
     mod four_kinds {
-        use super::super::{cross, left, right, soa_row, sub, Soa};
+        use super::super::{cross, left, radial_fallback, right, soa_row, sub, Soa};
 
         /// One cell row's cross products, structure of arrays: `c[kind * 3 + axis][1 + cx]`, with
         /// `+0.0` for absent kinds (as `map_to_mesh` adds them) and `-0.0` (the identity of
@@ -1690,14 +1698,7 @@ mod tests {
                     below.clear();
                 }
                 if normal_row(&above, &below, &valid[y * w..(y + 1) * w], &mut sum, nrow) {
-                    for (x, out) in nrow.iter_mut().enumerate() {
-                        if valid[y * w + x] && *out == [0.0; 3] {
-                            let i = y * w + x;
-                            let p = sub([position[0][i], position[1][i], position[2][i]], centre);
-                            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-                            *out = [(p[0] / l) as f32, (p[1] / l) as f32, (p[2] / l) as f32];
-                        }
-                    }
+                    radial_fallback(position, &valid[y * w..(y + 1) * w], y * w, centre, nrow);
                 }
                 std::mem::swap(&mut above, &mut below);
             }
