@@ -41,7 +41,7 @@ use crate::error::{Error, Result};
 use crate::warp;
 
 pub mod half;
-pub use half::{half_library, synthesize_half_into, HalfLibrary, RestOut};
+pub use half::{half_library, synthesize_half_into, HalfLibrary, RestOut, Simd};
 
 /// How visemes are moved onto the frame.
 #[derive(Clone, Copy, Debug, PartialEq)]

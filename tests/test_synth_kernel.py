@@ -75,7 +75,7 @@ def test_scalar_path_and_threads_are_bitwise_the_same(blend, dtype):
     depth, rest, flows = _library(n=5, h=40, w=67, seed=1)
     t, (n, h, w) = len(WEIGHTS), depth.shape
     runs = []
-    for simd, threads in [(True, 1), (True, 2), (False, 2)]:
+    for simd, threads in [(True, 1), (True, 2), ("narrow", 2), (False, 2)]:
         facesynth.set_num_threads(threads)
         try:
             out = (np.empty((t, h, w), np.float32), np.empty((t, h, w, 4), dtype), np.empty((t, h, w, 2), np.float32))
@@ -178,6 +178,9 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="out_rest"):
         _core.synthesize_frames_half(depth, rest, flows, w, out_depth=np.empty((t, h, wd), np.float32),
                                      out_rest=np.empty((t, h, wd + 1, 4), np.float16))  # fmt: skip
+    for bad in ("avx512", 1, None.__class__):
+        with pytest.raises(ValueError, match="simd"):
+            _core.synthesize_frames_half(depth, rest, flows, w, simd=bad)
 
 
 def _banded_library(n=4, h=48, w=70, seed=2):
@@ -216,7 +219,7 @@ def test_no_data_bands_are_bitwise_the_reference_path(blend, warp):
     maps, flows32 = _packed(depth, rest, flows)
     t, (n, h, w) = len(BAND_WEIGHTS), depth.shape
     runs = []
-    for simd, threads in [(True, 1), (True, 2), (False, 1)]:
+    for simd, threads in [(True, 1), (True, 2), ("narrow", 1), (False, 1)]:
         facesynth.set_num_threads(threads)
         try:
             for dtype in (np.float32, np.float16):
@@ -227,7 +230,7 @@ def test_no_data_bands_are_bitwise_the_reference_path(blend, warp):
                         out_rest=out[1].copy(), out_flow=out[2].copy(), **blend)))  # fmt: skip
         finally:
             facesynth.set_num_threads(0)
-    ref = {(dt, c): r for s, th, dt, c, r in runs if not s}
+    ref = {(dt, c): r for s, th, dt, c, r in runs if s is False}
     for simd, threads, dtype, confidence, got in runs:
         want = ref[(dtype, confidence)]
         assert all(_same(a, b) for a, b in zip(got, want)), (simd, threads, dtype, confidence)

@@ -2,6 +2,7 @@
 # Each kernel module has its own section; keep edits inside your section.
 import numpy as np
 from numpy.typing import NDArray
+from typing import Literal
 
 __version__: str
 
@@ -268,7 +269,7 @@ def synthesize_frames_half(
     out_depth: NDArray[np.float32] | None = None,
     out_rest: NDArray[np.float16] | NDArray[np.float32] | None = None,
     out_flow: NDArray[np.float32] | None = None,
-    simd: bool = True,
+    simd: bool | Literal["wide", "narrow", "scalar"] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float16] | NDArray[np.float32], NDArray[np.float32] | None]: ...
 
 # --- rig kernels ---

@@ -6,7 +6,7 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 use super::arrays;
-use crate::synth::{self, Blend, HalfLibrary, RestOut, Warp};
+use crate::synth::{self, Blend, HalfLibrary, RestOut, Simd, Warp};
 
 fn warp_mode(warp: &str, max_gap: usize) -> PyResult<Warp> {
     match warp {
@@ -142,8 +142,11 @@ enum RestBuf<'py> {
 ///     or float32 (T, H, W, 4).
 /// out_flow : ndarray, float32, shape (T, H, W, 2), optional
 ///     Buffer for F^t.
-/// simd : bool
-///     False: the scalar reference path only (bitwise the same; for tests).
+/// simd : bool or {"wide", "narrow", "scalar"}, optional
+///     The widest rows to use where the machine has them: True or "wide" (AVX-512 blocks,
+///     else AVX2), "narrow" (AVX2 and F16C blocks only), False or "scalar" (the reference
+///     path only). Default True. All give the same bits; the choice is for tests and
+///     benchmarks.
 ///
 /// Returns
 /// -------
@@ -152,7 +155,7 @@ enum RestBuf<'py> {
 ///     ``out_rest``), and F^t (T, H, W, 2) float32 or None.
 #[pyfunction]
 #[pyo3(signature = (depth, rest, flows, weights, *, warp="backward", edge=None, occlusion=None, confidence=false,
-                    fields=false, out_depth=None, out_rest=None, out_flow=None, simd=true))]
+                    fields=false, out_depth=None, out_rest=None, out_flow=None, simd=None))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn synthesize_frames_half<'py>(
     py: Python<'py>,
@@ -168,8 +171,9 @@ fn synthesize_frames_half<'py>(
     out_depth: Option<&Bound<'py, PyAny>>,
     out_rest: Option<&Bound<'py, PyAny>>,
     out_flow: Option<&Bound<'py, PyAny>>,
-    simd: bool,
+    simd: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<(Bound<'py, PyArray3<f32>>, Bound<'py, PyAny>, Option<Bound<'py, PyArray4<f32>>>)> {
+    let simd = simd.map_or(Ok(Simd::Wide), simd_level)?;
     let warping = match warp {
         "backward" => true,
         "none" => false,
@@ -245,6 +249,19 @@ fn synthesize_frames_half<'py>(
         RestBuf::Single(a) => a.into_any(),
     };
     Ok((od, rest_out, of))
+}
+
+/// `simd=` of ``synthesize_frames_half``: a bool or one of the level names.
+fn simd_level(simd: &Bound<'_, PyAny>) -> PyResult<Simd> {
+    if let Ok(b) = simd.cast::<pyo3::types::PyBool>() {
+        return Ok(if b.is_true() { Simd::Wide } else { Simd::Scalar });
+    }
+    match simd.extract::<String>().as_deref() {
+        Ok("wide") => Ok(Simd::Wide),
+        Ok("narrow") => Ok(Simd::Narrow),
+        Ok("scalar") => Ok(Simd::Scalar),
+        _ => Err(PyValueError::new_err(format!("simd: expected True, False, \"wide\", \"narrow\" or \"scalar\", got {simd}"))),
+    }
 }
 
 /// The library of ``synthesize_frames_half`` from float32 maps and fields.

@@ -67,6 +67,24 @@ pub trait RestElem: Copy + Send + Sync {
     /// AVX2 and F16C available; `p` valid for eight elements.
     #[cfg(target_arch = "x86_64")]
     unsafe fn store8(p: *mut Self, v: std::arch::x86_64::__m256);
+    /// Stores eight pixels' four channels at `p` (pixel-major, 32 elements) from their
+    /// channel-major f32 lanes: `wr` = [W of pixels 0-7 | R of 0-7], `gb` = [G | B].
+    ///
+    /// # Safety
+    /// AVX-512 F and BW available; `p` valid for 32 elements.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn store_channels(p: *mut Self, wr: std::arch::x86_64::__m512, gb: std::arch::x86_64::__m512);
+}
+
+/// Indices that interleave channel-major lanes (c * 8 + p, c < 4, p < 8) into pixel-major
+/// ones (p * 4 + c), for pixels `from..from + 32 / step` of a two-source permute whose second
+/// source holds channels 2 and 3 from index `second`.
+#[cfg(target_arch = "x86_64")]
+fn pixel_major<const N: usize>(from: usize, second: usize) -> [i32; N] {
+    std::array::from_fn(|e| {
+        let (p, c) = (from + e / REST, e % REST);
+        (if c < 2 { c * 8 + p } else { second + (c - 2) * 8 + p }) as i32
+    })
 }
 
 impl RestElem for f32 {
@@ -79,6 +97,15 @@ impl RestElem for f32 {
     unsafe fn store8(p: *mut Self, v: std::arch::x86_64::__m256) {
         use std::arch::x86_64::*;
         _mm256_maskstore_ps(p, _mm256_set1_epi32(-1), v);
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store_channels(p: *mut Self, wr: std::arch::x86_64::__m512, gb: std::arch::x86_64::__m512) {
+        use std::arch::x86_64::*;
+        let (first, second) = (pixel_major::<16>(0, 16), pixel_major::<16>(4, 16));
+        let (first, second) = (_mm512_loadu_si512(first.as_ptr() as *const __m512i), _mm512_loadu_si512(second.as_ptr() as *const __m512i));
+        _mm512_storeu_ps(p, _mm512_permutex2var_ps(wr, first, gb));
+        _mm512_storeu_ps(p.wrapping_add(16), _mm512_permutex2var_ps(wr, second, gb));
     }
 }
 
@@ -94,6 +121,19 @@ impl RestElem for f16 {
         // A masked store is one instruction in every profile (`_mm_storeu_si128` is a copy
         // with overlap checks in the dev profile).
         _mm_maskstore_epi32(p as *mut i32, _mm_set1_epi32(-1), _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(v));
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store_channels(p: *mut Self, wr: std::arch::x86_64::__m512, gb: std::arch::x86_64::__m512) {
+        use std::arch::x86_64::*;
+        // Rounded as `store8` rounds; then the words interleaved (the second source of the
+        // indices is the upper half of the same register).
+        let words = _mm512_inserti64x4::<1>(
+            _mm512_castsi256_si512(_mm512_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(wr)),
+            _mm512_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(gb),
+        );
+        let idx = pixel_major::<32>(0, 16).map(|v| v as i16);
+        _mm512_storeu_si512(p as *mut __m512i, _mm512_permutexvar_epi16(_mm512_loadu_si512(idx.as_ptr() as *const __m512i), words));
     }
 }
 
@@ -250,27 +290,46 @@ fn pixels<T: RestElem>(fr: &Frame, y: usize, range: std::ops::Range<usize>, drow
     }
 }
 
+/// The widest instruction set the rows may use: the best available in use, the others for
+/// the tests that compare the paths (all give the same bits).
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Debug)]
+pub enum Simd {
+    /// The reference path, pixel by pixel.
+    Scalar,
+    /// AVX2 and F16C blocks of eight pixels.
+    Narrow,
+    /// Blocks of eight pixels with AVX-512 (F, BW, VL, DQ) where the taps allow, else as
+    /// `Narrow`.
+    Wide,
+}
+
 /// One output row.
-fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow: Option<&mut [f32]>, fast: bool) {
+fn row<T: RestElem>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow: Option<&mut [f32]>, simd: Simd) {
     #[cfg(target_arch = "x86_64")]
-    if fast && simd::usable(fr) {
-        // SAFETY: `usable` checked AVX2, F16C, H, W >= 2 and the index range.
+    if simd >= Simd::Narrow && simd::usable(fr) {
+        let wide = simd >= Simd::Wide && wide::usable(fr);
+        // SAFETY: `usable` checked AVX2, F16C, H, W >= 2 and the index range; `wide::usable`
+        // the AVX-512 subsets and W >= 16.
         unsafe {
             // One viseme (a frame at a viseme) and two (a frame between two) are the common
             // cases: their own copies, the viseme loop unrolled.
-            if fr.act.len() == 1 {
-                simd::row::<T, 1>(fr, y, drow, rrow, frow)
-            } else if fr.act.len() == 2 {
-                simd::row::<T, 2>(fr, y, drow, rrow, frow)
-            } else {
-                simd::row::<T, 0>(fr, y, drow, rrow, frow)
+            match (fr.act.len(), wide) {
+                (1, false) => simd::row::<T, 1>(fr, y, drow, rrow, frow),
+                (2, false) => simd::row::<T, 2>(fr, y, drow, rrow, frow),
+                (_, false) => simd::row::<T, 0>(fr, y, drow, rrow, frow),
+                (1, true) => simd::row_wide::<T, 1>(fr, y, drow, rrow, frow),
+                (2, true) => simd::row_wide::<T, 2>(fr, y, drow, rrow, frow),
+                (_, true) => simd::row_wide::<T, 0>(fr, y, drow, rrow, frow),
             }
         };
         return;
     }
-    let _ = fast;
+    let _ = simd;
     pixels(fr, y, 0..fr.w, drow, rrow, frow);
 }
+
+#[cfg(target_arch = "x86_64")]
+mod wide;
 
 #[cfg(target_arch = "x86_64")]
 mod simd {
@@ -299,7 +358,7 @@ mod simd {
     /// the shuffle port is this kernel's busiest).
     #[inline]
     #[target_feature(enable = "avx,f16c")]
-    unsafe fn load_ph8(p: *const half::f16) -> __m256 {
+    pub(super) unsafe fn load_ph8(p: *const half::f16) -> __m256 {
         let v: __m256;
         std::arch::asm!("vcvtph2ps {v}, xmmword ptr [{p}]", v = out(ymm_reg) v, p = in(reg) p, options(pure, readonly, nostack, preserves_flags));
         v
@@ -325,7 +384,7 @@ mod simd {
 
     /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
     #[inline(always)]
-    unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
+    pub(super) unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
         let xs = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
         let ys = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
         (
@@ -338,9 +397,24 @@ mod simd {
     /// AVX2 and F16C available, `fr.h, fr.w >= 2`, the library shorter than `i32::MAX - 64`
     /// values; `drow` is row `y` (W values), `rrow` its four channels (4 W), `frow` its
     /// field (2 W).
-    #[target_feature(enable = "avx2,f16c")]
     /// `K`: the number of visemes if it is known (`fr.act.len() == K`), 0 for any.
-    pub unsafe fn row<T: RestElem, const K: usize>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
+    #[target_feature(enable = "avx2,f16c")]
+    pub unsafe fn row<T: RestElem, const K: usize>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow: Option<&mut [f32]>) {
+        row_body::<T, K, false>(fr, y, drow, rrow, frow)
+    }
+
+    /// [`row`] taking [`super::wide::block`]s where they can be taken.
+    ///
+    /// # Safety
+    /// As [`row`], and [`super::wide::usable`] holds for `fr`.
+    #[target_feature(enable = "avx2,f16c,avx512f,avx512bw,avx512vl,avx512dq")]
+    pub unsafe fn row_wide<T: RestElem, const K: usize>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow: Option<&mut [f32]>) {
+        row_body::<T, K, true>(fr, y, drow, rrow, frow)
+    }
+
+    /// The rows' body, inlined into each of them (compiled for its instruction set).
+    #[inline(always)]
+    unsafe fn row_body<T: RestElem, const K: usize, const WIDE: bool>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], mut frow: Option<&mut [f32]>) {
         let (h, w) = (fr.h, fr.w);
         let plane = h * w;
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
@@ -375,6 +449,10 @@ mod simd {
         let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
         let mut x = 0usize;
         while x + 8 <= w {
+            if WIDE && super::wide::block::<T, K>(fr, y, x, drow, rrow, frow.as_deref_mut()) {
+                x += 8;
+                continue;
+            }
             let p = y * w + x;
             let xs = _mm256_add_ps(_mm256_set1_ps(x as f32), lanes);
             let (mut fa, mut fb) = (zero, zero);
@@ -704,8 +782,7 @@ mod simd {
 /// D into `out_depth` (T, H, W), the four other channels into `out_rest` (T, H, W, 4) and,
 /// if given, F^t into `out_flow` (T, H, W, 2). `warping`: backward warp (else a plain
 /// cross-dissolve). `confidence`: channel 1 made 0 where it or D is NaN, else clamped to
-/// [0, 1]. `fast`: the AVX2 + F16C rows where available (false: the reference path only,
-/// for tests). Rows are made in parallel, each value from its inputs alone.
+/// [0, 1]. `simd`: the widest rows to use (where available; all give the same bits). Rows are made in parallel, each value from its inputs alone.
 #[allow(clippy::too_many_arguments)]
 pub fn synthesize_half_into(
     lib: &HalfLibrary,
@@ -716,7 +793,7 @@ pub fn synthesize_half_into(
     out_depth: ArrayViewMut3<f32>,
     out_rest: RestOut,
     out_flow: Option<ArrayViewMut4<f32>>,
-    fast: bool,
+    simd: Simd,
 ) -> Result<()> {
     let (n, h, w) = lib.depth.dim();
     if n == 0 || h == 0 || w == 0 {
@@ -778,18 +855,18 @@ pub fn synthesize_half_into(
     match out_rest {
         RestOut::Half(mut a) => {
             let r = a.as_slice_mut().ok_or_else(|| Error::invalid("out_rest", "must be C-contiguous"))?;
-            run(&frames, proto, dst, r, dflow, fast);
+            run(&frames, proto, dst, r, dflow, simd);
         }
         RestOut::Single(mut a) => {
             let r = a.as_slice_mut().ok_or_else(|| Error::invalid("out_rest", "must be C-contiguous"))?;
-            run(&frames, proto, dst, r, dflow, fast);
+            run(&frames, proto, dst, r, dflow, simd);
         }
     }
     Ok(())
 }
 
 /// Frames in parallel, and bands of [`SYNTH_ROWS`] rows of each frame in parallel.
-fn run<T: RestElem>(frames: &[Vec<(usize, f32)>], proto: Frame, dst: &mut [f32], rest: &mut [T], flow: Option<&mut [f32]>, fast: bool) {
+fn run<T: RestElem>(frames: &[Vec<(usize, f32)>], proto: Frame, dst: &mut [f32], rest: &mut [T], flow: Option<&mut [f32]>, simd: Simd) {
     let (h, w) = (proto.h, proto.w);
     let flows: Vec<Option<&mut [f32]>> = match flow {
         Some(f) => f.chunks_mut(h * w * 2).map(Some).collect(),
@@ -808,7 +885,7 @@ fn run<T: RestElem>(frames: &[Vec<(usize, f32)>], proto: Frame, dst: &mut [f32],
                     for (r, (drow, rrow)) in band.chunks_mut(w).zip(rband.chunks_mut(w * REST)).enumerate() {
                         let y = b * SYNTH_ROWS + r;
                         let frow = fband.as_deref_mut().map(|f| &mut f[r * w * 2..(r + 1) * w * 2]);
-                        row(&fr, y, drow, rrow, frow, fast);
+                        row(&fr, y, drow, rrow, frow, simd);
                     }
                 },
             );
@@ -934,16 +1011,16 @@ mod tests {
         for mode in [Warp::Backward, Warp::None] {
             for blend in [Blend::default(), Blend { edge: 5.0, occlusion: f32::INFINITY }, Blend { edge: 5.0, occlusion: 8.0 }] {
                 let (want, want_f) = synthesize(maps.view(), flows32.view(), wts.view(), mode, blend).unwrap();
-                for fast in [true, false] {
+                for simd in [Simd::Wide, Simd::Narrow, Simd::Scalar] {
                     let mut d = Array3::<f32>::zeros((4, h, w));
                     let mut r = Array4::<f32>::zeros((4, h, w, REST));
                     let mut f = Array4::<f32>::zeros((4, h, w, 2));
                     let mut r16 = Array4::<f16>::from_elem((4, h, w, REST), f16::ZERO);
                     let mut d2 = Array3::<f32>::zeros((4, h, w));
                     let warping = mode == Warp::Backward;
-                    synthesize_half_into(&lib, wts.view(), warping, blend, false, d.view_mut(), RestOut::Single(r.view_mut()), Some(f.view_mut()), fast).unwrap();
-                    synthesize_half_into(&lib, wts.view(), warping, blend, false, d2.view_mut(), RestOut::Half(r16.view_mut()), None, fast).unwrap();
-                    let tag = format!("{mode:?} {blend:?} fast {fast}");
+                    synthesize_half_into(&lib, wts.view(), warping, blend, false, d.view_mut(), RestOut::Single(r.view_mut()), Some(f.view_mut()), simd).unwrap();
+                    synthesize_half_into(&lib, wts.view(), warping, blend, false, d2.view_mut(), RestOut::Half(r16.view_mut()), None, simd).unwrap();
+                    let tag = format!("{mode:?} {blend:?} {simd:?}");
                     assert!(d.iter().zip(want.slice(s![.., .., .., 0]).iter()).all(|(&a, &b)| same(a, b)), "D {tag}");
                     assert!(r.iter().zip(want.slice(s![.., .., .., 1..]).iter()).all(|(&a, &b)| same(a, b)), "rest {tag}");
                     assert!(f.iter().zip(want_f.iter()).all(|(&a, &b)| same(a, b)), "F^t {tag}");
@@ -955,6 +1032,95 @@ mod tests {
         }
     }
 
+    /// Fields that change slowly (the wide blocks' case), zero in the left quarter (lanes
+    /// whose field is F^t's) and changing too fast for a window in a band of rows; depth
+    /// steps (edge and occlusion rules), confidences outside [0, 1], -0.0 texture, and a NaN
+    /// depth, an infinite texture value and a NaN field (blocks left to the other paths).
+    fn smooth_library(n: usize, h: usize, w: usize) -> (Array3<f32>, Array4<f16>, Array4<f16>) {
+        let mut depth = Array3::from_shape_fn((n, h, w), |(i, y, x)| {
+            let step = if (x + 3 * i) % 23 < 7 && y % 13 < 9 { 12.0 } else { 0.0 };
+            100.0 + step + (0.07 * x as f32 + 0.05 * y as f32 + i as f32).sin()
+        });
+        depth[[1, h / 2, w / 2]] = f32::NAN;
+        let mut rest = Array4::from_shape_fn((n, h, w, REST), |(i, y, x, k)| {
+            let v = if (k == 0 || k == 3) && x < 10 && y % 3 != 0 { -0.0 } else { 0.5 + 0.56 * (0.09 * x as f32 - 0.13 * y as f32 + (i + k) as f32).sin() };
+            f16::from_f32(v)
+        });
+        rest[[2, h / 3, w / 3, 2]] = f16::INFINITY;
+        let mut flows = Array4::from_shape_fn((n, h, w, 2), |(i, y, x, k)| {
+            let (xf, yf, i) = (x as f32, y as f32, i as f32);
+            let v = if i == 0.0 || x < w / 4 {
+                0.0
+            } else if k == 0 {
+                2.7 * (0.05 * yf + 0.04 * xf + i).sin()
+            } else {
+                1.9 * (0.06 * xf - 0.03 * yf + 2.0 * i).cos()
+            };
+            // A band of rows where the field swings by pixels from one pixel to the next.
+            let fast = if y % 17 == 5 { 6.0 * ((x * 7 + k * 3) % 5) as f32 } else { 0.0 };
+            f16::from_f32(v + fast)
+        });
+        flows[[n - 1, h - 3, w - 5, 1]] = f16::NAN;
+        (depth, rest, flows)
+    }
+
+    #[test]
+    fn wide_blocks_are_the_reference_path() {
+        use std::sync::atomic::Ordering;
+        let before = wide::BLOCKS.each_ref().map(|c| c.load(Ordering::Relaxed));
+        for (n, h, w) in [(5, 40, 77), (3, 9, 16)] {
+            let (depth, rest, flows) = smooth_library(n, h, w);
+            let lib = HalfLibrary { depth: depth.view(), rest: rest.view(), flows: flows.view() };
+            let rows: Vec<Vec<f32>> = vec![
+                vec![0.0, 1.0, 0.0],
+                vec![0.3, 0.0, 0.7],
+                vec![0.0, 0.5, 0.5],
+                vec![0.2, 0.35, 0.45],
+                vec![0.0, 0.6, 0.4],
+            ];
+            let mut wts = Array2::<f32>::zeros((rows.len() + (n > 3) as usize, n));
+            for (f, r) in rows.iter().enumerate() {
+                wts.row_mut(f).slice_mut(s![..3]).assign(&ndarray::arr1(r));
+            }
+            if n > 3 {
+                wts.row_mut(rows.len()).assign(&ndarray::Array1::from_elem(n, 1.0 / n as f32));
+            }
+            let t = wts.dim().0;
+            for blend in [Blend::default(), Blend { edge: 5.0, occlusion: f32::INFINITY }, Blend { edge: 5.0, occlusion: 8.0 }] {
+                for confidence in [false, true] {
+                    let run = |simd: Simd| {
+                        let mut d = Array3::<f32>::zeros((t, h, w));
+                        let mut r = Array4::<f32>::zeros((t, h, w, REST));
+                        let mut f = Array4::<f32>::zeros((t, h, w, 2));
+                        let mut d16 = Array3::<f32>::zeros((t, h, w));
+                        let mut r16 = Array4::<f16>::from_elem((t, h, w, REST), f16::ZERO);
+                        synthesize_half_into(&lib, wts.view(), true, blend, confidence, d.view_mut(), RestOut::Single(r.view_mut()), Some(f.view_mut()), simd).unwrap();
+                        synthesize_half_into(&lib, wts.view(), true, blend, confidence, d16.view_mut(), RestOut::Half(r16.view_mut()), None, simd).unwrap();
+                        (d, r, f, d16, r16)
+                    };
+                    let want = run(Simd::Scalar);
+                    for simd in [Simd::Wide, Simd::Narrow] {
+                        let got = run(simd);
+                        let tag = format!("{n}x{h}x{w} {blend:?} confidence {confidence} {simd:?}");
+                        assert!(got.0.iter().zip(want.0.iter()).all(|(&a, &b)| same(a, b)), "D {tag}");
+                        assert!(got.1.iter().zip(want.1.iter()).all(|(&a, &b)| same(a, b)), "rest {tag}");
+                        assert!(got.2.iter().zip(want.2.iter()).all(|(&a, &b)| same(a, b)), "F^t {tag}");
+                        assert!(got.3.iter().zip(want.3.iter()).all(|(&a, &b)| same(a, b)), "D (f16 out) {tag}");
+                        assert!(got.4.iter().zip(want.4.iter()).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())), "f16 out {tag}");
+                    }
+                    // What the library is for: every rule is met somewhere.
+                    assert!(want.0.iter().any(|v| v.is_nan()), "a NaN D reaches the output");
+                }
+            }
+        }
+        let after = wide::BLOCKS.each_ref().map(|c| c.load(Ordering::Relaxed));
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512vl") && std::is_x86_feature_detected!("avx512dq") {
+            let (made, left) = (after[0] - before[0], after[1] - before[1]);
+            assert!(made > 2 * left && left > 0, "wide blocks made {made}, left {left}: both paths must be exercised");
+        }
+    }
+
     #[test]
     fn confidence_is_made_storable() {
         let (n, h, w) = (5, 13, 37);
@@ -962,15 +1128,15 @@ mod tests {
         let wts = Array2::from_shape_vec((2, n), vec![0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.6, 0.4]).unwrap();
         let lib = HalfLibrary { depth: depth.view(), rest: rest.view(), flows: flows.view() };
         let blend = Blend { edge: 5.0, occlusion: f32::INFINITY };
-        let run = |confidence: bool, fast: bool| {
+        let run = |confidence: bool, simd: Simd| {
             let mut d = Array3::<f32>::zeros((2, h, w));
             let mut r = Array4::<f32>::zeros((2, h, w, REST));
-            synthesize_half_into(&lib, wts.view(), true, blend, confidence, d.view_mut(), RestOut::Single(r.view_mut()), None, fast).unwrap();
+            synthesize_half_into(&lib, wts.view(), true, blend, confidence, d.view_mut(), RestOut::Single(r.view_mut()), None, simd).unwrap();
             (d, r)
         };
-        let (d, raw) = run(false, true);
-        let (d2, conf) = run(true, true);
-        let (_, slow) = run(true, false);
+        let (d, raw) = run(false, Simd::Wide);
+        let (d2, conf) = run(true, Simd::Wide);
+        let (_, slow) = run(true, Simd::Scalar);
         assert!(d.iter().zip(d2.iter()).all(|(&a, &b)| same(a, b)));
         assert!(conf.iter().zip(slow.iter()).all(|(&a, &b)| same(a, b)));
         let mut clipped = 0;
@@ -1036,12 +1202,12 @@ mod tests {
         let mut d = Array3::<f32>::zeros((1, 13, 37));
         let mut r = Array4::<f32>::zeros((1, 13, 37, REST));
         let bad = Array2::from_shape_vec((1, 5), vec![0.5, 0.6, 0.0, 0.0, 0.0]).unwrap();
-        assert!(synthesize_half_into(&lib, bad.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, true).is_err());
+        assert!(synthesize_half_into(&lib, bad.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, Simd::Wide).is_err());
         let mut wrong = Array4::<f32>::zeros((1, 13, 36, REST));
-        assert!(synthesize_half_into(&lib, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(wrong.view_mut()), None, true).is_err());
+        assert!(synthesize_half_into(&lib, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(wrong.view_mut()), None, Simd::Wide).is_err());
         let short = rest.slice(s![.., .., .., ..3]);
         let lib2 = HalfLibrary { rest: short, ..lib };
-        assert!(synthesize_half_into(&lib2, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, true).is_err());
-        assert!(synthesize_half_into(&lib, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, true).is_ok());
+        assert!(synthesize_half_into(&lib2, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, Simd::Wide).is_err());
+        assert!(synthesize_half_into(&lib, ok.view(), true, Blend::default(), true, d.view_mut(), RestOut::Single(r.view_mut()), None, Simd::Wide).is_ok());
     }
 }
