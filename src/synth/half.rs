@@ -1034,16 +1034,21 @@ mod tests {
 
     /// Fields that change slowly (the wide blocks' case), zero in the left quarter (lanes
     /// whose field is F^t's) and changing too fast for a window in a band of rows; depth
-    /// steps (edge and occlusion rules), confidences outside [0, 1], -0.0 texture, and a NaN
-    /// depth, an infinite texture value and a NaN field (blocks left to the other paths).
+    /// steps (edge and occlusion rules), confidences outside [0, 1], -0.0 texture, no-data
+    /// bands (in every viseme, and in one only), and a NaN depth, an infinite texture value
+    /// and a NaN field (blocks left to the other paths).
     fn smooth_library(n: usize, h: usize, w: usize) -> (Array3<f32>, Array4<f16>, Array4<f16>) {
         let mut depth = Array3::from_shape_fn((n, h, w), |(i, y, x)| {
             let step = if (x + 3 * i) % 23 < 7 && y % 13 < 9 { 12.0 } else { 0.0 };
             100.0 + step + (0.07 * x as f32 + 0.05 * y as f32 + i as f32).sin()
         });
         depth[[1, h / 2, w / 2]] = f32::NAN;
+        // A no-data band (D NaN, texture finite) in every viseme, and one in a viseme only;
+        // a NaN other than f32::NAN, which the reference path writes there.
+        depth.slice_mut(s![.., h * 3 / 4 - 2..h * 3 / 4 + 2, ..]).fill(-f32::NAN);
+        depth.slice_mut(s![1, 1..3, w / 3..]).fill(-f32::NAN);
         let mut rest = Array4::from_shape_fn((n, h, w, REST), |(i, y, x, k)| {
-            let v = if (k == 0 || k == 3) && x < 10 && y % 3 != 0 { -0.0 } else { 0.5 + 0.56 * (0.09 * x as f32 - 0.13 * y as f32 + (i + k) as f32).sin() };
+            let v = if (k == 0 || k == 3) && x % 20 < 6 && y % 3 != 0 { -0.0 } else { 0.5 + 0.56 * (0.09 * x as f32 - 0.13 * y as f32 + (i + k) as f32).sin() };
             f16::from_f32(v)
         });
         rest[[2, h / 3, w / 3, 2]] = f16::INFINITY;
@@ -1102,10 +1107,11 @@ mod tests {
                     for simd in [Simd::Wide, Simd::Narrow] {
                         let got = run(simd);
                         let tag = format!("{n}x{h}x{w} {blend:?} confidence {confidence} {simd:?}");
-                        assert!(got.0.iter().zip(want.0.iter()).all(|(&a, &b)| same(a, b)), "D {tag}");
+                        // D bit for bit, NaN too.
+                        assert!(got.0.iter().zip(want.0.iter()).all(|(&a, &b)| a.to_bits() == b.to_bits()), "D {tag}");
                         assert!(got.1.iter().zip(want.1.iter()).all(|(&a, &b)| same(a, b)), "rest {tag}");
                         assert!(got.2.iter().zip(want.2.iter()).all(|(&a, &b)| same(a, b)), "F^t {tag}");
-                        assert!(got.3.iter().zip(want.3.iter()).all(|(&a, &b)| same(a, b)), "D (f16 out) {tag}");
+                        assert!(got.3.iter().zip(want.3.iter()).all(|(&a, &b)| a.to_bits() == b.to_bits()), "D (f16 out) {tag}");
                         assert!(got.4.iter().zip(want.4.iter()).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())), "f16 out {tag}");
                     }
                     // What the library is for: every rule is met somewhere.

@@ -8,8 +8,11 @@
 //! `vpermt2w`, which also transposes them into channel order, so a tap's four channels of
 //! the eight pixels are two f32x16 of (channel, pixel): [W | R] and [G | B]. A block whose taps
 //! do not fit (fields that change by more than a few pixels within eight pixels), or whose
-//! values are anything but finite (no data, NaN fields, overflow), is left to the AVX2 block
-//! (which hands its own unusual lanes to the reference path): nothing is written then.
+//! values are anything but finite (NaN fields, holes, infinities, overflow), is left to the
+//! AVX2 block (which hands its own unusual lanes to the reference path): nothing is written
+//! then. The one kind of missing data done here is a captured library's no-data band: lanes
+//! whose D has no data at every tap in every viseme while the other channels have (the NaN
+//! rule of `sample_taps`: D NaN, the others' weights renormalised).
 //!
 //! The arithmetic is [`super::pixel`]'s, operation for operation and in the same order, so a
 //! block done here has the reference path's bits (tested against it).
@@ -87,6 +90,21 @@ unsafe fn bilinear16(w: &[__m512; 4], t: &[__m512; 4]) -> __m512 {
 #[cfg(test)]
 pub static BLOCKS: [std::sync::atomic::AtomicUsize; 2] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
 
+/// The NaN rule of [`super::super::sample_taps`] for finite taps: the taps of weight 0 left
+/// out, the weights renormalised (NaN below [`crate::synth::MIN_WEIGHT`]).
+#[inline(always)]
+unsafe fn renormalised(w: &[__m512; 4], t: &[__m512; 4]) -> __m512 {
+    let zero = _mm512_setzero_ps();
+    let (mut s, mut ws) = (zero, zero);
+    for k in 0..4 {
+        let m = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(w[k], zero);
+        s = _mm512_mask_add_ps(s, m, s, _mm512_mul_ps(w[k], t[k]));
+        ws = _mm512_mask_add_ps(ws, m, ws, w[k]);
+    }
+    let r = _mm512_mask_div_ps(_mm512_set1_ps(f32::NAN), _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(crate::synth::MIN_WEIGHT)), s, ws);
+    _mm512_mask_mov_ps(r, _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(1.0 - 1e-6)), s)
+}
+
 /// Output pixels x..x + 8 of row `y`, if this block can make them (else nothing is written
 /// and false is returned).
 ///
@@ -146,6 +164,9 @@ unsafe fn make<T: RestElem, const K: usize>(
     let (mut acc_a, mut acc_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
     let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
     let mut best = (_mm256_set1_ps(f32::NAN), _mm512_setzero_ps(), _mm512_setzero_ps());
+    // Band lanes in every viseme (D NaN in the output, the rest blended). A lane banded in
+    // some visemes only has a NaN blend of D, and is left to the other paths with those.
+    let mut band_all = 0xffu8;
     macro_rules! viseme {
         ($n:expr, $i:expr, $wt:expr) => {{
             let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
@@ -167,9 +188,12 @@ unsafe fn make<T: RestElem, const K: usize>(
                     (d, a, b)
                 }};
             }
+            // Lanes whose sample has no D but finite float16 channels (a no-data band).
+            let mut band: __mmask8;
             let (d, sa, sb) = if still == 0xff {
                 let (d, a, b) = own_values!();
-                if bad8(d) != 0 || bad16(a) | bad16(b) != 0 {
+                band = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d, d);
+                if bad8(d) & !band != 0 || bad16(a) | bad16(b) != 0 {
                     return false;
                 }
                 (d, a, b)
@@ -249,9 +273,25 @@ unsafe fn make<T: RestElem, const K: usize>(
                 let tb = [taps[0].1, taps[1].1, taps[2].1, taps[3].1];
                 let w16 = [_mm512_broadcast_f32x8(wts[0]), _mm512_broadcast_f32x8(wts[1]), _mm512_broadcast_f32x8(wts[2]), _mm512_broadcast_f32x8(wts[3])];
                 let (mut sa, mut sb) = (bilinear16(&w16, &ta), bilinear16(&w16, &tb));
-                // A non-finite tap makes its lane's sample non-finite whatever its weight.
-                if bad8(bil) != 0 || bad16(sa) | bad16(sb) != 0 {
+                // A non-finite tap makes its lane's sample non-finite whatever its weight. D
+                // may be NaN where every D tap is (a band: the NaN rule of `sample_taps`
+                // below), or where the lane takes its own values (checked there).
+                let no_d = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d00, d00)
+                    & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d01, d01)
+                    & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d10, d10)
+                    & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d11, d11);
+                if bad8(bil) & !no_d & !still != 0 || bad16(sa) | bad16(sb) != 0 {
                     return false;
+                }
+                band = no_d & !still;
+                if band != 0 {
+                    // Every channel through the NaN rule: D's taps all left out (NaN), the
+                    // others' weights renormalised. (With finite taps this differs from the
+                    // bilinear sum only in the sign of a zero, which the blend's +0 start
+                    // erases, and where the weights sum below 1 - 1e-6, which rounding does
+                    // not reach; it is done anyway, so the rule is the reference's.)
+                    sa = _mm512_mask_mov_ps(sa, pairs(band), renormalised(&w16, &ta));
+                    sb = _mm512_mask_mov_ps(sb, pairs(band), renormalised(&w16, &tb));
                 }
                 let mut d = bil;
                 if edge.is_finite() {
@@ -279,14 +319,20 @@ unsafe fn make<T: RestElem, const K: usize>(
                     }
                 }
                 if still != 0 {
-                    // Own values are among the taps, so they are finite.
+                    // Own values are among the taps, so the float16 ones are finite.
                     let (od, oa, ob) = own_values!();
+                    let own_band = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(od, od) & still;
+                    if bad8(od) & still & !own_band != 0 {
+                        return false;
+                    }
+                    band |= own_band;
                     d = _mm256_mask_blend_ps(still, d, od);
                     sa = _mm512_mask_blend_ps(pairs(still), sa, oa);
                     sb = _mm512_mask_blend_ps(pairs(still), sb, ob);
                 }
                 (d, sa, sb)
             };
+            band_all &= band;
             let wv = _mm256_set1_ps(wt);
             let wz = _mm512_set1_ps(wt);
             acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
@@ -319,8 +365,9 @@ unsafe fn make<T: RestElem, const K: usize>(
             viseme!(n, i, wt);
         }
     }
-    // inf - inf in the blend: the reference path's rules for a NaN D (W 0) apply there.
-    if _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(acc_d, acc_d) != 0 {
+    // A band in some visemes only, a hole, or inf - inf in the blend: the reference path's
+    // rules for a NaN D apply there.
+    if _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(acc_d, acc_d) & !band_all != 0 {
         return false;
     }
     let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
@@ -338,9 +385,13 @@ unsafe fn make<T: RestElem, const K: usize>(
         sa = _mm512_mask_blend_ps(pairs(take), sa, best.1);
         sb = _mm512_mask_blend_ps(pairs(take), sb, best.2);
     }
+    // The band lanes: D the reference path's NaN (whatever NaN the library holds), and with
+    // `confidence` W 0.
+    d = _mm256_mask_mov_ps(d, band_all, _mm256_set1_ps(f32::NAN));
     if fr.confidence {
         // f32::clamp of W (the first eight lanes); maxps returns its second operand on ties.
         sa = _mm512_mask_min_ps(sa, 0x00ff, _mm512_set1_ps(1.0), _mm512_max_ps(_mm512_setzero_ps(), sa));
+        sa = _mm512_mask_mov_ps(sa, band_all as __mmask16, _mm512_setzero_ps());
     }
     _mm256_storeu_ps(drow.as_mut_ptr().wrapping_add(x), d);
     T::store_channels(rrow.as_mut_ptr().wrapping_add(x * REST), sa, sb);
