@@ -209,6 +209,12 @@ def main() -> None:
         ("half library, default's rules, f16 out, no-data bands (D NaN in 43 % of pixels, W T finite)",
          lambda: _core.synthesize_frames_half(banded, rest16, flows16, weights, out_depth=out_d, out_rest=out_r16,
                                               edge=5.0, occlusion=5.0, confidence=True)),  # fmt: skip
+        # The same kernel held to its AVX2 blocks (what a machine without AVX-512 runs).
+        ("half library, default's rules, f16 out, AVX2 blocks only (simd='narrow')",
+         half_fn(edge=5.0, occlusion=5.0, confidence=True, simd="narrow")),
+        ("half library, default's rules, f16 out, no-data bands, AVX2 blocks only",
+         lambda: _core.synthesize_frames_half(banded, rest16, flows16, weights, out_depth=out_d, out_rest=out_r16,
+                                              edge=5.0, occlusion=5.0, confidence=True, simd="narrow")),  # fmt: skip
     ]
     for name, fn in half_rows:
         rows.append((name, *both(fn, repeat)))

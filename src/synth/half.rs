@@ -30,6 +30,13 @@
 //! (every D tap NaN sends the sample through the NaN rule of `sample_taps`: weights of
 //! taps with data, renormalised); only the bands' edges, where some taps have D, go there.
 //!
+//! With AVX-512 (F, BW, VL, DQ) a warped row first offers each block of eight pixels to
+//! [`wide::block`], which reads the taps without gathers (each lane's taps picked out of
+//! whole 16-pixel row windows by two-source permutes, the four float16 channels transposed
+//! into channel order by the same permute) and takes every block whose taps fit in those
+//! windows and whose values are finite or a no-data band; the others go on to the AVX2
+//! block. Same bits again. [`Simd`] caps the level, for the tests and the benchmark.
+//!
 //! With `confidence`, channel 1 (the first float16 channel) is made what a frame stores: 0
 //! where it or D is NaN, else clamped to [0, 1].
 
