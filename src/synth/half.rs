@@ -1042,8 +1042,9 @@ mod tests {
     /// Fields that change slowly (the wide blocks' case), zero in the left quarter (lanes
     /// whose field is F^t's) and changing too fast for a window in a band of rows; depth
     /// steps (edge and occlusion rules), confidences outside [0, 1], -0.0 texture, no-data
-    /// bands (in every viseme, and in one only), and a NaN depth, an infinite texture value
-    /// and a NaN field (blocks left to the other paths).
+    /// bands (in every viseme, texture kept or NaN as in a capture, and in one viseme only),
+    /// and a NaN depth, an infinite texture value and a NaN field (blocks left to the other
+    /// paths).
     fn smooth_library(n: usize, h: usize, w: usize) -> (Array3<f32>, Array4<f16>, Array4<f16>) {
         let mut depth = Array3::from_shape_fn((n, h, w), |(i, y, x)| {
             let step = if (x + 3 * i) % 23 < 7 && y % 13 < 9 { 12.0 } else { 0.0 };
@@ -1059,6 +1060,9 @@ mod tests {
             f16::from_f32(v)
         });
         rest[[2, h / 3, w / 3, 2]] = f16::INFINITY;
+        // Half of the band as a capture has it: W 0, texture NaN.
+        rest.slice_mut(s![.., h * 3 / 4 - 2..h * 3 / 4 + 2, ..w / 2, 0]).fill(f16::ZERO);
+        rest.slice_mut(s![.., h * 3 / 4 - 2..h * 3 / 4 + 2, ..w / 2, 1..]).fill(f16::NAN);
         let mut flows = Array4::from_shape_fn((n, h, w, 2), |(i, y, x, k)| {
             let (xf, yf, i) = (x as f32, y as f32, i as f32);
             let v = if i == 0.0 || x < w / 4 {

@@ -10,9 +10,11 @@
 //! do not fit (fields that change by more than a few pixels within eight pixels), or whose
 //! values are anything but finite (NaN fields, holes, infinities, overflow), is left to the
 //! AVX2 block (which hands its own unusual lanes to the reference path): nothing is written
-//! then. The one kind of missing data done here is a captured library's no-data band: lanes
-//! whose D has no data at every tap in every viseme while the other channels have (the NaN
-//! rule of `sample_taps`: D NaN, the others' weights renormalised).
+//! then. The one kind of missing data done here is a captured library's no-data region:
+//! lanes whose D has no data at every tap in every viseme, whatever the other channels hold
+//! there (a capture has W 0 and texture NaN; the NaN rule of `sample_taps`: D NaN, each
+//! other channel from its taps with data, renormalised, and blended over the visemes whose
+//! sample has data).
 //!
 //! The arithmetic is [`super::pixel`]'s, operation for operation and in the same order, so a
 //! block done here has the reference path's bits (tested against it).
@@ -60,6 +62,19 @@ unsafe fn bad16(v: __m512) -> __mmask16 {
     _mm512_fpclass_ps_mask::<0x99>(v)
 }
 
+/// Infinite lanes of sixteen f32.
+#[inline(always)]
+unsafe fn inf16(v: __m512) -> __mmask16 {
+    _mm512_fpclass_ps_mask::<0x18>(v)
+}
+
+/// Whether the float16 channels of a sample are usable here: finite in the `data` lanes
+/// (pixel mask) and at most NaN (no data) in the `band` lanes.
+#[inline(always)]
+unsafe fn channels_ok(a: __m512, b: __m512, data: __mmask8, band: __mmask8) -> bool {
+    (bad16(a) | bad16(b)) & pairs(data) == 0 && (inf16(a) | inf16(b)) & pairs(band) == 0
+}
+
 /// Word indices that transpose eight pixels' four channels (pixel-major) into channel-major:
 /// output word c * 8 + p is input word p * 4 + c.
 #[inline(always)]
@@ -90,19 +105,28 @@ unsafe fn bilinear16(w: &[__m512; 4], t: &[__m512; 4]) -> __m512 {
 #[cfg(test)]
 pub static BLOCKS: [std::sync::atomic::AtomicUsize; 2] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
 
-/// The NaN rule of [`super::super::sample_taps`] for finite taps: the taps of weight 0 left
-/// out, the weights renormalised (NaN below [`crate::synth::MIN_WEIGHT`]).
+/// The NaN rule of [`super::super::sample_taps`]: the taps of weight 0 or without data
+/// (NaN) left out, the weights renormalised (NaN below [`crate::synth::MIN_WEIGHT`]).
 #[inline(always)]
 unsafe fn renormalised(w: &[__m512; 4], t: &[__m512; 4]) -> __m512 {
     let zero = _mm512_setzero_ps();
     let (mut s, mut ws) = (zero, zero);
     for k in 0..4 {
-        let m = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(w[k], zero);
+        let m = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(w[k], zero) & _mm512_cmp_ps_mask::<_CMP_ORD_Q>(t[k], t[k]);
         s = _mm512_mask_add_ps(s, m, s, _mm512_mul_ps(w[k], t[k]));
         ws = _mm512_mask_add_ps(ws, m, ws, w[k]);
     }
     let r = _mm512_mask_div_ps(_mm512_set1_ps(f32::NAN), _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(crate::synth::MIN_WEIGHT)), s, ws);
     _mm512_mask_mov_ps(r, _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(1.0 - 1e-6)), s)
+}
+
+/// The blend's rule per channel (that of [`super::pixel`]): the weighted sum over the
+/// visemes whose sample has data, renormalised by their weights `ws` unless they sum to 1;
+/// NaN where none has data.
+#[inline(always)]
+unsafe fn blended(acc: __m512, ws: __m512) -> __m512 {
+    let r = _mm512_mask_div_ps(_mm512_set1_ps(f32::NAN), _mm512_cmp_ps_mask::<_CMP_GT_OQ>(ws, _mm512_setzero_ps()), acc, ws);
+    _mm512_mask_mov_ps(r, _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(1.0 - 1e-6)), acc)
 }
 
 /// Output pixels x..x + 8 of row `y`, if this block can make them (else nothing is written
@@ -162,6 +186,8 @@ unsafe fn make<T: RestElem, const K: usize>(
     }
     let mut acc_d = zero;
     let (mut acc_a, mut acc_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+    // The float16 channels' weights of samples with data (all but NaN channels of band lanes).
+    let (mut ws_a, mut ws_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
     let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
     let mut best = (_mm256_set1_ps(f32::NAN), _mm512_setzero_ps(), _mm512_setzero_ps());
     // Band lanes in every viseme (D NaN in the output, the rest blended). A lane banded in
@@ -188,12 +214,13 @@ unsafe fn make<T: RestElem, const K: usize>(
                     (d, a, b)
                 }};
             }
-            // Lanes whose sample has no D but finite float16 channels (a no-data band).
+            // Lanes whose sample has no D (a no-data band; its other channels may have data
+            // or not).
             let mut band: __mmask8;
             let (d, sa, sb) = if still == 0xff {
                 let (d, a, b) = own_values!();
                 band = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d, d);
-                if bad8(d) & !band != 0 || bad16(a) | bad16(b) != 0 {
+                if bad8(d) & !band != 0 || !channels_ok(a, b, !band, band) {
                     return false;
                 }
                 (d, a, b)
@@ -280,7 +307,7 @@ unsafe fn make<T: RestElem, const K: usize>(
                     & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d01, d01)
                     & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d10, d10)
                     & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d11, d11);
-                if bad8(bil) & !no_d & !still != 0 || bad16(sa) | bad16(sb) != 0 {
+                if bad8(bil) & !no_d & !still != 0 {
                     return false;
                 }
                 band = no_d & !still;
@@ -292,6 +319,9 @@ unsafe fn make<T: RestElem, const K: usize>(
                     // not reach; it is done anyway, so the rule is the reference's.)
                     sa = _mm512_mask_mov_ps(sa, pairs(band), renormalised(&w16, &ta));
                     sb = _mm512_mask_mov_ps(sb, pairs(band), renormalised(&w16, &tb));
+                }
+                if !channels_ok(sa, sb, !still & !band, band) {
+                    return false;
                 }
                 let mut d = bil;
                 if edge.is_finite() {
@@ -319,10 +349,9 @@ unsafe fn make<T: RestElem, const K: usize>(
                     }
                 }
                 if still != 0 {
-                    // Own values are among the taps, so the float16 ones are finite.
                     let (od, oa, ob) = own_values!();
                     let own_band = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(od, od) & still;
-                    if bad8(od) & still & !own_band != 0 {
+                    if bad8(od) & still & !own_band != 0 || !channels_ok(oa, ob, still & !own_band, own_band) {
                         return false;
                     }
                     band |= own_band;
@@ -336,8 +365,12 @@ unsafe fn make<T: RestElem, const K: usize>(
             let wv = _mm256_set1_ps(wt);
             let wz = _mm512_set1_ps(wt);
             acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
-            acc_a = _mm512_add_ps(acc_a, _mm512_mul_ps(wz, sa));
-            acc_b = _mm512_add_ps(acc_b, _mm512_mul_ps(wz, sb));
+            // Channels without data (NaN, in band lanes) are left out of the blend.
+            let (ma, mb) = (_mm512_cmp_ps_mask::<_CMP_ORD_Q>(sa, sa), _mm512_cmp_ps_mask::<_CMP_ORD_Q>(sb, sb));
+            acc_a = _mm512_mask_add_ps(acc_a, ma, acc_a, _mm512_mul_ps(wz, sa));
+            acc_b = _mm512_mask_add_ps(acc_b, mb, acc_b, _mm512_mul_ps(wz, sb));
+            ws_a = _mm512_mask_add_ps(ws_a, ma, ws_a, wz);
+            ws_b = _mm512_mask_add_ps(ws_b, mb, ws_b, wz);
             if fr.layered {
                 lo = _mm256_min_ps(lo, d);
                 hi = _mm256_max_ps(hi, d);
@@ -371,12 +404,13 @@ unsafe fn make<T: RestElem, const K: usize>(
         return false;
     }
     let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
-    let (mut d, mut sa, mut sb) = (acc_d, acc_a, acc_b);
+    let mut d = acc_d;
     if wclean < 1.0 - 1e-6 {
         d = _mm256_div_ps(d, _mm256_set1_ps(wclean));
-        sa = _mm512_div_ps(sa, _mm512_set1_ps(wclean));
-        sb = _mm512_div_ps(sb, _mm512_set1_ps(wclean));
     }
+    // Where every sample has data, the weights are the frame's (`wclean`, summed in the
+    // same order), and this is the division by them unless they sum to 1.
+    let (mut sa, mut sb) = (blended(acc_a, ws_a), blended(acc_b, ws_b));
     if fr.layered {
         // super::takes_top per lane.
         let take = _mm256_cmp_ps_mask::<_CMP_GT_OQ>(_mm256_sub_ps(hi, lo), _mm256_set1_ps(fr.blend.occlusion))
