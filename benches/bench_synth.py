@@ -190,6 +190,11 @@ def main() -> None:
     banded = depth.copy()
     banded[:, :, : size * 140 // 512] = np.nan
     banded[:, size * 400 // 512 :, :] = np.nan
+    # And as a capture has them: texture NaN there too, W 0 (what `facesynth library` writes).
+    no_data = np.isnan(banded)
+    rest_captured = rest16.copy()
+    rest_captured[..., 0][no_data] = 0
+    rest_captured[..., 1:][no_data] = np.nan
     out_r16 = np.empty((n_frames, size, size, 4), np.float16)
     out_r32 = np.empty((n_frames, size, size, 4), np.float32)
 
@@ -215,6 +220,13 @@ def main() -> None:
         ("half library, default's rules, f16 out, no-data bands, AVX2 blocks only",
          lambda: _core.synthesize_frames_half(banded, rest16, flows16, weights, out_depth=out_d, out_rest=out_r16,
                                               edge=5.0, occlusion=5.0, confidence=True, simd="narrow")),  # fmt: skip
+        ("half library, default's rules, f16 out, no data as captured (D and texture NaN, W 0, in 43 % of pixels)",
+         lambda: _core.synthesize_frames_half(banded, rest_captured, flows16, weights, out_depth=out_d,
+                                              out_rest=out_r16, edge=5.0, occlusion=5.0, confidence=True)),  # fmt: skip
+        ("half library, default's rules, f16 out, no data as captured, AVX2 blocks only",
+         lambda: _core.synthesize_frames_half(banded, rest_captured, flows16, weights, out_depth=out_d,
+                                              out_rest=out_r16, edge=5.0, occlusion=5.0, confidence=True,
+                                              simd="narrow")),  # fmt: skip
     ]
     for name, fn in half_rows:
         rows.append((name, *both(fn, repeat)))

@@ -183,7 +183,7 @@ def test_bad_input_is_refused():
             _core.synthesize_frames_half(depth, rest, flows, w, simd=bad)
 
 
-def _banded_library(n=4, h=48, w=70, seed=2):
+def _banded_library(n=4, h=48, w=70, seed=2, captured=False):
     """No-data bands as captured libraries have them: D NaN with W, T still finite (left and
     bottom bands, a block in one viseme only), D and T NaN (top band), -0.0 and negative
     texture values, fields that are whole pixels in places (taps of weight 0) and reach the
@@ -203,6 +203,10 @@ def _banded_library(n=4, h=48, w=70, seed=2):
     depth[2, 10:20, 40:55] = np.nan
     depth[:, :4, :] = np.nan
     rest[:, :4, :, 1:] = np.nan
+    if captured:  # as `facesynth library` writes them: W 0 and texture NaN wherever D has no data
+        none = np.isnan(depth)
+        rest[..., 0][none] = 0.0
+        rest[..., 1:][none] = np.nan
     return depth, rest.astype(np.float16), flows.astype(np.float16)
 
 
@@ -210,12 +214,14 @@ BAND_WEIGHTS = np.array([[0, 1, 0, 0], [0.5, 0.5, 0, 0], [0, 0.3, 0.7, 0], [0.2,
                          [0.6, 0, 0, 0.4]], np.float32)  # fmt: skip
 
 
+@pytest.mark.parametrize("captured", [False, True])
 @pytest.mark.parametrize("blend", BLENDS + [{"edge": 5.0, "occlusion": 5.0}])
 @pytest.mark.parametrize("warp", ["backward", "none"])
-def test_no_data_bands_are_bitwise_the_reference_path(blend, warp):
-    """The SIMD path finishes lanes whose D is NaN in every viseme (rest finite) itself: the
-    same bits as the scalar reference path and the float32 kernel, with 1 and 2 threads."""
-    depth, rest, flows = _banded_library()
+def test_no_data_bands_are_bitwise_the_reference_path(blend, warp, captured):
+    """The SIMD paths finish lanes whose D is NaN in every viseme themselves (the AVX2 blocks
+    where the rest is finite; the AVX-512 blocks also where the texture is NaN, as captured):
+    the same bits as the scalar reference path and the float32 kernel, with 1 and 2 threads."""
+    depth, rest, flows = _banded_library(captured=captured)
     maps, flows32 = _packed(depth, rest, flows)
     t, (n, h, w) = len(BAND_WEIGHTS), depth.shape
     runs = []
@@ -238,6 +244,6 @@ def test_no_data_bands_are_bitwise_the_reference_path(blend, warp):
     d, r, f = ref[(np.float32, False)]
     assert _same(d, want[..., 0]) and _same(r, want[..., 1:]) and _same(f, want_f)
     # The bands reach the output: D NaN there with finite texture (W 0 with the W rule).
-    band = np.isnan(d) & np.isfinite(r[..., 1])
+    band = np.isnan(d) & (np.isnan(r[..., 1]) if captured else np.isfinite(r[..., 1]))
     assert band.mean() > 0.3
     assert np.all(ref[(np.float32, True)][1][..., 0][band] == 0)
