@@ -1082,8 +1082,8 @@ mod tests {
 
     #[test]
     fn wide_blocks_are_the_reference_path() {
-        use std::sync::atomic::Ordering;
-        let before = wide::BLOCKS.each_ref().map(|c| c.load(Ordering::Relaxed));
+        #[cfg(target_arch = "x86_64")]
+        let before = wide::BLOCKS.each_ref().map(|c| c.load(std::sync::atomic::Ordering::Relaxed));
         for (n, h, w) in [(5, 40, 77), (3, 9, 16)] {
             let (depth, rest, flows) = smooth_library(n, h, w);
             let lib = HalfLibrary { depth: depth.view(), rest: rest.view(), flows: flows.view() };
@@ -1130,9 +1130,9 @@ mod tests {
                 }
             }
         }
-        let after = wide::BLOCKS.each_ref().map(|c| c.load(Ordering::Relaxed));
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512vl") && std::is_x86_feature_detected!("avx512dq") {
+            let after = wide::BLOCKS.each_ref().map(|c| c.load(std::sync::atomic::Ordering::Relaxed));
             let (made, left) = (after[0] - before[0], after[1] - before[1]);
             assert!(made > 2 * left && left > 0, "wide blocks made {made}, left {left}: both paths must be exercised");
         }
