@@ -1043,7 +1043,7 @@ mod tests {
     /// whose field is F^t's) and changing too fast for a window in a band of rows; depth
     /// steps (edge and occlusion rules), confidences outside [0, 1], -0.0 texture, no-data
     /// bands (in every viseme, texture kept or NaN as in a capture, and in one viseme only),
-    /// and a NaN depth, an infinite texture value and a NaN field (blocks left to the other
+    /// a NaN depth, infinite depths and texture, and a NaN field (blocks left to the other
     /// paths).
     fn smooth_library(n: usize, h: usize, w: usize) -> (Array3<f32>, Array4<f16>, Array4<f16>) {
         let mut depth = Array3::from_shape_fn((n, h, w), |(i, y, x)| {
@@ -1060,6 +1060,8 @@ mod tests {
             f16::from_f32(v)
         });
         rest[[2, h / 3, w / 3, 2]] = f16::INFINITY;
+        depth[[2, h / 4, w / 2]] = f32::INFINITY;
+        depth[[1, h / 4, w / 2 + 1]] = f32::NEG_INFINITY;
         // Half of the band as a capture has it: W 0, texture NaN.
         rest.slice_mut(s![.., h * 3 / 4 - 2..h * 3 / 4 + 2, ..w / 2, 0]).fill(f16::ZERO);
         rest.slice_mut(s![.., h * 3 / 4 - 2..h * 3 / 4 + 2, ..w / 2, 1..]).fill(f16::NAN);

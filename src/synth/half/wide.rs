@@ -7,14 +7,13 @@
 //! permutes: `vpermt2ps` for D, and for the four float16 channels (stored per pixel, W R G B)
 //! `vpermt2w`, which also transposes them into channel order, so a tap's four channels of
 //! the eight pixels are two f32x16 of (channel, pixel): [W | R] and [G | B]. A block whose taps
-//! do not fit (fields that change by more than a few pixels within eight pixels), or whose
-//! values are anything but finite (NaN fields, holes, infinities, overflow), is left to the
-//! AVX2 block (which hands its own unusual lanes to the reference path): nothing is written
-//! then. The one kind of missing data done here is a captured library's no-data region:
-//! lanes whose D has no data at every tap in every viseme, whatever the other channels hold
-//! there (a capture has W 0 and texture NaN; the NaN rule of `sample_taps`: D NaN, each
-//! other channel from its taps with data, renormalised, and blended over the visemes whose
-//! sample has data).
+//! do not fit (fields that change by more than a few pixels within eight pixels) or whose
+//! fields are not finite is left to the AVX2 block (which hands its own unusual lanes to
+//! the reference path): nothing is written then. Missing data is done here, by the
+//! reference's rules for every lane: a captured library's no-data region (D and texture
+//! NaN, W 0), its edges (taps with and without data: the NaN rule of `sample_taps`, each
+//! channel from its taps with data, renormalised) and a surface seen in some visemes only
+//! (each channel blended over the visemes whose sample has data).
 //!
 //! The arithmetic is [`super::pixel`]'s, operation for operation and in the same order, so a
 //! block done here has the reference path's bits (tested against it).
@@ -56,23 +55,16 @@ unsafe fn bad8(v: __m256) -> __mmask8 {
     _mm256_fpclass_ps_mask::<0x99>(v)
 }
 
-/// Non-finite lanes of sixteen f32.
+/// NaN lanes of sixteen f32.
 #[inline(always)]
-unsafe fn bad16(v: __m512) -> __mmask16 {
-    _mm512_fpclass_ps_mask::<0x99>(v)
+unsafe fn nan16(v: __m512) -> __mmask16 {
+    _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v)
 }
 
-/// Infinite lanes of sixteen f32.
+/// The pixels of (channel, pixel) lanes: pixel p where lane p or 8 + p is set.
 #[inline(always)]
-unsafe fn inf16(v: __m512) -> __mmask16 {
-    _mm512_fpclass_ps_mask::<0x18>(v)
-}
-
-/// Whether the float16 channels of a sample are usable here: finite in the `data` lanes
-/// (pixel mask) and at most NaN (no data) in the `band` lanes.
-#[inline(always)]
-unsafe fn channels_ok(a: __m512, b: __m512, data: __mmask8, band: __mmask8) -> bool {
-    (bad16(a) | bad16(b)) & pairs(data) == 0 && (inf16(a) | inf16(b)) & pairs(band) == 0
+fn pixel_lanes(m: __mmask16) -> __mmask8 {
+    m as u8 | (m >> 8) as u8
 }
 
 /// Word indices that transpose eight pixels' four channels (pixel-major) into channel-major:
@@ -118,6 +110,27 @@ unsafe fn renormalised(w: &[__m512; 4], t: &[__m512; 4]) -> __m512 {
     }
     let r = _mm512_mask_div_ps(_mm512_set1_ps(f32::NAN), _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(crate::synth::MIN_WEIGHT)), s, ws);
     _mm512_mask_mov_ps(r, _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm512_set1_ps(1.0 - 1e-6)), s)
+}
+
+/// [`renormalised`] for the eight lanes of D.
+#[inline(always)]
+unsafe fn renormalised8(w: &[__m256; 4], t: &[__m256; 4]) -> __m256 {
+    let zero = _mm256_setzero_ps();
+    let (mut s, mut ws) = (zero, zero);
+    for k in 0..4 {
+        let m = _mm256_cmp_ps_mask::<_CMP_GT_OQ>(w[k], zero) & _mm256_cmp_ps_mask::<_CMP_ORD_Q>(t[k], t[k]);
+        s = _mm256_mask_add_ps(s, m, s, _mm256_mul_ps(w[k], t[k]));
+        ws = _mm256_mask_add_ps(ws, m, ws, w[k]);
+    }
+    let r = _mm256_mask_div_ps(_mm256_set1_ps(f32::NAN), _mm256_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm256_set1_ps(crate::synth::MIN_WEIGHT)), s, ws);
+    _mm256_mask_mov_ps(r, _mm256_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm256_set1_ps(1.0 - 1e-6)), s)
+}
+
+/// [`blended`] for the eight lanes of D.
+#[inline(always)]
+unsafe fn blended8(acc: __m256, ws: __m256) -> __m256 {
+    let r = _mm256_mask_div_ps(_mm256_set1_ps(f32::NAN), _mm256_cmp_ps_mask::<_CMP_GT_OQ>(ws, _mm256_setzero_ps()), acc, ws);
+    _mm256_mask_mov_ps(r, _mm256_cmp_ps_mask::<_CMP_GE_OQ>(ws, _mm256_set1_ps(1.0 - 1e-6)), acc)
 }
 
 /// The blend's rule per channel (that of [`super::pixel`]): the weighted sum over the
@@ -186,13 +199,11 @@ unsafe fn make<T: RestElem, const K: usize>(
     }
     let mut acc_d = zero;
     let (mut acc_a, mut acc_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
-    // The float16 channels' weights of samples with data (all but NaN channels of band lanes).
+    // The weights of the samples with data, per channel.
+    let mut ws_d = zero;
     let (mut ws_a, mut ws_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
     let (mut lo, mut hi) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_ps(f32::NEG_INFINITY));
     let mut best = (_mm256_set1_ps(f32::NAN), _mm512_setzero_ps(), _mm512_setzero_ps());
-    // Band lanes in every viseme (D NaN in the output, the rest blended). A lane banded in
-    // some visemes only has a NaN blend of D, and is left to the other paths with those.
-    let mut band_all = 0xffu8;
     macro_rules! viseme {
         ($n:expr, $i:expr, $wt:expr) => {{
             let (n, i, wt): (usize, usize, f32) = ($n, $i, $wt);
@@ -214,16 +225,8 @@ unsafe fn make<T: RestElem, const K: usize>(
                     (d, a, b)
                 }};
             }
-            // Lanes whose sample has no D (a no-data band; its other channels may have data
-            // or not).
-            let mut band: __mmask8;
             let (d, sa, sb) = if still == 0xff {
-                let (d, a, b) = own_values!();
-                band = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d, d);
-                if bad8(d) & !band != 0 || !channels_ok(a, b, !band, band) {
-                    return false;
-                }
-                (d, a, b)
+                own_values!()
             } else {
                 let sx = _mm256_max_ps(zero, _mm256_min_ps(_mm256_sub_ps(xs, dx), xmax));
                 let sy = _mm256_max_ps(zero, _mm256_min_ps(_mm256_sub_ps(yv, dy), ymax));
@@ -300,36 +303,40 @@ unsafe fn make<T: RestElem, const K: usize>(
                 let tb = [taps[0].1, taps[1].1, taps[2].1, taps[3].1];
                 let w16 = [_mm512_broadcast_f32x8(wts[0]), _mm512_broadcast_f32x8(wts[1]), _mm512_broadcast_f32x8(wts[2]), _mm512_broadcast_f32x8(wts[3])];
                 let (mut sa, mut sb) = (bilinear16(&w16, &ta), bilinear16(&w16, &tb));
-                // A non-finite tap makes its lane's sample non-finite whatever its weight. D
-                // may be NaN where every D tap is (a band: the NaN rule of `sample_taps`
-                // below), or where the lane takes its own values (checked there).
-                let no_d = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d00, d00)
-                    & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d01, d01)
-                    & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d10, d10)
-                    & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d11, d11);
-                if bad8(bil) & !no_d & !still != 0 {
-                    return false;
-                }
-                band = no_d & !still;
-                if band != 0 {
-                    // Every channel through the NaN rule: D's taps all left out (NaN), the
-                    // others' weights renormalised. (With finite taps this differs from the
-                    // bilinear sum only in the sign of a zero, which the blend's +0 start
-                    // erases, and where the weights sum below 1 - 1e-6, which rounding does
-                    // not reach; it is done anyway, so the rule is the reference's.)
-                    sa = _mm512_mask_mov_ps(sa, pairs(band), renormalised(&w16, &ta));
-                    sb = _mm512_mask_mov_ps(sb, pairs(band), renormalised(&w16, &tb));
-                }
-                if !channels_ok(sa, sb, !still & !band, band) {
-                    return false;
-                }
+                // The NaN rule of `sample_taps`: where any channel's bilinear sample is NaN
+                // (a tap without data, or 0 times an infinite one), every channel from its
+                // taps with data, renormalised. Infinities need no care anywhere: the same
+                // IEEE operations as `pixel`'s, on the same values.
+                let nan = (_mm256_cmp_ps_mask::<_CMP_UNORD_Q>(bil, bil) | pixel_lanes(nan16(sa) | nan16(sb))) & !still;
+                let dt = [d00, d01, d10, d11];
                 let mut d = bil;
+                // Lanes with some D taps without data and some with.
+                let mut partial = 0;
+                if nan != 0 {
+                    // Where no D tap has data, D stays NaN (whichever NaN: a sample's NaN D is
+                    // left out of the blend and never chosen by the occlusion rule).
+                    let no_d = dt.iter().fold(0xff, |m, t| m & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(*t, *t));
+                    let some_d = nan & !no_d;
+                    if some_d != 0 {
+                        d = _mm256_mask_mov_ps(d, some_d, renormalised8(&wts, &dt));
+                        partial = some_d & _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(bil, bil);
+                    }
+                    sa = _mm512_mask_mov_ps(sa, pairs(nan), renormalised(&w16, &ta));
+                    sb = _mm512_mask_mov_ps(sb, pairs(nan), renormalised(&w16, &tb));
+                }
                 if edge.is_finite() {
-                    let mx = _mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11));
-                    let mn = _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11));
+                    // The span of the D taps with data (none: -inf, or NaN: not an edge).
+                    let (mx, mn) = if partial == 0 {
+                        (_mm256_max_ps(_mm256_max_ps(d00, d01), _mm256_max_ps(d10, d11)), _mm256_min_ps(_mm256_min_ps(d00, d01), _mm256_min_ps(d10, d11)))
+                    } else {
+                        let (ninf, pinf) = (_mm256_set1_ps(f32::NEG_INFINITY), _mm256_set1_ps(f32::INFINITY));
+                        let lo = dt.map(|t| _mm256_mask_mov_ps(t, _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(t, t), pinf));
+                        let hi = dt.map(|t| _mm256_mask_mov_ps(t, _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(t, t), ninf));
+                        (_mm256_max_ps(_mm256_max_ps(hi[0], hi[1]), _mm256_max_ps(hi[2], hi[3])), _mm256_min_ps(_mm256_min_ps(lo[0], lo[1]), _mm256_min_ps(lo[2], lo[3])))
+                    };
                     let far = _mm256_cmp_ps_mask::<_CMP_GT_OQ>(_mm256_sub_ps(mx, mn), edgev);
                     if far != 0 {
-                        // The nearest tap, every channel.
+                        // The nearest tap, every channel (with or without data).
                         let lx = _mm256_cmp_ps_mask::<_CMP_LT_OQ>(ax, half);
                         let ly = _mm256_cmp_ps_mask::<_CMP_LT_OQ>(ay, half);
                         let up = _mm256_mask_blend_ps(lx, d01, d00);
@@ -350,30 +357,28 @@ unsafe fn make<T: RestElem, const K: usize>(
                 }
                 if still != 0 {
                     let (od, oa, ob) = own_values!();
-                    let own_band = _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(od, od) & still;
-                    if bad8(od) & still & !own_band != 0 || !channels_ok(oa, ob, still & !own_band, own_band) {
-                        return false;
-                    }
-                    band |= own_band;
                     d = _mm256_mask_blend_ps(still, d, od);
                     sa = _mm512_mask_blend_ps(pairs(still), sa, oa);
                     sb = _mm512_mask_blend_ps(pairs(still), sb, ob);
                 }
                 (d, sa, sb)
             };
-            band_all &= band;
+            // Channels without data (NaN) are left out of the blend, as in `pixel`.
             let wv = _mm256_set1_ps(wt);
             let wz = _mm512_set1_ps(wt);
-            acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
-            // Channels without data (NaN, in band lanes) are left out of the blend.
+            let md = _mm256_cmp_ps_mask::<_CMP_ORD_Q>(d, d);
+            acc_d = _mm256_mask_add_ps(acc_d, md, acc_d, _mm256_mul_ps(wv, d));
+            ws_d = _mm256_mask_add_ps(ws_d, md, ws_d, wv);
             let (ma, mb) = (_mm512_cmp_ps_mask::<_CMP_ORD_Q>(sa, sa), _mm512_cmp_ps_mask::<_CMP_ORD_Q>(sb, sb));
             acc_a = _mm512_mask_add_ps(acc_a, ma, acc_a, _mm512_mul_ps(wz, sa));
             acc_b = _mm512_mask_add_ps(acc_b, mb, acc_b, _mm512_mul_ps(wz, sb));
             ws_a = _mm512_mask_add_ps(ws_a, ma, ws_a, wz);
             ws_b = _mm512_mask_add_ps(ws_b, mb, ws_b, wz);
             if fr.layered {
-                lo = _mm256_min_ps(lo, d);
-                hi = _mm256_max_ps(hi, d);
+                // f32::min and max: a NaN D leaves them (minps returns its second operand
+                // where either is NaN).
+                lo = _mm256_min_ps(d, lo);
+                hi = _mm256_max_ps(d, hi);
                 if fr.is_top(n) && fr.tops & ((1u64 << n) - 1) == 0 {
                     best = (d, sa, sb);
                 } else if fr.is_top(n) {
@@ -398,18 +403,9 @@ unsafe fn make<T: RestElem, const K: usize>(
             viseme!(n, i, wt);
         }
     }
-    // A band in some visemes only, a hole, or inf - inf in the blend: the reference path's
-    // rules for a NaN D apply there.
-    if _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(acc_d, acc_d) & !band_all != 0 {
-        return false;
-    }
-    let wclean: f32 = act.iter().fold(0f32, |s, &(_, wt)| s + wt);
-    let mut d = acc_d;
-    if wclean < 1.0 - 1e-6 {
-        d = _mm256_div_ps(d, _mm256_set1_ps(wclean));
-    }
-    // Where every sample has data, the weights are the frame's (`wclean`, summed in the
-    // same order), and this is the division by them unless they sum to 1.
+    // Where every sample has data, the weights are the frame's (summed in the same order as
+    // `pixel` sums them), and this is the division by them unless they sum to 1.
+    let mut d = blended8(acc_d, ws_d);
     let (mut sa, mut sb) = (blended(acc_a, ws_a), blended(acc_b, ws_b));
     if fr.layered {
         // super::takes_top per lane.
@@ -419,13 +415,12 @@ unsafe fn make<T: RestElem, const K: usize>(
         sa = _mm512_mask_blend_ps(pairs(take), sa, best.1);
         sb = _mm512_mask_blend_ps(pairs(take), sb, best.2);
     }
-    // The band lanes: D the reference path's NaN (whatever NaN the library holds), and with
-    // `confidence` W 0.
-    d = _mm256_mask_mov_ps(d, band_all, _mm256_set1_ps(f32::NAN));
     if fr.confidence {
-        // f32::clamp of W (the first eight lanes); maxps returns its second operand on ties.
+        // f32::clamp of W (the first eight lanes; maxps returns its second operand on ties
+        // and NaN), and 0 where W or D is NaN.
         sa = _mm512_mask_min_ps(sa, 0x00ff, _mm512_set1_ps(1.0), _mm512_max_ps(_mm512_setzero_ps(), sa));
-        sa = _mm512_mask_mov_ps(sa, band_all as __mmask16, _mm512_setzero_ps());
+        let none = (nan16(sa) as u8) | _mm256_cmp_ps_mask::<_CMP_UNORD_Q>(d, d);
+        sa = _mm512_mask_mov_ps(sa, none as __mmask16, _mm512_setzero_ps());
     }
     _mm256_storeu_ps(drow.as_mut_ptr().wrapping_add(x), d);
     T::store_channels(rrow.as_mut_ptr().wrapping_add(x * REST), sa, sb);
