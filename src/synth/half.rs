@@ -297,6 +297,25 @@ fn pixels<T: RestElem>(fr: &Frame, y: usize, range: std::ops::Range<usize>, drow
     }
 }
 
+/// `$body!(n, i, wt)` for each (viseme i, weight wt) of `$act`, n its place: unrolled when
+/// the count `$k` is known to be 1 or 2 (a frame at a viseme, or between two: nearly all
+/// frames), a loop otherwise (`$k` 0).
+#[cfg(target_arch = "x86_64")]
+macro_rules! each_viseme {
+    ($k:expr, $act:expr, $body:ident) => {
+        if $k == 1 {
+            $body!(0, $act[0].0, $act[0].1);
+        } else if $k == 2 {
+            $body!(0, $act[0].0, $act[0].1);
+            $body!(1, $act[1].0, $act[1].1);
+        } else {
+            for (n, &(i, wt)) in $act.iter().enumerate() {
+                $body!(n, i, wt);
+            }
+        }
+    };
+}
+
 /// The widest instruction set the rows may use: the best available in use, the others for
 /// the tests that compare the paths (all give the same bits).
 #[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Debug)]
@@ -382,6 +401,20 @@ mod simd {
         _mm256_castsi256_ps(_mm256_lddqu_si256(p as *const __m256i))
     }
 
+    /// F^t of the eight pixels from `p` on (equation 8: the weighted sum of the visemes'
+    /// fields `fl`, planes of `plane` pixels), interleaved (x0 y0 x1 y1 ...) as stored.
+    #[inline(always)]
+    pub(super) unsafe fn field_blend(fl: *const half::f16, act: &[(usize, f32)], plane: usize, p: usize) -> (__m256, __m256) {
+        let (mut fa, mut fb) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+        for &(i, wt) in act {
+            let f = fl.wrapping_add(i.wrapping_mul(plane).wrapping_add(p) << 1);
+            let wv = _mm256_set1_ps(wt);
+            fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, load_ph8(f)));
+            fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load_ph8(f.wrapping_add(8))));
+        }
+        (fa, fb)
+    }
+
     /// The lanes whose bit is set in `m` (bit q: lane q), all ones.
     #[inline(always)]
     unsafe fn lane_mask(m: u32) -> __m256 {
@@ -462,13 +495,7 @@ mod simd {
             }
             let p = y * w + x;
             let xs = _mm256_add_ps(_mm256_set1_ps(x as f32), lanes);
-            let (mut fa, mut fb) = (zero, zero);
-            for &(i, wt) in act {
-                let f = fl.wrapping_add(i.wrapping_mul(plane).wrapping_add(p) << 1);
-                let wv = _mm256_set1_ps(wt);
-                fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, load_ph8(f)));
-                fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load_ph8(f.wrapping_add(8))));
-            }
+            let (fa, fb) = field_blend(fl, act, plane, p);
             if let Some(fo) = frow.as_deref_mut() {
                 _mm256_maskstore_ps(fo.as_mut_ptr().wrapping_add(2 * x), all, fa);
                 _mm256_maskstore_ps(fo.as_mut_ptr().wrapping_add(2 * x + 8), all, fb);
@@ -705,16 +732,7 @@ mod simd {
                     }
                 }};
             }
-            if K == 1 {
-                viseme!(0, act[0].0, act[0].1);
-            } else if K == 2 {
-                viseme!(0, act[0].0, act[0].1);
-                viseme!(1, act[1].0, act[1].1);
-            } else {
-                for (n, &(i, wt)) in act.iter().enumerate() {
-                    viseme!(n, i, wt);
-                }
-            }
+            each_viseme!(K, act, viseme);
             // NaN in a sample of any viseme makes its lane's blend NaN (the weights are finite
             // and > 0), and so does inf - inf: the reference path redoes those lanes, which is
             // what it would give anyway.

@@ -20,7 +20,7 @@
 
 use std::arch::x86_64::*;
 
-use super::simd::{load_ph8, split};
+use super::simd::{field_blend, load_ph8, split};
 use super::{Frame, RestElem, REST};
 
 /// Whether the frame may take these blocks: the AVX-512 subsets used here, and rows of at
@@ -189,14 +189,7 @@ unsafe fn make<T: RestElem, const K: usize>(
         0,
     );
     let soa = to_channels();
-    // F^t of the eight pixels, interleaved (x0 y0 x1 y1 ...), as the AVX2 rows make it.
-    let (mut fa, mut fb) = (zero, zero);
-    for &(i, wt) in act {
-        let f = fl.wrapping_add(i.wrapping_mul(plane).wrapping_add(p) << 1);
-        let wv = _mm256_set1_ps(wt);
-        fa = _mm256_add_ps(fa, _mm256_mul_ps(wv, load_ph8(f)));
-        fb = _mm256_add_ps(fb, _mm256_mul_ps(wv, load_ph8(f.wrapping_add(8))));
-    }
+    let (fa, fb) = field_blend(fl, act, plane, p);
     let mut acc_d = zero;
     let (mut acc_a, mut acc_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
     // The weights of the samples with data, per channel.
@@ -393,16 +386,7 @@ unsafe fn make<T: RestElem, const K: usize>(
             }
         }};
     }
-    if K == 1 {
-        viseme!(0, act[0].0, act[0].1);
-    } else if K == 2 {
-        viseme!(0, act[0].0, act[0].1);
-        viseme!(1, act[1].0, act[1].1);
-    } else {
-        for (n, &(i, wt)) in act.iter().enumerate() {
-            viseme!(n, i, wt);
-        }
-    }
+    each_viseme!(K, act, viseme);
     // Where every sample has data, the weights are the frame's (summed in the same order as
     // `pixel` sums them), and this is the division by them unless they sum to 1.
     let mut d = blended8(acc_d, ws_d);
