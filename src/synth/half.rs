@@ -34,8 +34,9 @@
 //! [`wide::block`], which reads the taps without gathers (each lane's taps picked out of
 //! whole 16-pixel row windows by two-source permutes, the four float16 channels transposed
 //! into channel order by the same permute) and takes every block whose taps fit in those
-//! windows and whose values are finite or a no-data band; the others go on to the AVX2
-//! block. Same bits again. [`Simd`] caps the level, for the tests and the benchmark.
+//! windows and whose fields are finite, missing data included (by the reference's rules, so
+//! a captured library's no-data regions stay in SIMD); the others go on to the AVX2 block.
+//! Same bits again. [`Simd`] caps the level, for the tests and the benchmark.
 //!
 //! With `confidence`, channel 1 (the first float16 channel) is made what a frame stores: 0
 //! where it or D is NaN, else clamped to [0, 1].
@@ -84,8 +85,8 @@ pub trait RestElem: Copy + Send + Sync {
 }
 
 /// Indices that interleave channel-major lanes (c * 8 + p, c < 4, p < 8) into pixel-major
-/// ones (p * 4 + c), for pixels `from..from + 32 / step` of a two-source permute whose second
-/// source holds channels 2 and 3 from index `second`.
+/// ones (p * 4 + c), for the N / 4 pixels from `from`, channels 2 and 3 taken from index
+/// `second` on (the second source of a two-source permute, or the same register's upper half).
 #[cfg(target_arch = "x86_64")]
 fn pixel_major<const N: usize>(from: usize, second: usize) -> [i32; N] {
     std::array::from_fn(|e| {
@@ -433,11 +434,13 @@ mod simd {
         )
     }
 
+    /// Output row `y` in blocks of eight pixels. `K`: the number of visemes if it is known
+    /// (`fr.act.len() == K`), 0 for any.
+    ///
     /// # Safety
     /// AVX2 and F16C available, `fr.h, fr.w >= 2`, the library shorter than `i32::MAX - 64`
     /// values; `drow` is row `y` (W values), `rrow` its four channels (4 W), `frow` its
     /// field (2 W).
-    /// `K`: the number of visemes if it is known (`fr.act.len() == K`), 0 for any.
     #[target_feature(enable = "avx2,f16c")]
     pub unsafe fn row<T: RestElem, const K: usize>(fr: &Frame, y: usize, drow: &mut [f32], rrow: &mut [T], frow: Option<&mut [f32]>) {
         row_body::<T, K, false>(fr, y, drow, rrow, frow)
