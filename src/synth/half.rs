@@ -512,6 +512,11 @@ mod simd {
             // (a library's no-data bands): in every viseme they are finished here, D NaN and
             // the rest blended as the reference path blends it; in some only, they go there.
             let (mut band_all, mut band_any) = (0xffu32, 0u32);
+            // Once a sample of the block has channels without data (in band lanes), the
+            // weights of the samples with data, per value (`pixel`'s `wsum`, started from the
+            // weights of the visemes before, summed in order); the NaN values are left out of
+            // the blend.
+            let mut wsum: Option<[__m256; 4]> = None;
             // One viseme's samples into the blend (a macro so that two visemes are two copies).
             macro_rules! viseme {
                 ($n:expr, $i:expr, $wt:expr) => {{
@@ -652,7 +657,7 @@ mod simd {
                                     ];
                                     let (mut s, mut ws) = (zero, zero);
                                     for (t, wt) in taps {
-                                        let m = _mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero);
+                                        let m = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero), _mm256_cmp_ps::<_CMP_ORD_Q>(t, t));
                                         s = _mm256_blendv_ps(s, _mm256_add_ps(s, _mm256_mul_ps(wt, t)), m);
                                         ws = _mm256_blendv_ps(ws, _mm256_add_ps(ws, wt), m);
                                     }
@@ -714,8 +719,23 @@ mod simd {
                     band_any |= band;
                     let wv = _mm256_set1_ps(wt);
                     acc_d = _mm256_add_ps(acc_d, _mm256_mul_ps(wv, d));
-                    for j in 0..4 {
-                        acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
+                    let nan4 = _mm256_or_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(pairs[0], pairs[1]), _mm256_cmp_ps::<_CMP_UNORD_Q>(pairs[2], pairs[3]));
+                    if _mm256_movemask_ps(nan4) != 0 || wsum.is_some() {
+                        // Channels without data: in band lanes left out of the blend (`pixel`'s
+                        // rule); elsewhere the sample's NaN rule, which these rows leave to it.
+                        let before = act[..n].iter().fold(0f32, |s, &(_, w)| s + w);
+                        let ws = wsum.get_or_insert([_mm256_set1_ps(before); 4]);
+                        for j in 0..4 {
+                            let m = _mm256_cmp_ps::<_CMP_UNORD_Q>(pairs[j], pairs[j]);
+                            let mm = _mm256_movemask_ps(m) as u32;
+                            dirty |= ((((mm & 0x0f != 0) as u32) << (2 * j)) | (((mm & 0xf0 != 0) as u32) << (2 * j + 1))) & !band;
+                            acc[j] = _mm256_blendv_ps(_mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j])), acc[j], m);
+                            ws[j] = _mm256_blendv_ps(_mm256_add_ps(ws[j], wv), ws[j], m);
+                        }
+                    } else {
+                        for j in 0..4 {
+                            acc[j] = _mm256_add_ps(acc[j], _mm256_mul_ps(wv, pairs[j]));
+                        }
                     }
                     if fr.layered {
                         lo = _mm256_min_ps(lo, d);
@@ -760,9 +780,22 @@ mod simd {
             let (mut d, mut out) = (acc_d, acc);
             if normalise {
                 d = _mm256_div_ps(d, wc);
-                for o in out.iter_mut() {
-                    *o = _mm256_div_ps(*o, wc);
+            }
+            match wsum {
+                // `pixel`'s rule per value (where every sample has data, the division by
+                // the frame's weights unless they sum to 1, as below).
+                Some(ws) => {
+                    for (o, w) in out.iter_mut().zip(ws) {
+                        let r = _mm256_blendv_ps(nanv, _mm256_div_ps(*o, w), _mm256_cmp_ps::<_CMP_GT_OQ>(w, zero));
+                        *o = _mm256_blendv_ps(r, *o, _mm256_cmp_ps::<_CMP_GE_OQ>(w, nearly_one));
+                    }
                 }
+                None if normalise => {
+                    for o in out.iter_mut() {
+                        *o = _mm256_div_ps(*o, wc);
+                    }
+                }
+                None => {}
             }
             if fr.layered {
                 // super::takes_top per lane.
