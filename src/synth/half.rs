@@ -25,10 +25,11 @@
 //! synth` and `synthesize(half=True)` run this kernel, writing the four channels as
 //! float16). Frames of one and of two visemes (at a viseme, between two: nearly all) have
 //! their own copies of the row with the viseme loop unrolled (fewer spills). A pixel whose D
-//! has no data in every viseme while its other channels have (a captured library's no-data
-//! bands, D NaN and W, T finite) is finished by the SIMD row too, by [`pixel`]'s rules
-//! (every D tap NaN sends the sample through the NaN rule of `sample_taps`: weights of
-//! taps with data, renormalised); only the bands' edges, where some taps have D, go there.
+//! has no data in every viseme (a captured library's no-data regions: D and texture NaN, W
+//! 0; or texture kept) is finished by the SIMD row too, by [`pixel`]'s rules (every D tap
+//! NaN sends the sample through the NaN rule of `sample_taps`: weights of taps with data,
+//! renormalised; values without data are left out of the blend, with per-value weights);
+//! only the regions' edges, where some taps have D, go there.
 //!
 //! With AVX-512 (F, BW, VL, DQ) a warped row first offers each block of eight pixels to
 //! [`wide::block`], which reads the taps without gathers (each lane's taps picked out of
