@@ -369,9 +369,36 @@ mod simd {
         fr.h >= 2 && fr.w >= 2 && total < i32::MAX as usize - 64 && std::is_x86_feature_detected!("avx2")
     }
 
+    /// The bilinear taps of eight lanes sampling at (sx, sy) of a W x H plane, as
+    /// [`super::sample_taps`] makes them: the positions clamped to the plane (f32::clamp, to
+    /// the sign of zero: maxps returns its second operand on ties; a NaN position becomes the
+    /// far edge, a valid index), tap 00 at (x0, y0) with x0 <= W - 2 and y0 <= H - 2, the
+    /// fractions (ax, ay) and the weights of taps 00, 01, 10, 11.
+    pub(crate) struct Bilinear8 {
+        pub x0: __m256i,
+        pub y0: __m256i,
+        pub ax: __m256,
+        pub ay: __m256,
+        pub w: [__m256; 4],
+    }
+
+    /// [`Bilinear8`] at (sx, sy) in a `w` x `h` plane (both >= 2).
+    #[inline(always)]
+    pub(crate) unsafe fn bilinear8(sx: __m256, sy: __m256, w: usize, h: usize) -> Bilinear8 {
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, _mm256_set1_ps((w - 1) as f32)));
+        let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, _mm256_set1_ps((h - 1) as f32)));
+        let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), _mm256_set1_epi32(w as i32 - 2));
+        let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), _mm256_set1_epi32(h as i32 - 2));
+        let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
+        let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
+        let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
+        Bilinear8 { x0, y0, ax, ay, w: [_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay)] }
+    }
+
     /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
     #[inline(always)]
-    unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
+    pub(crate) unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
         let xs = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
         let ys = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
         (
@@ -390,9 +417,7 @@ mod simd {
         let len = fr.src.len();
         let lane_mask = (1i32 << C) - 1;
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
-        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
-        let (xmax, ymax) = (_mm256_set1_ps((w - 1) as f32), _mm256_set1_ps((h - 1) as f32));
-        let (x0max, y0max) = (_mm256_set1_epi32(w as i32 - 2), _mm256_set1_epi32(h as i32 - 2));
+        let zero = _mm256_setzero_ps();
         let yv = _mm256_set1_ps(y as f32);
         let stride_v = _mm256_set1_epi32((w * C) as i32);
         let cv = _mm256_set1_epi32(C as i32);
@@ -444,23 +469,14 @@ mod simd {
                         _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
                     );
                     dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                    let sx = _mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx);
-                    let sy = _mm256_sub_ps(yv, dy);
-                    // f32::clamp, to the sign of zero (maxps returns its second operand on ties).
-                    let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
-                    let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
-                    let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                    let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                    let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                    let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                    let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                    _mm256_store_ps(w00.0.as_mut_ptr(), _mm256_mul_ps(bx, by));
-                    _mm256_store_ps(w01.0.as_mut_ptr(), _mm256_mul_ps(ax, by));
-                    _mm256_store_ps(w10.0.as_mut_ptr(), _mm256_mul_ps(bx, ay));
-                    _mm256_store_ps(w11.0.as_mut_ptr(), _mm256_mul_ps(ax, ay));
-                    _mm256_store_ps(axs.0.as_mut_ptr(), ax);
-                    _mm256_store_ps(ays.0.as_mut_ptr(), ay);
-                    let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, stride_v), _mm256_mullo_epi32(x0, cv));
+                    let t = bilinear8(_mm256_sub_ps(_mm256_add_ps(_mm256_set1_ps(x as f32), lanes), dx), _mm256_sub_ps(yv, dy), w, h);
+                    _mm256_store_ps(w00.0.as_mut_ptr(), t.w[0]);
+                    _mm256_store_ps(w01.0.as_mut_ptr(), t.w[1]);
+                    _mm256_store_ps(w10.0.as_mut_ptr(), t.w[2]);
+                    _mm256_store_ps(w11.0.as_mut_ptr(), t.w[3]);
+                    _mm256_store_ps(axs.0.as_mut_ptr(), t.ax);
+                    _mm256_store_ps(ays.0.as_mut_ptr(), t.ay);
+                    let i00 = _mm256_add_epi32(_mm256_mullo_epi32(t.y0, stride_v), _mm256_mullo_epi32(t.x0, cv));
                     _mm256_store_si256(idx.0.as_mut_ptr() as *mut __m256i, i00);
                 }
                 let wv = _mm256_set1_ps(wt);

@@ -88,13 +88,31 @@ pub trait RestElem: Copy + Send + Sync {
 /// Indices that interleave channel-major lanes (c * 8 + p, c < 4, p < 8) into pixel-major
 /// ones (p * 4 + c), for the N / 4 pixels from `from`, channels 2 and 3 taken from index
 /// `second` on (the second source of a two-source permute, or the same register's upper half).
+/// (Tables made at compile time, so no block builds them.)
 #[cfg(target_arch = "x86_64")]
-fn pixel_major<const N: usize>(from: usize, second: usize) -> [i32; N] {
-    std::array::from_fn(|e| {
+const fn pixel_major<const N: usize>(from: usize, second: usize) -> [i32; N] {
+    let mut idx = [0i32; N];
+    let mut e = 0;
+    while e < N {
         let (p, c) = (from + e / REST, e % REST);
-        (if c < 2 { c * 8 + p } else { second + (c - 2) * 8 + p }) as i32
-    })
+        idx[e] = (if c < 2 { c * 8 + p } else { second + (c - 2) * 8 + p }) as i32;
+        e += 1;
+    }
+    idx
 }
+
+/// [`pixel_major`] of eight pixels as 16-bit indices (for the float16 words).
+#[cfg(target_arch = "x86_64")]
+const PIXEL_MAJOR_WORDS: [i16; 32] = {
+    let wide = pixel_major::<32>(0, 16);
+    let mut idx = [0i16; 32];
+    let mut e = 0;
+    while e < 32 {
+        idx[e] = wide[e] as i16;
+        e += 1;
+    }
+    idx
+};
 
 impl RestElem for f32 {
     #[inline(always)]
@@ -111,7 +129,9 @@ impl RestElem for f32 {
     #[inline(always)]
     unsafe fn store_channels(p: *mut Self, wr: std::arch::x86_64::__m512, gb: std::arch::x86_64::__m512) {
         use std::arch::x86_64::*;
-        let (first, second) = (pixel_major::<16>(0, 16), pixel_major::<16>(4, 16));
+        const FIRST: [i32; 16] = pixel_major::<16>(0, 16);
+        const SECOND: [i32; 16] = pixel_major::<16>(4, 16);
+        let (first, second) = (FIRST, SECOND);
         let (first, second) = (_mm512_loadu_si512(first.as_ptr() as *const __m512i), _mm512_loadu_si512(second.as_ptr() as *const __m512i));
         _mm512_storeu_ps(p, _mm512_permutex2var_ps(wr, first, gb));
         _mm512_storeu_ps(p.wrapping_add(16), _mm512_permutex2var_ps(wr, second, gb));
@@ -141,8 +161,7 @@ impl RestElem for f16 {
             _mm512_castsi256_si512(_mm512_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(wr)),
             _mm512_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(gb),
         );
-        let idx = pixel_major::<32>(0, 16).map(|v| v as i16);
-        _mm512_storeu_si512(p as *mut __m512i, _mm512_permutexvar_epi16(_mm512_loadu_si512(idx.as_ptr() as *const __m512i), words));
+        _mm512_storeu_si512(p as *mut __m512i, _mm512_permutexvar_epi16(_mm512_loadu_si512(PIXEL_MAJOR_WORDS.as_ptr() as *const __m512i), words));
     }
 }
 
@@ -367,6 +386,8 @@ mod simd {
     //! bilinear taps from two 128-bit loads of eight halves.
     use std::arch::x86_64::*;
 
+    pub(super) use super::super::simd::split;
+    use super::super::simd::bilinear8;
     use super::{pixels, Frame, RestElem, REST};
 
     #[repr(C, align(32))]
@@ -424,17 +445,6 @@ mod simd {
         _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_and_si256(_mm256_set1_epi32(m as i32), bits), _mm256_setzero_si256()))
     }
 
-    /// Deinterleaves 16 floats (x0 y0 x1 y1 ...) into (x0..x7, y0..y7).
-    #[inline(always)]
-    pub(super) unsafe fn split(a: __m256, b: __m256) -> (__m256, __m256) {
-        let xs = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
-        let ys = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
-        (
-            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(xs))),
-            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(ys))),
-        )
-    }
-
     /// Output row `y` in blocks of eight pixels. `K`: the number of visemes if it is known
     /// (`fr.act.len() == K`), 0 for any.
     ///
@@ -463,8 +473,6 @@ mod simd {
         let plane = h * w;
         let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
         let (zero, one, half) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0), _mm256_set1_ps(0.5));
-        let (xmax, ymax) = (_mm256_set1_ps((w - 1) as f32), _mm256_set1_ps((h - 1) as f32));
-        let (x0max, y0max) = (_mm256_set1_epi32(w as i32 - 2), _mm256_set1_epi32(h as i32 - 2));
         let yv = _mm256_set1_ps(y as f32);
         let (wi, onei) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(1));
         let all = _mm256_set1_epi32(-1);
@@ -558,17 +566,8 @@ mod simd {
                                 _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_andnot_ps(_mm256_set1_ps(-0.0), dy), inf),
                             );
                             dirty |= (!(_mm256_movemask_ps(finite) | still) & 0xff) as u32;
-                            let sx = _mm256_sub_ps(xs, dx);
-                            let sy = _mm256_sub_ps(yv, dy);
-                            // f32::clamp (a NaN position becomes the far edge: a valid index).
-                            let sx = _mm256_max_ps(zero, _mm256_min_ps(sx, xmax));
-                            let sy = _mm256_max_ps(zero, _mm256_min_ps(sy, ymax));
-                            let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                            let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                            let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                            let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                            let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                            let (w00, w01, w10, w11) = (_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay));
+                            let super::super::simd::Bilinear8 { x0, y0, ax, ay, w: [w00, w01, w10, w11] } =
+                                bilinear8(_mm256_sub_ps(xs, dx), _mm256_sub_ps(yv, dy), w, h);
                             // Tap 00 of each lane, in the viseme's plane (x0 <= W - 2, y0 <= H - 2).
                             let i00 = _mm256_add_epi32(_mm256_mullo_epi32(y0, wi), x0);
                             let g = depth.wrapping_add(base);
@@ -619,43 +618,42 @@ mod simd {
                             // Lanes that take their own pixel or the nearest tap: their four channels
                             // one by one, and their pairs from those.
                             let special = still | near;
-                            // Pixel pair j's bilinear sample of the four channels.
-                            macro_rules! pair {
+                            // Pixel pair j's four taps, each as [a | b] (both pixels' four channels),
+                            // with the weights permuted to match.
+                            macro_rules! taps {
                                 ($j:expr) => {{
                                     let j: usize = $j;
                                     let (qa, qb) = (2 * j, 2 * j + 1);
-                                    // Tap k of both pixels as [a | b], times the weights permuted to
-                                    // match: the per-pixel sums above, in the same order.
                                     // Each in the library (checked by `usable`): wrapping arithmetic has no overflow checks.
                                     let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
                                     let (a0, b0) = (load_ph8(ta), load_ph8(tb));
                                     let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
                                     let sel = sels[j];
-                                    let s = _mm256_add_ps(
-                                        _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
-                                        _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
-                                    );
-                                    let s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)));
-                                    _mm256_add_ps(s, _mm256_mul_ps(_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)))
-                                }};
-                            }
-                            // Pixel pair j's sample of the four channels with the NaN rule of
-                            // `super::super::sample_taps` (which a NaN D sends every channel
-                            // through): taps of weight 0 left out, the weights renormalised.
-                            macro_rules! renorm {
-                                ($j:expr) => {{
-                                    let j: usize = $j;
-                                    let (qa, qb) = (2 * j, 2 * j + 1);
-                                    let (ta, tb) = (rb.wrapping_add(idx.0[qa] as usize), rb.wrapping_add(idx.0[qb] as usize));
-                                    let (a0, b0) = (load_ph8(ta), load_ph8(tb));
-                                    let (a1, b1) = (load_ph8(ta.wrapping_add(row_step)), load_ph8(tb.wrapping_add(row_step)));
-                                    let sel = sels[j];
-                                    let taps = [
+                                    [
                                         (_mm256_permute2f128_ps::<0x20>(a0, b0), _mm256_permutevar8x32_ps(w00, sel)),
                                         (_mm256_permute2f128_ps::<0x31>(a0, b0), _mm256_permutevar8x32_ps(w01, sel)),
                                         (_mm256_permute2f128_ps::<0x20>(a1, b1), _mm256_permutevar8x32_ps(w10, sel)),
                                         (_mm256_permute2f128_ps::<0x31>(a1, b1), _mm256_permutevar8x32_ps(w11, sel)),
-                                    ];
+                                    ]
+                                }};
+                            }
+                            // Pixel pair j's bilinear sample of the four channels: the per-pixel
+                            // sums of `sample_taps`, in the same order.
+                            macro_rules! pair {
+                                ($j:expr) => {{
+                                    let [(t0, w0), (t1, w1), (t2, w2), (t3, w3)] = taps!($j);
+                                    let s = _mm256_add_ps(_mm256_mul_ps(t0, w0), _mm256_mul_ps(t1, w1));
+                                    let s = _mm256_add_ps(s, _mm256_mul_ps(t2, w2));
+                                    _mm256_add_ps(s, _mm256_mul_ps(t3, w3))
+                                }};
+                            }
+                            // Pixel pair j's sample of the four channels with the NaN rule of
+                            // `super::super::sample_taps` (which a NaN D sends every channel
+                            // through): taps of weight 0 or without data left out, the weights
+                            // renormalised.
+                            macro_rules! renorm {
+                                ($j:expr) => {{
+                                    let taps = taps!($j);
                                     let (mut s, mut ws) = (zero, zero);
                                     for (t, wt) in taps {
                                         let m = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(wt, zero), _mm256_cmp_ps::<_CMP_ORD_Q>(t, t));

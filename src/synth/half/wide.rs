@@ -21,6 +21,7 @@
 use std::arch::x86_64::*;
 
 use super::simd::{field_blend, load_ph8, split};
+use crate::synth::simd::{bilinear8, Bilinear8};
 use super::{Frame, RestElem, REST};
 
 /// Whether the frame may take these blocks: the AVX-512 subsets used here, and rows of at
@@ -69,14 +70,15 @@ fn pixel_lanes(m: __mmask16) -> __mmask8 {
 
 /// Word indices that transpose eight pixels' four channels (pixel-major) into channel-major:
 /// output word c * 8 + p is input word p * 4 + c.
-#[inline(always)]
-unsafe fn to_channels() -> __m512i {
+const TO_CHANNELS: [i16; 32] = {
     let mut idx = [0i16; 32];
-    for (j, v) in idx.iter_mut().enumerate() {
-        *v = ((j % 8) * 4 + j / 8) as i16;
+    let mut j = 0;
+    while j < 32 {
+        idx[j] = ((j % 8) * 4 + j / 8) as i16;
+        j += 1;
     }
-    _mm512_loadu_si512(idx.as_ptr() as *const __m512i)
-}
+    idx
+};
 
 /// The four channels of eight pixels, channel-major float16 words, as f32 ([W | R], [G | B]).
 #[inline(always)]
@@ -170,11 +172,9 @@ unsafe fn make<T: RestElem, const K: usize>(
     let p = y * w + x;
     let act = if K > 0 { &fr.act[..K] } else { fr.act };
     let (depth, rest, fl) = (fr.depth.as_ptr(), fr.rest.as_ptr(), fr.fl.as_ptr());
-    let (zero, one, half) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0), _mm256_set1_ps(0.5));
+    let (zero, half) = (_mm256_setzero_ps(), _mm256_set1_ps(0.5));
     let xs = _mm256_add_ps(_mm256_set1_ps(x as f32), _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0));
     let yv = _mm256_set1_ps(y as f32);
-    let (xmax, ymax) = (_mm256_set1_ps((w - 1) as f32), _mm256_set1_ps((h - 1) as f32));
-    let (x0max, y0max) = (_mm256_set1_epi32(w as i32 - 2), _mm256_set1_epi32(h as i32 - 2));
     let onei = _mm256_set1_epi32(1);
     let edge = fr.blend.edge;
     let edgev = _mm256_set1_ps(edge);
@@ -188,7 +188,7 @@ unsafe fn make<T: RestElem, const K: usize>(
         0,
         0,
     );
-    let soa = to_channels();
+    let soa = _mm512_loadu_si512(TO_CHANNELS.as_ptr() as *const __m512i);
     let (fa, fb) = field_blend(fl, act, plane, p);
     let mut acc_d = zero;
     let (mut acc_a, mut acc_b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
@@ -221,14 +221,7 @@ unsafe fn make<T: RestElem, const K: usize>(
             let (d, sa, sb) = if still == 0xff {
                 own_values!()
             } else {
-                let sx = _mm256_max_ps(zero, _mm256_min_ps(_mm256_sub_ps(xs, dx), xmax));
-                let sy = _mm256_max_ps(zero, _mm256_min_ps(_mm256_sub_ps(yv, dy), ymax));
-                let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(sx), x0max);
-                let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(sy), y0max);
-                let ax = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(x0));
-                let ay = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(y0));
-                let (bx, by) = (_mm256_sub_ps(one, ax), _mm256_sub_ps(one, ay));
-                let wts = [_mm256_mul_ps(bx, by), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, ay)];
+                let Bilinear8 { x0, y0, ax, ay, w: wts } = bilinear8(_mm256_sub_ps(xs, dx), _mm256_sub_ps(yv, dy), w, h);
                 // The window: 16 pixels from 3 before lane 0's tap, inside the row; every lane's
                 // two columns in it.
                 let start = (_mm256_cvtsi256_si32(x0) - 3).clamp(0, (w - WINDOW) as i32);
